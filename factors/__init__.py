@@ -1,0 +1,1 @@
+"""GTSAM factors and estimators for single-link ranging plus planar visual odometry."""

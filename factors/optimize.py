@@ -1,0 +1,222 @@
+"""Batch optimisers for graphs holding Python factors, driven from Python over C++ linear algebra.
+
+GTSAM's own optimisers hand a ``CustomFactor`` a ``Values`` that Python does not hold, and
+pybind11 then copies the whole ``Values`` for every factor call, so a Python factor costs O(N)
+per call (design.md §5). Here the nonlinear loop runs in Python on a ``Values`` Python holds:
+``graph.linearize(values)`` and the sparse elimination stay in C++ and each factor call is O(1).
+The iterations follow GTSAM's Gauss-Newton, Levenberg-Marquardt (default parameters) and Powell
+Dogleg optimisers, so the answers agree with theirs to the convergence tolerance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from math import sqrt
+from typing import Literal
+
+import gtsam
+import numpy as np
+
+Method = Literal["lm", "gn", "dogleg"]
+
+
+@dataclass(frozen=True)
+class OptimizeResult:
+    """What :func:`optimize` found.
+
+    Attributes:
+        values: the estimate (a new ``gtsam.Values``).
+        error: the graph's error ``0.5 sum ||whitened residual||^2`` at ``values``.
+        initial_error: the error at the initial values.
+        iterations: nonlinear iterations run (linearisations).
+        converged: True when the relative or absolute decrease fell below its tolerance.
+    """
+
+    values: gtsam.Values
+    error: float
+    initial_error: float
+    iterations: int
+    converged: bool
+
+
+def _converged(
+    current: float, new: float, relative_tol: float, absolute_tol: float, error_tol: float
+) -> bool:
+    """GTSAM's ``checkConvergence``."""
+    if new <= error_tol:
+        return True
+    decrease = current - new
+    relative = decrease / current if current > 0.0 else 0.0
+    return relative <= relative_tol or decrease <= absolute_tol
+
+
+def optimize(
+    graph: gtsam.NonlinearFactorGraph,
+    initial: gtsam.Values,
+    method: Method = "lm",
+    *,
+    max_iterations: int = 100,
+    relative_error_tol: float = 1e-5,
+    absolute_error_tol: float = 1e-5,
+    error_tol: float = 0.0,
+    lambda_initial: float = 1e-5,
+    lambda_factor: float = 10.0,
+    lambda_upper_bound: float = 1e5,
+    delta_initial: float = 1.0,
+    ordering: gtsam.Ordering | None = None,
+) -> OptimizeResult:
+    """Optimise ``graph`` from ``initial`` with Levenberg-Marquardt, Gauss-Newton or Dogleg.
+
+    Works for any ``gtsam.NonlinearFactorGraph`` (C++ factors, ``CustomFactor``s, ours) and is
+    the fast way to solve graphs that hold Python factors. Parameters mirror GTSAM's
+    ``LevenbergMarquardtParams`` / ``GaussNewtonParams`` / ``DoglegParams`` defaults
+    (``delta_initial`` is the Dogleg trust-region radius in tangent units).
+
+    Raises:
+        ValueError: unknown method, or a variable of the graph is missing from ``initial``.
+        RuntimeError: the linear system is singular (an unconstrained variable), with GTSAM's
+            message naming the variable.
+    """
+    if method not in ("lm", "gn", "dogleg"):
+        raise ValueError(f"method must be 'lm', 'gn' or 'dogleg', got {method!r}")
+    missing = [k for k in graph.keyVector() if not initial.exists(k)]
+    if missing:
+        names = ", ".join(gtsam.DefaultKeyFormatter(k) for k in missing[:5])
+        raise ValueError(f"initial values lack {len(missing)} variable(s) of the graph: {names}")
+    order = ordering if ordering is not None else graph.orderingCOLAMD()
+    values = gtsam.Values(initial)
+    error = initial_error = graph.error(values)
+    step = {"lm": _lm_loop, "gn": _gn_loop, "dogleg": _dogleg_loop}[method]
+    values, error, iterations, converged = step(
+        graph,
+        values,
+        error,
+        order,
+        max_iterations=max_iterations,
+        tolerances=(relative_error_tol, absolute_error_tol, error_tol),
+        lambdas=(lambda_initial, lambda_factor, lambda_upper_bound),
+        delta_initial=delta_initial,
+    )
+    return OptimizeResult(values, error, initial_error, iterations, converged)
+
+
+def _gn_loop(graph, values, error, order, *, max_iterations, tolerances, **_):
+    converged = error <= tolerances[2]
+    iterations = 0
+    while not converged and iterations < max_iterations:
+        linear = graph.linearize(values)
+        values = values.retract(linear.optimize(order))
+        new_error = graph.error(values)
+        iterations += 1
+        converged = _converged(error, new_error, *tolerances)
+        error = new_error
+    return values, error, iterations, converged
+
+
+class _Damping:
+    """LM damping ``sqrt(lambda) I`` per variable, built once per lambda (LM's lambdas are a
+    geometric ladder, so a few graphs serve the whole run)."""
+
+    def __init__(self, values: gtsam.Values) -> None:
+        zero = values.zeroVectors()
+        self._dims = [(k, zero.at(k).shape[0]) for k in values.keys()]
+        self._cache: dict[float, gtsam.GaussianFactorGraph] = {}
+
+    def __call__(self, lam: float) -> gtsam.GaussianFactorGraph:
+        damping = self._cache.get(lam)
+        if damping is None:
+            damping = gtsam.GaussianFactorGraph()
+            sigma = sqrt(lam)
+            for key, dim in self._dims:
+                damping.push_back(
+                    gtsam.JacobianFactor(
+                        key, sigma * np.eye(dim), np.zeros(dim), gtsam.noiseModel.Unit.Create(dim)
+                    )
+                )
+            self._cache[lam] = damping
+        return damping
+
+
+def _lm_loop(graph, values, error, order, *, max_iterations, tolerances, lambdas, **_):
+    """GTSAM's LM with default parameters: fixed lambda factor, model fidelity 1e-3."""
+    lam, factor, upper = lambdas
+    damping = _Damping(values)
+    converged = error <= tolerances[2]
+    iterations = 0
+    while not converged and iterations < max_iterations:
+        linear = graph.linearize(values)
+        iterations += 1
+        zero = values.zeroVectors()
+        linear_error0 = linear.error(zero)
+        while True:
+            damped = linear.clone()
+            damped.push_back(damping(lam))
+            try:
+                delta = damped.optimize(order)
+            except RuntimeError:
+                delta = None
+            if delta is not None:
+                new_values = values.retract(delta)
+                new_error = graph.error(new_values)
+                model_decrease = linear_error0 - linear.error(delta)
+                fidelity = (error - new_error) / model_decrease if model_decrease > 0 else -1.0
+                if model_decrease > 0 and fidelity >= 1e-3 and new_error <= error:
+                    lam = max(lam / factor, 0.0)
+                    converged = _converged(error, new_error, *tolerances)
+                    values, error = new_values, new_error
+                    break
+            if lam >= upper:
+                # no step decreases the error any more: a minimum to numerical precision
+                return values, error, iterations, True
+            lam *= factor
+    return values, error, iterations, converged
+
+
+def _dogleg_step(
+    gn: gtsam.VectorValues, sd: gtsam.VectorValues, delta: float
+) -> gtsam.VectorValues:
+    """Powell's dogleg point inside a trust region of radius ``delta``."""
+    gn_norm = gn.norm()
+    if gn_norm <= delta:
+        return gn
+    sd_norm = sd.norm()
+    if sd_norm >= delta:
+        return sd.scale(delta / sd_norm)
+    # the point on the segment sd -> gn at distance delta: ||sd + tau (gn - sd)|| = delta
+    diff = gn.subtract(sd)
+    a = diff.dot(diff)
+    b = 2.0 * sd.dot(diff)
+    c = sd.dot(sd) - delta * delta
+    tau = (-b + sqrt(max(b * b - 4.0 * a * c, 0.0))) / (2.0 * a)
+    return sd.add(diff.scale(tau))
+
+
+def _dogleg_loop(graph, values, error, order, *, max_iterations, tolerances, delta_initial, **_):
+    """Powell's dogleg with GTSAM's trust-region rules (grow x2 or to 3|dx|, shrink x0.5)."""
+    delta = delta_initial
+    converged = error <= tolerances[2]
+    iterations = 0
+    while not converged and iterations < max_iterations:
+        linear = graph.linearize(values)
+        iterations += 1
+        gn = linear.optimize(order)
+        sd = linear.optimizeGradientSearch()
+        linear_error0 = linear.error(values.zeroVectors())
+        while True:
+            dx = _dogleg_step(gn, sd, delta)
+            new_values = values.retract(dx)
+            new_error = graph.error(new_values)
+            model_decrease = linear_error0 - linear.error(dx)
+            rho = (error - new_error) / model_decrease if model_decrease > 0 else -1.0
+            step_norm = dx.norm()
+            if rho >= 0.75:
+                delta = max(delta, 3.0 * step_norm)
+            elif rho < 0.25:
+                delta = 0.5 * delta
+            if rho >= 0.0 and new_error <= error:
+                converged = _converged(error, new_error, *tolerances)
+                values, error = new_values, new_error
+                break
+            if delta < 1e-12:
+                return values, error, iterations, True
+    return values, error, iterations, converged

@@ -3,6 +3,7 @@
 Everything public is importable from here; see the README for a runnable example.
 """
 
+from factors import simulate
 from factors.incremental import IncrementalSmoother
 from factors.noise import vo_noise, vo_sigmas
 from factors.optimize import OptimizeResult, optimize
@@ -17,6 +18,7 @@ __all__ = [
     "PolarAnchorFactor",
     "SingleRangeFactor",
     "optimize",
+    "simulate",
     "vo_noise",
     "vo_sigmas",
 ]

@@ -1,0 +1,449 @@
+"""A pure-numpy simulator of a planar ground vehicle with VO and single-link ranging.
+
+Frames and units (design.md §2): poses are ``(x, y, phi)`` rows, metres and radians; ground
+truth and VO live in the navigation frame N (origin and heading of the first keyframe), station
+coordinates are given in N or in the world frame W; ``T_NW`` maps N to W as
+``p_W = R(angle) p_N + translation``. Relative motions are body-frame ``Pose2.between`` rows
+``(x, y, phi)`` of keyframe k+1 seen from keyframe k, which are the same in N and W.
+
+Nothing here needs gtsam; everything takes a ``numpy.random.Generator`` (or a seed) so that a
+run is reproducible.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+TrajectoryKind = Literal["straight", "arc", "s_curve", "random_turns", "loop"]
+
+# Floors of the VO noise, the same as factors.noise.vo_sigmas, so that a standstill is not an
+# infinitely confident measurement.
+_VO_FLOOR_M = 1e-3
+_VO_FLOOR_RAD = 1e-4
+_STRAIGHT = 1e-12
+
+
+def _rng(rng: np.random.Generator | int | None) -> np.random.Generator:
+    return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+
+
+def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
+    """Wrap angles (radians) to [-pi, pi)."""
+    return (np.asarray(angle, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """SE(2) product ``a * b`` of ``(..., 3)`` pose rows (b expressed in a's body frame)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    x = a[..., 0] + c * b[..., 0] - s * b[..., 1]
+    y = a[..., 1] + s * b[..., 0] + c * b[..., 1]
+    return np.stack([x, y, wrap_angle(a[..., 2] + b[..., 2])], axis=-1)
+
+
+def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """SE(2) ``a^-1 * b`` of ``(..., 3)`` pose rows: b in a's body frame (``Pose2.between``)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[..., 2] - a[..., 2])], axis=-1)
+
+
+def relative_motion(poses: np.ndarray) -> np.ndarray:
+    """Body-frame relative motions ``(K-1, 3)`` between consecutive poses ``(K, 3)``."""
+    poses = np.asarray(poses, dtype=float)
+    return between(poses[:-1], poses[1:])
+
+
+def integrate(relative: np.ndarray, start: Sequence[float] = (0.0, 0.0, 0.0)) -> np.ndarray:
+    """Chain body-frame relative motions ``(K-1, 3)`` from ``start``: poses ``(K, 3)``."""
+    relative = np.asarray(relative, dtype=float).reshape(-1, 3)
+    poses = np.empty((len(relative) + 1, 3))
+    poses[0] = start
+    # headings are a cumulative sum; positions then rotate each step by the heading before it
+    poses[1:, 2] = poses[0, 2] + np.cumsum(relative[:, 2])
+    c, s = np.cos(poses[:-1, 2]), np.sin(poses[:-1, 2])
+    steps = np.stack(
+        [c * relative[:, 0] - s * relative[:, 1], s * relative[:, 0] + c * relative[:, 1]], -1
+    )
+    poses[1:, :2] = poses[0, :2] + np.cumsum(steps, axis=0)
+    poses[:, 2] = wrap_angle(poses[:, 2])
+    return poses
+
+
+def transform_poses(
+    poses: np.ndarray, angle: float, translation: Sequence[float] | np.ndarray
+) -> np.ndarray:
+    """Apply ``T = (R(angle), translation)`` to poses ``(K, 3)`` (or positions ``(K, 2)``)."""
+    poses = np.asarray(poses, dtype=float)
+    c, s = np.cos(angle), np.sin(angle)
+    out = poses.copy()
+    out[..., 0] = c * poses[..., 0] - s * poses[..., 1] + translation[0]
+    out[..., 1] = s * poses[..., 0] + c * poses[..., 1] + translation[1]
+    if poses.shape[-1] == 3:
+        out[..., 2] = wrap_angle(poses[..., 2] + angle)
+    return out
+
+
+def _arc(curvature: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """Body-frame motion ``(n, 3)`` along arcs of constant curvature (1/m) and length (m)."""
+    dphi = curvature * length
+    straight = np.abs(curvature) < _STRAIGHT
+    k = np.where(straight, 1.0, curvature)
+    x = np.where(straight, length, np.sin(dphi) / k)
+    y = np.where(straight, 0.5 * curvature * length**2, (1.0 - np.cos(dphi)) / k)
+    return np.stack([x, y, dphi], axis=-1)
+
+
+def from_segments(
+    segments: Sequence[tuple[float, float]],
+    step_m: float = 1.0,
+    start: Sequence[float] = (0.0, 0.0, 0.0),
+) -> np.ndarray:
+    """Poses ``(K, 3)`` sampled every ``step_m`` metres of arc length along a chain of segments.
+
+    Args:
+        segments: ``(length m, curvature 1/m)`` pieces driven in order; curvature > 0 turns left.
+        step_m: arc length between keyframes; the end of the path is always the last keyframe.
+        start: the first pose ``(x, y, phi)``.
+    """
+    seg = np.asarray(segments, dtype=float).reshape(-1, 2)
+    if step_m <= 0.0 or np.any(seg[:, 0] < 0.0) or not np.all(np.isfinite(seg)):
+        raise ValueError("from_segments: step_m must be > 0 and segments finite, lengths >= 0")
+    lengths, curvatures = seg[:, 0], seg[:, 1]
+    total = float(lengths.sum())
+    s = np.arange(0.0, total, step_m)
+    if len(s) == 0 or total - s[-1] > 1e-9 * max(total, 1.0):
+        s = np.append(s, total)
+    # pose at the start of every segment, then the partial arc into the segment holding s
+    seg_start = np.empty((len(seg) + 1, 3))
+    seg_start[0] = start
+    for i, piece in enumerate(_arc(curvatures, lengths)):
+        seg_start[i + 1] = compose(seg_start[i], piece)
+    bounds = np.concatenate([[0.0], np.cumsum(lengths)])
+    idx = np.clip(np.searchsorted(bounds, s, side="right") - 1, 0, len(seg) - 1)
+    return compose(seg_start[idx], _arc(curvatures[idx], s - bounds[idx]))
+
+
+def from_waypoints(
+    waypoints: Sequence[Sequence[float]],
+    step_m: float = 1.0,
+    turn_radius_m: float = 0.0,
+) -> np.ndarray:
+    """Poses ``(K, 3)`` along a polyline through ``waypoints`` (``(n, 2)`` metres).
+
+    The vehicle starts at the first waypoint heading along the first leg; each corner is rounded
+    with an arc of ``turn_radius_m`` (0 turns on the spot: the heading jumps at the corner and the
+    keyframe there is kept). Waypoints in N starting at ``(0, 0)`` with the first leg along +x give
+    a trajectory that starts at the N origin, as VO does.
+    """
+    pts = np.asarray(waypoints, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2 or not np.all(np.isfinite(pts)):
+        raise ValueError("from_waypoints: waypoints must be a finite (n >= 2, 2) array")
+    legs = np.diff(pts, axis=0)
+    leg_len = np.hypot(legs[:, 0], legs[:, 1])
+    if np.any(leg_len <= 0.0):
+        raise ValueError(
+            f"from_waypoints: waypoint {int(np.argmin(leg_len)) + 1} repeats the one before"
+        )
+    heading = np.arctan2(legs[:, 1], legs[:, 0])
+    turns = wrap_angle(np.diff(heading))
+    cut = turn_radius_m * np.tan(0.5 * np.abs(turns))
+    trims = np.concatenate([[0.0], cut]) + np.concatenate([cut, [0.0]])
+    if np.any(trims > leg_len + 1e-9):
+        raise ValueError("from_waypoints: turn_radius_m too large for the legs")
+    segments: list[tuple[float, float]] = []
+    for i, length in enumerate(leg_len):
+        segments.append((max(float(length - trims[i]), 0.0), 0.0))
+        if i < len(turns):
+            if turn_radius_m > 0.0:
+                segments.append((turn_radius_m * abs(turns[i]), np.sign(turns[i]) / turn_radius_m))
+            else:
+                segments.append((0.0, 0.0))
+    if turn_radius_m > 0.0:
+        return from_segments(segments, step_m, (pts[0, 0], pts[0, 1], heading[0]))
+    # sharp corners: sample each leg separately and turn on the spot at its end
+    # sharp corners: sample each leg on its own; the corner keyframe keeps the incoming heading
+    parts = [
+        from_segments([(float(length), 0.0)], step_m, (*pts[i], heading[i]))[(1 if i else 0) :]
+        for i, length in enumerate(leg_len)
+    ]
+    return np.concatenate(parts)
+
+
+def trajectory(
+    kind: TrajectoryKind,
+    length_m: float,
+    step_m: float = 1.0,
+    rng: np.random.Generator | int | None = None,
+    *,
+    radius_m: float | None = None,
+    max_curvature: float = 0.1,
+    turn_length_m: float = 10.0,
+) -> np.ndarray:
+    """Ground-truth planar poses ``(K, 3)`` in N of a ground vehicle starting at ``(0, 0, 0)``.
+
+    Args:
+        kind: ``"straight"`` along +x; ``"arc"`` a constant left turn of ``radius_m`` (default: a
+            quarter circle over ``length_m``; negative turns right); ``"s_curve"`` left then right,
+            curvature ``max_curvature * sin(2 pi s / length_m)``; ``"random_turns"`` smooth random
+            heading changes: curvature a random walk correlated over ``turn_length_m`` metres and
+            bounded by ``max_curvature`` (1/m); ``"loop"`` a closed circle of circumference
+            ``length_m`` (the last pose equals the first).
+        length_m: path length, metres; ``step_m``: arc length between keyframes, metres.
+        rng: generator or seed (only ``"random_turns"`` draws).
+    """
+    if length_m <= 0.0 or step_m <= 0.0:
+        raise ValueError("trajectory: length_m and step_m must be > 0")
+    if kind == "straight":
+        return from_segments([(length_m, 0.0)], step_m)
+    if kind == "arc":
+        radius = radius_m if radius_m is not None else 2.0 * length_m / np.pi
+        return from_segments([(length_m, 1.0 / radius)], step_m)
+    if kind == "loop":
+        return from_segments([(length_m, 2.0 * np.pi / length_m)], step_m)
+    n = max(int(np.ceil(length_m / step_m)), 1)
+    ds = np.full(n, length_m / n)
+    s_mid = (np.arange(n) + 0.5) * ds
+    if kind == "s_curve":
+        curvature = max_curvature * np.sin(2.0 * np.pi * s_mid / length_m)
+    elif kind == "random_turns":
+        gen = _rng(rng)
+        # an Ornstein-Uhlenbeck curvature: correlation length turn_length_m, stationary std
+        # max_curvature / 2, clipped to the bound
+        a = np.exp(-ds[0] / turn_length_m)
+        noise = gen.normal(0.0, 0.5 * max_curvature * np.sqrt(1.0 - a * a), n)
+        curvature = np.empty(n)
+        k = gen.normal(0.0, 0.5 * max_curvature)
+        for i in range(n):
+            k = a * k + noise[i]
+            curvature[i] = k
+        curvature = np.clip(curvature, -max_curvature, max_curvature)
+    else:
+        raise ValueError(f"trajectory: unknown kind {kind!r}")
+    return from_segments(list(zip(ds, curvature, strict=True)), step_m=float(ds[0]))
+
+
+def vo_sigmas_array(
+    relative: np.ndarray,
+    fraction: float = 0.01,
+    heading_sigma_per_m: float = 1e-3,
+    floor_m: float = _VO_FLOOR_M,
+    floor_rad: float = _VO_FLOOR_RAD,
+) -> np.ndarray:
+    """Sigmas ``(K-1, 3)`` (m, m, rad) of VO relative motions ``(K-1, 3)``.
+
+    The vectorised twin of :func:`factors.vo_sigmas`: ``fraction`` of the distance travelled in
+    x and y, ``heading_sigma_per_m`` radians per metre in heading, each with a floor.
+    """
+    d = np.hypot(relative[:, 0], relative[:, 1])
+    s_xy = np.maximum(fraction * d, floor_m)
+    return np.stack([s_xy, s_xy, np.maximum(heading_sigma_per_m * d, floor_rad)], axis=-1)
+
+
+def vo_drift(
+    truth: np.ndarray,
+    fraction: float = 0.01,
+    rng: np.random.Generator | int | None = None,
+    heading_sigma_per_m: float = 1e-3,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """VO as a random walk over the true poses ``truth`` ``(K, 3)`` in N.
+
+    Each body-frame relative motion gets Gaussian noise of the sigmas of
+    :func:`vo_sigmas_array` (``fraction`` x translation length in x and y, plus
+    ``heading_sigma_per_m`` x length in heading); the noisy motions are re-integrated from the
+    first true pose, so the VO poses drift.
+
+    Returns:
+        ``(vo_poses (K, 3) in N, relative (K-1, 3) the noisy measured motions,
+        relative_sigmas (K-1, 3) their standard deviations)``.
+    """
+    truth = np.asarray(truth, dtype=float)
+    true_rel = relative_motion(truth)
+    sigmas = vo_sigmas_array(true_rel, fraction, heading_sigma_per_m)
+    measured = true_rel + _rng(rng).normal(size=true_rel.shape) * sigmas
+    measured[:, 2] = wrap_angle(measured[:, 2])
+    return integrate(measured, truth[0]), measured, sigmas
+
+
+def ranges(
+    truth: np.ndarray,
+    station_xy: Sequence[float],
+    rng: np.random.Generator | int | None = None,
+    sigma: float | None = None,
+    sigma_fraction: float | None = None,
+    coverage_radius: float | None = None,
+    outlier_fraction: float = 0.0,
+    outlier_range: tuple[float, float] = (5.0, 20.0),
+    bias: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Simulated ranges (Eq. 6) from the keyframes ``truth`` ``(K, 2 or 3)`` to one station.
+
+    Args:
+        station_xy: the station, metres, in the frame of ``truth``.
+        sigma: absolute range noise std, metres; ``sigma_fraction``: noise std as a fraction of the
+            true range (give one or both; both add in quadrature; neither is noise-free).
+        coverage_radius: only keyframes at true distance <= this (metres) get a range.
+        outlier_fraction: share of the ranges (rounded) that get a positive NLOS error drawn
+            uniformly from ``outlier_range`` (metres).
+        bias: additive offset, metres, on every range.
+
+    Returns:
+        ``(indices (M,) of the keyframes ranged, ranges (M,) metres)``; ranges are clipped at 0.
+    """
+    gen = _rng(rng)
+    pts = np.asarray(truth, dtype=float)[:, :2]
+    true = np.hypot(pts[:, 0] - station_xy[0], pts[:, 1] - station_xy[1])
+    idx = (
+        np.arange(len(pts)) if coverage_radius is None else np.flatnonzero(true <= coverage_radius)
+    )
+    d = true[idx]
+    std = np.zeros_like(d)
+    if sigma is not None:
+        std = std + sigma**2
+    if sigma_fraction is not None:
+        std = std + (sigma_fraction * d) ** 2
+    rho = d + gen.normal(size=d.shape) * np.sqrt(std) + bias
+    n_out = int(round(outlier_fraction * len(idx)))
+    if n_out:
+        which = gen.choice(len(idx), size=n_out, replace=False)
+        rho[which] += gen.uniform(outlier_range[0], outlier_range[1], n_out)
+    return idx, np.maximum(rho, 0.0)
+
+
+@dataclass(frozen=True)
+class TwoStationDrive:
+    """The paper's Fig. 7/10 scenario: two stations heard in sequence, no overlap.
+
+    Attributes:
+        times: ``(K,)`` keyframe times, seconds from the first keyframe.
+        truth_n, truth_w: ``(K, 3)`` true poses in N and in W.
+        vo_n: ``(K, 3)`` VO poses in N (drifting; the first equals the truth, the N origin).
+        vo_relative, vo_sigmas: ``(K-1, 3)`` measured body-frame VO motions and their sigmas.
+        range_rows: ``(t s, station_id, range m)``, only the current single link per keyframe.
+        range_keyframes: ``(M,)`` keyframe index of each row of ``range_rows``.
+        range_sigmas: ``(M,)`` the std used for each range, metres.
+        stations_w, stations_n: station id -> ``(x, y)`` metres in W and (true) in N.
+        T_NW: the true ``(angle rad, translation (2,) m)`` with ``p_W = R(angle) p_N + t``.
+        coverage_radius: metres.
+    """
+
+    times: np.ndarray
+    truth_n: np.ndarray
+    truth_w: np.ndarray
+    vo_n: np.ndarray
+    vo_relative: np.ndarray
+    vo_sigmas: np.ndarray
+    range_rows: list[tuple[float, str, float]]
+    range_keyframes: np.ndarray
+    range_sigmas: np.ndarray
+    stations_w: dict[str, tuple[float, float]]
+    stations_n: dict[str, tuple[float, float]]
+    T_NW: tuple[float, np.ndarray]
+    coverage_radius: float
+    meta: dict[str, float] = field(default_factory=dict)
+
+    def ranges_of(self, station_id: str) -> tuple[np.ndarray, np.ndarray]:
+        """``(keyframe indices (M,), ranges (M,) m)`` of one station's rows."""
+        rows = [i for i, row in enumerate(self.range_rows) if row[1] == station_id]
+        return self.range_keyframes[rows], np.array([self.range_rows[i][2] for i in rows])
+
+
+# Fig. 7-like geometry in N: a drive east, a left turn inside station A's circle, north through
+# a dead zone, a right turn inside station B's circle, then east.
+_DRIVE_WAYPOINTS = ((0.0, 0.0), (16.0, 0.0), (16.0, 42.0), (40.0, 42.0))
+_DRIVE_STATIONS_N = {"A": (12.0, 5.0), "B": (20.0, 38.0)}
+
+
+def single_link(distances: np.ndarray, coverage_radius: float) -> np.ndarray:
+    """The single-link protocol (design.md §6) over ``(K, S)`` true distances, metres.
+
+    Keep the current station while it is in coverage, else link to the nearest one in coverage,
+    else none. Returns ``(K,)`` station column indices, -1 for no link.
+    """
+    link = np.full(len(distances), -1)
+    current = -1
+    for k, row in enumerate(distances):
+        if current < 0 or row[current] > coverage_radius:
+            inside = np.flatnonzero(row <= coverage_radius)
+            current = int(inside[np.argmin(row[inside])]) if len(inside) else -1
+        link[k] = current
+    return link
+
+
+def two_station_drive(
+    rng: np.random.Generator | int | None = None,
+    coverage_radius: float = 10.0,
+    sigma_fraction: float = 0.005,
+    vo_fraction: float = 0.01,
+    *,
+    sigma: float | None = None,
+    heading_sigma_per_m: float = 1e-3,
+    step_m: float = 1.0,
+    speed_mps: float = 2.0,
+    turn_radius_m: float = 5.0,
+    bias: float = 0.0,
+    outlier_fraction: float = 0.0,
+) -> TwoStationDrive:
+    """Simulate the paper's Fig. 7/10 drive: station A's 10 m circle, a dead zone, station B's.
+
+    The path (in N, about 75 m, one keyframe per ``step_m`` at ``speed_mps``) turns inside each
+    circle, so each contact window is observable; the circles do not overlap. ``T_NW`` is drawn
+    from ``rng`` (angle uniform, translation uniform in +-100 m) so that the start pose is unknown.
+    Ranges follow :func:`ranges` (``sigma_fraction`` of the range, plus ``sigma`` m absolute) and
+    are taken only to the current single link (:func:`single_link`).
+    """
+    gen = _rng(rng)
+    truth_n = from_waypoints(_DRIVE_WAYPOINTS, step_m, turn_radius_m)
+    times = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(truth_n[:, :2], axis=0).T))])
+    times = times / speed_mps
+    angle = float(gen.uniform(-np.pi, np.pi))
+    translation = gen.uniform(-100.0, 100.0, 2)
+    truth_w = transform_poses(truth_n, angle, translation)
+    vo_n, vo_rel, vo_sig = vo_drift(truth_n, vo_fraction, gen, heading_sigma_per_m)
+    ids = list(_DRIVE_STATIONS_N)
+    st_n = np.array([_DRIVE_STATIONS_N[i] for i in ids])
+    st_w = transform_poses(st_n, angle, translation)
+    dist = np.hypot(truth_n[:, None, 0] - st_n[None, :, 0], truth_n[:, None, 1] - st_n[None, :, 1])
+    link = single_link(dist, coverage_radius)
+    rows: list[tuple[float, str, float]] = []
+    keyframes: list[int] = []
+    sig: list[float] = []
+    for j, sid in enumerate(ids):
+        on = np.flatnonzero(link == j)
+        idx, rho = ranges(
+            truth_n[on],
+            st_n[j],
+            gen,
+            sigma=sigma,
+            sigma_fraction=sigma_fraction,
+            outlier_fraction=outlier_fraction,
+            bias=bias,
+        )
+        d = dist[on[idx], j]
+        std = np.sqrt((sigma or 0.0) ** 2 + ((sigma_fraction or 0.0) * d) ** 2)
+        for k, r, s in zip(on[idx], rho, std, strict=True):
+            rows.append((float(times[k]), sid, float(r)))
+            keyframes.append(int(k))
+            sig.append(float(s))
+    order = np.argsort([r[0] for r in rows], kind="stable")
+    return TwoStationDrive(
+        times=times,
+        truth_n=truth_n,
+        truth_w=truth_w,
+        vo_n=vo_n,
+        vo_relative=vo_rel,
+        vo_sigmas=vo_sig,
+        range_rows=[rows[i] for i in order],
+        range_keyframes=np.array(keyframes, dtype=int)[order],
+        range_sigmas=np.array(sig)[order],
+        stations_w={sid: (float(p[0]), float(p[1])) for sid, p in zip(ids, st_w, strict=True)},
+        stations_n={sid: (float(p[0]), float(p[1])) for sid, p in zip(ids, st_n, strict=True)},
+        T_NW=(angle, translation),
+        coverage_radius=coverage_radius,
+        meta={"speed_mps": speed_mps, "step_m": step_m, "bias": bias},
+    )

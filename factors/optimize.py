@@ -10,6 +10,7 @@ Dogleg optimisers, so the answers agree with theirs to the convergence tolerance
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from math import sqrt
 from typing import Literal
@@ -86,7 +87,12 @@ def optimize(
     order = ordering if ordering is not None else graph.orderingCOLAMD()
     values = gtsam.Values(initial)
     error = initial_error = graph.error(values)
-    step = {"lm": _lm_loop, "gn": _gn_loop, "dogleg": _dogleg_loop}[method]
+    loops: dict[str, Callable[..., tuple[gtsam.Values, float, int, bool]]] = {
+        "lm": _lm_loop,
+        "gn": _gn_loop,
+        "dogleg": _dogleg_loop,
+    }
+    step = loops[method]
     values, error, iterations, converged = step(
         graph,
         values,

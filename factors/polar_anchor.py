@@ -56,6 +56,7 @@ def _polar_error(anchor_key: int, pose_key: int, center_key: int | None, rho: fl
     """Build the error callback for one range."""
     at_pose = center_key == pose_key
     has_center = center_key is not None and not at_pose
+    ckey = center_key if has_center and center_key is not None else pose_key
 
     def error(_: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> np.ndarray:
         r, phi = values.atPoint2(anchor_key)
@@ -69,7 +70,7 @@ def _polar_error(anchor_key: int, pose_key: int, center_key: int | None, rho: fl
                 H[1] = np.zeros((1, 3))
             return np.array([e])
         if has_center:
-            center = values.atPose2(center_key)
+            center = values.atPose2(ckey)
             cx, cy = center.x(), center.y()
         else:
             cx = cy = 0.0

@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/singlelink demo
+	$(BIN)/python examples/single_link_drive.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

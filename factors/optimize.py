@@ -132,13 +132,12 @@ class _Damping:
         damping = self._cache.get(lam)
         if damping is None:
             damping = gtsam.GaussianFactorGraph()
-            sigma = sqrt(lam)
+            blocks = {
+                dim: (sqrt(lam) * np.eye(dim), np.zeros(dim), gtsam.noiseModel.Unit.Create(dim))
+                for dim in {d for _, d in self._dims}
+            }
             for key, dim in self._dims:
-                damping.push_back(
-                    gtsam.JacobianFactor(
-                        key, sigma * np.eye(dim), np.zeros(dim), gtsam.noiseModel.Unit.Create(dim)
-                    )
-                )
+                damping.push_back(gtsam.JacobianFactor(key, *blocks[dim]))
             self._cache[lam] = damping
         return damping
 

@@ -4,14 +4,32 @@ Everything public is importable from here; see the README for a runnable example
 """
 
 from factors import simulate
+from factors.alignment import Alignment, AmbiguityCircle, FrameTransform, align_frames
+from factors.association import RangeAssociation, associate_ranges
+from factors.fusion import FusionResult, fuse
 from factors.incremental import IncrementalSmoother
+from factors.integrity import IntegrityReport, check_integrity, protection_levels
 from factors.noise import vo_noise, vo_sigmas
 from factors.optimize import OptimizeResult, optimize
 from factors.planar_odometry import PlanarOdometryFactor
 from factors.polar_anchor import PolarAnchorFactor
+from factors.session import SessionResult, solve_session
 from factors.single_range import SingleRangeFactor
 
 __all__ = [
+    "Alignment",
+    "AmbiguityCircle",
+    "FrameTransform",
+    "FusionResult",
+    "IntegrityReport",
+    "RangeAssociation",
+    "SessionResult",
+    "align_frames",
+    "associate_ranges",
+    "check_integrity",
+    "fuse",
+    "protection_levels",
+    "solve_session",
     "IncrementalSmoother",
     "OptimizeResult",
     "PlanarOdometryFactor",

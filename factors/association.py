@@ -104,7 +104,9 @@ def parse_range_rows(rows: Iterable[Sequence[object]]) -> list[RangeRow]:
             continue
         items = tuple(row)
         if len(items) not in (3, 4):
-            raise ValueError(f"range row {i}: expected (t, station_id, range[, sigma]), got {row!r}")
+            raise ValueError(
+                f"range row {i}: expected (t, station_id, range[, sigma]), got {row!r}"
+            )
         try:
             t, rng = float(items[0]), float(items[2])  # type: ignore[arg-type]
             sig = float(items[3]) if len(items) == 4 and items[3] is not None else float("nan")  # type: ignore[arg-type]
@@ -171,7 +173,7 @@ def associate_ranges(
         :class:`RangeAssociation`; the rejected rows carry the reason.
 
     Raises:
-        ValueError: bad keyframes or rows (see :func:`validate_keyframes`, :func:`parse_range_rows`).
+        ValueError: bad keyframes or rows (:func:`validate_keyframes`, :func:`parse_range_rows`).
     """
     t, p = validate_keyframes(times, poses)
     parsed = parse_range_rows(rows)

@@ -1,0 +1,347 @@
+"""The global fusion smoother of Eq. 17: ranges to known stations plus VO, in the world frame.
+
+Eq. 17 writes the VO term with ``l_k`` in N against positions in W; in SE(2) the body-frame
+relative motion is frame-invariant, so the VO term here is a ``PlanarOdometryFactor`` on the
+body-frame motion (design.md §3.4). Ranges are ``SingleRangeFactor``s to the stations' known
+world coordinates (with the lever arm from :mod:`factors.association` for ranges between
+keyframes) and an optional additive range bias, one shared by the radio or one per station.
+Batch solves use :func:`factors.optimize` (LM); :class:`IncrementalFusion` feeds the same factors
+to iSAM2 through :class:`factors.IncrementalSmoother`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Hashable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import gtsam
+import numpy as np
+from numpy.typing import ArrayLike
+
+from factors.association import RangeAssociation
+from factors.noise import vo_sigmas
+from factors.optimize import optimize
+from factors.planar_odometry import PlanarOdometryFactor
+from factors.single_range import SingleRangeFactor
+
+BiasMode = Literal["shared", "per_station", "none"]
+
+HUBER_K = 1.345  # 95 % efficiency at the Gaussian; residuals beyond 1.345 sigma are down-weighted
+SHARED = "shared"
+
+
+def pose_key(k: int) -> int:
+    """GTSAM key of keyframe ``k``'s ``Pose2``."""
+    return gtsam.symbol("x", k)
+
+
+def bias_key(j: int) -> int:
+    """GTSAM key of range-bias variable ``j`` (a 1-vector, metres)."""
+    return gtsam.symbol("b", j)
+
+
+def relative_motions(poses: ArrayLike) -> np.ndarray:
+    """Body-frame motions (K-1, 3) ``(dx, dy, dphi)`` between consecutive poses (K, 3) of any
+    frame: keyframe ``k+1`` in the body frame of keyframe ``k`` (metres, radians)."""
+    p = np.asarray(poses, dtype=float)
+    d = p[1:, :2] - p[:-1, :2]
+    c, s = np.cos(p[:-1, 2]), np.sin(p[:-1, 2])
+    dphi = (p[1:, 2] - p[:-1, 2] + np.pi) % (2.0 * np.pi) - np.pi
+    return np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], dphi])
+
+
+def compose_motions(start: ArrayLike, motions: ArrayLike) -> np.ndarray:
+    """Chain body-frame motions (K-1, 3) from ``start`` (3,): poses (K, 3) (dead reckoning)."""
+    m = np.asarray(motions, dtype=float).reshape(-1, 3)
+    out = np.empty((len(m) + 1, 3))
+    out[0] = np.asarray(start, dtype=float)
+    for k, (dx, dy, dphi) in enumerate(m):
+        x, y, phi = out[k]
+        c, s = np.cos(phi), np.sin(phi)
+        out[k + 1] = (x + c * dx - s * dy, y + s * dx + c * dy, phi + dphi)
+    out[:, 2] = (out[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
+    return out
+
+
+def dead_reckoning_covariances(poses: ArrayLike, motion_sigmas: ArrayLike) -> np.ndarray:
+    """Covariances (K, 3, 3) of poses (K, 3) chained from independent body-frame motions with
+    sigmas (K-1, 3), the first pose exact; in the poses' frame axes ``(x, y, phi)`` (first order).
+
+    This is how uncertain a VO pose is *relative to the origin of N*: what an anchor located
+    from poses held fixed does not know about itself.
+    """
+    p = np.asarray(poses, dtype=float)
+    sig = np.asarray(motion_sigmas, dtype=float).reshape(-1, 3)
+    out = np.zeros((len(p), 3, 3))
+    for k in range(len(p) - 1):
+        dx, dy = p[k + 1, 0] - p[k, 0], p[k + 1, 1] - p[k, 1]
+        f = np.array([[1.0, 0.0, -dy], [0.0, 1.0, dx], [0.0, 0.0, 1.0]])
+        c, s = np.cos(p[k, 2]), np.sin(p[k, 2])
+        g = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        out[k + 1] = f @ out[k] @ f.T + (g * sig[k] ** 2) @ g.T
+    return out
+
+
+def odometry_sigmas(motions: ArrayLike, fraction: float = 0.01, **kwargs: float) -> np.ndarray:
+    """Per-motion VO sigmas (K-1, 3) with the paper's model (:func:`factors.vo_sigmas`)."""
+    m = np.asarray(motions, dtype=float).reshape(-1, 3)
+    return np.array([vo_sigmas(gtsam.Pose2(*row), fraction, **kwargs) for row in m]).reshape(-1, 3)
+
+
+def _bias_slots(station_ids: Sequence[Hashable], mode: BiasMode) -> dict[Hashable, int]:
+    """station id → bias variable index (``SHARED`` → 0 for the shared bias)."""
+    if mode == "none":
+        return {}
+    if mode == "shared":
+        return {SHARED: 0}
+    if mode != "per_station":
+        raise ValueError(f"bias must be 'shared', 'per_station' or 'none', got {mode!r}")
+    slots: dict[Hashable, int] = {}
+    for sid in station_ids:
+        slots.setdefault(sid, len(slots))
+    return slots
+
+
+def _slot_of(slots: Mapping[Hashable, int], sid: Hashable) -> int | None:
+    if not slots:
+        return None
+    return slots[SHARED] if SHARED in slots else slots[sid]
+
+
+def range_noise(sigma: float, robust: bool) -> gtsam.noiseModel.Base:
+    """1-D range noise model, metres, Huber-robust when ``robust``."""
+    base = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))
+    if not robust:
+        return base
+    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K), base)
+
+
+def range_factors(
+    association: RangeAssociation,
+    stations_w: Mapping[Hashable, ArrayLike],
+    sigmas: ArrayLike,
+    slots: Mapping[Hashable, int],
+    robust: bool,
+    select: ArrayLike | None = None,
+) -> gtsam.NonlinearFactorGraph:
+    """The range term of Eq. 17 for the ranges in ``association`` (or the ``select``ed ones)."""
+    graph = gtsam.NonlinearFactorGraph()
+    sig = np.asarray(sigmas, dtype=float)
+    idx = np.arange(len(association.rows)) if select is None else np.asarray(select, dtype=int)
+    for m in idx:
+        row = association.rows[m]
+        slot = _slot_of(slots, row.station_id)
+        graph.add(
+            SingleRangeFactor(
+                pose_key(int(association.keyframe[m])),
+                tuple(np.asarray(stations_w[row.station_id], dtype=float)),
+                row.range_m,
+                range_noise(sig[m], robust),
+                bias_key=None if slot is None else bias_key(slot),
+                antenna_offset=association.offset_body[m],
+            )
+        )
+    return graph
+
+
+def odometry_factors(
+    motions: np.ndarray, sigmas: np.ndarray, first: int = 0
+) -> gtsam.NonlinearFactorGraph:
+    """The VO term of Eq. 17: motion ``i`` links keyframes ``first + i`` and ``first + i + 1``."""
+    graph = gtsam.NonlinearFactorGraph()
+    for i, (m, s) in enumerate(zip(motions, sigmas, strict=True)):
+        k = first + i
+        graph.add(
+            PlanarOdometryFactor(
+                pose_key(k),
+                pose_key(k + 1),
+                gtsam.Pose2(*m),
+                gtsam.noiseModel.Diagonal.Sigmas(np.asarray(s, dtype=float)),
+            )
+        )
+    return graph
+
+
+def bias_priors(slots: Mapping[Hashable, int], prior_sigma: float) -> gtsam.NonlinearFactorGraph:
+    """A zero-mean prior of ``prior_sigma`` metres on each bias: it bounds a bias that the data
+    barely observe (design.md §6: a free per-station bias trades off against range)."""
+    graph = gtsam.NonlinearFactorGraph()
+    for slot in slots.values():
+        graph.add(
+            gtsam.PriorFactorVector(
+                bias_key(slot), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, prior_sigma)
+            )
+        )
+    return graph
+
+
+@dataclass(frozen=True)
+class FusionResult:
+    """The Eq. 17 solution.
+
+    Attributes:
+        poses: (K, 3) world poses ``(x, y, phi)``, metres and radians in W.
+        covariances: (K, 3, 3) marginal covariances in W axes (the position block is in world
+            x/y, not the Pose2 body tangent), or ``None`` when not requested.
+        bias: station id (or ``"shared"``) → estimated range bias, metres.
+        bias_sigma: the same keys → its 1-sigma, metres (NaN without covariances).
+        range_residuals: (M,) ``predicted - measured`` range with the bias, metres.
+        range_normalised: (M,) ``range_residuals / sigma``.
+        odometry_normalised: (K-1, 3) whitened VO residuals (no robust weighting).
+        chi2: sum of squares of all whitened residuals without robust weighting; ``dof`` its
+            redundancy (measurements minus unknowns).
+        iterations, converged, error: from the optimiser (robust objective).
+    """
+
+    poses: np.ndarray
+    covariances: np.ndarray | None
+    bias: dict[Hashable, float]
+    bias_sigma: dict[Hashable, float]
+    range_residuals: np.ndarray
+    range_normalised: np.ndarray
+    odometry_normalised: np.ndarray
+    chi2: float
+    dof: int
+    iterations: int
+    converged: bool
+    error: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "poses": self.poses.tolist(),
+            "covariances": None if self.covariances is None else self.covariances.tolist(),
+            "bias": {str(k): float(v) for k, v in self.bias.items()},
+            "bias_sigma": {str(k): float(v) for k, v in self.bias_sigma.items()},
+            "chi2": float(self.chi2),
+            "dof": int(self.dof),
+            "iterations": int(self.iterations),
+            "converged": bool(self.converged),
+        }
+
+
+def values_to_poses(values: gtsam.Values, count: int) -> np.ndarray:
+    """(count, 3) poses ``(x, y, phi)`` of keys ``x0 .. x{count-1}``."""
+    out = np.empty((count, 3))
+    for k in range(count):
+        p = values.atPose2(pose_key(k))
+        out[k] = (p.x(), p.y(), p.theta())
+    return out
+
+
+def tangent_to_world(poses: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    """Pose2 body-tangent covariances (K, 3, 3) → W axes (rotate the position block by phi)."""
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    a = np.zeros((len(poses), 3, 3))
+    a[:, 0, 0], a[:, 0, 1], a[:, 1, 0], a[:, 1, 1], a[:, 2, 2] = c, -s, s, c, 1.0
+    return a @ covs @ a.transpose(0, 2, 1)
+
+
+def _residuals(
+    poses: np.ndarray,
+    association: RangeAssociation,
+    stations_w: Mapping[Hashable, ArrayLike],
+    sigmas: np.ndarray,
+    slots: Mapping[Hashable, int],
+    biases: Mapping[int, float],
+    motions: np.ndarray,
+    motion_sigmas: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Raw range residuals, whitened range residuals, whitened odometry residuals."""
+    if association.rows:
+        pos = association.positions(poses)
+        st = np.array([np.asarray(stations_w[s], dtype=float) for s in association.station_ids])
+        b = np.array(
+            [
+                biases.get(slot, 0.0) if (slot := _slot_of(slots, s)) is not None else 0.0
+                for s in association.station_ids
+            ]
+        )
+        res = np.hypot(*(pos - st).T) + b - association.ranges
+    else:
+        res = np.zeros(0)
+    odo = np.empty((len(motions), 3))
+    for i, m in enumerate(motions):
+        est = gtsam.Pose2(*poses[i]).between(gtsam.Pose2(*poses[i + 1]))
+        odo[i] = gtsam.Pose2.Logmap(gtsam.Pose2(*m).between(est)) / motion_sigmas[i]
+    return res, res / sigmas, odo
+
+
+def fuse(
+    initial_poses_w: ArrayLike,
+    motions: ArrayLike,
+    motion_sigmas: ArrayLike,
+    association: RangeAssociation,
+    stations_w: Mapping[Hashable, ArrayLike],
+    range_sigmas: ArrayLike,
+    *,
+    bias: BiasMode = "shared",
+    bias_prior_sigma: float = 10.0,
+    robust: bool = True,
+    covariances: bool = True,
+    initial_bias: float = 0.0,
+) -> FusionResult:
+    """Solve Eq. 17 in batch (Levenberg-Marquardt).
+
+    Args:
+        initial_poses_w: (K, 3) initial world poses, e.g. the coarse trajectory of Eq. 15.
+        motions: (K-1, 3) VO body-frame motions (:func:`relative_motions` of the N poses).
+        motion_sigmas: (K-1, 3) their standard deviations (metres, metres, radians).
+        association: ranges attached to keyframes; every station id must be in ``stations_w``.
+        stations_w: station id → (2,) world coordinates, metres.
+        range_sigmas: (M,) range standard deviations, metres.
+        bias: ``shared`` (one radio bias), ``per_station`` or ``none``.
+        bias_prior_sigma: zero-mean prior on each bias, metres.
+        robust: Huber kernel on the ranges.
+        covariances: compute per-pose marginal covariances (``gtsam.Marginals``).
+        initial_bias: initial value of every bias, metres.
+    """
+    init = np.asarray(initial_poses_w, dtype=float)
+    mot = np.asarray(motions, dtype=float).reshape(-1, 3)
+    msig = np.asarray(motion_sigmas, dtype=float).reshape(-1, 3)
+    sig = np.asarray(range_sigmas, dtype=float).reshape(-1)
+    k_count = len(init)
+    if len(mot) != k_count - 1 or len(msig) != k_count - 1:
+        raise ValueError(f"need {k_count - 1} motions and sigmas, got {len(mot)} and {len(msig)}")
+    if len(sig) != len(association.rows):
+        raise ValueError(f"need {len(association.rows)} range sigmas, got {len(sig)}")
+    slots = _bias_slots(association.station_ids, bias)
+    graph = odometry_factors(mot, msig)
+    graph.push_back(range_factors(association, stations_w, sig, slots, robust))
+    graph.push_back(bias_priors(slots, bias_prior_sigma))
+    values = gtsam.Values()
+    for k, p in enumerate(init):
+        values.insert(pose_key(k), gtsam.Pose2(*p))
+    for slot in slots.values():
+        values.insert(bias_key(slot), np.array([initial_bias]))
+    result = optimize(graph, values, "lm", max_iterations=200)
+    poses = values_to_poses(result.values, k_count)
+    biases = {slot: float(result.values.atVector(bias_key(slot))[0]) for slot in slots.values()}
+    covs = None
+    bias_sig = {sid: float("nan") for sid in slots}
+    if covariances:
+        marg = gtsam.Marginals(graph, result.values)
+        tangent = np.array([marg.marginalCovariance(pose_key(k)) for k in range(k_count)])
+        covs = tangent_to_world(poses, tangent)
+        bias_sig = {
+            sid: float(np.sqrt(marg.marginalCovariance(bias_key(s))[0, 0]))
+            for sid, s in slots.items()
+        }
+    res, res_n, odo_n = _residuals(poses, association, stations_w, sig, slots, biases, mot, msig)
+    prior_n = np.array(list(biases.values())) / bias_prior_sigma
+    chi2 = float(res_n @ res_n + np.sum(odo_n**2) + prior_n @ prior_n)
+    dof = len(res) - 3  # the bias priors count as measurements of the biases
+    return FusionResult(
+        poses=poses,
+        covariances=covs,
+        bias={sid: biases[s] for sid, s in slots.items()},
+        bias_sigma=bias_sig,
+        range_residuals=res,
+        range_normalised=res_n,
+        odometry_normalised=odo_n,
+        chi2=chi2,
+        dof=dof,
+        iterations=result.iterations,
+        converged=result.converged,
+        error=result.error,
+    )

@@ -1,0 +1,413 @@
+"""One call for a whole drive: anchors, frame alignment, fusion and integrity (Eq. 7–17).
+
+:func:`solve_session` takes a session's keyframe poses in N and its single-link ranges, and
+returns a :class:`SessionResult` that the REST service serialises with ``to_dict()``:
+
+1. each range is attached to a keyframe by time (:mod:`factors.association`);
+2. each station heard is located in N (Eq. 7–12, :func:`factors.estimate_anchor`);
+3. two or more anchored stations give ``T_NW`` (Eq. 14); one gives ``ambiguous``, none ``no_fix``;
+4. the coarse world trajectory (Eq. 15–16) initialises the fusion of ranges and VO (Eq. 17);
+5. residual tests and protection levels (:mod:`factors.integrity`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Hashable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from factors.alignment import Alignment, AmbiguityCircle, FrameTransform, align_frames
+from factors.association import RangeAssociation, associate_ranges, validate_keyframes
+from factors.fusion import (
+    BiasMode,
+    FusionResult,
+    dead_reckoning_covariances,
+    fuse,
+    odometry_sigmas,
+    relative_motions,
+)
+from factors.integrity import IntegrityReport, check_integrity
+
+SessionStatus = Literal["resolved", "ambiguous", "no_fix"]
+
+DEFAULT_SIGMA_RANGE = 0.5  # metres, when neither the call nor the rows give one
+_SIGMA_FLOOR = 1e-3  # metres
+
+
+@dataclass(frozen=True)
+class AnchorSummary:
+    """A station located in N (Eq. 12), as the session used it.
+
+    Attributes:
+        station_id: the station.
+        status: ``ok``, ``not_observable`` or ``insufficient_data`` (from the anchor estimator).
+        position_n: (2,) metres in N (NaN unless ``ok``).
+        covariance_n: (2, 2) m² (NaN unless ``ok``).
+        n_ranges: ranges to this station that were used.
+        t_first, t_last: first and last range time, seconds.
+    """
+
+    station_id: Hashable
+    status: str
+    position_n: np.ndarray
+    covariance_n: np.ndarray
+    n_ranges: int
+    t_first: float
+    t_last: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "station_id": str(self.station_id),
+            "status": self.status,
+            "position_n": _floats(self.position_n),
+            "covariance_n": _floats(self.covariance_n),
+            "n_ranges": self.n_ranges,
+            "t_first": float(self.t_first),
+            "t_last": float(self.t_last),
+        }
+
+
+@dataclass(frozen=True)
+class SessionResult:
+    """Everything :func:`solve_session` found (frames: N the session's, W the world).
+
+    Attributes:
+        status: ``resolved`` (world poses available), ``ambiguous`` (one station: the vehicle
+            is on a circle around it, see ``ambiguity``) or ``no_fix`` (no usable station).
+        message: why, in words.
+        anchors: station id → :class:`AnchorSummary`.
+        transform: ``T_NW`` from the anchors (Eq. 14), refined by the fusion, or ``None``.
+        world_poses: (K, 3) fused ``(x, y, phi)`` in W (NaN unless resolved).
+        world_covariances: (K, 3, 3) in W axes (NaN unless resolved).
+        nav_poses: (K, 3) the fused trajectory expressed in N by ``transform`` (NaN unless
+            resolved).
+        bias: station id or ``"shared"`` → range bias, metres; ``bias_sigma`` its 1-sigma.
+        residuals: range residual statistics (metres: rms, mean, max_abs; chi2, dof).
+        integrity: the residual tests and protection levels, or ``None`` unless resolved.
+        ambiguity: the circle of possible positions when one station was heard.
+        rejected: ``(range row index, reason)`` for ranges not used.
+    """
+
+    status: SessionStatus
+    message: str
+    anchors: dict[Hashable, AnchorSummary]
+    transform: FrameTransform | None
+    world_poses: np.ndarray
+    world_covariances: np.ndarray
+    nav_poses: np.ndarray
+    bias: dict[Hashable, float] = field(default_factory=dict)
+    bias_sigma: dict[Hashable, float] = field(default_factory=dict)
+    residuals: dict[str, Any] = field(default_factory=dict)
+    integrity: IntegrityReport | None = None
+    ambiguity: AmbiguityCircle | None = None
+    alignment: Alignment | None = None
+    rejected: tuple[tuple[int, str], ...] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-serialisable form (lists, floats, str; NaN stays NaN → use a JSON encoder
+        that maps it to null)."""
+        return {
+            "status": self.status,
+            "message": self.message,
+            "anchors": {str(k): a.to_dict() for k, a in self.anchors.items()},
+            "transform": self.transform.to_dict() if self.transform else None,
+            "world_poses": _floats(self.world_poses),
+            "world_covariances": _floats(self.world_covariances),
+            "nav_poses": _floats(self.nav_poses),
+            "bias": {str(k): float(v) for k, v in self.bias.items()},
+            "bias_sigma": {str(k): float(v) for k, v in self.bias_sigma.items()},
+            "residuals": self.residuals,
+            "integrity": self.integrity.to_dict() if self.integrity else None,
+            "ambiguity": self.ambiguity.to_dict() if self.ambiguity else None,
+            "rejected": [[int(i), str(r)] for i, r in self.rejected],
+        }
+
+
+def _floats(a: ArrayLike) -> Any:
+    return np.asarray(a, dtype=float).tolist()
+
+
+def range_sigmas(
+    association: RangeAssociation, sigma_range: float | None, sigma_fraction: float
+) -> np.ndarray:
+    """(M,) range sigmas, metres: the row's own sigma if given, else
+    ``hypot(sigma_range, sigma_fraction * range)`` (``sigma_range`` defaults to
+    ``DEFAULT_SIGMA_RANGE`` when ``sigma_fraction`` is 0, else to 0), floored at 1 mm."""
+    base = sigma_range
+    if base is None:
+        base = DEFAULT_SIGMA_RANGE if sigma_fraction <= 0.0 else 0.0
+    model = np.hypot(base, sigma_fraction * association.ranges)
+    own = association.sigmas
+    return np.maximum(np.where(np.isfinite(own), own, model), _SIGMA_FLOOR)
+
+
+def _locate_station(
+    positions: np.ndarray,
+    ranges: np.ndarray,
+    sigmas: np.ndarray,
+    keyframes: np.ndarray,
+    motions: np.ndarray,
+    motion_sigmas: np.ndarray,
+    joint: bool,
+) -> tuple[str, np.ndarray, np.ndarray]:
+    """Locate one station in N: ``(status, position (2,), covariance (2, 2))``."""
+    try:
+        from factors.anchor import estimate_anchor  # issue 3's estimator
+    except ImportError:  # not landed yet: a fixed-pose polar search with the same contract
+        return _fallback_anchor(positions, ranges, sigmas)
+    kwargs: dict[str, Any] = {}
+    if joint:
+        lo, hi = int(keyframes.min()), int(keyframes.max())
+        kwargs["odometry"] = (motions[lo:hi], motion_sigmas[lo:hi], keyframes - lo)
+    est = estimate_anchor(positions, ranges, sigmas, **kwargs)
+    if est.status != "ok" or not est.converged:
+        return est.status if est.status != "ok" else "not_converged", _nan(2), _nan(2, 2)
+    return "ok", np.asarray(est.position, dtype=float), np.asarray(est.covariance, dtype=float)
+
+
+def _fallback_anchor(
+    positions: np.ndarray, ranges: np.ndarray, sigmas: np.ndarray, hypotheses: int = 8
+) -> tuple[str, np.ndarray, np.ndarray]:
+    """Eq. 8–12 with fixed poses: polar ``(r, varphi)`` about the first position, ``hypotheses``
+    azimuths, the lowest cost wins; ``not_observable`` when the motion is (nearly) collinear."""
+    from scipy.optimize import least_squares
+
+    if len(ranges) < 3:
+        return "insufficient_data", _nan(2), _nan(2, 2)
+    spread = np.linalg.svd(positions - positions.mean(axis=0), compute_uv=False)
+    if spread[-1] < 1e-3 * max(spread[0], 1e-9) or spread[0] < 1e-6:
+        return "not_observable", _nan(2), _nan(2, 2)
+    c = positions[0]
+
+    def res(z: np.ndarray) -> np.ndarray:
+        x = c + z[0] * np.array([np.cos(z[1]), np.sin(z[1])])
+        return (np.hypot(*(x - positions).T) - ranges) / sigmas
+
+    best = None
+    for phi in np.linspace(-np.pi, np.pi, hypotheses, endpoint=False):
+        sol = least_squares(res, [ranges[0], phi], loss="soft_l1")
+        if best is None or sol.cost < best.cost:
+            best = sol
+    assert best is not None
+    x = c + best.x[0] * np.array([np.cos(best.x[1]), np.sin(best.x[1])])
+    u = (x - positions) / np.maximum(np.hypot(*(x - positions).T), 1e-9)[:, None]
+    info = (u / sigmas[:, None] ** 2).T @ u
+    if np.linalg.cond(info) > 1e10:
+        return "not_observable", _nan(2), _nan(2, 2)
+    return "ok", x, np.linalg.inv(info)
+
+
+def _nan(*shape: int) -> np.ndarray:
+    return np.full(shape, np.nan)
+
+
+def _unknown_station_rows(
+    association: RangeAssociation, stations_w: Mapping[Hashable, ArrayLike]
+) -> tuple[RangeAssociation, list[tuple[int, str]]]:
+    known = np.array([s in stations_w for s in association.station_ids], dtype=bool)
+    rejected = [
+        (int(association.row_index[i]), f"unknown station {association.rows[i].station_id!r}")
+        for i in np.flatnonzero(~known)
+    ]
+    return association.select(known), rejected
+
+
+def solve_session(
+    times: ArrayLike,
+    poses_n: ArrayLike,
+    ranges: Iterable[Sequence[object]],
+    stations_w: Mapping[Hashable, ArrayLike],
+    *,
+    sigma_range: float | None = None,
+    estimate_bias: bool = True,
+    robust: bool = True,
+    sigma_fraction: float = 0.0,
+    vo_fraction: float = 0.01,
+    odometry_sigmas_n: ArrayLike | None = None,
+    bias: BiasMode | None = None,
+    bias_prior_sigma: float = 10.0,
+    covariances: bool = True,
+    joint_anchors: bool = False,
+    time_tolerance: float = 0.02,
+    max_gap: float = 2.0,
+    false_alarm: float = 1e-3,
+    integrity_risk: float = 1e-7,
+) -> SessionResult:
+    """Solve a whole drive: world trajectory from VO in N and single-link ranges (Eq. 7–17).
+
+    Args:
+        times: (K,) keyframe times, seconds, strictly increasing.
+        poses_n: (K, 3) VO keyframe poses ``(x, y, phi)`` in N, metres and radians.
+        ranges: ``(t, station_id, range_m[, sigma_m])`` rows; ranges to stations missing from
+            ``stations_w``, or outside the keyframes' time span, are rejected with a reason.
+        stations_w: station id → (2,) world coordinates, metres.
+        sigma_range: range noise, metres (see :func:`range_sigmas` for the default).
+        estimate_bias: estimate an additive range bias (shared by the radio unless ``bias``).
+        robust: Huber kernel on the ranges in the anchor search and the fusion.
+        sigma_fraction: range noise proportional to the range (the paper's 0.5 % is 0.005).
+        vo_fraction: VO translation noise as a fraction of the distance (paper: 1 %), used
+            unless ``odometry_sigmas_n`` (K-1, 3) gives the per-motion sigmas.
+        bias: ``shared``, ``per_station`` or ``none``; overrides ``estimate_bias``.
+        bias_prior_sigma: zero-mean prior on each bias, metres (bounds a weakly observed bias).
+        covariances: compute per-pose marginal covariances (and protection levels).
+        joint_anchors: locate stations with the VO poses as variables (issue 3's joint mode),
+            which absorbs VO drift over a long contact window.
+        time_tolerance, max_gap: range-to-keyframe association (:func:`associate_ranges`).
+        false_alarm, integrity_risk: of the integrity tests (:mod:`factors.integrity`).
+
+    Returns:
+        :class:`SessionResult`.
+
+    Raises:
+        ValueError: malformed keyframes or range rows, naming the first bad index.
+    """
+    t, p = validate_keyframes(times, poses_n)
+    k_count = len(t)
+    association = associate_ranges(t, p, ranges, tolerance=time_tolerance, max_gap=max_gap)
+    association, unknown = _unknown_station_rows(association, stations_w)
+    rejected = tuple(sorted(list(association.rejected) + unknown))
+    sig = range_sigmas(association, sigma_range, sigma_fraction)
+    motions = relative_motions(p)
+    if odometry_sigmas_n is not None:
+        motion_sigmas = np.asarray(odometry_sigmas_n, dtype=float).reshape(-1, 3)
+        if motion_sigmas.shape != (k_count - 1, 3) or not np.all(motion_sigmas > 0.0):
+            raise ValueError(f"odometry_sigmas_n must be ({k_count - 1}, 3) positive sigmas")
+    else:
+        motion_sigmas = odometry_sigmas(motions, vo_fraction)
+    positions = association.positions(p)
+    anchors: dict[Hashable, AnchorSummary] = {}
+    station_of = association.station_ids
+    for sid in dict.fromkeys(station_of):
+        m = np.array([s == sid for s in station_of], dtype=bool)
+        status, pos, cov = _locate_station(
+            positions[m],
+            association.ranges[m],
+            sig[m],
+            association.keyframe[m],
+            motions,
+            motion_sigmas,
+            joint_anchors,
+        )
+        tm = association.times[m]
+        anchors[sid] = AnchorSummary(sid, status, pos, cov, int(m.sum()), tm.min(), tm.max())
+    ok = {s: a for s, a in anchors.items() if a.status == "ok"}
+    drift = dead_reckoning_covariances(p, motion_sigmas)
+    alignment = align_frames(
+        {s: a.position_n for s, a in ok.items()},
+        stations_w,
+        {s: _with_drift(a, p, drift, association) for s, a in ok.items()},
+    )
+    nan_poses, nan_covs = _nan(k_count, 3), _nan(k_count, 3, 3)
+    if alignment.status != "resolved" or alignment.transform is None:
+        fail: SessionStatus = "no_fix" if alignment.status == "no_fix" else "ambiguous"
+        heard = ", ".join(f"{s!r}: {a.status}" for s, a in anchors.items()) or "none"
+        return SessionResult(
+            fail,
+            f"{alignment.message} (stations heard: {heard})",
+            anchors,
+            None,
+            nan_poses,
+            nan_covs,
+            nan_poses.copy(),
+            ambiguity=alignment.ambiguity,
+            alignment=alignment,
+            rejected=rejected,
+        )
+    mode: BiasMode = bias if bias is not None else ("shared" if estimate_bias else "none")
+    coarse = alignment.transform.apply_poses(p)  # Eq. 15-16
+    fusion = fuse(
+        coarse,
+        motions,
+        motion_sigmas,
+        association,
+        stations_w,
+        sig,
+        bias=mode,
+        bias_prior_sigma=bias_prior_sigma,
+        robust=robust,
+        covariances=covariances,
+    )
+    transform = _refined_transform(alignment.transform, p, fusion)
+    integrity = check_integrity(
+        fusion.range_normalised,
+        association.station_ids,
+        fusion.odometry_normalised,
+        fusion.covariances,
+        dof=fusion.dof,
+        alignment=alignment,
+        false_alarm=false_alarm,
+        integrity_risk=integrity_risk,
+    )
+    message = f"resolved from {len(alignment.stations)} stations"
+    if not integrity.consistent:
+        message += "; integrity: " + " | ".join(integrity.flags)
+    return SessionResult(
+        "resolved",
+        message,
+        anchors,
+        transform,
+        fusion.poses,
+        fusion.covariances if fusion.covariances is not None else nan_covs,
+        transform.inverse_poses(fusion.poses),
+        bias=fusion.bias,
+        bias_sigma=fusion.bias_sigma,
+        residuals=_residual_stats(fusion, association),
+        integrity=integrity,
+        alignment=alignment,
+        rejected=rejected,
+    )
+
+
+def _with_drift(
+    anchor: AnchorSummary, poses_n: np.ndarray, drift: np.ndarray, association: RangeAssociation
+) -> np.ndarray:
+    """The anchor's covariance relative to the origin of N: its own (relative to the contact
+    window's poses) plus the VO drift of the window's first pose, carried to the anchor by the
+    lever arm (a heading error ``d phi`` at the window moves the anchor by ``d phi x lever``)."""
+    rows = [i for i, s in enumerate(association.station_ids) if s == anchor.station_id]
+    k = int(association.keyframe[rows[0]])
+    lever = anchor.position_n - poses_n[k, :2]
+    j = np.array([[1.0, 0.0, -lever[1]], [0.0, 1.0, lever[0]]])
+    return anchor.covariance_n + j @ drift[k] @ j.T
+
+
+def _refined_transform(
+    initial: FrameTransform, poses_n: np.ndarray, fusion: FusionResult
+) -> FrameTransform:
+    """``T_NW`` re-fitted to the fused world trajectory (least squares over all positions) with
+    the covariance of the alignment (Eq. 14): the fusion moves the trajectory, not the frame."""
+    from factors.alignment import _weighted_procrustes  # the same SVD, unweighted
+
+    theta, t = _weighted_procrustes(poses_n[:, :2], fusion.poses[:, :2], np.ones(len(poses_n)))
+    return FrameTransform(theta, t, initial.covariance)
+
+
+def _residual_stats(fusion: FusionResult, association: RangeAssociation) -> dict[str, Any]:
+    r = fusion.range_residuals
+    per_station: dict[str, dict[str, float]] = {}
+    ids = association.station_ids
+    for sid in dict.fromkeys(ids):
+        rs = r[np.array([s == sid for s in ids], dtype=bool)]
+        per_station[str(sid)] = {
+            "n": int(len(rs)),
+            "rms_m": float(np.sqrt(np.mean(rs**2))),
+            "mean_m": float(np.mean(rs)),
+        }
+    return {
+        "n_ranges": int(len(r)),
+        "rms_m": float(np.sqrt(np.mean(r**2))) if len(r) else float("nan"),
+        "mean_m": float(np.mean(r)) if len(r) else float("nan"),
+        "max_abs_m": float(np.max(np.abs(r))) if len(r) else float("nan"),
+        "rms_normalised": float(np.sqrt(np.mean(fusion.range_normalised**2)))
+        if len(r)
+        else float("nan"),
+        "odometry_rms_normalised": float(np.sqrt(np.mean(fusion.odometry_normalised**2)))
+        if fusion.odometry_normalised.size
+        else float("nan"),
+        "chi2": float(fusion.chi2),
+        "dof": int(fusion.dof),
+        "per_station": per_station,
+    }

@@ -5,7 +5,9 @@ Everything public is importable from here; see the README for a runnable example
 
 from factors import simulate
 from factors.alignment import Alignment, AmbiguityCircle, FrameTransform, align_frames
+from factors.anchor import AnchorEstimate, estimate_anchor
 from factors.association import RangeAssociation, associate_ranges
+from factors.crlb import anchor_crlb
 from factors.fusion import FusionResult, fuse
 from factors.incremental import IncrementalSmoother
 from factors.integrity import IntegrityReport, check_integrity, protection_levels
@@ -15,8 +17,10 @@ from factors.planar_odometry import PlanarOdometryFactor
 from factors.polar_anchor import PolarAnchorFactor
 from factors.session import SessionResult, solve_session
 from factors.single_range import SingleRangeFactor
+from factors.trilateration import trilaterate
 
 __all__ = [
+    "AnchorEstimate",
     "Alignment",
     "AmbiguityCircle",
     "FrameTransform",
@@ -35,8 +39,11 @@ __all__ = [
     "PlanarOdometryFactor",
     "PolarAnchorFactor",
     "SingleRangeFactor",
+    "anchor_crlb",
+    "estimate_anchor",
     "optimize",
     "simulate",
+    "trilaterate",
     "vo_noise",
     "vo_sigmas",
 ]

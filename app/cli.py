@@ -1,0 +1,131 @@
+"""``singlelink``: serve the API, run workers, write the OpenAPI spec, migrate, rebuild, demo."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+OPENAPI_PATH = Path("openapi") / "openapi.json"
+
+
+def openapi_document() -> dict:
+    """The OpenAPI document the app serves (no database needed)."""
+    from app.main import create_app
+    from app.settings import Settings
+
+    return create_app(Settings(), start_workers=False).openapi()
+
+
+def openapi_text() -> str:
+    return json.dumps(openapi_document(), indent=2, sort_keys=False) + "\n"
+
+
+def _cmd_openapi(args: argparse.Namespace) -> int:
+    text = openapi_text()
+    out = Path(args.output)
+    if args.check:
+        if not out.exists() or out.read_text() != text:
+            print(f"{out} is out of date; run `singlelink openapi`", file=sys.stderr)
+            return 1
+        print(f"{out} is up to date")
+        return 0
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+    print(f"wrote {out}")
+    return 0
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from app.main import create_app
+
+    uvicorn.run(create_app(), host=args.host, port=args.port, log_level=args.log_level)
+    return 0
+
+
+def _database():  # type: ignore[no-untyped-def]
+    from app.db import Database
+    from app.settings import get_settings, resolve_database_url
+
+    settings = get_settings()
+    db = Database(resolve_database_url(settings), settings.sqlite_synchronous)
+    db.migrate()
+    return settings, db
+
+
+def _cmd_migrate(_args: argparse.Namespace) -> int:
+    _, db = _database()
+    print(f"schema at head on {db.engine.url.render_as_string(hide_password=True)}")
+    return 0
+
+
+def _cmd_worker(args: argparse.Namespace) -> int:
+    from app.worker import Worker
+
+    settings, db = _database()
+    worker = Worker(db, settings)
+    worker.start(args.threads)
+    print(f"worker running with {args.threads} thread(s); Ctrl-C stops", flush=True)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        worker.stop()
+    return 0
+
+
+def _cmd_rebuild(args: argparse.Namespace) -> int:
+    from app import storage
+    from app.worker import solve_session_once
+
+    settings, db = _database()
+    out = solve_session_once(db, args.session_id, settings.default_range_sigma)
+    with db.read() as s:
+        stored = storage.get_estimate(s, args.session_id)
+    print(json.dumps(out.summary, indent=2))
+    if stored is not None:
+        same = json.loads(stored.summary_json) == out.summary
+        print(f"stored estimate (log_seq {stored.log_seq}) {'matches' if same else 'DIFFERS'}")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from app.demo import run_demo
+
+    return run_demo(seed=args.seed, data_dir=args.data_dir)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="singlelink", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("serve", help="run the REST service (uvicorn)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--log-level", default="info")
+    p.set_defaults(func=_cmd_serve)
+    p = sub.add_parser("worker", help="run estimation workers only (shared database)")
+    p.add_argument("--threads", type=int, default=1)
+    p.set_defaults(func=_cmd_worker)
+    p = sub.add_parser("openapi", help="write (or --check) openapi/openapi.json")
+    p.add_argument("--output", default=str(OPENAPI_PATH))
+    p.add_argument("--check", action="store_true")
+    p.set_defaults(func=_cmd_openapi)
+    p = sub.add_parser("migrate", help="bring the database schema to the newest migration")
+    p.set_defaults(func=_cmd_migrate)
+    p = sub.add_parser("rebuild", help="re-estimate a session from its log and compare")
+    p.add_argument("session_id")
+    p.set_defaults(func=_cmd_rebuild)
+    p = sub.add_parser("demo", help="serve on SQLite and replay a simulated two-station drive")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--data-dir", default=None, help="SQLite directory (default: a temp dir)")
+    p.set_defaults(func=_cmd_demo)
+    args = parser.parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,62 @@
+"""The FastAPI application: ``create_app(settings)`` wires storage, auth, errors and workers."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from app import __version__
+from app.db import Database
+from app.errors import install_handlers
+from app.limits import BodySizeLimit
+from app.routes import batches, estimates, health, sessions, stations, vehicles
+from app.settings import Settings, get_settings, resolve_database_url
+from app.worker import Worker
+
+TAGS = [
+    {"name": "stations", "description": "Ranging stations with known coordinates in W."},
+    {"name": "vehicles", "description": "Vehicles and their current world pose."},
+    {"name": "sessions", "description": "Sessions: one navigation frame N each."},
+    {"name": "batches", "description": "Keyframe and range uploads (idempotent by batch_id)."},
+    {"name": "estimates", "description": "Anchors, the N->W transform and trajectories."},
+    {"name": "health", "description": "Liveness."},
+]
+
+
+def create_app(settings: Settings | None = None, *, start_workers: bool = True) -> FastAPI:
+    """Build the service. The database is migrated and workers start when the app starts."""
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        db = Database(resolve_database_url(settings), settings.sqlite_synchronous)
+        db.migrate()
+        worker = Worker(db, settings)
+        app.state.db = db
+        app.state.worker = worker
+        if start_workers and settings.worker_threads > 0:
+            worker.start(settings.worker_threads)
+        try:
+            yield
+        finally:
+            worker.stop()
+            db.dispose()
+
+    app = FastAPI(
+        title="singlelink",
+        version=__version__,
+        summary="World poses of ground vehicles from stereo VO and one ranging link at a time.",
+        description="Sessions (one navigation frame N each) receive keyframe and range batches; "
+        "a worker estimates station anchors in N, the N->W transform and the world trajectory. "
+        "Errors are RFC 9457 application/problem+json.",
+        openapi_tags=TAGS,
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    install_handlers(app)
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    for module in (stations, vehicles, sessions, batches, estimates, health):
+        app.include_router(module.router)
+    return app

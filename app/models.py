@@ -1,0 +1,139 @@
+"""The storage schema (SQLAlchemy 2). Measurements are an append-only log; estimates are derived.
+
+Every measurement row carries ``seq``, the per-session log sequence number of the batch that
+brought it, so the estimate "as of log entry S" is a function of the rows with ``seq <= S``.
+Times are seconds on the client's clock; positions are metres (stations in W, keyframes in N).
+"""
+
+from __future__ import annotations
+
+from sqlalchemy import (
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class Station(Base):
+    __tablename__ = "stations"
+    tenant: Mapped[str] = mapped_column(String(64), primary_key=True)
+    station_id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    x: Mapped[float] = mapped_column(Float)
+    y: Mapped[float] = mapped_column(Float)
+    coverage_radius: Mapped[float | None] = mapped_column(Float, nullable=True)
+    range_sigma: Mapped[float | None] = mapped_column(Float, nullable=True)
+    updated_at: Mapped[float] = mapped_column(Float)
+
+
+class Vehicle(Base):
+    __tablename__ = "vehicles"
+    tenant: Mapped[str] = mapped_column(String(64), primary_key=True)
+    vehicle_id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    created_at: Mapped[float] = mapped_column(Float)
+
+
+class Session(Base):
+    __tablename__ = "sessions"
+    session_id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    tenant: Mapped[str] = mapped_column(String(64))
+    vehicle_id: Mapped[str] = mapped_column(String(128))
+    created_at: Mapped[float] = mapped_column(Float)
+    t_start: Mapped[float | None] = mapped_column(Float, nullable=True)
+    t_end: Mapped[float | None] = mapped_column(Float, nullable=True)
+    rig_json: Mapped[str | None] = mapped_column(Text, nullable=True)
+    options_json: Mapped[str] = mapped_column(Text, default="{}")
+    log_seq: Mapped[int] = mapped_column(Integer, default=0)
+    last_batch_at: Mapped[float | None] = mapped_column(Float, nullable=True)
+    estimated_seq: Mapped[int] = mapped_column(Integer, default=0)
+    dirty_since: Mapped[float | None] = mapped_column(Float, nullable=True)
+    lease_owner: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    lease_until: Mapped[float | None] = mapped_column(Float, nullable=True)
+    __table_args__ = (
+        Index("ix_sessions_vehicle", "tenant", "vehicle_id", "created_at"),
+        Index("ix_sessions_dirty", "estimated_seq", "log_seq"),
+    )
+
+
+class Batch(Base):
+    __tablename__ = "batches"
+    session_id: Mapped[str] = mapped_column(
+        ForeignKey("sessions.session_id", ondelete="CASCADE"), primary_key=True
+    )
+    batch_id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    kind: Mapped[str] = mapped_column(String(16))
+    body_sha256: Mapped[str] = mapped_column(String(64))
+    seq: Mapped[int] = mapped_column(Integer)
+    received_at: Mapped[float] = mapped_column(Float)
+    n_items: Mapped[int] = mapped_column(Integer)
+    n_new: Mapped[int] = mapped_column(Integer)
+    n_duplicates: Mapped[int] = mapped_column(Integer)
+    __table_args__ = (UniqueConstraint("session_id", "seq", name="uq_batches_session_seq"),)
+
+
+class Keyframe(Base):
+    """A VO pose in the session's N frame: (x, y) metres, phi radians, covariance 3x3 or none."""
+
+    __tablename__ = "keyframes"
+    session_id: Mapped[str] = mapped_column(
+        ForeignKey("sessions.session_id", ondelete="CASCADE"), primary_key=True
+    )
+    t: Mapped[float] = mapped_column(Float, primary_key=True)
+    x: Mapped[float] = mapped_column(Float)
+    y: Mapped[float] = mapped_column(Float)
+    phi: Mapped[float] = mapped_column(Float)
+    covariance_json: Mapped[str | None] = mapped_column(Text, nullable=True)
+    seq: Mapped[int] = mapped_column(Integer)
+
+
+class Frame(Base):
+    """A raw stereo frame for the built-in front end: feature rows (JSON) or an image pair."""
+
+    __tablename__ = "frames"
+    session_id: Mapped[str] = mapped_column(
+        ForeignKey("sessions.session_id", ondelete="CASCADE"), primary_key=True
+    )
+    t: Mapped[float] = mapped_column(Float, primary_key=True)
+    kind: Mapped[str] = mapped_column(String(16))
+    features_json: Mapped[str | None] = mapped_column(Text, nullable=True)
+    left_image: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
+    right_image: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
+    seq: Mapped[int] = mapped_column(Integer)
+
+
+class Range(Base):
+    """One range to a known station: metres, sigma metres or none (station/default sigma)."""
+
+    __tablename__ = "ranges"
+    session_id: Mapped[str] = mapped_column(
+        ForeignKey("sessions.session_id", ondelete="CASCADE"), primary_key=True
+    )
+    t: Mapped[float] = mapped_column(Float, primary_key=True)
+    station_id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    range_m: Mapped[float] = mapped_column(Float)
+    sigma: Mapped[float | None] = mapped_column(Float, nullable=True)
+    seq: Mapped[int] = mapped_column(Integer)
+
+
+class Estimate(Base):
+    """The latest stored estimate of a session, as of log entry ``log_seq``."""
+
+    __tablename__ = "estimates"
+    session_id: Mapped[str] = mapped_column(
+        ForeignKey("sessions.session_id", ondelete="CASCADE"), primary_key=True
+    )
+    log_seq: Mapped[int] = mapped_column(Integer)
+    computed_at: Mapped[float] = mapped_column(Float)
+    solve_ms: Mapped[float] = mapped_column(Float)
+    status: Mapped[str] = mapped_column(String(16))
+    summary_json: Mapped[str] = mapped_column(Text)
+    trajectory_json: Mapped[str] = mapped_column(Text)

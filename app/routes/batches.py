@@ -1,0 +1,217 @@
+"""Batch uploads: keyframes (VO poses, stereo features, stereo image pairs) and ranges.
+
+A batch is stored durably in one transaction and acknowledged with 202; the estimate follows
+off the request path. A retried batch (same ``batch_id``, same body) is acknowledged again and
+applied once; the same ``batch_id`` with another body is a 409.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body, File, Form, UploadFile, status
+
+from app import storage
+from app.errors import ProblemError, invalid
+from app.routes.deps import DB, BatchId, Config, SessionId, Tenant, Workers, problems
+from app.schemas import (
+    ID_PATTERN,
+    BatchAck,
+    FeatureKeyframeBatch,
+    KeyframeBatch,
+    PoseKeyframeBatch,
+    RangeBatch,
+)
+
+router = APIRouter(prefix="/v1/sessions", tags=["batches"])
+
+
+def _ack(session_id: str, result: storage.BatchResult) -> BatchAck:
+    b = result.batch
+    return BatchAck(
+        session_id=session_id,
+        batch_id=b.batch_id,
+        kind=b.kind,  # type: ignore[arg-type]
+        status="applied" if result.applied else "accepted",
+        log_seq=b.seq,
+        received_at=b.received_at,
+        items=b.n_items,
+        new=b.n_new,
+        duplicates=b.n_duplicates,
+        replayed=result.replayed,
+    )
+
+
+def _too_many(n: int, limit: int, what: str) -> None:
+    if n > limit:
+        raise ProblemError(413, f"{n} {what} in one batch; the limit is {limit}")
+
+
+def _store(
+    db: DB,
+    worker: Workers,
+    tenant: str,
+    session_id: str,
+    kind: str,
+    batch_id: str,
+    digest: str,
+    rows: list[dict[str, Any]],
+    field: str,
+) -> BatchAck:
+    with db.write() as s:
+        result = storage.ingest_batch(s, tenant, session_id, kind, batch_id, digest, rows, field)
+        ack = _ack(session_id, result)
+    if not result.replayed:
+        worker.notify()
+    return ack
+
+
+@router.post(
+    "/{session_id}/keyframes",
+    operation_id="post_keyframes",
+    summary="Upload a batch of keyframes: VO poses in N, or stereo feature observations",
+    status_code=status.HTTP_202_ACCEPTED,
+    responses=problems(404, 409, 413, 422),
+)
+def post_keyframes(
+    session_id: SessionId,
+    batch: Annotated[KeyframeBatch, Body()],
+    db: DB,
+    tenant: Tenant,
+    config: Config,
+    worker: Workers,
+) -> BatchAck:
+    if isinstance(batch, PoseKeyframeBatch):
+        _too_many(len(batch.keyframes), config.max_batch_items, "keyframes")
+        rows = [
+            {
+                "t": k.t,
+                "x": k.x,
+                "y": k.y,
+                "phi": k.phi,
+                "covariance_json": json.dumps(k.covariance) if k.covariance else None,
+            }
+            for k in batch.keyframes
+        ]
+        field = "keyframes"
+    else:
+        assert isinstance(batch, FeatureKeyframeBatch)
+        _too_many(len(batch.frames), config.max_batch_items, "frames")
+        for i, frame in enumerate(batch.frames):
+            _too_many(len(frame.features), config.max_features_per_frame, f"features (frame {i})")
+        rows = [
+            {
+                "t": f.t,
+                "kind": "features",
+                "features_json": json.dumps(f.features),
+                "left_image": None,
+                "right_image": None,
+            }
+            for f in batch.frames
+        ]
+        field = "frames"
+    digest = storage.body_digest(batch.model_dump(mode="json"))
+    return _store(db, worker, tenant, session_id, batch.kind, batch.batch_id, digest, rows, field)
+
+
+_MAGIC = {b"\x89PNG\r\n\x1a\n": "png", b"\xff\xd8\xff": "jpeg"}
+
+
+def _image_bytes(upload: UploadFile, index: int, side: str, limit: int) -> bytes:
+    data = upload.file.read(limit + 1)
+    if len(data) > limit:
+        raise ProblemError(413, f"{side}[{index}] is larger than the {limit}-byte image limit")
+    if not any(data.startswith(magic) for magic in _MAGIC):
+        raise invalid(f"{side}[{index}] is not a PNG or JPEG image", ["body", side, index])
+    return data
+
+
+@router.post(
+    "/{session_id}/keyframes/images",
+    operation_id="post_keyframe_images",
+    summary="Upload rectified stereo image pairs (multipart PNG/JPEG) for the built-in VO",
+    status_code=status.HTTP_202_ACCEPTED,
+    responses=problems(404, 409, 413, 422),
+)
+def post_keyframe_images(
+    session_id: SessionId,
+    db: DB,
+    tenant: Tenant,
+    config: Config,
+    worker: Workers,
+    batch_id: Annotated[
+        str, Form(max_length=128, pattern=ID_PATTERN, description="Client id of the batch.")
+    ],
+    t: Annotated[list[float], Form(description="Frame times, s; one per image pair.")],
+    left: Annotated[list[UploadFile], File(description="Rectified left images, PNG/JPEG.")],
+    right: Annotated[list[UploadFile], File(description="Rectified right images, PNG/JPEG.")],
+) -> BatchAck:
+    _too_many(len(t), config.max_batch_items, "image pairs")
+    if not (len(t) == len(left) == len(right)):
+        raise invalid(
+            f"t, left and right must have one entry per pair (got {len(t)}, {len(left)}, "
+            f"{len(right)})",
+            ["body", "t"],
+        )
+    for i, ti in enumerate(t):
+        if not math.isfinite(ti):
+            raise invalid(f"t[{i}] is not a finite number", ["body", "t", i])
+    with db.read() as s:  # 404 before reading megabytes of images
+        session = storage.get_session(s, tenant, session_id)
+        if session.rig_json is None:
+            raise invalid("image keyframes need a session created with a stereo rig", ["rig"])
+    rows = []
+    digest = hashlib.sha256(batch_id.encode())
+    for i, ti in enumerate(t):
+        left_bytes = _image_bytes(left[i], i, "left", config.max_image_bytes)
+        right_bytes = _image_bytes(right[i], i, "right", config.max_image_bytes)
+        for part in (repr(ti).encode(), left_bytes, right_bytes):
+            digest.update(hashlib.sha256(part).digest())
+        rows.append(
+            {
+                "t": ti,
+                "kind": "images",
+                "features_json": None,
+                "left_image": left_bytes,
+                "right_image": right_bytes,
+            }
+        )
+    return _store(db, worker, tenant, session_id, "images", batch_id, digest.hexdigest(), rows, "t")
+
+
+@router.post(
+    "/{session_id}/ranges",
+    operation_id="post_ranges",
+    summary="Upload a batch of ranges to known stations",
+    status_code=status.HTTP_202_ACCEPTED,
+    responses=problems(404, 409, 413, 422),
+)
+def post_ranges(
+    session_id: SessionId,
+    batch: RangeBatch,
+    db: DB,
+    tenant: Tenant,
+    config: Config,
+    worker: Workers,
+) -> BatchAck:
+    _too_many(len(batch.ranges), config.max_batch_items, "ranges")
+    rows = [
+        {"t": r.t, "station_id": r.station_id, "range_m": r.range, "sigma": r.sigma}
+        for r in batch.ranges
+    ]
+    digest = storage.body_digest(batch.model_dump(mode="json"))
+    return _store(db, worker, tenant, session_id, "ranges", batch.batch_id, digest, rows, "ranges")
+
+
+@router.get(
+    "/{session_id}/batches/{batch_id}",
+    operation_id="get_batch",
+    summary="A stored batch's acknowledgement and whether the estimate reflects it",
+    responses=problems(404),
+)
+def get_batch(session_id: SessionId, batch_id: BatchId, db: DB, tenant: Tenant) -> BatchAck:
+    with db.read() as s:
+        return _ack(session_id, storage.get_batch(s, tenant, session_id, batch_id))

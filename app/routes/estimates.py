@@ -1,0 +1,120 @@
+"""Estimates of a session: station anchors in N, the N->W transform, trajectories."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from typing import Any, Literal
+
+from fastapi import APIRouter, Query
+from fastapi.responses import PlainTextResponse
+
+from app import models as m
+from app import storage
+from app.routes.deps import DB, SessionId, Tenant, problems
+from app.schemas import AnchorOut, AnchorsOut, TrajectoryOut, TransformOut
+
+router = APIRouter(prefix="/v1/sessions", tags=["estimates"])
+
+
+def estimate_meta(
+    session: m.Session, estimate: m.Estimate | None, now: float
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The common estimate fields (log_seq, age) and the stored summary ({} before any)."""
+    meta = {
+        "session_id": session.session_id,
+        "log_seq": estimate.log_seq if estimate else 0,
+        "latest_log_seq": session.log_seq,
+        "computed_at": estimate.computed_at if estimate else None,
+        "age_s": max(0.0, now - estimate.computed_at) if estimate else None,
+    }
+    return meta, json.loads(estimate.summary_json) if estimate else {}
+
+
+def _load(db: DB, tenant: str, session_id: str) -> tuple[m.Session, m.Estimate | None]:
+    with db.read() as s:
+        session = storage.get_session(s, tenant, session_id)
+        return session, storage.get_estimate(s, session_id)
+
+
+@router.get(
+    "/{session_id}/anchors",
+    operation_id="get_anchors",
+    summary="Each heard station's position in the session's N frame",
+    responses=problems(404),
+)
+def get_anchors(session_id: SessionId, db: DB, tenant: Tenant) -> AnchorsOut:
+    session, estimate = _load(db, tenant, session_id)
+    meta, summary = estimate_meta(session, estimate, time.time())
+    return AnchorsOut(**meta, anchors=[AnchorOut(**a) for a in summary.get("anchors", [])])
+
+
+_NO_TRANSFORM = {"status": "no_fix", "rotation": None, "translation": None, "covariance": None}
+
+
+@router.get(
+    "/{session_id}/transform",
+    operation_id="get_transform",
+    summary="The N->W transform: p_W = R(rotation) p_N + translation",
+    responses=problems(404),
+)
+def get_transform(session_id: SessionId, db: DB, tenant: Tenant) -> TransformOut:
+    session, estimate = _load(db, tenant, session_id)
+    meta, summary = estimate_meta(session, estimate, time.time())
+    transform = {"stations": [], **_NO_TRANSFORM, **summary.get("transform", {})}
+    return TransformOut(**meta, **transform)
+
+
+def tum_text(times: list[float], poses: list[list[float]]) -> str:
+    """TUM trajectory format: ``t tx ty tz qx qy qz qw`` per line (z = 0, yaw-only rotation)."""
+    lines = []
+    for t, (x, y, phi) in zip(times, poses, strict=True):
+        qz, qw = math.sin(phi / 2.0), math.cos(phi / 2.0)
+        lines.append(f"{t:.6f} {x:.6f} {y:.6f} 0.000000 0.000000 0.000000 {qz:.9f} {qw:.9f}")
+    return "\n".join(lines) + ("\n" if lines else "")
+
+
+@router.get(
+    "/{session_id}/trajectory",
+    operation_id="get_trajectory",
+    summary="The smoothed trajectory in W (or N), as JSON or TUM text",
+    responses={
+        200: {
+            "description": "JSON (format=json) or TUM text (format=tum).",
+            "content": {"text/plain": {"example": "0.000000 1.0 2.0 0 0 0 0.0 1.0\n"}},
+        }
+    }
+    | problems(404, 422),
+)
+def get_trajectory(
+    session_id: SessionId,
+    db: DB,
+    tenant: Tenant,
+    frame: Literal["world", "nav"] = Query("world", description="world: W; nav: the session's N."),
+    format: Literal["json", "tum"] = Query("json", description="json, or TUM text for evo."),
+) -> Any:
+    session, estimate = _load(db, tenant, session_id)
+    meta, summary = estimate_meta(session, estimate, time.time())
+    stored = json.loads(estimate.trajectory_json) if estimate else {}
+    times = stored.get("times") or []
+    if frame == "world":
+        poses = stored.get("world") or []
+        covariances = stored.get("world_covariances")
+        if not poses:
+            times = []
+    else:
+        poses = stored.get("nav") or []
+        covariances = None
+    if format == "tum":
+        return PlainTextResponse(
+            tum_text(times, poses), headers={"X-Log-Seq": str(meta["log_seq"])}
+        )
+    return TrajectoryOut(
+        **meta,
+        frame=frame,
+        status=summary.get("status", "no_fix"),
+        times=times,
+        poses=poses,
+        covariances=covariances,
+    )

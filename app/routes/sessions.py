@@ -1,0 +1,60 @@
+"""Sessions: one navigation frame N each; its log sequence and estimate bookkeeping."""
+
+from __future__ import annotations
+
+import json
+
+from fastapi import APIRouter, status
+from sqlalchemy import delete, update
+
+from app import models as m
+from app import storage
+from app.routes.deps import DB, SessionId, Tenant, Workers, problems
+from app.schemas import SessionOptions, SessionOut, StereoRigIn
+
+router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
+
+
+def session_out(s: m.Session) -> SessionOut:
+    return SessionOut(
+        session_id=s.session_id,
+        vehicle_id=s.vehicle_id,
+        created_at=s.created_at,
+        t_start=s.t_start,
+        t_end=s.t_end,
+        rig=StereoRigIn(**json.loads(s.rig_json)) if s.rig_json else None,
+        options=SessionOptions(**json.loads(s.options_json or "{}")),
+        log_seq=s.log_seq,
+        estimated_seq=s.estimated_seq,
+    )
+
+
+@router.get(
+    "/{session_id}", operation_id="get_session", summary="One session", responses=problems(404)
+)
+def get_session(session_id: SessionId, db: DB, tenant: Tenant) -> SessionOut:
+    with db.read() as s:
+        return session_out(storage.get_session(s, tenant, session_id))
+
+
+@router.post(
+    "/{session_id}/rebuild",
+    operation_id="rebuild_session",
+    summary="Drop the stored estimate and re-estimate the session from its log",
+    status_code=status.HTTP_202_ACCEPTED,
+    responses=problems(404),
+)
+def rebuild_session(session_id: SessionId, db: DB, tenant: Tenant, worker: Workers) -> SessionOut:
+    with db.write() as s:
+        session = storage.get_session(s, tenant, session_id, lock=True)
+        s.execute(delete(m.Estimate).where(m.Estimate.session_id == session_id))
+        s.execute(
+            update(m.Session)
+            .where(m.Session.session_id == session_id)
+            .values(estimated_seq=0, dirty_since=session.last_batch_at)
+            .execution_options(synchronize_session=False)
+        )
+        s.refresh(session)
+        out = session_out(session)
+    worker.notify()
+    return out

@@ -1,0 +1,117 @@
+"""Vehicles, their sessions, and the current world pose."""
+
+from __future__ import annotations
+
+import time
+
+from fastapi import APIRouter, Response, status
+
+from app import storage
+from app.routes.deps import DB, Tenant, VehicleId, problems
+from app.routes.estimates import estimate_meta
+from app.routes.sessions import session_out
+from app.schemas import (
+    Ambiguity,
+    PoseOut,
+    SessionCreate,
+    SessionList,
+    SessionOut,
+    VehicleList,
+    VehicleOut,
+)
+
+router = APIRouter(prefix="/v1/vehicles", tags=["vehicles"])
+
+
+@router.get("", operation_id="list_vehicles", summary="All vehicles", responses=problems())
+def list_vehicles(db: DB, tenant: Tenant) -> VehicleList:
+    with db.read() as s:
+        rows = storage.list_vehicles(s, tenant)
+    return VehicleList(
+        vehicles=[
+            VehicleOut(vehicle_id=v.vehicle_id, created_at=v.created_at, sessions=n)
+            for v, n in rows
+        ]
+    )
+
+
+@router.get(
+    "/{vehicle_id}", operation_id="get_vehicle", summary="One vehicle", responses=problems(404)
+)
+def get_vehicle(vehicle_id: VehicleId, db: DB, tenant: Tenant) -> VehicleOut:
+    with db.read() as s:
+        v = storage.get_vehicle(s, tenant, vehicle_id)
+        n = storage.session_count(s, tenant, vehicle_id)
+    return VehicleOut(vehicle_id=v.vehicle_id, created_at=v.created_at, sessions=n)
+
+
+@router.post(
+    "/{vehicle_id}/sessions",
+    operation_id="create_session",
+    summary="Start a session (a new navigation frame N); the vehicle is created on first use",
+    status_code=status.HTTP_201_CREATED,
+    responses={200: {"description": "The session already existed with these fields."}}
+    | problems(409, 422),
+)
+def create_session(
+    vehicle_id: VehicleId, body: SessionCreate, db: DB, tenant: Tenant, response: Response
+) -> SessionOut:
+    with db.write() as s:
+        session, created = storage.create_session(
+            s,
+            tenant,
+            vehicle_id,
+            body.session_id,
+            body.t_start,
+            body.t_end,
+            body.rig.model_dump() if body.rig else None,
+            body.options.model_dump(),
+        )
+        out = session_out(session)
+    if not created:
+        response.status_code = status.HTTP_200_OK
+    response.headers["Location"] = f"/v1/sessions/{out.session_id}"
+    return out
+
+
+@router.get(
+    "/{vehicle_id}/sessions",
+    operation_id="list_sessions",
+    summary="The vehicle's sessions, oldest first",
+    responses=problems(404),
+)
+def list_sessions(vehicle_id: VehicleId, db: DB, tenant: Tenant) -> SessionList:
+    with db.read() as s:
+        storage.get_vehicle(s, tenant, vehicle_id)
+        return SessionList(
+            sessions=[session_out(x) for x in storage.list_sessions(s, tenant, vehicle_id)]
+        )
+
+
+@router.get(
+    "/{vehicle_id}/pose",
+    operation_id="get_vehicle_pose",
+    summary="Current world pose of the vehicle (its newest session), with covariance and status",
+    responses=problems(404),
+)
+def get_vehicle_pose(vehicle_id: VehicleId, db: DB, tenant: Tenant) -> PoseOut:
+    now = time.time()
+    with db.read() as s:
+        storage.get_vehicle(s, tenant, vehicle_id)
+        session = storage.latest_session(s, tenant, vehicle_id)
+        if session is None:
+            raise storage.not_found(f"session of vehicle {vehicle_id!r}")
+        estimate = storage.get_estimate(s, session.session_id)
+    meta, summary = estimate_meta(session, estimate, now)
+    current = summary.get("current") or {}
+    ambiguity = current.get("ambiguity")
+    return PoseOut(
+        **meta,
+        vehicle_id=vehicle_id,
+        status=summary.get("status", "no_fix"),
+        t=current.get("t"),
+        pose=current.get("pose"),
+        covariance=current.get("covariance"),
+        pose_n=current.get("pose_n"),
+        ambiguity=Ambiguity(**ambiguity) if ambiguity else None,
+    )

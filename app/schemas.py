@@ -1,0 +1,258 @@
+"""Request and response bodies (pydantic 2). Units and frames are in each field's description.
+
+Frames: W is the world frame of the stations (metres); N is a session's navigation frame (origin
+at its first keyframe, x along the initial heading; metres and radians). Times ``t`` are seconds
+on the client's clock, finite, and within the session's [t_start, t_end] when those are set.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
+
+ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._:\-]*$"
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Identifier = Annotated[str, Field(min_length=1, max_length=128, pattern=ID_PATTERN)]
+Matrix3 = Annotated[
+    list[Annotated[list[Finite], Field(min_length=3, max_length=3)]],
+    Field(min_length=3, max_length=3),
+]
+Status = Literal["resolved", "ambiguous", "no_fix"]
+
+
+class _Body(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# ---------------------------------------------------------------- stations and vehicles
+
+
+class StationIn(_Body):
+    x: Finite = Field(description="Station x in W, metres.")
+    y: Finite = Field(description="Station y in W, metres.")
+    coverage_radius: Finite | None = Field(
+        default=None, gt=0, description="Radius within which the station is heard, metres."
+    )
+    range_sigma: Finite | None = Field(
+        default=None, gt=0, description="Standard deviation of its ranges, metres."
+    )
+
+
+class StationOut(StationIn):
+    station_id: str = Field(description="The station's identifier.")
+    updated_at: float = Field(description="Last change, Unix time in seconds.")
+
+
+class StationList(BaseModel):
+    stations: list[StationOut]
+
+
+class VehicleOut(BaseModel):
+    vehicle_id: str
+    created_at: float = Field(description="First seen, Unix time in seconds.")
+    sessions: int = Field(description="Number of sessions of this vehicle.")
+
+
+class VehicleList(BaseModel):
+    vehicles: list[VehicleOut]
+
+
+# ---------------------------------------------------------------- sessions
+
+
+class StereoRigIn(_Body):
+    """A rectified stereo rig (pinhole, pixels); the right camera sits at [baseline, 0, 0] in C."""
+
+    fx: Finite = Field(gt=0, description="Focal length along u, pixels.")
+    fy: Finite = Field(gt=0, description="Focal length along v, pixels.")
+    cx: Finite = Field(description="Principal point u, pixels.")
+    cy: Finite = Field(description="Principal point v, pixels.")
+    baseline: Finite = Field(gt=0, description="Stereo baseline, metres.")
+    width: int = Field(gt=0, description="Image width, pixels.")
+    height: int = Field(gt=0, description="Image height, pixels.")
+    camera_height: Finite | None = Field(
+        default=None, description="Height of the left camera above the ground plane, metres."
+    )
+
+
+class SessionOptions(_Body):
+    estimate_bias: bool = Field(default=True, description="Estimate one shared range bias, m.")
+    robust: bool = Field(default=True, description="Huber kernel on the ranges.")
+
+
+class SessionCreate(_Body):
+    session_id: Identifier | None = Field(
+        default=None, description="Client-chosen id (idempotent create); generated when absent."
+    )
+    t_start: Finite | None = Field(default=None, description="Earliest accepted time, s.")
+    t_end: Finite | None = Field(default=None, description="Latest accepted time, s.")
+    rig: StereoRigIn | None = Field(
+        default=None, description="Stereo rig; needed for feature and image keyframes."
+    )
+    options: SessionOptions = Field(default_factory=SessionOptions)
+
+
+class SessionOut(BaseModel):
+    session_id: str
+    vehicle_id: str
+    created_at: float = Field(description="Unix time in seconds.")
+    t_start: float | None
+    t_end: float | None
+    rig: StereoRigIn | None
+    options: SessionOptions
+    log_seq: int = Field(description="Sequence number of the newest log entry (batch).")
+    estimated_seq: int = Field(description="Log entry the latest stored estimate reflects.")
+
+
+class SessionList(BaseModel):
+    sessions: list[SessionOut]
+
+
+# ---------------------------------------------------------------- batches
+
+
+class PoseKeyframe(_Body):
+    t: Finite = Field(description="Keyframe time, s.")
+    x: Finite = Field(description="Position x in N, metres.")
+    y: Finite = Field(description="Position y in N, metres.")
+    phi: Finite = Field(description="Heading in N, radians (counter-clockwise from N's x axis).")
+    covariance: Matrix3 | None = Field(
+        default=None,
+        description="3x3 covariance of the relative motion from the previous keyframe, in that "
+        "keyframe's body frame (x, y in m^2, phi in rad^2). Absent: 1 % of the motion.",
+    )
+
+
+class PoseKeyframeBatch(_Body):
+    batch_id: Identifier = Field(description="Client id of the batch; retries reuse it.")
+    kind: Literal["poses"] = "poses"
+    keyframes: list[PoseKeyframe] = Field(min_length=1)
+
+
+class FeatureFrame(_Body):
+    t: Finite = Field(description="Frame time, s.")
+    features: list[Annotated[list[Finite], Field(min_length=4, max_length=4)]] = Field(
+        description="Rows (track_id, u_left, u_right, v) of rectified pixel coordinates."
+    )
+
+
+class FeatureKeyframeBatch(_Body):
+    batch_id: Identifier = Field(description="Client id of the batch; retries reuse it.")
+    kind: Literal["features"]
+    frames: list[FeatureFrame] = Field(min_length=1)
+
+
+def _keyframe_kind(value: Any) -> str:
+    kind = value.get("kind", "poses") if isinstance(value, dict) else getattr(value, "kind", None)
+    return str(kind)
+
+
+KeyframeBatch = Annotated[
+    Annotated[PoseKeyframeBatch, Tag("poses")] | Annotated[FeatureKeyframeBatch, Tag("features")],
+    Discriminator(_keyframe_kind),
+]
+
+
+class RangeIn(_Body):
+    t: Finite = Field(description="Measurement time, s.")
+    station_id: Identifier = Field(description="A station registered with PUT /v1/stations.")
+    range: Finite = Field(ge=0, description="Measured range, metres.")
+    sigma: Finite | None = Field(
+        default=None, gt=0, description="Range standard deviation, m (default: the station's)."
+    )
+
+
+class RangeBatch(_Body):
+    batch_id: Identifier = Field(description="Client id of the batch; retries reuse it.")
+    ranges: list[RangeIn] = Field(min_length=1)
+
+
+class BatchAck(BaseModel):
+    session_id: str
+    batch_id: str
+    kind: Literal["poses", "features", "images", "ranges"]
+    status: Literal["accepted", "applied"] = Field(
+        description="accepted: stored durably; applied: reflected in the stored estimate."
+    )
+    log_seq: int = Field(description="The batch's sequence number in the session's log.")
+    received_at: float = Field(description="When it was first stored, Unix time in seconds.")
+    items: int = Field(description="Measurements in the batch.")
+    new: int = Field(description="Measurements stored (first seen).")
+    duplicates: int = Field(description="Measurements already in the log (same time), ignored.")
+    replayed: bool = Field(description="true when this is a retry of an already stored batch.")
+
+
+# ---------------------------------------------------------------- estimates
+
+
+class _EstimateMeta(BaseModel):
+    session_id: str
+    log_seq: int = Field(description="Log entry this estimate reflects (0: no data).")
+    latest_log_seq: int = Field(description="Newest log entry of the session.")
+    computed_at: float | None = Field(description="Unix time in seconds; null before any.")
+    age_s: float | None = Field(description="Seconds since computed_at.")
+
+
+class AnchorOut(BaseModel):
+    station_id: str
+    status: str = Field(description="resolved, or why not (e.g. not_observable).")
+    position_n: list[float] | None = Field(description="Station position in N, metres (x, y).")
+    covariance_n: list[list[float]] | None = Field(description="2x2 covariance in N, m^2.")
+    ranges: int = Field(description="Ranges to this station in the log.")
+
+
+class AnchorsOut(_EstimateMeta):
+    anchors: list[AnchorOut]
+
+
+class TransformOut(_EstimateMeta):
+    status: Status = Field(
+        description="resolved: >= 2 stations located; ambiguous: one (rotation about it "
+        "unobservable); no_fix: none."
+    )
+    rotation: float | None = Field(description="Rotation angle of N in W, radians.")
+    translation: list[float] | None = Field(description="Position of N's origin in W, metres.")
+    covariance: list[list[float]] | None = Field(
+        description="3x3 covariance of (tx, ty, theta), m^2 and rad^2."
+    )
+    stations: list[str] = Field(description="Stations the transform rests on.")
+
+
+class TrajectoryOut(_EstimateMeta):
+    frame: Literal["world", "nav"]
+    status: Status
+    times: list[float] = Field(description="Keyframe times, s.")
+    poses: list[list[float]] = Field(description="(x, y, phi) per keyframe: metres, radians.")
+    covariances: list[list[list[float]]] | None = Field(
+        description="3x3 marginal covariance per keyframe (world frame), or null."
+    )
+
+
+class Ambiguity(BaseModel):
+    station_id: str
+    center_w: list[float] = Field(description="The one located station, W metres.")
+    radius: float = Field(description="Distance of the vehicle from it, metres.")
+
+
+class PoseOut(_EstimateMeta):
+    vehicle_id: str
+    status: Status
+    t: float | None = Field(description="Time of the newest estimated keyframe, s.")
+    pose: list[float] | None = Field(description="(x, y, phi) in W: metres, radians.")
+    covariance: list[list[float]] | None = Field(description="3x3, m^2 and rad^2.")
+    pose_n: list[float] | None = Field(description="(x, y, phi) in N: metres, radians.")
+    ambiguity: Ambiguity | None = Field(
+        description="With one station: the circle of possible positions, else null."
+    )
+
+
+class Problem(BaseModel):
+    """RFC 9457 problem details."""
+
+    type: str
+    title: str
+    status: int
+    detail: str | None = None
+    instance: str | None = None
+    errors: list[dict] | None = Field(default=None, description="Per-field validation errors.")

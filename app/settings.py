@@ -1,0 +1,80 @@
+"""Service configuration from the environment (prefix ``SINGLELINK_``); README "Configuration"."""
+
+from __future__ import annotations
+
+import os
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_DEV_KEY = "singlelink-dev-key"
+
+
+class Settings(BaseSettings):
+    """Every setting of the service; each is read from ``SINGLELINK_<NAME>`` (case-insensitive)."""
+
+    model_config = SettingsConfigDict(env_prefix="SINGLELINK_", extra="ignore")
+
+    database_url: str | None = Field(
+        default=None,
+        description="SQLAlchemy URL. Unset: the plain DATABASE_URL variable, else SQLite (WAL) "
+        "at data_dir/singlelink.db. postgresql:// URLs use psycopg 3.",
+    )
+    data_dir: Path = Field(default=Path("data"), description="Directory of the SQLite file.")
+    sqlite_synchronous: Literal["FULL", "NORMAL"] = Field(
+        default="FULL",
+        description="SQLite fsync policy in WAL mode. FULL: an acknowledged batch survives a "
+        "power loss; NORMAL: it survives a process crash (faster; the OS may lose the tail).",
+    )
+    api_keys: dict[str, str] = Field(
+        default={DEFAULT_DEV_KEY: "default"},
+        description="API key -> tenant. Clients send 'Authorization: Bearer <key>' or "
+        "'X-API-Key: <key>'. The default holds one documented development key.",
+    )
+    auth_required: bool = Field(
+        default=True, description="false: requests without a key act as tenant 'default'."
+    )
+    max_body_bytes: int = Field(default=8_000_000, description="Largest request body (413).")
+    max_batch_items: int = Field(
+        default=10_000, description="Most keyframes, frames or ranges in one batch (413)."
+    )
+    max_features_per_frame: int = Field(
+        default=5_000, description="Most feature rows in one stereo-feature frame (413)."
+    )
+    max_image_bytes: int = Field(default=4_000_000, description="Largest single image part (413).")
+    worker_threads: int = Field(
+        default=1, description="In-process estimation worker threads (0: none; run `worker`)."
+    )
+    worker_poll_s: float = Field(
+        default=0.5, description="How often an idle worker looks for sessions with new data, s."
+    )
+    lease_s: float = Field(
+        default=60.0, description="How long a worker's claim on a session lasts without renewal, s."
+    )
+    solve_min_interval_s: float = Field(
+        default=0.0,
+        description="Least time between two solves of one session, s (coalesces bursts).",
+    )
+    default_range_sigma: float = Field(
+        default=1.0, description="Range sigma when neither range nor station gives one, metres."
+    )
+
+
+@lru_cache
+def get_settings() -> Settings:
+    """The process-wide settings (read once from the environment)."""
+    return Settings()
+
+
+def resolve_database_url(settings: Settings) -> str:
+    """The database URL in force: the setting, else ``DATABASE_URL``, else SQLite under data_dir."""
+    url = settings.database_url or os.environ.get("DATABASE_URL")
+    if url:
+        if url.startswith("postgresql://") or url.startswith("postgres://"):
+            url = "postgresql+psycopg://" + url.split("://", 1)[1]
+        return url
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    return f"sqlite:///{(settings.data_dir / 'singlelink.db').as_posix()}"

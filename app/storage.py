@@ -1,0 +1,421 @@
+"""Storage operations: the append-only measurement log, idempotent batches, stored estimates.
+
+Every function takes an open ORM session from :class:`app.db.Database` (``read()`` or
+``write()``); the caller owns the transaction. Tenancy: every lookup is scoped by tenant, and
+another tenant's object is reported exactly like a missing one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from sqlalchemy import func, insert, or_, select, update
+from sqlalchemy.orm import Session as OrmSession
+
+from app import models as m
+from app.errors import ProblemError, invalid, not_found
+
+
+def body_digest(payload: Any) -> str:
+    """SHA-256 of a canonical JSON form, to recognise a retried batch (same id, same body)."""
+    text = json.dumps(payload, sort_keys=True, separators=(",", ":"), allow_nan=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+# ---------------------------------------------------------------- stations, vehicles, sessions
+
+
+def put_station(db: OrmSession, tenant: str, station_id: str, fields: dict[str, Any]) -> m.Station:
+    station = db.get(m.Station, (tenant, station_id))
+    if station is None:
+        station = m.Station(tenant=tenant, station_id=station_id)
+        db.add(station)
+    for name, value in fields.items():
+        setattr(station, name, value)
+    station.updated_at = time.time()
+    db.flush()
+    return station
+
+
+def get_station(db: OrmSession, tenant: str, station_id: str) -> m.Station:
+    station = db.get(m.Station, (tenant, station_id))
+    if station is None:
+        raise not_found(f"station {station_id!r}")
+    return station
+
+
+def list_stations(db: OrmSession, tenant: str) -> list[m.Station]:
+    q = select(m.Station).where(m.Station.tenant == tenant).order_by(m.Station.station_id)
+    return list(db.scalars(q))
+
+
+def stations_by_id(db: OrmSession, tenant: str) -> dict[str, m.Station]:
+    return {s.station_id: s for s in list_stations(db, tenant)}
+
+
+def get_vehicle(db: OrmSession, tenant: str, vehicle_id: str) -> m.Vehicle:
+    vehicle = db.get(m.Vehicle, (tenant, vehicle_id))
+    if vehicle is None:
+        raise not_found(f"vehicle {vehicle_id!r}")
+    return vehicle
+
+
+def list_vehicles(db: OrmSession, tenant: str) -> list[tuple[m.Vehicle, int]]:
+    counts = (
+        select(m.Session.vehicle_id, func.count().label("n"))
+        .where(m.Session.tenant == tenant)
+        .group_by(m.Session.vehicle_id)
+        .subquery()
+    )
+    q = (
+        select(m.Vehicle, func.coalesce(counts.c.n, 0))
+        .outerjoin(counts, counts.c.vehicle_id == m.Vehicle.vehicle_id)
+        .where(m.Vehicle.tenant == tenant)
+        .order_by(m.Vehicle.vehicle_id)
+    )
+    return [(v, int(n)) for v, n in db.execute(q)]
+
+
+def session_count(db: OrmSession, tenant: str, vehicle_id: str) -> int:
+    q = select(func.count()).where(m.Session.tenant == tenant, m.Session.vehicle_id == vehicle_id)
+    return int(db.scalar(q) or 0)
+
+
+def create_session(
+    db: OrmSession,
+    tenant: str,
+    vehicle_id: str,
+    session_id: str | None,
+    t_start: float | None,
+    t_end: float | None,
+    rig: dict[str, Any] | None,
+    options: dict[str, Any],
+) -> tuple[m.Session, bool]:
+    """Create a session (and its vehicle on first sight). Returns (session, created).
+
+    A repeated create with the same client ``session_id`` and the same fields returns the
+    existing session; the same id with different fields is a 409.
+    """
+    if t_start is not None and t_end is not None and t_end < t_start:
+        raise invalid("t_end is before t_start", ["body", "t_end"])
+    now = time.time()
+    if db.get(m.Vehicle, (tenant, vehicle_id)) is None:
+        db.add(m.Vehicle(tenant=tenant, vehicle_id=vehicle_id, created_at=now))
+    rig_json = json.dumps(rig, sort_keys=True) if rig is not None else None
+    options_json = json.dumps(options, sort_keys=True)
+    if session_id is not None:
+        existing = db.get(m.Session, session_id)
+        if existing is not None:
+            same = (
+                existing.tenant == tenant
+                and existing.vehicle_id == vehicle_id
+                and (existing.t_start, existing.t_end) == (t_start, t_end)
+                and existing.rig_json == rig_json
+                and existing.options_json == options_json
+            )
+            if not same:
+                raise ProblemError(409, f"session {session_id!r} exists with other fields")
+            return existing, False
+    session = m.Session(
+        session_id=session_id or uuid.uuid4().hex,
+        tenant=tenant,
+        vehicle_id=vehicle_id,
+        created_at=now,
+        t_start=t_start,
+        t_end=t_end,
+        rig_json=rig_json,
+        options_json=options_json,
+        log_seq=0,
+        estimated_seq=0,
+    )
+    db.add(session)
+    db.flush()
+    return session, True
+
+
+def get_session(db: OrmSession, tenant: str, session_id: str, *, lock: bool = False) -> m.Session:
+    q = select(m.Session).where(m.Session.session_id == session_id, m.Session.tenant == tenant)
+    if lock:
+        q = q.with_for_update()
+    session = db.scalars(q).first()
+    if session is None:
+        raise not_found(f"session {session_id!r}")
+    return session
+
+
+def list_sessions(db: OrmSession, tenant: str, vehicle_id: str) -> list[m.Session]:
+    q = (
+        select(m.Session)
+        .where(m.Session.tenant == tenant, m.Session.vehicle_id == vehicle_id)
+        .order_by(m.Session.created_at, m.Session.session_id)
+    )
+    return list(db.scalars(q))
+
+
+def latest_session(db: OrmSession, tenant: str, vehicle_id: str) -> m.Session | None:
+    q = (
+        select(m.Session)
+        .where(m.Session.tenant == tenant, m.Session.vehicle_id == vehicle_id)
+        .order_by(m.Session.created_at.desc(), m.Session.session_id.desc())
+        .limit(1)
+    )
+    return db.scalars(q).first()
+
+
+# ---------------------------------------------------------------- batches
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    batch: m.Batch
+    replayed: bool
+    applied: bool
+
+
+_ROW_MODELS: dict[str, type[m.Keyframe] | type[m.Frame] | type[m.Range]] = {
+    "poses": m.Keyframe,
+    "features": m.Frame,
+    "images": m.Frame,
+    "ranges": m.Range,
+}
+
+
+def _row_key(kind: str, row: dict[str, Any]) -> tuple[Any, ...]:
+    return (row["t"], row["station_id"]) if kind == "ranges" else (row["t"],)
+
+
+def _existing_keys(
+    db: OrmSession, kind: str, session_id: str, rows: Sequence[dict[str, Any]]
+) -> set[tuple[Any, ...]]:
+    """Keys already in the log within the batch's time span. Keyframes of every form (poses,
+    feature frames, image frames) share one time axis per session: one keyframe per time."""
+    t_lo = min(r["t"] for r in rows)
+    t_hi = max(r["t"] for r in rows)
+    if kind == "ranges":
+        q = select(m.Range.t, m.Range.station_id).where(
+            m.Range.session_id == session_id, m.Range.t.between(t_lo, t_hi)
+        )
+        return {(t, s) for t, s in db.execute(q)}
+    keys: set[tuple[Any, ...]] = set()
+    for model in (m.Keyframe, m.Frame):
+        q2 = select(model.t).where(model.session_id == session_id, model.t.between(t_lo, t_hi))
+        keys |= {(t,) for (t,) in db.execute(q2)}
+    return keys
+
+
+def check_times(session: m.Session, times: Sequence[float], field: str) -> None:
+    """422 naming the first time outside the session's [t_start, t_end]."""
+    for i, t in enumerate(times):
+        if (session.t_start is not None and t < session.t_start) or (
+            session.t_end is not None and t > session.t_end
+        ):
+            raise invalid(
+                f"{field}[{i}].t = {t} is outside the session's time range "
+                f"[{session.t_start}, {session.t_end}]",
+                ["body", field, i, "t"],
+            )
+
+
+def ingest_batch(
+    db: OrmSession,
+    tenant: str,
+    session_id: str,
+    kind: str,
+    batch_id: str,
+    digest: str,
+    rows: Sequence[dict[str, Any]],
+    field: str,
+) -> BatchResult:
+    """Store a batch once: a retry (same id, same digest) returns the stored batch, a reuse of
+    the id with another body is a 409. Rows whose key (time; time and station for ranges) is
+    already in the log, or repeated inside the batch, are counted as duplicates and not stored.
+    """
+    session = get_session(db, tenant, session_id, lock=True)
+    existing = db.get(m.Batch, (session_id, batch_id))
+    if existing is not None:
+        if existing.body_sha256 != digest:
+            raise ProblemError(409, f"batch_id {batch_id!r} was already used with a different body")
+        return BatchResult(existing, True, session.estimated_seq >= existing.seq)
+    check_times(session, [r["t"] for r in rows], field)
+    if kind == "ranges":
+        known = {s.station_id for s in list_stations(db, tenant)}
+        for i, r in enumerate(rows):
+            if r["station_id"] not in known:
+                raise invalid(
+                    f"{field}[{i}].station_id {r['station_id']!r} is not a known station",
+                    ["body", field, i, "station_id"],
+                )
+    seen = _existing_keys(db, kind, session_id, rows)
+    fresh = []
+    for r in rows:
+        key = _row_key(kind, r)
+        if key not in seen:
+            seen.add(key)
+            fresh.append(r)
+    now = time.time()
+    seq = session.log_seq + 1
+    if session.estimated_seq >= session.log_seq:
+        session.dirty_since = now
+    session.log_seq = seq
+    session.last_batch_at = now
+    batch = m.Batch(
+        session_id=session_id,
+        batch_id=batch_id,
+        kind=kind,
+        body_sha256=digest,
+        seq=seq,
+        received_at=now,
+        n_items=len(rows),
+        n_new=len(fresh),
+        n_duplicates=len(rows) - len(fresh),
+    )
+    db.add(batch)
+    if fresh:
+        model = _ROW_MODELS[kind]
+        db.execute(insert(model), [{**r, "session_id": session_id, "seq": seq} for r in fresh])
+    db.flush()
+    return BatchResult(batch, False, False)
+
+
+def get_batch(db: OrmSession, tenant: str, session_id: str, batch_id: str) -> BatchResult:
+    session = get_session(db, tenant, session_id)
+    batch = db.get(m.Batch, (session_id, batch_id))
+    if batch is None:
+        raise not_found(f"batch {batch_id!r}")
+    return BatchResult(batch, True, session.estimated_seq >= batch.seq)
+
+
+# ---------------------------------------------------------------- the log, for the estimator
+
+
+@dataclass(frozen=True)
+class SessionLog:
+    """Everything in a session's log up to ``log_seq``, sorted by time."""
+
+    session_id: str
+    tenant: str
+    log_seq: int
+    options: dict[str, Any]
+    rig: dict[str, Any] | None
+    keyframes: list[m.Keyframe]
+    frames: list[m.Frame]
+    ranges: list[m.Range]
+    stations: dict[str, m.Station]
+
+
+def load_log(db: OrmSession, session_id: str, upto_seq: int | None = None) -> SessionLog:
+    session = db.get(m.Session, session_id)
+    if session is None:
+        raise not_found(f"session {session_id!r}")
+    seq = session.log_seq if upto_seq is None else min(upto_seq, session.log_seq)
+
+    def rows(model: Any) -> list[Any]:
+        q = (
+            select(model)
+            .where(model.session_id == session_id, model.seq <= seq)
+            .order_by(*([model.t, model.station_id] if model is m.Range else [model.t]))
+        )
+        return list(db.scalars(q))
+
+    return SessionLog(
+        session_id=session_id,
+        tenant=session.tenant,
+        log_seq=seq,
+        options=json.loads(session.options_json or "{}"),
+        rig=json.loads(session.rig_json) if session.rig_json else None,
+        keyframes=rows(m.Keyframe),
+        frames=rows(m.Frame),
+        ranges=rows(m.Range),
+        stations=stations_by_id(db, session.tenant),
+    )
+
+
+# ---------------------------------------------------------------- estimates and worker leases
+
+
+def get_estimate(db: OrmSession, session_id: str) -> m.Estimate | None:
+    return db.get(m.Estimate, session_id)
+
+
+def store_estimate(
+    db: OrmSession,
+    session_id: str,
+    log_seq: int,
+    status: str,
+    summary: dict[str, Any],
+    trajectory: dict[str, Any],
+    solve_ms: float,
+) -> bool:
+    """Store an estimate unless a newer one is already stored. Returns whether it was stored."""
+    session = db.get(m.Session, session_id, with_for_update=True)
+    if session is None:
+        return False
+    current = db.get(m.Estimate, session_id)
+    if current is not None and current.log_seq > log_seq:
+        return False
+    if current is None:
+        current = m.Estimate(session_id=session_id)
+        db.add(current)
+    current.log_seq = log_seq
+    current.computed_at = time.time()
+    current.solve_ms = solve_ms
+    current.status = status
+    current.summary_json = json.dumps(summary)
+    current.trajectory_json = json.dumps(trajectory)
+    session.estimated_seq = max(session.estimated_seq, log_seq)
+    session.dirty_since = None if session.estimated_seq >= session.log_seq else time.time()
+    db.flush()
+    return True
+
+
+def dirty_sessions(db: OrmSession, owner: str, now: float, limit: int = 8) -> list[str]:
+    """Sessions with log entries newer than their estimate, not leased by another worker,
+    oldest waiting first."""
+    q = (
+        select(m.Session.session_id)
+        .where(
+            m.Session.estimated_seq < m.Session.log_seq,
+            or_(
+                m.Session.lease_until.is_(None),
+                m.Session.lease_until < now,
+                m.Session.lease_owner == owner,
+            ),
+        )
+        .order_by(m.Session.dirty_since)
+        .limit(limit)
+    )
+    return list(db.scalars(q))
+
+
+def claim_session(db: OrmSession, session_id: str, owner: str, now: float, lease_s: float) -> bool:
+    """Take the solver lease on a session (one solver per session across processes)."""
+    q = (
+        update(m.Session)
+        .where(
+            m.Session.session_id == session_id,
+            or_(
+                m.Session.lease_until.is_(None),
+                m.Session.lease_until < now,
+                m.Session.lease_owner == owner,
+            ),
+        )
+        .values(lease_owner=owner, lease_until=now + lease_s)
+        .execution_options(synchronize_session=False)
+    )
+    return db.execute(q).rowcount == 1  # type: ignore[attr-defined]
+
+
+def release_session(db: OrmSession, session_id: str, owner: str) -> None:
+    q = (
+        update(m.Session)
+        .where(m.Session.session_id == session_id, m.Session.lease_owner == owner)
+        .values(lease_owner=None, lease_until=None)
+        .execution_options(synchronize_session=False)
+    )
+    db.execute(q)

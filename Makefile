@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python examples/single_link_drive.py
+	$(BIN)/singlelink demo
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -194,9 +194,24 @@ class _EstimateMeta(BaseModel):
     age_s: float | None = Field(description="Seconds since computed_at.")
 
 
+class EstimateSummaryOut(_EstimateMeta):
+    status: Status
+    message: str | None = Field(description="Why this status, in words.")
+    keyframes: int = Field(description="Keyframes in the solved log.")
+    ranges: int = Field(description="Ranges in the solved log.")
+    rejected: int = Field(description="Ranges not used (outside the keyframes' span, gaps).")
+    bias: dict[str, float | None] = Field(description="Estimated range bias, metres.")
+    bias_sigma: dict[str, float | None] = Field(description="1-sigma of the bias, metres.")
+    residuals: dict[str, Any] = Field(description="Range residual statistics, metres.")
+    integrity: dict[str, Any] | None = Field(description="Residual tests, protection levels.")
+    solve_ms: float | None = Field(description="Time the solve took, milliseconds.")
+
+
 class AnchorOut(BaseModel):
     station_id: str
-    status: str = Field(description="resolved, or why not (e.g. not_observable).")
+    status: str = Field(
+        description="ok, or why not (not_observable, insufficient_data, not_converged)."
+    )
     position_n: list[float] | None = Field(description="Station position in N, metres (x, y).")
     covariance_n: list[list[float]] | None = Field(description="2x2 covariance in N, m^2.")
     ranges: int = Field(description="Ranges to this station in the log.")

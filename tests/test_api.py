@@ -253,7 +253,7 @@ def test_unknown_session_batches_are_404(client) -> None:
         ),
         404,
     )
-    for what in ("anchors", "transform", "trajectory"):
+    for what in ("anchors", "transform", "trajectory", "estimate"):
         _problem(client.get(f"/v1/sessions/nope/{what}"), 404)
     _problem(client.post("/v1/sessions/nope/rebuild"), 404)
 
@@ -391,6 +391,8 @@ def test_estimates_before_any_data(client) -> None:
     )
     assert client.get(f"/v1/sessions/{sid}/anchors").json()["anchors"] == []
     assert client.get(f"/v1/sessions/{sid}/transform").json()["status"] == "no_fix"
+    est = client.get(f"/v1/sessions/{sid}/estimate").json()
+    assert (est["status"], est["message"], est["solve_ms"]) == ("no_fix", "no estimate yet", None)
     traj = client.get(f"/v1/sessions/{sid}/trajectory").json()
     assert (traj["status"], traj["times"], traj["poses"]) == ("no_fix", [], [])
     assert client.get(f"/v1/sessions/{sid}/trajectory", params={"format": "tum"}).text == ""

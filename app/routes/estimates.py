@@ -13,7 +13,7 @@ from fastapi.responses import PlainTextResponse
 from app import models as m
 from app import storage
 from app.routes.deps import DB, SessionId, Tenant, problems
-from app.schemas import AnchorOut, AnchorsOut, TrajectoryOut, TransformOut
+from app.schemas import AnchorOut, AnchorsOut, EstimateSummaryOut, TrajectoryOut, TransformOut
 
 router = APIRouter(prefix="/v1/sessions", tags=["estimates"])
 
@@ -36,6 +36,30 @@ def _load(db: DB, tenant: str, session_id: str) -> tuple[m.Session, m.Estimate |
     with db.read() as s:
         session = storage.get_session(s, tenant, session_id)
         return session, storage.get_estimate(s, session_id)
+
+
+@router.get(
+    "/{session_id}/estimate",
+    operation_id="get_estimate",
+    summary="The stored estimate's status, message, range bias, residuals and integrity",
+    responses=problems(404),
+)
+def get_estimate(session_id: SessionId, db: DB, tenant: Tenant) -> EstimateSummaryOut:
+    session, estimate = _load(db, tenant, session_id)
+    meta, summary = estimate_meta(session, estimate, time.time())
+    return EstimateSummaryOut(
+        **meta,
+        status=summary.get("status", "no_fix"),
+        message=summary.get("message", "no estimate yet"),
+        keyframes=summary.get("keyframes", 0),
+        ranges=summary.get("ranges", 0),
+        rejected=summary.get("rejected", 0),
+        bias=summary.get("bias") or {},
+        bias_sigma=summary.get("bias_sigma") or {},
+        residuals=summary.get("residuals") or {},
+        integrity=summary.get("integrity"),
+        solve_ms=estimate.solve_ms if estimate else None,
+    )
 
 
 @router.get(

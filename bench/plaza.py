@@ -1,0 +1,207 @@
+"""Single-link positioning on the real Plaza1/Plaza2 ranging data (design.md §6).
+
+For each data set and coverage radius R the single-link protocol selects the ranges; the
+odometry (DR) stands in for VO; the start pose is unknown to our solver. Reported side by side:
+
+- ours: ``factors.solve_session`` (anchors → T_NW → Eq. 17 fusion, shared bias estimated,
+  Huber), world ATE;
+- DR: dead reckoning from the true start position with the heading of the reference's first pose;
+- reference: GTSAM's own batch LM with GTSAM's C++ ``RangeFactor2D`` to all four beacons (held
+  fixed), ``BetweenFactorPose2`` odometry, Huber, the range bias removed (the GT median), the
+  start position known (its heading found by a search over the ranges, never from GT heading).
+
+ATE = sqrt(mean ||p_est - p_gt||^2) over all poses, in W, with NO alignment: the world frame is
+known from the beacon coordinates.
+
+    .venv/bin/python bench/plaza.py
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+# bench/factors.py would shadow the factors package when this folder leads sys.path
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
+
+import gtsam  # noqa: E402
+import numpy as np  # noqa: E402
+
+from factors import solve_session  # noqa: E402
+from factors.plaza import PlazaData, ate, load_plaza, range_bias, single_link_mask  # noqa: E402
+from factors.simulate import integrate  # noqa: E402
+
+RADII = (20.0, 30.0, 40.0)
+# odometry sigmas per DR step (x m, y m, heading rad); the same for ours and the reference
+ODO_SIGMAS = np.array([0.02, 0.02, 0.002])
+SIGMA_RANGE = 1.2  # metres: the robust std of range - truth on Plaza1 (range_bias)
+HUBER_K = 1.345
+RESULTS = os.path.join(os.path.dirname(__file__), "results")
+
+
+def reference(data: PlazaData, bias: float) -> np.ndarray:
+    """All-beacon batch LM with GTSAM's C++ factors (known start position, bias removed)."""
+    k_count = len(data.times)
+    dr = integrate(data.motions)
+    start = data.gt_xy[0]
+    st = np.array([data.beacons[int(b)] for b in data.range_beacons])
+    idx = np.clip(np.searchsorted(data.times, data.range_times), 0, k_count - 1)
+    rho = data.ranges - bias
+    best, heading0 = np.inf, 0.0
+    for h in np.linspace(-np.pi, np.pi, 180, endpoint=False):
+        c, s = np.cos(h), np.sin(h)
+        xy = dr[idx, :2] @ np.array([[c, s], [-s, c]]) + start
+        cost = np.sum(np.minimum(np.abs(np.hypot(*(xy - st).T) - rho), 10.0))
+        if cost < best:
+            best, heading0 = cost, h
+    init = integrate(data.motions, (start[0], start[1], heading0))
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    x = lambda k: gtsam.symbol("x", k)  # noqa: E731
+    b = lambda j: gtsam.symbol("l", j)  # noqa: E731
+    graph.add(
+        gtsam.PriorFactorPose2(
+            x(0),
+            gtsam.Pose2(*init[0]),
+            gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 10.0])),
+        )
+    )
+    odo = gtsam.noiseModel.Diagonal.Sigmas(ODO_SIGMAS)
+    for k, m in enumerate(data.motions):
+        graph.add(gtsam.BetweenFactorPose2(x(k), x(k + 1), gtsam.Pose2(*m), odo))
+    for k, p in enumerate(init):
+        values.insert(x(k), gtsam.Pose2(*p))
+    fixed = gtsam.noiseModel.Isotropic.Sigma(2, 1e-4)
+    for j, xy in data.beacons.items():
+        values.insert(b(j), gtsam.Point2(*xy))
+        graph.add(gtsam.PriorFactorPoint2(b(j), gtsam.Point2(*xy), fixed))
+    noise = gtsam.noiseModel.Robust.Create(
+        gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K),
+        gtsam.noiseModel.Isotropic.Sigma(1, SIGMA_RANGE),
+    )
+    for k, j, r in zip(idx, data.range_beacons, rho, strict=True):
+        graph.add(gtsam.RangeFactor2D(x(int(k)), b(int(j)), float(r), noise))
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
+    return np.array(
+        [[result.atPose2(x(k)).x(), result.atPose2(x(k)).y()] for k in range(k_count)]
+    ), init
+
+
+def ours(data: PlazaData, radius: float):
+    mask = single_link_mask(data, radius)
+    sig = np.tile(ODO_SIGMAS, (len(data.motions), 1))
+    t0 = time.perf_counter()
+    res = solve_session(
+        data.times,
+        data.dead_reckoning(),
+        data.range_rows(mask),
+        data.beacons,
+        sigma_range=SIGMA_RANGE,
+        odometry_sigmas_n=sig,
+        estimate_bias=True,
+        robust=True,
+        covariances=False,
+    )
+    return res, int(mask.sum()), time.perf_counter() - t0
+
+
+def main() -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = []
+    for name in ("Plaza1", "Plaza2"):
+        data = load_plaza(name)
+        bias, bias_std = range_bias(data)
+        ref_xy, dr_known = reference(data, bias)
+        ate_ref = ate(ref_xy, data.gt_xy)
+        ate_dr = ate(dr_known, data.gt_xy)
+        fig, axes = plt.subplots(1, len(RADII), figsize=(6 * len(RADII), 6))
+        for ax, radius in zip(axes, RADII, strict=True):
+            res, n_used, secs = ours(data, radius)
+            ate_ours = ate(res.world_poses, data.gt_xy) if res.status == "resolved" else np.nan
+            anchored = sum(a.status == "ok" for a in res.anchors.values())
+            rows.append(
+                (
+                    name,
+                    radius,
+                    n_used,
+                    len(data.ranges),
+                    res.status,
+                    anchored,
+                    ate_ours,
+                    ate_dr,
+                    ate_ref,
+                    ate_ours / ate_ref,
+                    res.bias.get("shared", np.nan),
+                    bias,
+                    res.integrity.consistent if res.integrity else None,
+                    secs,
+                )
+            )
+            print(rows[-1], flush=True)
+            ax.plot(*data.gt_xy.T, "k-", lw=1.0, label="ground truth")
+            ax.plot(*dr_known[:, :2].T, "-", color="tab:blue", lw=0.7, label="DR (known start)")
+            ax.plot(*ref_xy.T, "-", color="tab:green", lw=0.7, label="all-beacon reference")
+            if res.status == "resolved":
+                ax.plot(*res.world_poses[:, :2].T, "-", color="tab:red", lw=0.8, label="ours")
+            for j, xy in data.beacons.items():
+                ax.plot(*xy, "k^")
+                ax.add_patch(plt.Circle(xy, radius, fill=False, ls=":", color="0.5"))
+                ax.annotate(str(j), xy)
+            ax.set_title(f"{name}, R = {radius:.0f} m: ours ATE {ate_ours:.2f} m ({res.status})")
+            ax.set_aspect("equal")
+            ax.legend(fontsize=7, loc="best")
+        fig.tight_layout()
+        fig.savefig(os.path.join(RESULTS, f"plaza_{name.lower()}.png"), dpi=110)
+        plt.close(fig)
+    write_table(rows)
+
+
+def write_table(rows: list) -> None:
+    lines = [
+        "# Single-link positioning on Plaza1/Plaza2",
+        "",
+        "Produced by `.venv/bin/python bench/plaza.py`.",
+        "",
+        "ATE = sqrt(mean over all poses of ||p_est - p_gt||^2), metres, in the world frame",
+        "with **no alignment** (the beacon coordinates define W; nothing is fitted to GT).",
+        "",
+        "- **ours**: `factors.solve_session` on the single-link ranges only (design.md §6),",
+        "  DR as VO, start pose unknown, one shared range bias estimated, Huber kernel, anchors",
+        "  located with the poses held fixed over each station's ranges (fixed-pose mode),",
+        "  then refined by the Eq. 17 smoother whose DR poses are variables.",
+        "- **DR**: dead reckoning from the true start position with the heading of the reference's",
+        "  search (never the GT heading).",
+        "- **reference**: GTSAM `LevenbergMarquardtOptimizer`, C++ `RangeFactor2D` to all four",
+        "  beacons (all ranges), `BetweenFactorPose2` DR, Huber, range bias removed (GT median),",
+        "  known start position.",
+        f"- odometry sigmas per step {ODO_SIGMAS.tolist()} (m, m, rad); "
+        f"range sigma {SIGMA_RANGE} m.",
+        "",
+        "| data | R m | ranges used | status | stations anchored | ATE ours m | ATE DR m "
+        "| ATE all-beacon ref m | ours / ref | bias est. m | bias GT m | integrity ok | s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r[0]} | {r[1]:.0f} | {r[2]} / {r[3]} | {r[4]} | {r[5]} | {r[6]:.2f} | {r[7]:.2f} "
+            f"| {r[8]:.2f} | {r[9]:.2f} | {r[10]:.2f} | {r[11]:.2f} | {r[12]} | {r[13]:.1f} |"
+        )
+    lines += [
+        "",
+        "Targets: single-link ATE <= 1.0 m on Plaza1 at R = 30 m, and <= 1.5x the all-beacon",
+        "reference everywhere.",
+    ]
+    with open(os.path.join(RESULTS, "plaza.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    print(f"wrote {os.path.join(RESULTS, 'plaza.md')} ({' '.join(sys.argv)})")
+
+
+if __name__ == "__main__":
+    main()

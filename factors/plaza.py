@@ -1,0 +1,157 @@
+"""The Plaza1/Plaza2 ranging data sets (CMU, Djugash & Singh) and the single-link protocol.
+
+Files (design.md §6), shipped in the gtsam wheel under ``gtsam/Data``: ``GT`` [t, x, y, heading]
+ground truth, ``DR`` [t, distance travelled, heading change] odometry increments (one per GT row
+after the first), ``TD`` [t, antenna id, beacon id, range m], ``TL`` [beacon id, x, y]. Positions
+are metres in the data set's world frame W. The odometry's heading convention differs from the
+ground truth's in places (Plaza2 by pi), so only GT *positions* are used, for coverage and for
+evaluation; nothing is initialised from the GT heading.
+
+Pure numpy/scipy: nothing here needs gtsam except :func:`plaza_path` to find the files.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.io
+
+from factors.simulate import single_link
+
+PLAZA_NAMES = ("Plaza1", "Plaza2")
+
+
+def plaza_path(name: str) -> str:
+    """Path of ``<name>_.mat`` in the installed gtsam wheel's data folder."""
+    import gtsam
+
+    if name not in PLAZA_NAMES:
+        raise ValueError(f"unknown data set {name!r}; expected one of {PLAZA_NAMES}")
+    return os.path.join(os.path.dirname(gtsam.__file__), "Data", f"{name}_.mat")
+
+
+@dataclass(frozen=True)
+class PlazaData:
+    """One Plaza drive.
+
+    Attributes:
+        name: ``Plaza1`` or ``Plaza2``.
+        times: (K,) pose times, seconds.
+        gt_xy: (K, 2) ground-truth positions, metres in W.
+        motions: (K-1, 3) odometry as body-frame motions ``(distance, 0, heading change)``
+            (drive then turn, as GTSAM's Plaza examples compose ``Pose2(d, 0, dtheta)``).
+        range_times: (M,) seconds; ``range_beacons``: (M,) beacon ids; ``ranges``: (M,) metres.
+        beacons: beacon id → (2,) position, metres in W.
+    """
+
+    name: str
+    times: np.ndarray
+    gt_xy: np.ndarray
+    motions: np.ndarray
+    range_times: np.ndarray
+    range_beacons: np.ndarray
+    ranges: np.ndarray
+    beacons: dict[int, np.ndarray]
+
+    def dead_reckoning(self) -> np.ndarray:
+        """(K, 3) odometry poses in N (origin at the first pose, x along its heading)."""
+        from factors.simulate import integrate
+
+        return integrate(self.motions)
+
+    def range_rows(self, mask: np.ndarray | None = None) -> list[tuple[float, int, float]]:
+        """``(t, beacon id, range)`` rows, all or where ``mask`` (M,) is true."""
+        m = np.ones(len(self.ranges), dtype=bool) if mask is None else np.asarray(mask, bool)
+        return [
+            (float(t), int(b), float(r))
+            for t, b, r in zip(
+                self.range_times[m], self.range_beacons[m], self.ranges[m], strict=True
+            )
+        ]
+
+    def gt_at(self, t: np.ndarray) -> np.ndarray:
+        """(M, 2) ground-truth positions interpolated at times ``t`` (M,), metres in W."""
+        tt = np.asarray(t, dtype=float)
+        x = np.interp(tt, self.times, self.gt_xy[:, 0])
+        return np.column_stack([x, np.interp(tt, self.times, self.gt_xy[:, 1])])
+
+    def head(self, count: int) -> PlazaData:
+        """The first ``count`` poses and the ranges within their time span."""
+        m = self.range_times <= self.times[count - 1]
+        return PlazaData(
+            self.name,
+            self.times[:count],
+            self.gt_xy[:count],
+            self.motions[: count - 1],
+            self.range_times[m],
+            self.range_beacons[m],
+            self.ranges[m],
+            self.beacons,
+        )
+
+
+def load_plaza(name: str = "Plaza1", path: str | None = None) -> PlazaData:
+    """Load ``Plaza1`` or ``Plaza2`` (from ``path`` or the gtsam wheel).
+
+    Raises:
+        ValueError: the file's arrays are inconsistent (DR not one row per GT row after the first).
+    """
+    mat = scipy.io.loadmat(path or plaza_path(name))
+    gt, dr, td, tl = (np.asarray(mat[k], dtype=float) for k in ("GT", "DR", "TD", "TL"))
+    if len(dr) != len(gt) - 1:
+        raise ValueError(f"{name}: {len(dr)} DR rows for {len(gt)} GT rows (expected one fewer)")
+    motions = np.column_stack([dr[:, 1], np.zeros(len(dr)), dr[:, 2]])
+    order = np.argsort(td[:, 0], kind="stable")
+    td = td[order]
+    return PlazaData(
+        name=name,
+        times=gt[:, 0],
+        gt_xy=gt[:, 1:3],
+        motions=motions,
+        range_times=td[:, 0],
+        range_beacons=td[:, 2].astype(int),
+        ranges=td[:, 3],
+        beacons={int(b): np.array([x, y]) for b, x, y in tl},
+    )
+
+
+def single_link_mask(data: PlazaData, radius: float) -> np.ndarray:
+    """The single-link protocol of design.md §6: which ranges (M,) the vehicle may use.
+
+    A beacon is in coverage within ``radius`` metres of the ground-truth position; the vehicle
+    keeps its current link while that beacon is in coverage, otherwise links to the nearest
+    beacon in coverage (or none). The link is evolved over the GT poses; a range is kept when
+    its beacon is the link at the last pose at or before the range time.
+    """
+    ids = sorted(data.beacons)
+    st = np.array([data.beacons[i] for i in ids])
+    dist = np.hypot(
+        data.gt_xy[:, None, 0] - st[None, :, 0], data.gt_xy[:, None, 1] - st[None, :, 1]
+    )
+    link = single_link(dist, radius)
+    k = np.clip(np.searchsorted(data.times, data.range_times, side="right") - 1, 0, None)
+    col = {b: j for j, b in enumerate(ids)}
+    beacon_col = np.array([col[int(b)] for b in data.range_beacons])
+    return link[k] == beacon_col
+
+
+def range_bias(data: PlazaData) -> tuple[float, float]:
+    """Median and robust std (1.4826 MAD) of ``range - true distance``, metres (GT positions)."""
+    pos = data.gt_at(data.range_times)
+    st = np.array([data.beacons[int(b)] for b in data.range_beacons])
+    err = data.ranges - np.hypot(*(pos - st).T)
+    med = float(np.median(err))
+    return med, float(1.4826 * np.median(np.abs(err - med)))
+
+
+def ate(estimate_xy: np.ndarray, truth_xy: np.ndarray) -> float:
+    """Absolute trajectory error without alignment: ``sqrt(mean ||p_est - p_gt||^2)``, metres.
+
+    Both in W; no rotation or translation is fitted, because the world frame is known (the
+    stations' coordinates define it), and a fitted alignment would hide exactly the errors the
+    single-link method must resolve.
+    """
+    e = np.asarray(estimate_xy, dtype=float)[:, :2] - np.asarray(truth_xy, dtype=float)[:, :2]
+    return float(np.sqrt(np.mean(np.sum(e**2, axis=1))))

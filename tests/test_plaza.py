@@ -1,0 +1,50 @@
+"""Plaza loader, single-link protocol and a slice of Plaza1 solved single-link."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from factors import solve_session
+from factors.plaza import ate, load_plaza, range_bias, single_link_mask
+
+
+@pytest.fixture(scope="module")
+def plaza1():
+    return load_plaza("Plaza1")
+
+
+def test_loader_shapes_and_bias(plaza1) -> None:
+    d = plaza1
+    assert len(d.times) == 9658 and d.motions.shape == (9657, 3)
+    assert len(d.ranges) == 3529 and sorted(d.beacons) == [0, 1, 5, 6]
+    path = np.sum(np.hypot(*np.diff(d.gt_xy, axis=0).T))
+    assert 1800.0 < path < 1900.0
+    bias, std = range_bias(d)
+    assert 2.5 < bias < 3.1 and 0.8 < std < 1.6
+
+
+def test_single_link_uses_one_beacon_at_a_time(plaza1) -> None:
+    m = single_link_mask(plaza1, 30.0)
+    assert 0 < m.sum() < len(m)
+    pos = plaza1.gt_at(plaza1.range_times[m])
+    st = np.array([plaza1.beacons[int(b)] for b in plaza1.range_beacons[m]])
+    # every kept range is to a beacon in coverage (up to the motion within one GT step)
+    assert np.max(np.hypot(*(pos - st).T)) < 30.5
+    assert np.all(single_link_mask(plaza1, 1.0) == 0)
+
+
+def test_slice_of_plaza1_single_link(plaza1) -> None:
+    d = plaza1.head(3000)
+    mask = single_link_mask(d, 30.0)
+    result = solve_session(
+        d.times,
+        d.dead_reckoning(),
+        d.range_rows(mask),
+        d.beacons,
+        sigma_range=1.2,
+        odometry_sigmas_n=np.tile([0.02, 0.02, 0.002], (len(d.motions), 1)),
+        covariances=False,
+    )
+    assert result.status == "resolved"
+    assert ate(result.world_poses, d.gt_xy) < 1.5

@@ -8,7 +8,7 @@ from factors.alignment import Alignment, AmbiguityCircle, FrameTransform, align_
 from factors.anchor import AnchorEstimate, estimate_anchor
 from factors.association import RangeAssociation, associate_ranges
 from factors.crlb import anchor_crlb
-from factors.fusion import FusionResult, fuse
+from factors.fusion import FusionResult, IncrementalFusion, fuse
 from factors.incremental import IncrementalSmoother
 from factors.integrity import IntegrityReport, check_integrity, protection_levels
 from factors.noise import vo_noise, vo_sigmas
@@ -25,6 +25,7 @@ __all__ = [
     "AmbiguityCircle",
     "FrameTransform",
     "FusionResult",
+    "IncrementalFusion",
     "IntegrityReport",
     "RangeAssociation",
     "SessionResult",

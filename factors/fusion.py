@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from factors.association import RangeAssociation
+from factors.incremental import IncrementalSmoother
 from factors.noise import vo_sigmas
 from factors.optimize import optimize
 from factors.planar_odometry import PlanarOdometryFactor
@@ -345,3 +346,125 @@ def fuse(
         converged=result.converged,
         error=result.error,
     )
+
+
+def _isam_params() -> gtsam.ISAM2Params:
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(0.01)
+    params.relinearizeSkip = 1
+    return params
+
+
+class IncrementalFusion:
+    """Eq. 17 fed batch by batch to iSAM2 (:class:`factors.IncrementalSmoother`), in W.
+
+    Use it once the session is resolved (``T_NW`` known): each batch brings new keyframes (their
+    initial world poses, e.g. ``transform.apply_poses`` of the new VO poses, or the current
+    estimate chained with the new motions), the VO motions that link them, and new ranges.
+    After every batch the estimate matches the batch :func:`fuse` of everything so far to
+    within the iSAM2 relinearisation tolerance (tested: 1 cm on the Fig. 10 drive).
+
+    Args:
+        stations_w: station id → (2,) world coordinates, metres.
+        bias, bias_prior_sigma, robust: as in :func:`fuse`.
+        extra_iterations: further iSAM2 updates per batch (relinearisation steps).
+        start_prior_sigmas: a weak prior (x m, y m, phi rad) on the first keyframe at its initial
+            value: iSAM2 must solve after every batch, also before a second station pins the
+            world; it moves the answer by far less than the ranges' uncertainty.
+    """
+
+    def __init__(
+        self,
+        stations_w: Mapping[Hashable, ArrayLike],
+        *,
+        bias: BiasMode = "shared",
+        bias_prior_sigma: float = 10.0,
+        robust: bool = True,
+        extra_iterations: int = 3,
+        params: gtsam.ISAM2Params | None = None,
+        start_prior_sigmas: ArrayLike = (10.0, 10.0, 1.0),
+    ) -> None:
+        if bias not in ("shared", "per_station", "none"):
+            raise ValueError(f"bias must be 'shared', 'per_station' or 'none', got {bias!r}")
+        self.stations_w = dict(stations_w)
+        self.mode: BiasMode = bias
+        self.bias_prior_sigma = bias_prior_sigma
+        self.robust = robust
+        self.extra_iterations = extra_iterations
+        self.smoother = IncrementalSmoother(params or _isam_params())
+        self.count = 0
+        self.slots: dict[Hashable, int] = {}
+        self.start_prior_sigmas = np.asarray(start_prior_sigmas, dtype=float)
+
+    def add(
+        self,
+        initial_poses_w: ArrayLike,
+        motions: ArrayLike,
+        motion_sigmas: ArrayLike,
+        association: RangeAssociation | None = None,
+        range_sigmas: ArrayLike | None = None,
+    ) -> None:
+        """Add keyframes ``count .. count + n - 1`` and ranges attached to any keyframe so far.
+
+        Args:
+            initial_poses_w: (n, 3) initial world poses of the new keyframes (n may be 0).
+            motions, motion_sigmas: (n, 3) body-frame motions into each new keyframe from the one
+                before ((n - 1, 3) for the very first batch) and their sigmas.
+            association: new ranges; their keyframe indices are global.
+            range_sigmas: (M,) their sigmas, metres.
+        """
+        init = np.asarray(initial_poses_w, dtype=float).reshape(-1, 3)
+        mot = np.asarray(motions, dtype=float).reshape(-1, 3)
+        msig = np.asarray(motion_sigmas, dtype=float).reshape(-1, 3)
+        first = self.count == 0
+        need = len(init) - 1 if first and len(init) else len(init)
+        if len(mot) != need or len(msig) != need:
+            raise ValueError(f"need {need} motions and sigmas for {len(init)} new keyframes")
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        for i, p in enumerate(init):
+            values.insert(pose_key(self.count + i), gtsam.Pose2(*p))
+        graph.push_back(odometry_factors(mot, msig, first=0 if first else self.count - 1))
+        if first and len(init):
+            graph.add(
+                gtsam.PriorFactorPose2(
+                    pose_key(0),
+                    gtsam.Pose2(*init[0]),
+                    gtsam.noiseModel.Diagonal.Sigmas(self.start_prior_sigmas),
+                )
+            )
+        self.count += len(init)
+        if association is not None and association.rows:
+            if association.keyframe.max() >= self.count:
+                raise ValueError("a range refers to a keyframe not added yet")
+            new_slots = {
+                sid: j
+                for sid, j in _bias_slots(association.station_ids, self.mode).items()
+                if sid not in self.slots
+            }
+            if self.mode == "per_station":
+                new_slots = {s: len(self.slots) + i for i, s in enumerate(new_slots)}
+            for sid, j in new_slots.items():
+                self.slots[sid] = j
+                values.insert(bias_key(j), np.zeros(1))
+            graph.push_back(bias_priors(new_slots, self.bias_prior_sigma))
+            sig = np.asarray(range_sigmas, dtype=float).reshape(-1)
+            graph.push_back(
+                range_factors(association, self.stations_w, sig, self.slots, self.robust)
+            )
+        self.smoother.update(graph, values, extra_iterations=self.extra_iterations)
+
+    def poses(self) -> np.ndarray:
+        """(K, 3) current world poses."""
+        return values_to_poses(self.smoother.estimate(), self.count)
+
+    def bias(self) -> dict[Hashable, float]:
+        est = self.smoother.estimate()
+        return {sid: float(est.atVector(bias_key(j))[0]) for sid, j in self.slots.items()}
+
+    def covariances(self) -> np.ndarray:
+        """(K, 3, 3) marginal covariances in W axes."""
+        tangent = np.array(
+            [self.smoother.marginal_covariance(pose_key(k)) for k in range(self.count)]
+        )
+        return tangent_to_world(self.poses(), tangent)

@@ -79,11 +79,11 @@ class SessionResult:
             is on a circle around it, see ``ambiguity``) or ``no_fix`` (no usable station).
         message: why, in words.
         anchors: station id → :class:`AnchorSummary`.
-        transform: ``T_NW`` from the anchors (Eq. 14), refined by the fusion, or ``None``.
+        transform: ``T_NW`` from the anchors (Eq. 14) with its covariance, or ``None``.
         world_poses: (K, 3) fused ``(x, y, phi)`` in W (NaN unless resolved).
         world_covariances: (K, 3, 3) in W axes (NaN unless resolved).
-        nav_poses: (K, 3) the fused trajectory expressed in N by ``transform`` (NaN unless
-            resolved).
+        nav_poses: (K, 3) the fused trajectory expressed in N by ``transform`` (the anchors'
+            Eq. 14 estimate; NaN unless resolved).
         bias: station id or ``"shared"`` → range bias, metres; ``bias_sigma`` its 1-sigma.
         residuals: range residual statistics (metres: rms, mean, max_abs; chi2, dof).
         integrity: the residual tests and protection levels, or ``None`` unless resolved.
@@ -152,6 +152,7 @@ def _locate_station(
     motions: np.ndarray,
     motion_sigmas: np.ndarray,
     joint: bool,
+    robust: bool,
 ) -> tuple[str, np.ndarray, np.ndarray]:
     """Locate one station in N: ``(status, position (2,), covariance (2, 2))``."""
     try:
@@ -162,7 +163,7 @@ def _locate_station(
     if joint:
         lo, hi = int(keyframes.min()), int(keyframes.max())
         kwargs["odometry"] = (motions[lo:hi], motion_sigmas[lo:hi], keyframes - lo)
-    est = estimate_anchor(positions, ranges, sigmas, **kwargs)
+    est = estimate_anchor(positions, ranges, sigmas, robust="huber" if robust else None, **kwargs)
     if est.status != "ok" or not est.converged:
         return est.status if est.status != "ok" else "not_converged", _nan(2), _nan(2, 2)
     return "ok", np.asarray(est.position, dtype=float), np.asarray(est.covariance, dtype=float)
@@ -290,6 +291,7 @@ def solve_session(
             motions,
             motion_sigmas,
             joint_anchors,
+            robust,
         )
         tm = association.times[m]
         anchors[sid] = AnchorSummary(sid, status, pos, cov, int(m.sum()), tm.min(), tm.max())
@@ -330,7 +332,7 @@ def solve_session(
         robust=robust,
         covariances=covariances,
     )
-    transform = _refined_transform(alignment.transform, p, fusion)
+    transform = alignment.transform
     integrity = check_integrity(
         fusion.range_normalised,
         association.station_ids,
@@ -372,17 +374,6 @@ def _with_drift(
     lever = anchor.position_n - poses_n[k, :2]
     j = np.array([[1.0, 0.0, -lever[1]], [0.0, 1.0, lever[0]]])
     return anchor.covariance_n + j @ drift[k] @ j.T
-
-
-def _refined_transform(
-    initial: FrameTransform, poses_n: np.ndarray, fusion: FusionResult
-) -> FrameTransform:
-    """``T_NW`` re-fitted to the fused world trajectory (least squares over all positions) with
-    the covariance of the alignment (Eq. 14): the fusion moves the trajectory, not the frame."""
-    from factors.alignment import _weighted_procrustes  # the same SVD, unweighted
-
-    theta, t = _weighted_procrustes(poses_n[:, :2], fusion.poses[:, :2], np.ones(len(poses_n)))
-    return FrameTransform(theta, t, initial.covariance)
 
 
 def _residual_stats(fusion: FusionResult, association: RangeAssociation) -> dict[str, Any]:

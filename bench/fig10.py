@@ -98,7 +98,10 @@ def main() -> None:
         "ranging sigma 0.5 % of range, VO 1 % random walk, unknown T_NW drawn per run), solved by",
         "`factors.solve_session(..., sigma_fraction=0.005)` (batch LM, shared bias estimated,",
         "Huber). RMSE over runs per keyframe. *Ours in N* is our world trajectory mapped into N",
-        "by our own estimated T_NW (trajectory shape error without the frame error).",
+        "by our own estimated T_NW. It tracks the VO curve, unlike the paper's red curve:",
+        "T_NW is fitted to anchors located in the *drifting* VO frame, so mapping the",
+        "(accurate) world trajectory back into N re-imports that drift; the world curve is",
+        "the one that matters.",
         "",
         f"- resolved: {r['resolved']} / {runs}",
         f"- world RMSE over the whole drive (all keyframes, all runs): {r['world_all']:.3f} m; "

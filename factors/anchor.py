@@ -20,7 +20,7 @@ the range ``r`` (design.md §6); robust kernels down-weight NLOS outliers.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -37,6 +37,7 @@ Robust = str | tuple[str, float] | solver.Kernel | None
 
 _NAN2 = np.full(2, np.nan)
 _NAN22 = np.full((2, 2), np.nan)
+_INF22 = np.full((2, 2), np.inf)
 
 
 @dataclass(frozen=True)
@@ -132,7 +133,7 @@ def _check_odometry(odometry: tuple, k: int | None) -> tuple[np.ndarray, np.ndar
     except (TypeError, ValueError) as exc:
         raise ValueError("odometry must be (relative (K-1, 3), sigmas or covariances)") from exc
     n = len(relative) if k is None else k - 1
-    if relative.ndim != 2 or relative.shape != (n, 3) or n < 1:
+    if relative.ndim != 2 or relative.shape != (n, 3):
         raise ValueError(f"odometry relative motions must be ({n}, 3), got {relative.shape}")
     if noise.shape not in ((n, 3), (n, 3, 3)):
         raise ValueError(f"odometry noise must be ({n}, 3) sigmas or ({n}, 3, 3) covariances")
@@ -260,8 +261,7 @@ def _mirror(points: np.ndarray, station: np.ndarray) -> np.ndarray:
 
 def _initial_theta(problem: solver.Problem, hypotheses: int) -> np.ndarray:
     if problem.parameterization == "cartesian":
-        weights = 1.0 / np.maximum(problem.rho, 1e-3) ** 2 * problem.inv_sigma**2
-        x0 = trilaterate(problem.positions, problem.rho, weights)
+        x0 = trilaterate(problem.positions, problem.rho, method="three_point")
         return solver.to_parameters(problem, x0[None, :])
     if hypotheses < 1:
         raise ValueError(f"hypotheses must be >= 1, got {hypotheses}")
@@ -273,17 +273,26 @@ def _initial_theta(problem: solver.Problem, hypotheses: int) -> np.ndarray:
 
 
 def _fixed_minima(problem: solver.Problem, hypotheses: int, max_iterations: int) -> list[_Minimum]:
-    """Distinct minima from the hypotheses and the mirror start, lowest cost first (Eq. 11)."""
+    """Distinct minima from the hypotheses and the mirror start, lowest cost first (Eq. 11;
+    for ``cartesian`` the trilateration start's minimum first)."""
     sol = solver.solve(problem, _initial_theta(problem, hypotheses), max_iterations=max_iterations)
     best = int(np.argmin(np.where(sol.converged, sol.cost, np.inf)))
     if not sol.converged[best]:
         best = int(np.argmin(sol.cost))
-    mirror = _mirror(problem.positions, sol.station[best])
-    bias0 = sol.theta[best, 2:3] if problem.bias else None
+    starts = [_mirror(problem.positions, sol.station[best])[None, :]]
+    if problem.parameterization == "cartesian":
+        # the azimuth starts too, only to test ambiguity: a trilateration start on the line of
+        # motion never leaves it
+        starts.append(
+            solver.station_of(
+                replace(problem, parameterization="polar"),
+                _initial_theta(replace(problem, parameterization="polar", bias=False), hypotheses),
+            )
+        )
+    extra = np.vstack(starts)
+    bias0 = np.full(len(extra), sol.theta[best, 2]) if problem.bias else None
     msol = solver.solve(
-        problem,
-        solver.to_parameters(problem, mirror[None, :], bias0),
-        max_iterations=max_iterations,
+        problem, solver.to_parameters(problem, extra, bias0), max_iterations=max_iterations
     )
     thetas = np.vstack([sol.theta, msol.theta])
     stations = np.vstack([sol.station, msol.station])
@@ -291,9 +300,16 @@ def _fixed_minima(problem: solver.Problem, hypotheses: int, max_iterations: int)
     conv = np.concatenate([sol.converged, msol.converged])
     its = np.concatenate([sol.iterations, msol.iterations])
     order = np.lexsort((costs, ~conv))
+    if problem.parameterization == "cartesian":
+        # the baseline answers with the minimum its trilateration start reaches (Eq. 7 as the
+        # paper runs it); the mirror start only feeds the ambiguity test
+        order = np.concatenate([[0], order[order != 0]])
     minima: list[_Minimum] = []
-    scale = np.sqrt(np.max(np.linalg.eigvalsh(_station_cov(problem, thetas[order[0]]))))
-    tol = 1e-6 * (1.0 + np.linalg.norm(stations[order[0]])) + 0.1 * min(scale, 1e6)
+    # minima closer than a tenth of the best one's std (at most 1 % of its range) are one
+    lowest = int(np.argmin(np.where(np.isfinite(costs), costs, np.inf)))
+    scale = np.sqrt(np.max(np.linalg.eigvalsh(_station_cov(problem, thetas[lowest]))))
+    reach = float(np.linalg.norm(stations[lowest] - problem.center))
+    tol = 1e-6 * (1.0 + reach) + min(0.1 * scale, 0.01 * reach)
     for i in order:
         if not np.isfinite(costs[i]):
             continue
@@ -362,7 +378,8 @@ def estimate_anchor(
             :func:`factors.simulate.vo_drift`). Poses become variables tied by
             ``PlanarOdometryFactor``; the first pose is held (it defines N).
         parameterization: ``"polar"`` (the paper's method) or ``"cartesian"`` (the baseline:
-            one start from trilateration, ref. [13]).
+            one start from trilateration, ref. [13], whose minimum is the answer even when the
+            mirror start finds a lower one; kept to reproduce Table 1, use ``"polar"``).
         keyframes: ``(M,)`` index into ``positions`` of each range (default one range per
             position); the polar centre is the position of the first range.
         bias_prior_sigma: optional zero-mean prior on the bias, metres (bounds it).
@@ -456,7 +473,7 @@ def estimate_anchor(
         position = top.station
         cov_theta = solver.covariance(prob, top.theta)
         jac = solver.station_jacobian(prob, top.theta)
-        covariance = jac @ cov_theta @ jac.T
+        covariance = jac @ cov_theta @ jac.T if np.all(np.isfinite(cov_theta)) else _INF22
         polar = _polar_about(center, position)
         poses_out, center_out = None, center
         bias_val = float(top.theta[2]) if use_bias else None
@@ -465,11 +482,12 @@ def estimate_anchor(
         crlb = anchor_crlb(points, position, sig, bias=use_bias, bias_prior_sigma=bias_prior_sigma)
 
     status: Status = "ok"
-    if len(costs) > 1 and 2.0 * (costs[1] - costs[0]) < ambiguity_chi2:
+    by_cost = np.argsort(costs, kind="stable")
+    if len(costs) > 1 and 2.0 * (costs[by_cost[1]] - costs[by_cost[0]]) < ambiguity_chi2:
         status = "not_observable"
         notes.append(
             "two minima (the station and its mirror image across the motion) fit the ranges "
-            f"equally well (delta chi2 = {2.0 * (costs[1] - costs[0]):.3g})"
+            f"equally well (delta chi2 = {2.0 * (costs[by_cost[1]] - costs[by_cost[0]]):.3g})"
         )
     distance = max(float(np.linalg.norm(position - center_out)), 1e-9)
     spread = (
@@ -483,8 +501,8 @@ def estimate_anchor(
         )
     ok = status == "ok"
     if not ok:
-        # the best minimum and its rival (the mirror image when the motion is straight)
-        cands, costs = cands[:2], costs[:2]
+        # the two best minima (the station and its mirror image when the motion is straight)
+        cands, costs = cands[by_cost[:2]], costs[by_cost[:2]]
     return AnchorEstimate(
         position=position if ok else _NAN2.copy(),
         covariance=0.5 * (covariance + covariance.T) if ok else _NAN22.copy(),

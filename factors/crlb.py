@@ -60,12 +60,15 @@ def _odometry_jacobians(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return ja, jb
 
 
-def _odometry_weights(odometry_cov: np.ndarray) -> np.ndarray:
-    """Information matrices ``(K-1, 3, 3)`` from sigmas ``(K-1, 3)`` or covariances."""
+def _odometry_whitening(odometry_cov: np.ndarray) -> np.ndarray:
+    """Whitening matrices ``W`` (K-1, 3, 3) with ``W^T W = cov^-1``, from sigmas ``(K-1, 3)``
+    or covariances ``(K-1, 3, 3)``."""
     cov = np.asarray(odometry_cov, dtype=float)
     if cov.ndim == 2:
-        return np.stack([np.diag(1.0 / row**2) for row in cov])
-    return np.linalg.inv(cov)
+        w = np.zeros((len(cov), 3, 3))
+        w[:, [0, 1, 2], [0, 1, 2]] = 1.0 / cov
+        return w
+    return np.linalg.inv(np.linalg.cholesky(cov))
 
 
 def joint_information(
@@ -90,34 +93,33 @@ def joint_information(
     """
     poses = np.asarray(poses, dtype=float)
     k = len(poses)
+    kf = np.asarray(keyframes, dtype=int)
+    m = len(kf)
     ns = 3 if bias else 2
     dim = ns + 3 * (k - 1)
-    info = np.zeros((dim, dim))
-    # ranges: d rho / d station = u, d rho / d position = -u, d rho / d b = 1
-    kf = np.asarray(keyframes, dtype=int)
+    # the whitened Jacobian of all measurements, dense: M range rows, then 3 rows per VO motion
+    jac = np.zeros((m + 3 * (k - 1), dim))
     u = range_directions(poses[kf, :2], station)
-    w = np.broadcast_to(1.0 / np.asarray(sigma, dtype=float) ** 2, (len(kf),))
-    for m, i in enumerate(kf):
-        j = np.zeros(dim)
-        j[:2] = u[m]
-        if bias:
-            j[2] = 1.0
+    w = np.broadcast_to(1.0 / np.asarray(sigma, dtype=float), (m,))
+    rows = np.arange(m)
+    jac[rows, 0], jac[rows, 1] = u[:, 0] * w, u[:, 1] * w
+    if bias:
+        jac[rows, 2] = w
+    moving = kf > 0
+    col = ns + 3 * (kf[moving] - 1)
+    jac[rows[moving], col] = -u[moving, 0] * w[moving]
+    jac[rows[moving], col + 1] = -u[moving, 1] * w[moving]
+    ja, jb = _odometry_jacobians(poses)
+    white = _odometry_whitening(odometry_cov)
+    ja, jb = white @ ja, white @ jb
+    for i in range(k - 1):
+        r0 = m + 3 * i
+        jac[r0 : r0 + 3, ns + 3 * i : ns + 3 * i + 3] = jb[i]
         if i > 0:
-            col = ns + 3 * (i - 1)
-            j[col : col + 2] = -u[m]
-        info += w[m] * np.outer(j, j)
+            jac[r0 : r0 + 3, ns + 3 * (i - 1) : ns + 3 * i] = ja[i]
+    info = jac.T @ jac
     if bias and bias_prior_sigma is not None:
         info[2, 2] += 1.0 / bias_prior_sigma**2
-    ja, jb = _odometry_jacobians(poses)
-    wo = _odometry_weights(odometry_cov)
-    for i in range(k - 1):
-        cb = ns + 3 * i
-        blocks = [(cb, jb[i])]
-        if i > 0:
-            blocks.append((ns + 3 * (i - 1), ja[i]))
-        for ca, ma in blocks:
-            for cc, mc in blocks:
-                info[ca : ca + 3, cc : cc + 3] += ma.T @ wo[i] @ mc
     return info
 
 

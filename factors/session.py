@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from factors.alignment import Alignment, AmbiguityCircle, FrameTransform, align_frames
+from factors.anchor import estimate_anchor
 from factors.association import RangeAssociation, associate_ranges, validate_keyframes
 from factors.fusion import (
     BiasMode,
@@ -155,10 +156,6 @@ def _locate_station(
     robust: bool,
 ) -> tuple[str, np.ndarray, np.ndarray]:
     """Locate one station in N: ``(status, position (2,), covariance (2, 2))``."""
-    try:
-        from factors.anchor import estimate_anchor  # issue 3's estimator
-    except ImportError:  # not landed yet: a fixed-pose polar search with the same contract
-        return _fallback_anchor(positions, ranges, sigmas)
     kwargs: dict[str, Any] = {}
     if joint:
         lo, hi = int(keyframes.min()), int(keyframes.max())
@@ -167,38 +164,6 @@ def _locate_station(
     if est.status != "ok" or not est.converged:
         return est.status if est.status != "ok" else "not_converged", _nan(2), _nan(2, 2)
     return "ok", np.asarray(est.position, dtype=float), np.asarray(est.covariance, dtype=float)
-
-
-def _fallback_anchor(
-    positions: np.ndarray, ranges: np.ndarray, sigmas: np.ndarray, hypotheses: int = 8
-) -> tuple[str, np.ndarray, np.ndarray]:
-    """Eq. 8–12 with fixed poses: polar ``(r, varphi)`` about the first position, ``hypotheses``
-    azimuths, the lowest cost wins; ``not_observable`` when the motion is (nearly) collinear."""
-    from scipy.optimize import least_squares
-
-    if len(ranges) < 3:
-        return "insufficient_data", _nan(2), _nan(2, 2)
-    spread = np.linalg.svd(positions - positions.mean(axis=0), compute_uv=False)
-    if spread[-1] < 1e-3 * max(spread[0], 1e-9) or spread[0] < 1e-6:
-        return "not_observable", _nan(2), _nan(2, 2)
-    c = positions[0]
-
-    def res(z: np.ndarray) -> np.ndarray:
-        x = c + z[0] * np.array([np.cos(z[1]), np.sin(z[1])])
-        return (np.hypot(*(x - positions).T) - ranges) / sigmas
-
-    best = None
-    for phi in np.linspace(-np.pi, np.pi, hypotheses, endpoint=False):
-        sol = least_squares(res, [ranges[0], phi], loss="soft_l1")
-        if best is None or sol.cost < best.cost:
-            best = sol
-    assert best is not None
-    x = c + best.x[0] * np.array([np.cos(best.x[1]), np.sin(best.x[1])])
-    u = (x - positions) / np.maximum(np.hypot(*(x - positions).T), 1e-9)[:, None]
-    info = (u / sigmas[:, None] ** 2).T @ u
-    if np.linalg.cond(info) > 1e10:
-        return "not_observable", _nan(2), _nan(2, 2)
-    return "ok", x, np.linalg.inv(info)
 
 
 def _nan(*shape: int) -> np.ndarray:

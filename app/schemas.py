@@ -79,6 +79,11 @@ class StereoRigIn(_Body):
 class SessionOptions(_Body):
     estimate_bias: bool = Field(default=True, description="Estimate one shared range bias, m.")
     robust: bool = Field(default=True, description="Huber kernel on the ranges.")
+    solver: Literal["incremental", "batch"] = Field(
+        default="incremental",
+        description="incremental: iSAM2 once resolved (per-keyframe covariances omitted); "
+        "batch: re-solve the whole log for every estimate.",
+    )
 
 
 class SessionCreate(_Body):

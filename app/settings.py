@@ -58,6 +58,9 @@ class Settings(BaseSettings):
         default=0.0,
         description="Least time between two solves of one session, s (coalesces bursts).",
     )
+    estimator_cache: int = Field(
+        default=2000, description="Sessions whose estimator state a worker keeps in memory."
+    )
     default_range_sigma: float = Field(
         default=1.0, description="Range sigma when neither range nor station gives one, metres."
     )

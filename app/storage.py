@@ -149,6 +149,14 @@ def get_session(db: OrmSession, tenant: str, session_id: str, *, lock: bool = Fa
     return session
 
 
+def session_by_id(db: OrmSession, session_id: str) -> m.Session:
+    """A session whatever its tenant (for the workers)."""
+    session = db.get(m.Session, session_id)
+    if session is None:
+        raise not_found(f"session {session_id!r}")
+    return session
+
+
 def list_sessions(db: OrmSession, tenant: str, vehicle_id: str) -> list[m.Session]:
     q = (
         select(m.Session)
@@ -296,11 +304,12 @@ def get_batch(db: OrmSession, tenant: str, session_id: str, batch_id: str) -> Ba
 
 @dataclass(frozen=True)
 class SessionLog:
-    """Everything in a session's log up to ``log_seq``, sorted by time."""
+    """A session's log entries up to ``log_seq`` (all, or those after a given one), by time."""
 
     session_id: str
     tenant: str
     log_seq: int
+    estimated_seq: int
     options: dict[str, Any]
     rig: dict[str, Any] | None
     keyframes: list[m.Keyframe]
@@ -309,7 +318,10 @@ class SessionLog:
     stations: dict[str, m.Station]
 
 
-def load_log(db: OrmSession, session_id: str, upto_seq: int | None = None) -> SessionLog:
+def load_log(
+    db: OrmSession, session_id: str, upto_seq: int | None = None, after_seq: int = 0
+) -> SessionLog:
+    """The log entries ``after_seq < seq <= upto_seq`` (default: all) of a session."""
     session = db.get(m.Session, session_id)
     if session is None:
         raise not_found(f"session {session_id!r}")
@@ -318,7 +330,7 @@ def load_log(db: OrmSession, session_id: str, upto_seq: int | None = None) -> Se
     def rows(model: Any) -> list[Any]:
         q = (
             select(model)
-            .where(model.session_id == session_id, model.seq <= seq)
+            .where(model.session_id == session_id, model.seq > after_seq, model.seq <= seq)
             .order_by(*([model.t, model.station_id] if model is m.Range else [model.t]))
         )
         return list(db.scalars(q))
@@ -327,6 +339,7 @@ def load_log(db: OrmSession, session_id: str, upto_seq: int | None = None) -> Se
         session_id=session_id,
         tenant=session.tenant,
         log_seq=seq,
+        estimated_seq=session.estimated_seq,
         options=json.loads(session.options_json or "{}"),
         rig=json.loads(session.rig_json) if session.rig_json else None,
         keyframes=rows(m.Keyframe),

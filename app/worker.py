@@ -14,17 +14,24 @@ import socket
 import threading
 import time
 import uuid
+from collections import OrderedDict
 
 from app import storage
 from app.db import Database
-from app.estimation import EstimateOutput, estimate_log
+from app.estimation import (
+    EstimateOutput,
+    SessionEstimator,
+    entries_of,
+    estimate_log,
+    stations_of,
+)
 from app.settings import Settings
 
 log = logging.getLogger("singlelink.worker")
 
 
 def solve_session_once(db: Database, session_id: str, default_sigma: float) -> EstimateOutput:
-    """Solve a session's current log (no storing); what a rebuild computes."""
+    """Rebuild a session's estimate from its whole log (no storing)."""
     with db.read() as s:
         session_log = storage.load_log(s, session_id)
     return estimate_log(session_log, default_sigma)
@@ -42,6 +49,9 @@ class Worker:
         self._threads: list[threading.Thread] = []
         self._prefix = f"{socket.gethostname()[:24]}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
         self.solves = 0
+        # session id -> its estimator, so that a pass folds only the new log entries
+        self._cache: OrderedDict[str, SessionEstimator] = OrderedDict()
+        self._cache_lock = threading.Lock()
 
     def owner(self, index: int) -> str:
         return f"{self._prefix}:{index}"
@@ -104,20 +114,11 @@ class Worker:
 
     def solve(self, session_id: str, owner: str) -> bool:
         """Lease, solve and store one session. False when another worker holds it."""
-        now = time.time()
         with self.db.write() as s:
-            if not storage.claim_session(s, session_id, owner, now, self.settings.lease_s):
+            if not storage.claim_session(s, session_id, owner, time.time(), self.settings.lease_s):
                 return False
         try:
-            with self.db.read() as s:
-                session_log = storage.load_log(s, session_id)
-            started = time.perf_counter()
-            try:
-                out = estimate_log(session_log, self.settings.default_range_sigma)
-            except Exception as exc:  # a failing solve must not retry forever on the same log
-                log.exception("estimate of session %s failed", session_id)
-                out = _failed(str(exc))
-            solve_ms = 1000.0 * (time.perf_counter() - started)
+            out, session_log = self._estimate(session_id)
             with self.db.write() as s:
                 storage.store_estimate(
                     s,
@@ -126,7 +127,7 @@ class Worker:
                     out.status,
                     out.summary,
                     out.trajectory,
-                    solve_ms,
+                    out.solve_ms,
                 )
                 storage.release_session(s, session_id, owner)
             self.solves += 1
@@ -135,6 +136,38 @@ class Worker:
             with self.db.write() as s:
                 storage.release_session(s, session_id, owner)
             raise
+
+    def _estimate(self, session_id: str) -> tuple[EstimateOutput, storage.SessionLog]:
+        """Fold the session's new log entries into its cached estimator (or a fresh one)."""
+        with self._cache_lock:
+            estimator = self._cache.pop(session_id, None)
+        with self.db.read() as s:
+            head = storage.session_by_id(s, session_id)
+            if estimator is not None and estimator.applied_seq > head.estimated_seq:
+                estimator = None  # the stored estimate was reset (rebuild): start over
+            after = estimator.applied_seq if estimator is not None else 0
+            session_log = storage.load_log(s, session_id, after_seq=after)
+        started = time.perf_counter()
+        try:
+            if estimator is None:
+                estimator = SessionEstimator(session_log.options, self.settings.default_range_sigma)
+            stations, sigmas = stations_of(session_log)
+            for entry in entries_of(session_log):
+                estimator.fold(entry, stations, sigmas)
+            estimator.applied_seq = session_log.log_seq
+            out = estimator.output()
+        except Exception as exc:  # a failing solve must not retry forever on the same log
+            log.exception("estimate of session %s failed", session_id)
+            out, estimator = _failed(str(exc)), None
+        out = EstimateOutput(
+            out.status, out.summary, out.trajectory, 1000.0 * (time.perf_counter() - started)
+        )
+        if estimator is not None:
+            with self._cache_lock:
+                self._cache[session_id] = estimator
+                while len(self._cache) > self.settings.estimator_cache:
+                    self._cache.popitem(last=False)
+        return out, session_log
 
 
 def _failed(message: str) -> EstimateOutput:

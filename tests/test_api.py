@@ -131,6 +131,7 @@ def test_sessions_and_vehicles(client) -> None:
     assert client.get("/v1/sessions/drive-2").json()["options"] == {
         "estimate_bias": True,
         "robust": False,
+        "solver": "incremental",
     }
     assert client.get("/v1/vehicles/car-1").json()["sessions"] == 2
     assert [v["vehicle_id"] for v in client.get("/v1/vehicles").json()["vehicles"]] == ["car-1"]

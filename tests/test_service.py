@@ -23,9 +23,10 @@ def _rows(drive: simulate.TwoStationDrive) -> list[tuple]:
     ]
 
 
-def _upload(client, drive, vehicle: str = "car", order=None) -> tuple[str, int]:
+def _upload(client, drive, vehicle: str = "car", order=None, solver=None) -> tuple[str, int]:
     replay.put_stations(client, drive.stations_w)
-    r = client.post(f"/v1/vehicles/{vehicle}/sessions", json={})
+    body = {"options": {"solver": solver}} if solver else {}
+    r = client.post(f"/v1/vehicles/{vehicle}/sessions", json=body)
     sid = r.json()["session_id"]
     all_batches = list(replay.batches(drive.times, drive.vo_n, _rows(drive)))
     if order is not None:
@@ -51,35 +52,75 @@ def _estimate(client, sid: str) -> dict:
     return out
 
 
-def test_api_estimate_equals_solve_session(client, drive) -> None:
-    sid, seq = _upload(client, drive)
+def test_batch_solver_equals_solve_session(client, drive) -> None:
+    sid, seq = _upload(client, drive, solver="batch")
     assert client.app.state.worker.drain() == 1
     world = client.get(f"/v1/sessions/{sid}/trajectory").json()
     assert world["log_seq"] == seq and world["status"] == "resolved"
-    direct = solve_session(drive.times, drive.vo_n, _rows(drive), drive.stations_w, sigma_range=1.0)
+    rows = _rows(drive)
+    direct = solve_session(drive.times, drive.vo_n, rows, drive.stations_w, sigma_range=1.0)
     np.testing.assert_allclose(world["poses"], direct.world_poses, rtol=0, atol=1e-9)
     np.testing.assert_allclose(world["covariances"], direct.world_covariances, atol=1e-12)
     tf = client.get(f"/v1/sessions/{sid}/transform").json()
     assert tf["rotation"] == pytest.approx(direct.transform.theta, abs=1e-12)
     pose = client.get("/v1/vehicles/car/pose").json()
     np.testing.assert_allclose(pose["pose"], direct.world_poses[-1], atol=1e-9)
-    # and against the truth: the paper's Fig. 10 regime (0.1-0.3 m RMSE), seed fixed
-    err = np.hypot(*(np.asarray(world["poses"])[:, :2] - drive.truth_w[:, :2]).T)
-    assert np.sqrt(np.mean(err**2)) < 1.0
     assert pose["status"] == "resolved" and np.linalg.eigvalsh(pose["covariance"]).min() > 0
     est = client.get(f"/v1/sessions/{sid}/estimate").json()
     assert est["status"] == "resolved" and est["keyframes"] == len(drive.times)
     assert est["residuals"]["n_ranges"] == len(drive.range_rows) and est["solve_ms"] > 0
 
 
-def test_out_of_order_and_retried_batches_give_the_same_estimate(make_client, tmp_path, drive):
+def test_incremental_solver_tracks_the_batch_solution(client, drive) -> None:
+    rows = _rows(drive)
+    direct = solve_session(drive.times, drive.vo_n, rows, drive.stations_w, sigma_range=1.0)
+    sid, seq = _upload(client, drive)
+    # fold the log as it arrives: one worker pass per uploaded batch
+    assert client.app.state.worker.drain() == 1
+    world = client.get(f"/v1/sessions/{sid}/trajectory").json()
+    assert world["status"] == "resolved" and world["covariances"] is None
+    # iSAM2 vs batch LM on the same graph: equal to within the relinearisation tolerance
+    np.testing.assert_allclose(world["poses"], direct.world_poses, atol=0.01)
+    pose = client.get("/v1/vehicles/car/pose").json()
+    assert pose["status"] == "resolved" and pose["log_seq"] == seq
+    np.testing.assert_allclose(pose["pose"], direct.world_poses[-1], atol=0.01)
+    np.testing.assert_allclose(pose["covariance"], direct.world_covariances[-1], rtol=0.2)
+    # and against the truth: the paper's Fig. 10 regime (0.1-0.3 m RMSE), seed fixed
+    err = np.hypot(*(np.asarray(world["poses"])[:, :2] - drive.truth_w[:, :2]).T)
+    assert np.sqrt(np.mean(err**2)) < 0.5
+    assert "incremental" in client.get(f"/v1/sessions/{sid}/estimate").json()["message"]
+
+
+def test_incremental_estimate_is_the_same_however_the_worker_batches_it(make_client, drive):
+    """Solving after every batch, or once at the end, or rebuilding: the same numbers."""
+    live = make_client()
+    sid, _ = _upload(live, drive)
+    all_batches = list(replay.batches(drive.times, drive.vo_n, _rows(drive)))
+    stepwise = make_client(data_dir=live.app.state.settings.data_dir.parent / "stepwise")
+    replay.put_stations(stepwise, drive.stations_w)
+    sid2 = stepwise.post("/v1/vehicles/car/sessions", json={}).json()["session_id"]
+    for b in all_batches:
+        stepwise.post(f"/v1/sessions/{sid2}/{b.path}", json=b.body)
+        stepwise.app.state.worker.drain()
+    live.app.state.worker.drain()
+    a, b = _estimate(live, sid), _estimate(stepwise, sid2)
+    assert a["world"]["poses"] == b["world"]["poses"]
+    live.post(f"/v1/sessions/{sid}/rebuild")
+    live.app.state.worker.drain()
+    assert _estimate(live, sid) == a
+
+
+@pytest.mark.parametrize("solver", ["batch", "incremental"])
+def test_out_of_order_and_retried_batches(make_client, tmp_path, drive, solver) -> None:
+    """Shuffled arrival, retries and re-sent keyframes: the batch solver gives the in-order
+    estimate exactly; the incremental one folds in another order, so equal within 1 cm."""
     a = make_client()
-    sid_a, _ = _upload(a, drive, "in-order")
+    sid_a, _ = _upload(a, drive, "in-order", solver=solver)
     a.app.state.worker.drain()
     n = len(list(replay.batches(drive.times, drive.vo_n, _rows(drive))))
     shuffled = np.random.default_rng(5).permutation(n)
     b = make_client(data_dir=tmp_path / "other")
-    sid_b, _ = _upload(b, drive, "shuffled", order=shuffled)
+    sid_b, _ = _upload(b, drive, "shuffled", order=shuffled, solver=solver)
     # retries of already stored batches, and a re-send of old keyframes under a new batch id
     for blk in list(replay.batches(drive.times, drive.vo_n, _rows(drive)))[:5]:
         again = b.post(f"/v1/sessions/{sid_b}/{blk.path}", json=blk.body).json()
@@ -91,9 +132,14 @@ def test_out_of_order_and_retried_batches_give_the_same_estimate(make_client, tm
     assert ack.json()["duplicates"] == 10 and ack.json()["new"] == 0
     b.app.state.worker.drain()
     ea, eb = _estimate(a, sid_a), _estimate(b, sid_b)
-    assert eb["world"]["poses"] == ea["world"]["poses"]
-    assert eb["anchors"]["anchors"] == ea["anchors"]["anchors"]
-    assert eb["transform"]["rotation"] == ea["transform"]["rotation"]
+    assert eb["world"]["times"] == ea["world"]["times"]
+    if solver == "batch":
+        assert eb["world"]["poses"] == ea["world"]["poses"]
+        assert eb["anchors"]["anchors"] == ea["anchors"]["anchors"]
+        assert eb["transform"]["rotation"] == ea["transform"]["rotation"]
+    else:
+        np.testing.assert_allclose(eb["world"]["poses"], ea["world"]["poses"], atol=0.01)
+    assert eb["world"]["status"] == "resolved"
 
 
 def test_partial_log_is_ambiguous_with_one_station(client, drive) -> None:
@@ -152,12 +198,12 @@ def test_worker_threads_catch_up_without_help(make_client, drive) -> None:
 
 
 def test_estimator_failure_is_stored_not_retried_forever(client, monkeypatch) -> None:
-    import app.worker as worker_module
+    from app.estimation import SessionEstimator
 
     def boom(*_a, **_k):
         raise RuntimeError("solver exploded")
 
-    monkeypatch.setattr(worker_module, "estimate_log", boom)
+    monkeypatch.setattr(SessionEstimator, "fold", boom)
     sid = client.post("/v1/vehicles/car/sessions", json={}).json()["session_id"]
     kf = replay.keyframe_rows(np.arange(3.0), np.zeros((3, 3)))
     client.post(f"/v1/sessions/{sid}/keyframes", json={"batch_id": "k", "keyframes": kf})

@@ -24,7 +24,8 @@ def test_drive_through_the_api_on_postgres(make_client, postgres_url) -> None:
     c = _pg_client(make_client, postgres_url)
     assert c.app.state.db.engine.dialect.name == "postgresql"
     replay.put_stations(c, drive.stations_w)
-    sid, seq = replay.upload(c, "car", drive.times, drive.vo_n, rows)
+    batch = {"options": {"solver": "batch"}}
+    sid, seq = replay.upload(c, "car", drive.times, drive.vo_n, rows, session_body=batch)
     first = next(iter(replay.batches(drive.times, drive.vo_n, rows)))
     assert c.post(f"/v1/sessions/{sid}/{first.path}", json=first.body).json()["replayed"]
     changed = {**first.body, "keyframes": first.body["keyframes"][:1]}

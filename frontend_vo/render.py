@@ -297,6 +297,12 @@ class Renderer:
 
     def render(self, xi: np.ndarray, right: bool = False) -> np.ndarray:
         """Radiance image of the left (or right) camera for body pose ``xi`` in N."""
+        return self.render_with_depth(xi, right)[0]
+
+    def render_with_depth(
+        self, xi: np.ndarray, right: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Radiance image and per-pixel depth (m, inf where nothing is hit) of one camera."""
         rig = self.rig
         T_nc = rig.camera_pose_in_n(xi)
         if right:
@@ -328,7 +334,8 @@ class Renderer:
                 img, zbuf, R_cn, t_cn, q.origin, q.e1, q.e2, q.texture, q.texel, q.gain, q.offset,
                 poly,
             )  # fmt: skip
-        return img
+        depth = np.where(zbuf > 1.0 / self.scene.max_range, 1.0 / zbuf, np.inf)
+        return img, depth
 
     def _draw_plane(
         self, img, zbuf, R_cn, t_cn, o, e1, e2, texname, texel, gain, offset, poly_c
@@ -396,7 +403,8 @@ class Renderer:
         shift = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]])
         for i, lev in enumerate(range(lmin, lmax + 1)):
             s = 2.0**-lev
-            A = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1.0]])
+            # cv2.pyrDown centres level-k texel i on level-0 texel 2^k i: x_k = x_0 / 2^k.
+            A = np.array([[s, 0, 0.0], [0, s, 0.0], [0, 0, 1.0]])
             M = A @ Hinv @ np.linalg.inv(shift)  # ROI pixel -> level texel
             warped = cv2.warpPerspective(
                 pyr[min(lev, _LEVELS - 1)], M, (x1 - x0, y1 - y0),

@@ -1,0 +1,309 @@
+"""Stereo VO benchmark: frontend_vo against a plain OpenCV baseline on the same frames.
+
+Writes ``bench/results/vo.md``. Run from the repository root::
+
+    python bench/vo.py                 # full benchmark (rendered sequences of >= 300 m)
+    python bench/vo.py --quick         # 60-frame sequences, for a smoke test
+
+Everything runs on one core (OpenCV and BLAS threads pinned to 1). Rendered sequences come from
+``frontend_vo.render`` (textures from scikit-image, a dev dependency).
+"""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "TBB_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse  # noqa: E402
+import math  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from frontend_vo import se2  # noqa: E402
+from frontend_vo.evaluate import drift_metrics  # noqa: E402
+from frontend_vo.features import as_grey_u8, normalise  # noqa: E402
+from frontend_vo.render import (  # noqa: E402
+    SequenceSpec,
+    build_street_scene,
+    path_curved,
+    path_loop,
+    path_straight,
+    render_sequence,
+)
+from frontend_vo.rig import StereoRig, kitti_like_rig, wvga_rig  # noqa: E402
+from frontend_vo.stereo_match import StereoMatchConfig, match_stereo  # noqa: E402
+from frontend_vo.vo import StereoVO, TrackStatus  # noqa: E402
+
+cv2.setNumThreads(1)
+
+
+# ----------------------------------------------------------------------------- baseline
+class OpenCVBaseline:
+    """What a user writes in an afternoon: GFTT corners, KLT left->right for stereo, KLT to the
+    next frame, ``cv2.solvePnPRansac``, chained frame to frame (6-DoF, then projected to the
+    plane for evaluation). Keeps the last pose when PnP fails."""
+
+    def __init__(self, rig: StereoRig) -> None:
+        self.rig = rig
+        self.K = rig.K
+        self.prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.T_nc = rig.camera_pose_in_n(np.zeros(3))
+        self.T_bc_inv = np.linalg.inv(rig.T_BC)
+        self.timings: dict[str, float] = {}
+
+    def _t(self, key: str, dt: float) -> None:
+        self.timings[key] = self.timings.get(key, 0.0) + dt
+
+    def track(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        lk = {"winSize": (21, 21), "maxLevel": 3}
+        t0 = time.perf_counter()
+        if self.prev is not None:
+            img0, X0, p0 = self.prev
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(img0, left, p0, None, **lk)
+            ok = st.ravel() == 1
+            t1 = time.perf_counter()
+            self._t("klt_temporal", t1 - t0)
+            if ok.sum() >= 6:
+                found, rvec, tvec, _ = cv2.solvePnPRansac(
+                    X0[ok], p1[ok], self.K, None, iterationsCount=100, reprojectionError=2.0,
+                    confidence=0.99, flags=cv2.SOLVEPNP_ITERATIVE,
+                )  # fmt: skip
+                if found:
+                    R, _ = cv2.Rodrigues(rvec)
+                    T_cur_prev = np.eye(4)
+                    T_cur_prev[:3, :3], T_cur_prev[:3, 3] = R, tvec.ravel()
+                    self.T_nc = self.T_nc @ np.linalg.inv(T_cur_prev)
+            self._t("pnp", time.perf_counter() - t1)
+        t1 = time.perf_counter()
+        pts = cv2.goodFeaturesToTrack(left, 800, 0.01, 8)
+        t2 = time.perf_counter()
+        self._t("features", t2 - t1)
+        if pts is not None:
+            pr, st, _ = cv2.calcOpticalFlowPyrLK(left, right, pts, None, **lk)
+            d = pts[:, 0, 0] - pr[:, 0, 0]
+            ok = (st.ravel() == 1) & (np.abs(pts[:, 0, 1] - pr[:, 0, 1]) < 1.0) & (d > 1.0)
+            X = self.rig.triangulate(pts[ok, 0, 0], pr[ok, 0, 0], pts[ok, 0, 1])
+            self.prev = (left, X.astype(np.float64), pts[ok].astype(np.float32))
+        self._t("klt_stereo", time.perf_counter() - t2)
+        T_nb = self.T_nc @ self.T_bc_inv
+        return np.array([T_nb[0, 3], T_nb[1, 3], math.atan2(T_nb[1, 0], T_nb[0, 0])])
+
+
+# ----------------------------------------------------------------------------- runs
+@dataclass
+class RunResult:
+    name: str
+    est: np.ndarray
+    gt: np.ndarray
+    frames: int
+    seconds: float
+    timings: dict[str, float]
+    sessions: int = 1
+    lost_frames: int = 0
+    skipped_frames: int = 0
+    notes: list[str] = field(default_factory=list)
+
+
+def _stitch(vo: StereoVO, gt_by_t: dict[float, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Keyframe poses mapped into the GT frame, each session anchored at its first keyframe."""
+    est, gt = [], []
+    anchor: dict[int, np.ndarray] = {}
+    for kf in vo.keyframes:
+        g = gt_by_t[kf.t]
+        if kf.session not in anchor:
+            anchor[kf.session] = g
+        est.append(se2.compose(anchor[kf.session], kf.pose_n))
+        gt.append(g)
+    return np.array(est), np.array(gt)
+
+
+def run_sequence(rig: StereoRig, path, spec: SequenceSpec, low_texture=None, seed: int = 1):
+    scene = build_street_scene(path, seed=seed, low_texture=low_texture)
+    vo = StereoVO(rig)
+    base = OpenCVBaseline(rig)
+    ours_t: dict[str, float] = {}
+    ours_s = base_s = 0.0
+    base_est, gt_all = [], []
+    gt_by_t: dict[float, np.ndarray] = {}
+    n = lost = skipped = 0
+    render_s = 0.0
+    t_r = time.perf_counter()
+    for fr in render_sequence(scene, rig, path, spec):
+        render_s += time.perf_counter() - t_r
+        n += 1
+        gt_by_t[fr.t] = fr.pose
+        t0 = time.perf_counter()
+        res = vo.track(fr.left, fr.right, fr.t)
+        ours_s += time.perf_counter() - t0
+        for k, v in res.timings.items():
+            ours_t[k] = ours_t.get(k, 0.0) + v
+        lost += res.status is TrackStatus.LOST
+        skipped += res.status is TrackStatus.SKIPPED
+        t0 = time.perf_counter()
+        base_est.append(base.track(fr.left, fr.right))
+        base_s += time.perf_counter() - t0
+        gt_all.append(fr.pose)
+        t_r = time.perf_counter()
+    est, gt = _stitch(vo, gt_by_t)
+    ours = RunResult("ours", est, gt, n, ours_s, ours_t, vo.session + 1, lost, skipped)
+    bl = RunResult("baseline", np.array(base_est), np.array(gt_all), n, base_s, base.timings)
+    return ours, bl, render_s
+
+
+def _fmt(v: float, nd: int = 2) -> str:
+    return "n/a" if not math.isfinite(v) else f"{v:.{nd}f}"
+
+
+def accuracy_table(rows: list[tuple[str, str, RunResult, RunResult]]) -> list[str]:
+    out = [
+        "| rig | sequence | length m | ours t_rel % | base t_rel % | ours r_rel deg/100m "
+        "| base r_rel deg/100m | ours end % | base end % | ours ATE m | base ATE m "
+        "| ATE vs base | sessions | skipped/lost frames |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for rig, seq, o, b in rows:
+        mo = drift_metrics(o.est, o.gt)
+        mb = drift_metrics(b.est, b.gt)
+        red = 100.0 * (1.0 - mo.ate / mb.ate) if mb.ate > 0 else float("nan")
+        out.append(
+            f"| {rig} | {seq} | {mo.length:.0f} | {_fmt(mo.t_rel)} | {_fmt(mb.t_rel)} "
+            f"| {_fmt(mo.r_rel, 3)} | {_fmt(mb.r_rel, 3)} | {_fmt(mo.end_pct)} "
+            f"| {_fmt(mb.end_pct)} | {_fmt(mo.ate)} | {_fmt(mb.ate)} | {red:+.0f} % "
+            f"| {o.sessions} | {o.skipped_frames}/{o.lost_frames} |"
+        )
+    return out
+
+
+def speed_table(rows: list[tuple[str, RunResult, RunResult]]) -> list[str]:
+    stages = ["preprocess", "klt", "pose", "features", "window"]
+    bstages = ["features", "klt_stereo", "klt_temporal", "pnp"]
+    out = [
+        "| rig | ours frames/s | baseline frames/s | ours ms/frame by stage | "
+        "baseline ms/frame by stage |",
+        "|---|---|---|---|---|",
+    ]
+    for rig, o, b in rows:
+        so = ", ".join(f"{s} {1000 * o.timings.get(s, 0.0) / o.frames:.1f}" for s in stages)
+        sb = ", ".join(f"{s} {1000 * b.timings.get(s, 0.0) / b.frames:.1f}" for s in bstages)
+        out.append(
+            f"| {rig} | {o.frames / o.seconds:.1f} | {b.frames / b.seconds:.1f} | {so} | {sb} |"
+        )
+    return out
+
+
+def middlebury() -> list[str]:
+    import skimage.data
+
+    left, right, gt = skimage.data.stereo_motorcycle()
+    L, R = normalise(as_grey_u8(left)), normalise(as_grey_u8(right))
+    pts = cv2.goodFeaturesToTrack(L, 2000, 0.01, 7).reshape(-1, 2)
+    pts = np.round(pts).astype(np.float32)
+    ui, vi = pts[:, 0].astype(int), pts[:, 1].astype(int)
+    g = gt[vi, ui]
+    has_gt = np.isfinite(g)
+    disp, ok = match_stereo(L, R, pts, StereoMatchConfig(d_min=1.0, d_max=80.0))
+    e = np.abs(disp - g)[ok & has_gt]
+    lk = {"winSize": (21, 21), "maxLevel": 3}
+    pr, st, _ = cv2.calcOpticalFlowPyrLK(
+        as_grey_u8(left), as_grey_u8(right), pts.reshape(-1, 1, 2), None, **lk
+    )
+    pr = pr.reshape(-1, 2)
+    bok = (st.ravel() == 1) & (np.abs(pr[:, 1] - pts[:, 1]) < 1.0) & (pts[:, 0] - pr[:, 0] > 0)
+    eb = np.abs((pts[:, 0] - pr[:, 0]) - g)[bok & has_gt]
+    return [
+        "| matcher | features with GT | valid matches | median abs error px "
+        "| 90th pct px | share > 2 px |",
+        "|---|---|---|---|---|---|",
+        f"| ours (ZNCC row search, LR check, sub-px LK) | {int(has_gt.sum())} "
+        f"| {100 * (ok & has_gt).sum() / has_gt.sum():.1f} % | {np.median(e):.3f} "
+        f"| {np.percentile(e, 90):.2f} | {100 * np.mean(e > 2):.1f} % |",
+        f"| baseline (KLT left->right) | {int(has_gt.sum())} "
+        f"| {100 * (bok & has_gt).sum() / has_gt.sum():.1f} % | {np.median(eb):.3f} "
+        f"| {np.percentile(eb, 90):.2f} | {100 * np.mean(eb > 2):.1f} % |",
+    ]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="60-frame sequences (smoke test)")
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "vo.md"))
+    ap.add_argument("--rigs", default="kitti_like,wvga")
+    args = ap.parse_args(argv)
+    max_frames = 60 if args.quick else None
+    rigs = {"kitti_like": kitti_like_rig(), "wvga": wvga_rig()}
+    paths = {"straight": path_straight(), "curved": path_curved(), "loop": path_loop()}
+    clean = SequenceSpec(step=1.0, dt=0.1, noise_sigma=1.0, max_frames=max_frames)
+    hard = SequenceSpec(
+        step=1.0, dt=0.1, noise_sigma=4.0, exposure_jitter=0.3, blur_fraction=0.05,
+        seed=7, max_frames=max_frames,
+    )  # fmt: skip
+    acc, hard_rows, speed = [], [], []
+    render_total = 0.0
+    t_start = time.perf_counter()
+    for rname in args.rigs.split(","):
+        rig = rigs[rname]
+        for pname, path in paths.items():
+            o, b, rs = run_sequence(rig, path, clean)
+            render_total += rs
+            acc.append((rname, pname, o, b))
+            if pname == "straight":
+                speed.append((rname, o, b))
+            print(accuracy_table([acc[-1]])[-1], flush=True)
+        for pname in ("curved", "loop"):
+            o, b, rs = run_sequence(rig, paths[pname], hard, low_texture=(150.0, 190.0), seed=3)
+            render_total += rs
+            hard_rows.append((rname, pname + " (hard)", o, b))
+            print(accuracy_table([hard_rows[-1]])[-1], flush=True)
+    lines = [
+        "# Stereo visual odometry benchmark (`frontend_vo`)",
+        "",
+        "Produced by `python bench/vo.py`" + (" --quick" if args.quick else "") + ", one core.",
+        "",
+        "Metrics: `t_rel` and `r_rel` are KITTI-style mean errors over all sub-segments of "
+        "100, 200 and 300 m (translation in % of the segment, heading in deg per 100 m); "
+        "`end` is the final position error over the distance travelled; ATE is the position "
+        "RMSE after a rigid SE(2) alignment. Ours is evaluated at its keyframes (after the "
+        "sliding-window refinement), the baseline at every frame. A session restart (lost "
+        "track) is anchored at the ground truth of its first keyframe.",
+        "",
+        "## Drift on rendered sequences (clean: sensor noise 1 grey level)",
+        "",
+        *accuracy_table(acc),
+        "",
+        "## Hard conditions",
+        "",
+        "Exposure gain drawn independently per camera and frame in +-30 %, sensor noise "
+        "sigma = 4 grey levels, 5 % of frames motion-blurred (21 px), and a 40 m stretch "
+        "(150-190 m) without façades over a nearly uniform road.",
+        "",
+        *accuracy_table(hard_rows),
+        "",
+        "## Stereo matching on the Middlebury motorcycle pair (`skimage.data.stereo_motorcycle`)",
+        "",
+        *middlebury(),
+        "",
+        "## Speed (one core, straight sequence, mean over all frames)",
+        "",
+        *speed_table(speed),
+        "",
+        f"Total wall time {time.perf_counter() - t_start:.0f} s, of which rendering "
+        f"{render_total:.0f} s.",
+        "",
+    ]
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text("\n".join(lines))
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,498 @@
+"""Stereo visual odometry: rectified stereo pairs or stereo features in, planar keyframes out.
+
+Pipeline per frame (paper Eq. 1-5):
+
+1. images are validated, converted to 8-bit grey and gain/offset normalised (exposure changes);
+2. the reference keyframe's features are tracked into the current left and right images by KLT,
+   seeded by projecting their 3-D points through a constant-velocity prediction; tracks must stay
+   on a common rectified row (``|v_L - v_R|`` small) with a disparity inside the depth limits;
+3. the planar motion of the body relative to the reference keyframe minimises the stereo
+   reprojection error (Eq. 5) robustly (:mod:`frontend_vo.pose_solver`);
+4. a new keyframe is made when tracks thin out or the motion since the reference grows; it gets
+   fresh FAST features in empty grid cells, matched along rectified rows
+   (:mod:`frontend_vo.stereo_match`), and the recent keyframes and their shared points are
+   refined jointly (:mod:`frontend_vo.window`, GTSAM stereo factors);
+5. a frame that cannot be tracked is skipped (no motion is invented); after
+   ``max_skipped`` consecutive failures the track is reported lost and the next good frame starts
+   a new session (a new navigation frame N).
+
+Poses are planar body poses ``(x, y, phi)`` in the session's N (metres, radians,
+counter-clockwise; ``gtsam.Pose2``); see :mod:`frontend_vo.rig` for the frames.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+from . import se2
+from .features import as_grey_u8, detect_features, image_is_blank, normalise
+from .pose_solver import SolverConfig, estimate_planar_motion, project_planar
+from .rig import StereoRig
+from .stereo_match import StereoMatchConfig, match_stereo, refine_disparity
+from .tracking import KltConfig, klt_track
+from .window import SlidingWindow, WindowConfig
+
+__all__ = ["StereoVO", "VOConfig", "Keyframe", "TrackResult", "TrackStatus"]
+
+
+class TrackStatus(str, Enum):
+    """Outcome of one :meth:`StereoVO.track` / :meth:`StereoVO.track_features` call."""
+
+    INITIALISED = "initialised"  #: first keyframe of a new session (pose (0, 0, 0) in its N)
+    TRACKING = "tracking"  #: pose estimated, not a keyframe
+    KEYFRAME = "keyframe"  #: pose estimated and a new keyframe made
+    SKIPPED = "skipped"  #: frame rejected (blur, too few inliers); session continues
+    LOST = "lost"  #: no session: track lost or could not initialise; see ``reason``
+
+
+@dataclass
+class Keyframe:
+    """One VO keyframe, the unit the back end consumes (a BetweenFactorPose2-like edge).
+
+    ``t``: time (s). ``pose_n``: (3,) body pose (x m, y m, phi rad) in the session's N.
+    ``relative``: (3,) body-frame motion from the previous keyframe of the same session
+    (``Pose2.between``); zeros for a session's first keyframe. ``relative_cov``: (3, 3)
+    covariance of ``relative`` in the Pose2 tangent (x, y, theta); zeros for a first keyframe.
+    ``session``: 0-based session number (a new N after each lost track). ``n_tracks``: features
+    tracked from the previous keyframe (inliers). ``frame_index``: index of the input frame.
+    """
+
+    t: float
+    pose_n: np.ndarray
+    relative: np.ndarray
+    relative_cov: np.ndarray
+    session: int
+    n_tracks: int
+    frame_index: int
+
+    @property
+    def is_session_start(self) -> bool:
+        return self.n_tracks == 0 and not np.any(self.relative)
+
+
+@dataclass
+class TrackResult:
+    """Result of one frame. ``pose_n`` is None unless the status is INITIALISED/TRACKING/KEYFRAME.
+
+    ``keyframe`` is the keyframe made by this frame (its pose may later be refined in
+    :attr:`StereoVO.keyframes`). ``timings`` are seconds per stage.
+    """
+
+    status: TrackStatus
+    t: float
+    session: int
+    pose_n: np.ndarray | None = None
+    n_tracks: int = 0
+    n_inliers: int = 0
+    keyframe: Keyframe | None = None
+    reason: str = ""
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.pose_n is not None
+
+
+@dataclass(frozen=True)
+class VOConfig:
+    """Front-end settings (pixels, metres, radians)."""
+
+    max_features: int = 500
+    grid: tuple[int, int] = (12, 4)
+    fast_threshold: int = 10
+    min_depth: float = 2.0
+    max_depth: float = 70.0
+    min_init_points: int = 40
+    min_inliers: int = 25
+    kf_inlier_ratio: float = 0.6
+    kf_min_inliers: int = 150
+    kf_max_translation: float = 5.0
+    kf_max_rotation: float = math.radians(10.0)
+    max_skipped: int = 2
+    max_epipolar: float = 1.5
+    use_window: bool = True
+    window: WindowConfig = field(default_factory=WindowConfig)
+    klt: KltConfig = field(default_factory=KltConfig)
+    stereo: StereoMatchConfig = field(default_factory=StereoMatchConfig)
+    solver: SolverConfig = field(default_factory=SolverConfig)
+
+
+@dataclass
+class _Ref:
+    kf: Keyframe
+    ids: np.ndarray
+    obs: np.ndarray  # (m, 3) u_L, u_R, v in the keyframe
+    X_c: np.ndarray  # (m, 3) points in the keyframe's left camera frame
+    prev_l: np.ndarray | None = None  # last tracked frame (normalised images), KLT source
+    prev_r: np.ndarray | None = None
+    prev_obs: np.ndarray | None = None  # (m, 3) track positions in that frame
+    alive: np.ndarray | None = None  # (m,) tracks still followed
+
+    def start_tracking(self, left: np.ndarray | None, right: np.ndarray | None) -> None:
+        self.prev_l, self.prev_r = left, right
+        self.prev_obs = self.obs.copy()
+        self.alive = np.ones(len(self.ids), bool)
+
+
+class StereoVO:
+    """Stereo VO for one vehicle. Feed frames in time order with :meth:`track` (images) or
+    :meth:`track_features` (feature rows); read :attr:`keyframes`.
+
+    Example::
+
+        vo = StereoVO(StereoRig.load("rig.yaml"))
+        for t, left, right in frames:
+            r = vo.track(left, right, t)
+            if r.status is TrackStatus.LOST:
+                print("lost:", r.reason)
+        for kf in vo.keyframes:
+            print(kf.t, kf.pose_n, kf.relative_cov)
+    """
+
+    def __init__(self, rig: StereoRig, config: VOConfig | None = None, seed: int = 0) -> None:
+        self.rig = rig
+        self.config = config or VOConfig()
+        cfg = self.config
+        fb = rig.focal_baseline
+        self._stereo_cfg = StereoMatchConfig(
+            d_min=fb / cfg.max_depth,
+            d_max=min(fb / cfg.min_depth, rig.width / 3),
+            patch=cfg.stereo.patch,
+            min_zncc=cfg.stereo.min_zncc,
+            uniqueness=cfg.stereo.uniqueness,
+            lr_tolerance=cfg.stereo.lr_tolerance,
+            lk_iterations=cfg.stereo.lk_iterations,
+        )
+        self._rng = np.random.default_rng(seed)
+        self._window = SlidingWindow(rig, cfg.window)
+        self.keyframes: list[Keyframe] = []
+        self.session = -1
+        self.frame_index = -1
+        self._ref: _Ref | None = None
+        self._mode: str | None = None
+        self._next_id = 0
+        self._last_t: float | None = None
+        self._t_in: float | None = None
+        self._last_pose: np.ndarray | None = None
+        self._vel = np.zeros(3)  # body-frame motion per second
+        self._skipped = 0
+        self._kf_by_id: dict[int, int] = {}
+        self._last_inliers: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ public
+    def reset(self) -> None:
+        """End the current session; the next frame starts a new one."""
+        self._ref = None
+        self._window.reset()
+        self._vel = np.zeros(3)
+        self._skipped = 0
+
+    def track(self, left: np.ndarray, right: np.ndarray, t: float) -> TrackResult:
+        """Process one rectified stereo pair taken at time ``t`` (seconds, increasing).
+
+        ``left``/``right``: (H, W) grey or (H, W, 3) RGB arrays (uint8, uint16 or float),
+        both of the rig's size. Raises ``ValueError`` on malformed input; a blank or
+        featureless frame is not an error but a SKIPPED/LOST result.
+        """
+        tic = time.perf_counter()
+        t = self._check_time(t)
+        L = as_grey_u8(left, "left image")
+        R = as_grey_u8(right, "right image")
+        if L.shape != R.shape:
+            raise ValueError(f"left and right images differ in size: {L.shape} vs {R.shape}")
+        if L.shape != (self.rig.height, self.rig.width):
+            raise ValueError(
+                f"image size {L.shape[1]}x{L.shape[0]} does not match the rig "
+                f"({self.rig.width}x{self.rig.height})"
+            )
+        self.frame_index += 1
+        if self._mode != "images":
+            self.reset()
+            self._mode = "images"
+        if image_is_blank(L) or image_is_blank(R):
+            return self._fail(t, "blank image (no texture)", {})
+        Ln, Rn = normalise(L), normalise(R)
+        pl, pr = Ln, Rn
+        timings = {"preprocess": time.perf_counter() - tic}
+        if self._ref is None:
+            return self._init_images(Ln, Rn, pl, pr, t, timings)
+        tic = time.perf_counter()
+        ref = self._ref
+        pred = self._predict(t)
+        P = project_planar(self.rig, ref.X_c, pred)
+        h, w = L.shape
+        bad = ~np.isfinite(P).all(axis=1) | (P[:, 0] < 0) | (P[:, 0] >= w) | (P[:, 2] < 0)
+        bad |= P[:, 2] >= h
+        P[bad] = ref.prev_obs[bad]
+        assert ref.alive is not None and ref.prev_obs is not None
+        idx = np.nonzero(ref.alive)[0]
+        src = ref.prev_obs[idx]
+        kc = self.config.klt
+        tl, okl = klt_track(ref.prev_l, pl, src[:, [0, 2]], P[idx][:, [0, 2]], kc)
+        # Right image: re-match along the current row from the predicted disparity (gain
+        # invariant, sub-pixel), instead of tracking it independently through time.
+        d_pred = P[idx, 0] - P[idx, 1]
+        d_prev = src[:, 0] - src[:, 1]
+        d0 = np.where(
+            np.isfinite(d_pred) & (np.abs(d_pred - d_prev) < 0.5 * d_prev + 3), d_pred, d_prev
+        )
+        disp, okd = refine_disparity(Ln, Rn, tl, d0, self._stereo_cfg)
+        obs = np.stack([tl[:, 0], tl[:, 0] - disp, tl[:, 1]], axis=1).astype(float)
+        ok = okl & okd
+        timings["klt"] = time.perf_counter() - tic
+
+        def new_ref(ids: np.ndarray, tracked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return self._augment(Ln, Rn, ids, tracked)
+
+        self._last_inliers = None
+        res = self._step(idx[ok], obs[ok], t, pred, new_ref, timings)
+        if self._ref is not None and self._ref is not ref:
+            self._ref.start_tracking(Ln, Rn)
+        elif res.status is TrackStatus.TRACKING:
+            # Chain KLT from this frame; drop failed tracks and pose outliers.
+            good = idx[ok]
+            if self._last_inliers is not None:
+                good = good[self._last_inliers]
+            ref.alive[:] = False
+            ref.alive[good] = True
+            ref.prev_obs[idx[ok]] = obs[ok]
+            ref.prev_l, ref.prev_r = Ln, Rn
+        return res
+
+    def track_features(self, observations: np.ndarray, t: float) -> TrackResult:
+        """Process stereo feature observations from another front end, taken at time ``t`` (s).
+
+        ``observations``: (n, 4) rows ``(track_id, u_left, u_right, v)``: an integer id that
+        stays the same while a feature is tracked, and its rectified pixel coordinates (px; the
+        disparity is ``u_left - u_right`` > 0). Rows with non-positive disparity or a depth
+        outside the configured limits are ignored. Raises ``ValueError`` on malformed rows.
+        """
+        tic = time.perf_counter()
+        t = self._check_time(t)
+        rows = self._check_rows(observations)
+        self.frame_index += 1
+        if self._mode != "features":
+            self.reset()
+            self._mode = "features"
+        ids = rows[:, 0].astype(np.int64)
+        obs = rows[:, 1:4]
+        timings = {"preprocess": time.perf_counter() - tic}
+        if self._ref is None:
+            return self._init_from(ids, obs, t, None, None, timings)
+        ref = self._ref
+        _, ia, ib = np.intersect1d(ref.ids, ids, assume_unique=True, return_indices=True)
+
+        def new_ref(_ids: np.ndarray, _tracked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            keep = self._valid_depth(obs)
+            return ids[keep], obs[keep]
+
+        return self._step(ia, obs[ib], t, self._predict(t), new_ref, timings)
+
+    @property
+    def poses(self) -> np.ndarray:
+        """(K, 5) array of keyframes ``[t, x, y, phi, session]``."""
+        return np.array([[k.t, *k.pose_n, k.session] for k in self.keyframes]).reshape(-1, 5)
+
+    # ----------------------------------------------------------------- helpers
+    def _check_time(self, t: float) -> float:
+        try:
+            t = float(t)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"time t must be a number (s), got {t!r}") from exc
+        if not math.isfinite(t):
+            raise ValueError("time t must be finite")
+        if self._t_in is not None and t <= self._t_in:
+            raise ValueError(f"time must increase: got t={t} after t={self._t_in}")
+        self._t_in = t
+        return t
+
+    @staticmethod
+    def _check_rows(observations: np.ndarray) -> np.ndarray:
+        try:
+            rows = np.asarray(observations, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"observations must be numeric (n, 4) rows: {exc}") from exc
+        if rows.ndim != 2 or rows.shape[1] != 4:
+            raise ValueError(
+                f"observations must have shape (n, 4) [track_id, u_left, u_right, v], "
+                f"got {rows.shape}"
+            )
+        if not np.all(np.isfinite(rows)):
+            raise ValueError("observations contain NaN or infinite values")
+        if np.any(rows[:, 0] != np.round(rows[:, 0])):
+            raise ValueError("track_id (column 0) must be integers")
+        if len(np.unique(rows[:, 0])) != len(rows):
+            raise ValueError("track_id (column 0) must be unique within a frame")
+        return rows
+
+    def _valid_depth(self, obs: np.ndarray) -> np.ndarray:
+        d = obs[:, 0] - obs[:, 1]
+        return (d >= self._stereo_cfg.d_min) & (
+            d <= self.rig.focal_baseline / self.config.min_depth
+        )
+
+    def _predict(self, t: float) -> np.ndarray:
+        """Constant-velocity guess of the current body pose relative to the reference."""
+        assert self._ref is not None
+        if self._last_pose is None or self._last_t is None:
+            return np.zeros(3)
+        guess = se2.compose(self._last_pose, se2.scale_motion(self._vel, t - self._last_t))
+        return se2.between(self._ref.kf.pose_n, guess)
+
+    def _fail(self, t: float, reason: str, timings: dict[str, float]) -> TrackResult:
+        if self._ref is None:
+            return TrackResult(TrackStatus.LOST, t, self.session, reason=reason, timings=timings)
+        self._skipped += 1
+        if self._skipped > self.config.max_skipped:
+            self.reset()
+            return TrackResult(
+                TrackStatus.LOST, t, self.session,
+                reason=f"track lost after {self._skipped} failed frames: {reason}",
+                timings=timings,
+            )  # fmt: skip
+        return TrackResult(TrackStatus.SKIPPED, t, self.session, reason=reason, timings=timings)
+
+    def _init_images(self, Ln, Rn, pl, pr, t, timings) -> TrackResult:
+        tic = time.perf_counter()
+        pts = detect_features(
+            Ln, self.config.max_features, grid=self.config.grid,
+            fast_threshold=self.config.fast_threshold,
+        )  # fmt: skip
+        disp, ok = match_stereo(Ln, Rn, pts, self._stereo_cfg)
+        obs = np.stack([pts[ok, 0], pts[ok, 0] - disp[ok], pts[ok, 1]], axis=1).astype(float)
+        ids = np.arange(self._next_id, self._next_id + len(obs), dtype=np.int64)
+        self._next_id += len(obs)
+        timings["features"] = time.perf_counter() - tic
+        return self._init_from(ids, obs, t, pl, pr, timings)
+
+    def _init_from(self, ids, obs, t, pl, pr, timings) -> TrackResult:
+        keep = self._valid_depth(obs)
+        ids, obs = ids[keep], obs[keep]
+        self._last_t = t
+        if len(ids) < self.config.min_init_points:
+            return TrackResult(
+                TrackStatus.LOST, t, self.session,
+                reason=f"too few stereo features to initialise ({len(ids)} < "
+                f"{self.config.min_init_points})",
+                timings=timings,
+            )  # fmt: skip
+        self.session += 1
+        pose = np.zeros(3)
+        kf = Keyframe(t, pose, np.zeros(3), np.zeros((3, 3)), self.session, 0, self.frame_index)
+        self._add_keyframe(kf)
+        self._window.reset()
+        self._window.add(len(self.keyframes) - 1, pose, ids, obs)
+        X_c = self.rig.triangulate(obs[:, 0], obs[:, 1], obs[:, 2])
+        self._ref = _Ref(kf, ids, obs, X_c)
+        self._ref.start_tracking(pl, pr)
+        self._last_pose = pose.copy()
+        self._vel = np.zeros(3)
+        self._skipped = 0
+        return TrackResult(
+            TrackStatus.INITIALISED, t, self.session, pose.copy(), len(ids), len(ids), kf,
+            timings=timings,
+        )  # fmt: skip
+
+    def _add_keyframe(self, kf: Keyframe) -> None:
+        self.keyframes.append(kf)
+
+    def _augment(self, Ln, Rn, ids, tracked) -> tuple[np.ndarray, np.ndarray]:
+        """Tracked features plus new ones detected in empty cells and stereo-matched."""
+        cfg = self.config
+        pts = detect_features(
+            Ln, cfg.max_features, existing=tracked[:, [0, 2]], grid=cfg.grid,
+            fast_threshold=cfg.fast_threshold,
+        )  # fmt: skip
+        disp, ok = match_stereo(Ln, Rn, pts, self._stereo_cfg)
+        new = np.stack([pts[ok, 0], pts[ok, 0] - disp[ok], pts[ok, 1]], axis=1).astype(float)
+        nid = np.arange(self._next_id, self._next_id + len(new), dtype=np.int64)
+        self._next_id += len(new)
+        return np.concatenate([ids, nid]), np.concatenate([tracked, new])
+
+    def _step(
+        self,
+        ref_idx: np.ndarray,
+        obs: np.ndarray,
+        t: float,
+        pred: np.ndarray,
+        new_ref: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
+        timings: dict[str, float],
+    ) -> TrackResult:
+        ref = self._ref
+        assert ref is not None
+        cfg = self.config
+        tic = time.perf_counter()
+        n_tracks = len(ref_idx)
+        if n_tracks < cfg.min_inliers:
+            return self._fail(t, f"too few tracked features ({n_tracks})", timings)
+        est = estimate_planar_motion(
+            self.rig,
+            ref.X_c[ref_idx],
+            obs,
+            prior=pred,
+            obs_ref=ref.obs[ref_idx],
+            config=cfg.solver,
+            rng=self._rng,
+        )
+        timings["pose"] = time.perf_counter() - tic
+        if est is None or est.n_inliers < cfg.min_inliers:
+            n = 0 if est is None else est.n_inliers
+            return self._fail(t, f"too few inliers for a pose ({n})", timings)
+        self._last_inliers = est.inliers
+        delta = est.delta
+        pose = se2.compose(ref.kf.pose_n, delta)
+        prev_pose, prev_t = self._last_pose, self._last_t
+        self._skipped = 0
+        n_in = est.n_inliers
+        need_kf = (
+            n_in < max(cfg.kf_min_inliers, cfg.kf_inlier_ratio * len(ref.ids))
+            or math.hypot(delta[0], delta[1]) > cfg.kf_max_translation
+            or abs(delta[2]) > cfg.kf_max_rotation
+        )
+        kf = None
+        status = TrackStatus.TRACKING
+        if need_kf:
+            tic = time.perf_counter()
+            inl = ref_idx[est.inliers]
+            ids, kobs = new_ref(ref.ids[inl], obs[est.inliers])
+            timings["features"] = time.perf_counter() - tic
+            kf = Keyframe(t, pose, delta, est.cov, self.session, n_in, self.frame_index)
+            self._add_keyframe(kf)
+            kf_id = len(self.keyframes) - 1
+            tic = time.perf_counter()
+            self._window.add(kf_id, pose, ids, kobs)
+            if cfg.use_window:
+                refined = self._window.optimise()
+                self._apply_refined(refined)
+                pose = self.keyframes[kf_id].pose_n.copy()
+            timings["window"] = time.perf_counter() - tic
+            T_cn = np.linalg.inv(self.rig.camera_pose_in_n(pose))
+            X_c = self.rig.triangulate(kobs[:, 0], kobs[:, 1], kobs[:, 2])
+            lm = self._window.landmarks
+            for j, i in enumerate(ids):
+                xn = lm.get(int(i))
+                if xn is not None:
+                    X_c[j] = T_cn[:3, :3] @ xn + T_cn[:3, 3]
+            keep = self._valid_depth(kobs) & (X_c[:, 2] > cfg.min_depth * 0.5)
+            self._ref = _Ref(kf, ids[keep], kobs[keep], X_c[keep])
+            self._ref.start_tracking(None, None)
+            status = TrackStatus.KEYFRAME
+        if prev_pose is not None and prev_t is not None and t > prev_t:
+            self._vel = se2.scale_motion(se2.between(prev_pose, pose), 1.0 / (t - prev_t))
+        self._last_pose, self._last_t = pose, t
+        return TrackResult(
+            status, t, self.session, pose.copy(), n_tracks, n_in, kf, timings=timings
+        )
+
+    def _apply_refined(self, refined: dict[int, np.ndarray]) -> None:
+        for kf_id in sorted(refined):
+            kf = self.keyframes[kf_id]
+            kf.pose_n = np.asarray(refined[kf_id], float).copy()
+            if kf_id > 0 and self.keyframes[kf_id - 1].session == kf.session and kf.n_tracks:
+                kf.relative = se2.between(self.keyframes[kf_id - 1].pose_n, kf.pose_n)

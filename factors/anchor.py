@@ -214,7 +214,8 @@ def _window_poses(
     ``given`` are the caller's positions/poses: the whole window (``given_are_window``) or one
     per range. Poses ``(., 3)`` of the whole window are used as they are; otherwise the
     odometry is chained and rigidly aligned onto the given positions (a pose at the first range
-    fixes the alignment exactly, positions by 2-D Procrustes).
+    fixes the alignment exactly, positions by 2-D Procrustes); window positions are kept and
+    only their headings come from the chain.
     """
     if given_are_window and given.shape[1] == 3:
         return given.copy()
@@ -233,7 +234,11 @@ def _window_poses(
         rot = vt.T @ np.diag([1.0, d]) @ u.T
         angle = float(np.arctan2(rot[1, 0], rot[0, 0]))
         shift = md - rot @ ms
-    return transform_poses(chain, angle, shift)
+    aligned = transform_poses(chain, angle, shift)
+    if given_are_window:
+        # the caller's positions are the VO positions: keep them, take the headings from VO
+        aligned[:, :2] = given[:, :2]
+    return aligned
 
 
 # ---------------------------------------------------------------------------------------------
@@ -307,7 +312,8 @@ def _fixed_minima(problem: solver.Problem, hypotheses: int, max_iterations: int)
     minima: list[_Minimum] = []
     # minima closer than a tenth of the best one's std (at most 1 % of its range) are one
     lowest = int(np.argmin(np.where(np.isfinite(costs), costs, np.inf)))
-    scale = np.sqrt(np.max(np.linalg.eigvalsh(_station_cov(problem, thetas[lowest]))))
+    cov = _station_cov(problem, thetas[lowest])
+    scale = float(np.sqrt(np.max(np.linalg.eigvalsh(cov)))) if np.all(np.isfinite(cov)) else np.inf
     reach = float(np.linalg.norm(stations[lowest] - problem.center))
     tol = 1e-6 * (1.0 + reach) + min(0.1 * scale, 0.01 * reach)
     for i in order:

@@ -52,10 +52,12 @@ def test_exact_recovery_joint_and_with_bias():
     assert joint.mode == "joint" and joint.status == "ok"
     np.testing.assert_allclose(joint.position, SQUARE_STATION, atol=1e-6)
     np.testing.assert_allclose(joint.poses, SQUARE, atol=1e-6)
-    biased = estimate_anchor(SQUARE[:, :2], rho + 1.5, 0.1, estimate_bias=True)
-    assert biased.bias_status == "estimated"
-    np.testing.assert_allclose(biased.bias, 1.5, atol=1e-6)
-    np.testing.assert_allclose(biased.position, SQUARE_STATION, atol=1e-6)
+    for odometry in (None, (rel, sig)):
+        biased = estimate_anchor(SQUARE, rho + 1.5, 0.1, estimate_bias=True, odometry=odometry)
+        assert biased.bias_status == "estimated" and biased.status == "ok"
+        np.testing.assert_allclose(biased.bias, 1.5, atol=1e-6)
+        np.testing.assert_allclose(biased.position, SQUARE_STATION, atol=1e-6)
+        assert 0.0 < biased.bias_std < 0.1
 
 
 def test_numpy_fixed_pose_path_matches_the_gtsam_graph():
@@ -82,17 +84,21 @@ def test_seeded_monte_carlo_converges_at_least_98_percent():
     crlb = anchor_crlb(
         TABLE1, STATION, 1.0, odometry_cov=sim.vo_sigmas_array(sim.relative_motion(TABLE1))
     )
-    hits, errors = 0, []
+    hits, errors, nees = 0, [], []
     for _ in range(100):
         vo, _, _ = sim.vo_drift(TABLE1, 0.01, rng)
         _, rho = sim.ranges(TABLE1, STATION, rng, sigma=1.0)
         est = estimate_anchor(vo, rho, 1.0)
         if converged(est, STATION, crlb):
             hits += 1
-            errors.append(est.position - STATION)
+            err = est.position - STATION
+            errors.append(err)
+            nees.append(err @ np.linalg.solve(est.covariance, err))
     assert hits >= 98
     rmse = np.sqrt(np.mean(np.square(errors), axis=0))
     assert np.all(rmse <= 1.3 * np.sqrt(np.diag(crlb)))
+    # an honest covariance: the mean NEES of 100 runs has a std of about 0.2 around 2
+    assert 1.5 < np.mean(nees) < 2.8
 
 
 def test_collinear_motion_is_not_observable_with_both_mirror_candidates():
@@ -113,6 +119,22 @@ def test_station_on_the_line_of_motion_is_not_observable():
     station = np.array([40.0, 0.0])
     est = estimate_anchor(line[:, :2], exact_ranges(line, station), 0.1)
     assert est.status == "not_observable"
+
+
+def test_standing_still_is_not_observable():
+    rho = 5.0 + np.random.default_rng(0).normal(0, 0.1, 10)
+    est = estimate_anchor(np.zeros((10, 2)), rho, 0.1)
+    assert est.status == "not_observable" and "near singular" in est.message
+
+
+def test_bad_options_raise():
+    rho = exact_ranges(TABLE1, STATION)
+    with pytest.raises(ValueError, match="robust"):
+        estimate_anchor(TABLE1[:, :2], rho, 1.0, robust="tukey")
+    with pytest.raises(ValueError, match="hypotheses"):
+        estimate_anchor(TABLE1[:, :2], rho, 1.0, hypotheses=0)
+    with pytest.raises(ValueError, match="parameterization"):
+        estimate_anchor(TABLE1[:, :2], rho, 1.0, parameterization="spherical")
 
 
 def test_fewer_than_three_ranges_is_insufficient_data():

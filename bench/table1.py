@@ -151,6 +151,34 @@ def drift_table(runs: int, seed: int, fractions: list[float]) -> list[dict]:
     return rows
 
 
+def outlier_table(runs: int, seed: int) -> dict[str, np.ndarray]:
+    """RMSE (x, y) of the polar fixed-pose estimate with 10 % NLOS ranges (+5..+20 m)."""
+    truth = sim.trajectory(
+        TRAJECTORY["kind"],
+        TRAJECTORY["length_m"],
+        TRAJECTORY["step_m"],
+        radius_m=TRAJECTORY["radius_m"],
+    )
+    rng = np.random.default_rng(seed)
+    errors: dict[str, list[np.ndarray]] = {k: [] for k in ("clean", "none", "huber", "cauchy")}
+    for _ in range(runs):
+        vo, _, _ = sim.vo_drift(truth, VO_FRACTION, rng, HEADING_SIGMA_PER_M)
+        draw = int(rng.integers(1 << 31))
+        _, rho = sim.ranges(truth, STATION, draw, sigma=SIGMA)
+        _, dirty = sim.ranges(truth, STATION, draw, sigma=SIGMA, outlier_fraction=0.1)
+        errors["clean"].append(estimate_anchor(vo, rho, SIGMA).position - STATION)
+        for kernel in ("none", "huber", "cauchy"):
+            robust = None if kernel == "none" else kernel
+            est = estimate_anchor(vo, dirty, SIGMA, robust=robust)
+            errors[kernel].append(est.position - STATION)
+    out = {}
+    for name, errs in errors.items():
+        e = np.array(errs)
+        ok = np.all(np.isfinite(e), axis=1)
+        out[name] = np.array([*np.sqrt(np.mean(e[ok] ** 2, axis=0)), runs - ok.sum()])
+    return out
+
+
 def _ellipse(cov: np.ndarray, center: np.ndarray, prob: float = 0.95) -> np.ndarray:
     k = np.sqrt(-2.0 * np.log(1.0 - prob))  # chi2 with 2 dof
     vals, vecs = np.linalg.eigh(cov)
@@ -202,7 +230,7 @@ def _fmt(v: np.ndarray) -> tuple[str, str]:
     return f"{v[0]:.3f}", f"{v[1]:.3f}"
 
 
-def report(runs, seed, tallies, crlb, info, drift, drift_runs, command) -> str:
+def report(runs, seed, tallies, crlb, info, drift, drift_runs, outliers, command) -> str:
     sd = np.sqrt(np.diag(crlb["joint"]))
     sd_known = np.sqrt(np.diag(crlb["known"]))
     lines = [
@@ -282,6 +310,25 @@ def report(runs, seed, tallies, crlb, info, drift, drift_runs, command) -> str:
             f"| {j.rmse()[0]:.3f}, {j.rmse()[1]:.3f} | {c[0]:.3f}, {c[1]:.3f} "
             f"| {np.mean(f.nees):.1f} | {np.mean(j.nees):.2f} | {f.rate():.0%} / {j.rate():.0%} |"
         )
+    lines += [
+        "",
+        "## NLOS outliers",
+        "",
+        f"{outliers['runs']:.0f} runs of the Table 1 setting, the same noise with and without "
+        "10 % of the ranges given +5..+20 m (uniform); polar, fixed poses. RMSE over the runs "
+        "that returned a position.",
+        "",
+        "| ranges, kernel | RMSE x [m] | RMSE y [m] | runs without a position |",
+        "|---|---|---|---|",
+    ]
+    for name, label in (
+        ("clean", "clean, none"),
+        ("none", "10 % outliers, none"),
+        ("huber", "10 % outliers, Huber (k = 1.345)"),
+        ("cauchy", "10 % outliers, Cauchy (k = 2.385)"),
+    ):
+        v = outliers[name]
+        lines.append(f"| {label} | {v[0]:.3f} | {v[1]:.3f} | {v[2]:.0f} |")
     polar = tallies["polar (Eq. 8-11, 8 hypotheses)"]
     ratio = polar.rmse() / sd
     check = {True: "met", False: "**missed**"}
@@ -304,6 +351,13 @@ def report(runs, seed, tallies, crlb, info, drift, drift_runs, command) -> str:
         if r["fraction"] >= 0.02
     )
     lines.append(f"- joint beats fixed-pose RMSE at VO drift >= 2 %: {check[beats]}.")
+    clean = float(np.linalg.norm(outliers["clean"][:2]))
+    for kernel in ("huber", "cauchy"):
+        factor = float(np.linalg.norm(outliers[kernel][:2])) / clean
+        lines.append(
+            f"- 10 % NLOS outliers, {kernel} within 2x the clean RMSE: {factor:.2f}x, "
+            f"{check[factor <= 2.0]}."
+        )
     lines += [
         "",
         "The fixed-pose NEES sits above 2 because Eq. 8 treats the VO positions as exact: "
@@ -334,8 +388,12 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     tallies, crlb, info = table1(args.runs, args.seed)
     drift = drift_table(args.drift_runs, args.seed, [0.005, 0.01, 0.02, 0.05])
+    outliers: dict = outlier_table(args.drift_runs, args.seed)
+    outliers["runs"] = args.drift_runs
     plot(tallies, crlb, info, args.out / "table1.png")
-    text = report(args.runs, args.seed, tallies, crlb, info, drift, args.drift_runs, command)
+    text = report(
+        args.runs, args.seed, tallies, crlb, info, drift, args.drift_runs, outliers, command
+    )
     text += f"\nTotal wall time {time.perf_counter() - t0:.0f} s on a shared 2-core machine.\n"
     (args.out / "table1.md").write_text(text)
     print(text)

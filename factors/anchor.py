@@ -382,7 +382,12 @@ def estimate_anchor(
             body-frame motions ``between(pose_k, pose_k+1)`` (x m, y m, phi rad) and ``noise``
             their ``(K-1, 3)`` sigmas or ``(K-1, 3, 3)`` covariances (e.g. the outputs of
             :func:`factors.simulate.vo_drift`). Poses become variables tied by
-            ``PlanarOdometryFactor``; the first pose is held (it defines N).
+            ``PlanarOdometryFactor``; the first pose of the window is held, so the covariance
+            is relative to it. ``positions`` are then the K window poses (or positions, their
+            headings taken from the odometry) with ``keyframes`` mapping ranges to them; or
+            pass ``(relative, noise, keyframes)`` with ``keyframes`` ``(M,)`` indices into the
+            window of ``len(relative) + 1`` poses and ``positions`` one VO position (or pose)
+            per range: the odometry chain is aligned onto them.
         parameterization: ``"polar"`` (the paper's method) or ``"cartesian"`` (the baseline:
             one start from trilateration, ref. [13], whose minimum is the answer even when the
             mirror start finds a lower one; kept to reproduce Table 1, use ``"polar"``).

@@ -30,41 +30,6 @@ def pose_key(k: int) -> int:
     return gtsam.symbol("x", k)
 
 
-class BiasedPolarAnchorFactor(gtsam.CustomFactor):
-    """:class:`factors.PolarAnchorFactor` plus an additive range bias ``b`` (a 1-vector variable).
-
-    The error is ``h(zeta, pose, center) + b - rho``; it delegates the range and its Jacobians to
-    a ``PolarAnchorFactor`` and appends ``d e / d b = 1``.
-    """
-
-    def __init__(
-        self,
-        anchor_key: int,
-        pose_key_: int,
-        measured_range: float,
-        noise_model: gtsam.noiseModel.Base,
-        bias_key: int,
-        center_key: int | None = None,
-    ) -> None:
-        inner = PolarAnchorFactor(anchor_key, pose_key_, measured_range, noise_model, center_key)
-        keys = [*inner.keys(), bias_key]
-        dims = [2] + [3] * (len(keys) - 2)
-
-        def error(_: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> np.ndarray:
-            b = float(values.atVector(bias_key)[0])
-            if H is None:
-                return inner.unwhitenedError(values) + b
-            jac = gtsam.JacobianVector([np.zeros((1, d)) for d in dims])
-            e = inner.unwhitenedError(values, jac) + b
-            for i in range(len(dims)):
-                H[i] = np.asarray(jac[i])
-            H[len(dims)] = np.ones((1, 1))
-            return e
-
-        super().__init__(noise_model, keys, error)
-        self.inner = inner
-
-
 @dataclass(frozen=True)
 class JointResult:
     """A joint solve: ``zeta`` (r m, varphi rad) about the centre pose, ``bias`` m or None,
@@ -124,12 +89,11 @@ def build_graph(
             )
     for k, r, s in zip(keyframes, rho, sigma, strict=True):
         noise = kernel.noise_model(float(s))
-        if bias:
-            graph.add(
-                BiasedPolarAnchorFactor(ANCHOR_KEY, pose_key(int(k)), r, noise, BIAS_KEY, center)
+        graph.add(
+            PolarAnchorFactor(
+                ANCHOR_KEY, pose_key(int(k)), r, noise, center, BIAS_KEY if bias else None
             )
-        else:
-            graph.add(PolarAnchorFactor(ANCHOR_KEY, pose_key(int(k)), r, noise, center))
+        )
     if bias and bias_prior_sigma is not None:
         graph.add(
             gtsam.PriorFactorVector(

@@ -24,10 +24,13 @@ class PolarAnchorFactor(gtsam.CustomFactor):
         center_key: key of the ``Pose2`` whose position ``c`` is the polar centre (the pose at first
             contact, the paper's ``beta_[1]``); ``None`` puts the centre at the origin of N.
             ``center_key == pose_key`` is allowed: the range is then ``|r|``.
+        bias_key: optional key of a 1-vector ``b`` (metres), an additive range bias, as in
+            :class:`factors.SingleRangeFactor`.
 
-    With the poses held fixed, a set of these factors is the anchor problem of Eq. 8. The error
-    is ``h - rho``; Jacobians are analytic: ``zeta`` is a vector space (``Point2``), the poses are
-    perturbed on the right (``Pose2.retract``).
+    Keys are ordered ``[anchor, pose, centre?, bias?]``. With the poses held fixed, a set of these
+    factors is the anchor problem of Eq. 8. The error is ``h + b - rho``; Jacobians are analytic:
+    ``zeta`` is a vector space (``Point2``), the poses are perturbed on the right
+    (``Pose2.retract``).
     """
 
     def __init__(
@@ -37,38 +40,48 @@ class PolarAnchorFactor(gtsam.CustomFactor):
         measured_range: float,
         noise_model: gtsam.noiseModel.Base,
         center_key: int | None = None,
+        bias_key: int | None = None,
     ) -> None:
         rho = finite_range(measured_range)
         noise_of_dim(noise_model, 1, "PolarAnchorFactor")
-        if center_key is None or center_key == pose_key:
-            keys = [anchor_key, pose_key]
-        else:
-            keys = [anchor_key, pose_key, center_key]
+        keys = [anchor_key, pose_key]
+        if center_key is not None and center_key != pose_key:
+            keys.append(center_key)
+        if bias_key is not None:
+            keys.append(bias_key)
         distinct_keys(keys, "PolarAnchorFactor")
-        super().__init__(noise_model, keys, _polar_error(anchor_key, pose_key, center_key, rho))
+        super().__init__(
+            noise_model, keys, _polar_error(anchor_key, pose_key, center_key, bias_key, rho)
+        )
         self.measured = rho
         self.anchor_key = anchor_key
         self.pose_key = pose_key
         self.center_key = center_key
+        self.bias_key = bias_key
 
 
-def _polar_error(anchor_key: int, pose_key: int, center_key: int | None, rho: float):
+def _polar_error(
+    anchor_key: int, pose_key: int, center_key: int | None, bias_key: int | None, rho: float
+):
     """Build the error callback for one range."""
     at_pose = center_key == pose_key
     has_center = center_key is not None and not at_pose
     ckey = center_key if has_center and center_key is not None else pose_key
+    bias_slot = 3 if has_center else 2
 
     def error(_: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> np.ndarray:
         r, phi = values.atPoint2(anchor_key)
-        cp, sp = cos(phi), sin(phi)
-        pose = values.atPose2(pose_key)
+        b = 0.0 if bias_key is None else float(values.atVector(bias_key)[0])
+        if bias_key is not None and H is not None:
+            H[bias_slot] = np.ones((1, 1))
         if at_pose:
             # the centre moves with the pose: the station is r away whatever the pose
-            e = abs(r) - rho
             if H is not None:
                 H[0] = np.array([[1.0 if r >= 0.0 else -1.0, 0.0]])
                 H[1] = np.zeros((1, 3))
-            return np.array([e])
+            return np.array([abs(r) + b - rho])
+        cp, sp = cos(phi), sin(phi)
+        pose = values.atPose2(pose_key)
         if has_center:
             center = values.atPose2(ckey)
             cx, cy = center.x(), center.y()
@@ -87,6 +100,6 @@ def _polar_error(anchor_key: int, pose_key: int, center_key: int | None, rho: fl
             if has_center:
                 c, s = cos(th := center.theta()), sin(th)
                 H[2] = np.array([[ux * c + uy * s, -ux * s + uy * c, 0.0]])
-        return np.array([d - rho])
+        return np.array([d + b - rho])
 
     return error

@@ -69,7 +69,8 @@ def test_single_range_jacobians(model: str, with_bias: bool) -> None:
 
 @pytest.mark.parametrize("model", MODELS)
 @pytest.mark.parametrize("centre", ["origin", "pose"])
-def test_polar_anchor_jacobians(model: str, centre: str) -> None:
+@pytest.mark.parametrize("with_bias", [False, True])
+def test_polar_anchor_jacobians(model: str, centre: str, with_bias: bool) -> None:
     rng = np.random.default_rng(2)
     for i, pose, station in _range_configs(rng):
         center = random_pose(rng, 5.0) if centre == "pose" else gtsam.Pose2()
@@ -89,13 +90,24 @@ def test_polar_anchor_jacobians(model: str, centre: str) -> None:
         if centre == "pose":
             values.insert(C, center)
             keys.append(C)
-        ours = PolarAnchorFactor(A, P, measured, noise, center_key=C if centre == "pose" else None)
+        if with_bias:
+            values.insert(B, np.array([rng.normal(0, 2)]))
+            keys.append(B)
+        ours = PolarAnchorFactor(
+            A,
+            P,
+            measured,
+            noise,
+            center_key=C if centre == "pose" else None,
+            bias_key=B if with_bias else None,
+        )
 
         def error(v: gtsam.Values, measured=measured):
             rr, ph = v.atVector(A)
             c = v.atPose2(C).translation() if centre == "pose" else np.zeros(2)
             s = c + rr * np.array([np.cos(ph), np.sin(ph)])
-            return np.array([np.linalg.norm(s - v.atPose2(P).translation()) - measured])
+            b = v.atVector(B)[0] if with_bias else 0.0
+            return np.array([np.linalg.norm(s - v.atPose2(P).translation()) + b - measured])
 
         _assert_same_linearization(ours, numeric_factor(noise, keys, error, step=1e-8), values)
 
@@ -166,3 +178,9 @@ def test_polar_centre_at_the_pose_itself() -> None:
     assert f.unwhitenedError(values)[0] == pytest.approx(2.0)
     A_, _ = f.linearize(values).jacobian()
     np.testing.assert_allclose(A_, [[1.0, 0.0, 0.0, 0.0, 0.0]])
+    values.insert(B, np.array([0.5]))
+    f = PolarAnchorFactor(A, P, 5.0, noise, center_key=P, bias_key=B)
+    assert f.keys() == [A, P, B]
+    assert f.unwhitenedError(values)[0] == pytest.approx(2.5)
+    A_, _ = f.linearize(values).jacobian()
+    np.testing.assert_allclose(A_, [[1.0, 0.0, 0.0, 0.0, 0.0, 1.0]])

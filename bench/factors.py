@@ -11,25 +11,20 @@ Batch: ours with ``factors.optimize`` (LM), C++ with ``gtsam.LevenbergMarquardtO
 Incremental: ours with ``factors.IncrementalSmoother``, C++ with ``gtsam.ISAM2``, one keyframe
 (its odometry and range factors) per update. Both sides run in the same process, interleaved.
 
-    python bench/factors.py [--sizes 1000 4000 10000] [--out bench/results/factors.md]
+    python -m bench.factors [--sizes 1000 4000 10000] [--out bench/results/factors.md]
 """
 
 from __future__ import annotations
 
 import argparse
 import platform
-import sys
 import time
 from pathlib import Path
 
-# Run as a script, this file's folder comes first on sys.path and its name would shadow the
-# factors package it measures.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
+import gtsam
+import numpy as np
 
-import gtsam  # noqa: E402
-import numpy as np  # noqa: E402
-
-import factors  # noqa: E402
+import factors
 
 X = gtsam.symbol_shorthand.X
 L = gtsam.symbol_shorthand.L
@@ -180,7 +175,7 @@ def main(argv: list[str] | None = None) -> None:
     lines = [
         "# Factors benchmark: ours (Python CustomFactors) vs GTSAM C++ factors",
         "",
-        f"Command: `python bench/factors.py --sizes {' '.join(map(str, args.sizes))}`  ",
+        f"Command: `python -m bench.factors --sizes {' '.join(map(str, args.sizes))}`  ",
         f"Machine: {platform.machine()}, Python {platform.python_version()}, "
         f"gtsam {getattr(gtsam, '__version__', '4.3')}, one process, C++ and ours interleaved "
         "on the same data.",

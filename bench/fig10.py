@@ -7,7 +7,7 @@ N, and of ours expressed in N (the fused world trajectory mapped into N by our e
 ``T_NW``: the trajectory error without the frame error). Covariance honesty: the share of
 (run, keyframe) pairs whose true world position lies inside our 95 % error ellipse.
 
-    .venv/bin/python bench/fig10.py [runs]
+    python -m bench.fig10 [runs]
 """
 
 from __future__ import annotations
@@ -16,16 +16,12 @@ import os
 import sys
 import time
 
-_HERE = os.path.dirname(os.path.abspath(__file__))
-# bench/factors.py would shadow the factors package when this folder leads sys.path
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
+import numpy as np
+from scipy import stats
 
-import numpy as np  # noqa: E402
-from scipy import stats  # noqa: E402
+from factors import simulate, solve_session
 
-from factors import simulate, solve_session  # noqa: E402
-
-RESULTS = os.path.join(_HERE, "results")
+RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
 
 def run(runs: int, seed0: int = 0) -> dict:
@@ -92,7 +88,7 @@ def main() -> None:
     lines = [
         "# Fig. 10: two-station single-link drive",
         "",
-        f"Produced by `.venv/bin/python bench/fig10.py {runs}` ({secs:.0f} s).",
+        f"Produced by `python -m bench.fig10 {runs}` ({secs:.0f} s).",
         "",
         "Scenario: `factors.simulate.two_station_drive` (10 m coverage, no overlap, dead zone,",
         "ranging sigma 0.5 % of range, VO 1 % random walk, unknown T_NW drawn per run), solved by",

@@ -13,7 +13,7 @@ odometry (DR) stands in for VO; the start pose is unknown to our solver. Reporte
 ATE = sqrt(mean ||p_est - p_gt||^2) over all poses, in W, with NO alignment: the world frame is
 known from the beacon coordinates.
 
-    .venv/bin/python bench/plaza.py
+    python -m bench.plaza
 """
 
 from __future__ import annotations
@@ -22,16 +22,12 @@ import os
 import sys
 import time
 
-# bench/factors.py would shadow the factors package when this folder leads sys.path
-_HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
+import gtsam
+import numpy as np
 
-import gtsam  # noqa: E402
-import numpy as np  # noqa: E402
-
-from factors import solve_session  # noqa: E402
-from factors.plaza import PlazaData, ate, load_plaza, range_bias, single_link_mask  # noqa: E402
-from factors.simulate import integrate  # noqa: E402
+from factors import solve_session
+from factors.plaza import PlazaData, ate, load_plaza, range_bias, single_link_mask
+from factors.simulate import integrate
 
 RADII = (20.0, 30.0, 40.0)
 # odometry sigmas per DR step (x m, y m, heading rad); the same for ours and the reference
@@ -166,7 +162,7 @@ def write_table(rows: list) -> None:
     lines = [
         "# Single-link positioning on Plaza1/Plaza2",
         "",
-        "Produced by `.venv/bin/python bench/plaza.py`.",
+        "Produced by `python -m bench.plaza`.",
         "",
         "ATE = sqrt(mean over all poses of ||p_est - p_gt||^2), metres, in the world frame",
         "with **no alignment** (the beacon coordinates define W; nothing is fitted to GT).",

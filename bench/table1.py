@@ -1,6 +1,6 @@
 """Reproduce the paper's Table 1 (anchor detection in N, Eq. 7-12) and test the joint mode.
 
-    .venv/bin/python bench/table1.py            # 500 runs, writes bench/results/table1.md + PNG
+    python -m bench.table1            # 500 runs, writes bench/results/table1.md + PNG
 
 Part 1 is the paper's setting: a station at (20, -20) m in N, ranging sigma 1 m, VO error 1 % of
 each translation as a random walk, 500 instances; the polar estimator (8 azimuth hypotheses,
@@ -24,10 +24,6 @@ from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
-
-# bench/factors.py (another benchmark) would shadow the factors package when run from here
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
 from factors import anchor_crlb, estimate_anchor, trilaterate  # noqa: E402
 from factors import simulate as sim  # noqa: E402
@@ -381,7 +377,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
-    command = ".venv/bin/python bench/table1.py" + "".join(
+    command = "python -m bench.table1" + "".join(
         f" {a}" for a in (argv if argv is not None else sys.argv[1:])
     )
     args.out.mkdir(parents=True, exist_ok=True)

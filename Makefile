@@ -24,7 +24,7 @@ test: lint
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)
-	$(BIN)/python bench/factors.py
+	$(BIN)/python -m bench.factors
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -41,7 +41,7 @@ from frontend_vo.render import (  # noqa: E402
 )
 from frontend_vo.rig import StereoRig, kitti_like_rig, wvga_rig  # noqa: E402
 from frontend_vo.stereo_match import StereoMatchConfig, match_stereo  # noqa: E402
-from frontend_vo.vo import StereoVO, TrackStatus  # noqa: E402
+from frontend_vo.vo import StereoVO, TrackStatus, VOConfig  # noqa: E402
 
 cv2.setNumThreads(1)
 
@@ -129,6 +129,7 @@ def _stitch(vo: StereoVO, gt_by_t: dict[float, np.ndarray]) -> tuple[np.ndarray,
 def run_sequence(rig: StereoRig, path, spec: SequenceSpec, low_texture=None, seed: int = 1):
     scene = build_street_scene(path, seed=seed, low_texture=low_texture)
     vo = StereoVO(rig)
+    vo_nw = StereoVO(rig, VOConfig(use_window=False))
     base = OpenCVBaseline(rig)
     ours_t: dict[str, float] = {}
     ours_s = base_s = 0.0
@@ -148,6 +149,7 @@ def run_sequence(rig: StereoRig, path, spec: SequenceSpec, low_texture=None, see
             ours_t[k] = ours_t.get(k, 0.0) + v
         lost += res.status is TrackStatus.LOST
         skipped += res.status is TrackStatus.SKIPPED
+        vo_nw.track(fr.left, fr.right, fr.t)
         t0 = time.perf_counter()
         base_est.append(base.track(fr.left, fr.right))
         base_s += time.perf_counter() - t0
@@ -155,6 +157,9 @@ def run_sequence(rig: StereoRig, path, spec: SequenceSpec, low_texture=None, see
         t_r = time.perf_counter()
     est, gt = _stitch(vo, gt_by_t)
     ours = RunResult("ours", est, gt, n, ours_s, ours_t, vo.session + 1, lost, skipped)
+    e2, g2 = _stitch(vo_nw, gt_by_t)
+    ours.notes.append(_fmt(drift_metrics(e2, g2).t_rel))
+    ours.notes.append(_fmt(drift_metrics(e2, g2).ate))
     bl = RunResult("baseline", np.array(base_est), np.array(gt_all), n, base_s, base.timings)
     return ours, bl, render_s
 
@@ -167,8 +172,8 @@ def accuracy_table(rows: list[tuple[str, str, RunResult, RunResult]]) -> list[st
     out = [
         "| rig | sequence | length m | ours t_rel % | base t_rel % | ours r_rel deg/100m "
         "| base r_rel deg/100m | ours end % | base end % | ours ATE m | base ATE m "
-        "| ATE vs base | sessions | skipped/lost frames |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| ATE vs base | sessions | skipped/lost frames | no-window t_rel % / ATE m |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for rig, seq, o, b in rows:
         mo = drift_metrics(o.est, o.gt)
@@ -178,7 +183,7 @@ def accuracy_table(rows: list[tuple[str, str, RunResult, RunResult]]) -> list[st
             f"| {rig} | {seq} | {mo.length:.0f} | {_fmt(mo.t_rel)} | {_fmt(mb.t_rel)} "
             f"| {_fmt(mo.r_rel, 3)} | {_fmt(mb.r_rel, 3)} | {_fmt(mo.end_pct)} "
             f"| {_fmt(mb.end_pct)} | {_fmt(mo.ate)} | {_fmt(mb.ate)} | {red:+.0f} % "
-            f"| {o.sessions} | {o.skipped_frames}/{o.lost_frames} |"
+            f"| {o.sessions} | {o.skipped_frames}/{o.lost_frames} | {' / '.join(o.notes)} |"
         )
     return out
 
@@ -237,6 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="60-frame sequences (smoke test)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "vo.md"))
     ap.add_argument("--rigs", default="kitti_like,wvga")
+    ap.add_argument("--no-hard", action="store_true", help="skip the hard-condition runs")
     args = ap.parse_args(argv)
     max_frames = 60 if args.quick else None
     rigs = {"kitti_like": kitti_like_rig(), "wvga": wvga_rig()}
@@ -258,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
             if pname == "straight":
                 speed.append((rname, o, b))
             print(accuracy_table([acc[-1]])[-1], flush=True)
-        for pname in ("curved", "loop"):
+        for pname in () if args.no_hard else ("curved", "loop"):
             o, b, rs = run_sequence(rig, paths[pname], hard, low_texture=(150.0, 190.0), seed=3)
             render_total += rs
             hard_rows.append((rname, pname + " (hard)", o, b))

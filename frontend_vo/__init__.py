@@ -1,0 +1,50 @@
+"""Stereo visual odometry front end of singlelink (paper Eq. 1-5).
+
+Rectified stereo image pairs, or stereo feature observations from another stack, in; planar
+keyframe poses ``(x, y, phi)`` in the session's navigation frame N with the covariance of each
+keyframe-to-keyframe motion out.
+
+Public API::
+
+    from frontend_vo import StereoRig, StereoVO, TrackStatus
+    vo = StereoVO(StereoRig.load("rig.yaml"))
+    result = vo.track(left, right, t)          # rectified images, t in seconds
+    result = vo.track_features(rows, t)        # rows (n, 4): track_id, u_left, u_right, v (px)
+    vo.keyframes                               # list[Keyframe]
+
+See :mod:`frontend_vo.rig` for the frames and the calibration file format.
+"""
+
+from . import se2
+from .bundle import BundleResult, planar_bundle_adjust
+from .evaluate import DriftMetrics, drift_metrics
+from .pose_solver import PoseEstimate, SolverConfig, estimate_planar_motion, project_planar
+from .rig import StereoRig, kitti_like_rig, planar_to_pose3, wvga_rig
+from .stereo_match import StereoMatchConfig, match_stereo, refine_disparity
+from .vo import Keyframe, StereoVO, TrackResult, TrackStatus, VOConfig
+from .window import SlidingWindow, WindowConfig
+
+__all__ = [
+    "BundleResult",
+    "DriftMetrics",
+    "Keyframe",
+    "PoseEstimate",
+    "SlidingWindow",
+    "SolverConfig",
+    "StereoMatchConfig",
+    "StereoRig",
+    "StereoVO",
+    "TrackResult",
+    "TrackStatus",
+    "VOConfig",
+    "WindowConfig",
+    "drift_metrics",
+    "estimate_planar_motion",
+    "kitti_like_rig",
+    "match_stereo",
+    "planar_bundle_adjust",
+    "planar_to_pose3",
+    "project_planar",
+    "refine_disparity",
+    "wvga_rig",
+]

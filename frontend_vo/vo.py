@@ -106,12 +106,12 @@ class VOConfig:
     max_features: int = 500
     grid: tuple[int, int] = (12, 4)
     fast_threshold: int = 10
-    min_depth: float = 2.0
+    min_depth: float = 3.5
     max_depth: float = 70.0
     min_init_points: int = 40
     min_inliers: int = 25
-    kf_inlier_ratio: float = 0.6
-    kf_min_inliers: int = 150
+    kf_inlier_ratio: float = 0.5
+    kf_min_inliers: int = 100
     kf_max_translation: float = 5.0
     kf_max_rotation: float = math.radians(10.0)
     max_skipped: int = 2
@@ -211,6 +211,7 @@ class StereoVO:
                 f"image size {L.shape[1]}x{L.shape[0]} does not match the rig "
                 f"({self.rig.width}x{self.rig.height})"
             )
+        self._t_in = t
         self.frame_index += 1
         if self._mode != "images":
             self.reset()
@@ -276,6 +277,7 @@ class StereoVO:
         tic = time.perf_counter()
         t = self._check_time(t)
         rows = self._check_rows(observations)
+        self._t_in = t
         self.frame_index += 1
         if self._mode != "features":
             self.reset()
@@ -309,7 +311,6 @@ class StereoVO:
             raise ValueError("time t must be finite")
         if self._t_in is not None and t <= self._t_in:
             raise ValueError(f"time must increase: got t={t} after t={self._t_in}")
-        self._t_in = t
         return t
 
     @staticmethod
@@ -445,6 +446,7 @@ class StereoVO:
             n = 0 if est is None else est.n_inliers
             return self._fail(t, f"too few inliers for a pose ({n})", timings)
         self._last_inliers = est.inliers
+        self._last_est = est
         delta = est.delta
         pose = se2.compose(ref.kf.pose_n, delta)
         prev_pose, prev_t = self._last_pose, self._last_t

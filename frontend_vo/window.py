@@ -1,12 +1,15 @@
-"""Sliding-window refinement of recent keyframe poses and points with GTSAM stereo factors.
+"""Sliding-window refinement of recent keyframe poses and points (planar bundle adjustment).
 
-Each keyframe contributes ``gtsam.GenericStereoFactor3D`` measurements ``[u_L, u_R, v]`` (Eq. 4,
-isotropic ``pixel_sigma``, Huber kernel) of the points it shares with other keyframes in the
-window. Keyframe variables are body poses (``gtsam.Pose3`` with the camera mounting as
-``body_P_sensor``) held to the ground plane by a prior that is tight on height, roll and pitch
-and free in x, y and yaw, so the window solves the planar problem of Eq. 5 jointly over poses
-and points (a small bundle adjustment). The oldest keyframe in the window is held fixed, which
-fixes the gauge; everything older has left the window and is final.
+Each keyframe contributes its stereo measurements ``[u_L, u_R, v]`` (Eq. 4, isotropic
+``pixel_sigma``, Huber kernel) of the points it shares with other keyframes in the window; poses
+have the three planar parameters of Eq. 3 and points three coordinates in N, solved jointly by
+:func:`frontend_vo.bundle.planar_bundle_adjust` (Eq. 5 over several keyframes). The oldest
+keyframe in the window is held fixed, which fixes the gauge; everything older has left the
+window and is final.
+
+(GTSAM's ``GenericStereoFactor3D`` on ``Pose3`` with a planar prior gives the same optimum but
+was about 10x slower here per window and needs the planarity as a soft prior; the dedicated
+3-parameter solver keeps the motion exactly planar.)
 """
 
 from __future__ import annotations
@@ -14,15 +17,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import gtsam
 import numpy as np
 
+from .bundle import planar_bundle_adjust
 from .rig import StereoRig
 
 __all__ = ["SlidingWindow", "WindowConfig"]
-
-X = gtsam.symbol_shorthand.X
-L = gtsam.symbol_shorthand.L
 
 
 @dataclass(frozen=True)
@@ -51,15 +51,6 @@ class SlidingWindow:
     config: WindowConfig = field(default_factory=WindowConfig)
 
     def __post_init__(self) -> None:
-        r = self.rig
-        self._K = gtsam.Cal3_S2Stereo(r.fx, r.fy, 0.0, r.cx, r.cy, r.baseline)
-        self._body_P_cam = gtsam.Pose3(self.rig.T_BC)
-        base = gtsam.noiseModel.Isotropic.Sigma(3, r.pixel_sigma)
-        self._noise = gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Huber.Create(self.config.huber), base
-        )
-        self._planar = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-4, 1e-4, 1e3, 1e3, 1e3, 1e-4]))
-        self._fixed = gtsam.noiseModel.Constrained.All(6)
         self._kfs: list[_Kf] = []
         self.landmarks: dict[int, np.ndarray] = {}
 
@@ -98,13 +89,6 @@ class SlidingWindow:
         if len(shared) > self.config.max_points:
             shared = sorted(shared, key=lambda i: -count[i])[: self.config.max_points]
         shared_set = set(shared)
-        graph = gtsam.NonlinearFactorGraph()
-        values = gtsam.Values()
-        for n, kf in enumerate(self._kfs):
-            p = gtsam.Pose3(_pose3(kf.pose))
-            values.insert(X(kf.kf_id), p)
-            noise = self._fixed if n == 0 else self._planar
-            graph.add(gtsam.PriorFactorPose3(X(kf.kf_id), p, noise))
         # Initialise new points from the most recent keyframe that saw them.
         for kf in reversed(self._kfs):
             T = self._cam_to_n(kf.pose)
@@ -114,34 +98,30 @@ class SlidingWindow:
                 i = int(i)
                 if i in shared_set and i not in self.landmarks and np.isfinite(xn).all():
                     self.landmarks[i] = xn
-        for i in shared:
-            if i in self.landmarks:
-                values.insert(L(i), gtsam.Point3(self.landmarks[i]))
-        for kf in self._kfs:
+        pids = [i for i in shared if i in self.landmarks]
+        col = {i: j for j, i in enumerate(pids)}
+        kidx, jidx, obs = [], [], []
+        for k, kf in enumerate(self._kfs):
             for i, o in zip(kf.ids, kf.obs, strict=True):
-                i = int(i)
-                if i in shared_set and i in self.landmarks:
-                    graph.add(
-                        gtsam.GenericStereoFactor3D(
-                            gtsam.StereoPoint2(o[0], o[1], o[2]), self._noise, X(kf.kf_id),
-                            L(i), self._K, self._body_P_cam,
-                        )
-                    )  # fmt: skip
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(self.config.iterations)
-        try:
-            result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-        except RuntimeError:
+                j = col.get(int(i))
+                if j is not None:
+                    kidx.append(k)
+                    jidx.append(j)
+                    obs.append(o)
+        poses = np.array([kf.pose for kf in self._kfs])
+        points = np.array([self.landmarks[i] for i in pids])
+        res = planar_bundle_adjust(
+            self.rig, poses, points, np.array(kidx), np.array(jidx), np.array(obs),
+            n_fixed=1, iterations=self.config.iterations, huber=self.config.huber,
+        )  # fmt: skip
+        if not np.all(np.isfinite(res.poses)):
             return {kf.kf_id: kf.pose for kf in self._kfs}
         out: dict[int, np.ndarray] = {}
-        for kf in self._kfs:
-            p = result.atPose3(X(kf.kf_id))
-            t = p.translation()
-            kf.pose = np.array([t[0], t[1], p.rotation().yaw()])
+        for kf, p in zip(self._kfs, res.poses, strict=True):
+            kf.pose = p.copy()
             out[kf.kf_id] = kf.pose
-        for i in shared:
-            if i in self.landmarks:
-                self.landmarks[i] = np.asarray(result.atPoint3(L(i)), float)
+        for i, x in zip(pids, res.points, strict=True):
+            self.landmarks[i] = x
         return out
 
 

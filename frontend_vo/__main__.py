@@ -1,0 +1,5 @@
+"""``python -m frontend_vo``: see :mod:`frontend_vo.cli`."""
+
+from .cli import main
+
+raise SystemExit(main())

@@ -46,5 +46,6 @@ __all__ = [
     "planar_to_pose3",
     "project_planar",
     "refine_disparity",
+    "se2",
     "wvga_rig",
 ]

@@ -127,8 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         with open(args.out, "w") as fh:
             k = write_tum(vo, fh)
     print(
-        f"{n} frames, {k} keyframes, {vo.session + 1} sessions, {skipped} skipped, "
-        f"{lost} lost",
+        f"{n} frames, {k} keyframes, {vo.session + 1} sessions, {skipped} skipped, {lost} lost",
         file=sys.stderr,
     )
     return 0

@@ -30,11 +30,11 @@ __all__ = ["PoseEstimate", "project_planar", "estimate_planar_motion", "SolverCo
 class SolverConfig:
     """RANSAC / refinement settings; thresholds in px."""
 
-    ransac_iterations: int = 200
+    ransac_iterations: int = 100
     inlier_threshold: float = 2.0
     huber: float = 1.5
-    gn_iterations: int = 6
-    ba_iterations: int = 4
+    gn_iterations: int = 4
+    ba_iterations: int = 3
     min_inliers: int = 12
 
 

@@ -32,5 +32,5 @@ def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def scale_motion(d: np.ndarray, f: float) -> np.ndarray:
-    """First-order scaling of a small relative motion by ``f`` (for constant-velocity prediction)."""
+    """First-order scaling of a small relative motion by ``f`` (constant-velocity prediction)."""
     return np.array([d[0] * f, d[1] * f, wrap(d[2] * f)])

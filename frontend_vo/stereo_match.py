@@ -24,6 +24,7 @@ class StereoMatchConfig:
     d_min: float = 1.0
     d_max: float = 128.0
     patch: int = 9
+    refine_patch: int = 13
     min_zncc: float = 0.75
     uniqueness: float = 0.03
     lr_tolerance: float = 1.0
@@ -89,7 +90,6 @@ def match_stereo(
         return disp, np.zeros(0, bool)
     h, w = left.shape
     r = cfg.patch // 2
-    p = 2 * r + 1
     u = np.round(pts[:, 0]).astype(np.int64)
     v = np.round(pts[:, 1]).astype(np.int64)
     inside = (u >= r) & (u < w - r) & (v >= r) & (v < h - r)
@@ -118,7 +118,7 @@ def match_stereo(
     bb = np.argmax(back, axis=1)
     ok &= np.abs(bb - b0) <= cfg.lr_tolerance
     # 1-D Lucas-Kanade refinement of the disparity on gain/offset-normalised patches.
-    d_ref = _lk_refine(left, right, pts, d_sub, ok, r, cfg.lk_iterations)
+    d_ref = _lk_refine(left, right, pts, d_sub, ok, cfg.refine_patch // 2, cfg.lk_iterations)
     ok &= np.abs(d_ref - d_sub) < 1.0
     ok &= (d_ref >= cfg.d_min) & (d_ref <= cfg.d_max)
     disp[ok] = d_ref[ok]
@@ -162,35 +162,46 @@ def _lk_refine_zncc(
     sel = np.nonzero(ok)[0]
     if len(sel) == 0 or iters <= 0:
         return d, zn
-    lf = left.astype(np.float32)
-    rf = right.astype(np.float32)
-    rgx = np.zeros_like(rf)
-    rgx[:, 1:-1] = 0.5 * (rf[:, 2:] - rf[:, :-2])
-    offs = np.arange(-r, r + 1, dtype=np.float64)
+    # Only the rows the patches touch are converted to float (fast for sparse features).
+    h = right.shape[0]
+    y_lo = max(int(np.floor(pts[sel, 1].min())) - r - 2, 0)
+    y_hi = min(int(np.ceil(pts[sel, 1].max())) + r + 3, h)
+    lf = left[y_lo:y_hi].astype(np.float32)
+    rf = right[y_lo:y_hi].astype(np.float32)
+    rgx = cv2.Sobel(rf, cv2.CV_32F, 1, 0, ksize=1, scale=0.5, borderType=cv2.BORDER_REPLICATE)
+    rboth = cv2.merge([rf, rgx])
+    offs = np.arange(-r, r + 1, dtype=np.float32)
     ox, oy = np.meshgrid(offs, offs)
     ox, oy = ox.ravel(), oy.ravel()
-    xl = pts[sel, 0, None].astype(np.float64) + ox[None, :]
-    yl = pts[sel, 1, None].astype(np.float64) + oy[None, :]
-    L = _sample(lf, xl, yl)
+    xl = pts[sel, 0, None].astype(np.float32) + ox[None, :]
+    yl = pts[sel, 1, None].astype(np.float32) - y_lo + oy[None, :]
+    L = _sample32(lf, xl, yl)
     L = (L - L.mean(axis=1, keepdims=True)) / (L.std(axis=1, keepdims=True) + 1e-6)
-    ds = d[sel].astype(np.float64)
+    ds = d[sel].astype(np.float32)
+    npx = np.float32(L.shape[1])
     for _ in range(iters):
-        xr = xl - ds[:, None]
-        R = _sample(rf, xr, yl)
-        gx = _sample(rgx, xr, yl)
-        mu, sd = R.mean(axis=1, keepdims=True), R.std(axis=1, keepdims=True) + 1e-6
+        both = _sample32(rboth, xl - ds[:, None], yl)
+        R, gx = both[..., 0], both[..., 1]
+        mu = R.mean(axis=1, keepdims=True)
+        sd = np.sqrt(np.maximum((R * R).mean(axis=1, keepdims=True) - mu * mu, 0)) + 1e-6
         Rn = (R - mu) / sd
         G = gx / sd
         G = G - G.mean(axis=1, keepdims=True)
         e = Rn - L
         # d(Rn)/d(ds) = -G  =>  step = sum(G e) / sum(G G)
-        step = (G * e).sum(axis=1) / np.maximum((G * G).sum(axis=1), 1e-9)
+        step = np.einsum("ij,ij->i", G, e) / np.maximum(np.einsum("ij,ij->i", G, G), 1e-9)
         ds = ds + np.clip(step, -max_step, max_step)
-    R = _sample(rf, xl - ds[:, None], yl)
-    Rn = (R - R.mean(axis=1, keepdims=True)) / (R.std(axis=1, keepdims=True) + 1e-6)
+    R = _sample32(rf, xl - ds[:, None], yl)
+    mu = R.mean(axis=1, keepdims=True)
+    sd = np.sqrt(np.maximum((R * R).mean(axis=1, keepdims=True) - mu * mu, 0)) + 1e-6
     d[sel] = ds
-    zn[sel] = (Rn * L).mean(axis=1)
+    zn[sel] = np.einsum("ij,ij->i", (R - mu) / sd, L) / npx
     return d, zn
+
+
+def _sample32(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear float32 samples (edge-replicated); x, y are (n, p*p) float32 maps."""
+    return cv2.remap(img, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
 def refine_disparity(
@@ -199,7 +210,7 @@ def refine_disparity(
     pts: np.ndarray,
     d0: np.ndarray,
     config: StereoMatchConfig | None = None,
-    iterations: int = 6,
+    iterations: int = 4,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Refine known approximate disparities ``d0`` (px) of left features ``pts`` (n, 2).
 
@@ -211,7 +222,7 @@ def refine_disparity(
     pts = np.asarray(pts, np.float32).reshape(-1, 2)
     d0 = np.asarray(d0, float)
     h, w = left.shape
-    r = cfg.patch // 2
+    r = cfg.refine_patch // 2
     ok = np.isfinite(d0) & (pts[:, 0] >= r) & (pts[:, 0] < w - r) & (pts[:, 1] >= r)
     ok &= pts[:, 1] < h - r
     d, zn = _lk_refine_zncc(left, right, pts, np.where(ok, d0, 0.0), ok, r, iterations, 1.0)

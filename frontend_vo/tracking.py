@@ -14,7 +14,7 @@ __all__ = ["KltConfig", "build_pyramid", "klt_track"]
 class KltConfig:
     """KLT settings: window (px), pyramid levels, and the forward-backward tolerance (px)."""
 
-    window: int = 15
+    window: int = 11
     levels: int = 3
     iterations: int = 20
     epsilon: float = 0.01

@@ -26,7 +26,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
@@ -41,7 +41,7 @@ from .window import SlidingWindow, WindowConfig
 __all__ = ["StereoVO", "VOConfig", "Keyframe", "TrackResult", "TrackStatus"]
 
 
-class TrackStatus(str, Enum):
+class TrackStatus(StrEnum):
     """Outcome of one :meth:`StereoVO.track` / :meth:`StereoVO.track_features` call."""
 
     INITIALISED = "initialised"  #: first keyframe of a new session (pose (0, 0, 0) in its N)
@@ -164,6 +164,7 @@ class StereoVO:
             d_min=fb / cfg.max_depth,
             d_max=min(fb / cfg.min_depth, rig.width / 3),
             patch=cfg.stereo.patch,
+            refine_patch=cfg.stereo.refine_patch,
             min_zncc=cfg.stereo.min_zncc,
             uniqueness=cfg.stereo.uniqueness,
             lr_tolerance=cfg.stereo.lr_tolerance,

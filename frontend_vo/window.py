@@ -30,9 +30,9 @@ class WindowConfig:
     """Window size (keyframes), LM iterations and the robust kernel width (in sigmas)."""
 
     size: int = 6
-    iterations: int = 6
+    iterations: int = 4
     huber: float = 1.345
-    max_points: int = 600
+    max_points: int = 400
 
 
 @dataclass

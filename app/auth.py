@@ -23,7 +23,7 @@ class Unauthorized(ProblemError):
         super().__init__(401, detail)
 
 
-def tenant(
+async def tenant(
     request: Request,
     bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
     api_key: Annotated[str | None, Depends(_api_key)],

@@ -9,13 +9,17 @@ PostgreSQL: write transactions lock the session row (``SELECT ... FOR UPDATE``).
 
 from __future__ import annotations
 
+import fcntl
+import os
+import threading
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from pathlib import Path
+from typing import Any
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Engine, create_engine, event, make_url
 from sqlalchemy.orm import Session as OrmSession
 from sqlalchemy.orm import sessionmaker
 
@@ -38,6 +42,12 @@ class Database:
             _configure_sqlite(self.engine, sqlite_synchronous)
         else:
             self.engine = create_engine(url, pool_size=10, max_overflow=20, pool_pre_ping=True)
+        # SQLite has one writer at a time; queueing writers on a lock (threads of this process,
+        # then other processes through a lock file) avoids SQLite's busy-wait back-off, which
+        # sleeps up to 100 ms at a time
+        self._write_lock: AbstractContextManager[Any] = (
+            _SqliteWriteLock(url) if self.is_sqlite else nullcontext()
+        )
         writer = self.engine.execution_options(singlelink_write=True)
         self._read = sessionmaker(self.engine, expire_on_commit=False)
         self._write = sessionmaker(writer, expire_on_commit=False)
@@ -51,7 +61,7 @@ class Database:
     @contextmanager
     def write(self) -> Iterator[OrmSession]:
         """A write transaction, committed on normal exit and rolled back on an exception."""
-        with self._write() as session, session.begin():
+        with self._write_lock, self._write() as session, session.begin():
             yield session
 
     def migrate(self) -> None:
@@ -63,6 +73,34 @@ class Database:
 
     def dispose(self) -> None:
         self.engine.dispose()
+
+
+class _SqliteWriteLock:
+    """A thread lock plus an ``flock`` on ``<database>.writelock`` (shared by processes)."""
+
+    def __init__(self, url: str) -> None:
+        self._thread_lock = threading.Lock()
+        path = make_url(url).database
+        self._path = f"{path}.writelock" if path and path != ":memory:" else None
+        self._fd: int | None = None
+
+    def __enter__(self) -> None:
+        self._thread_lock.acquire()
+        if self._path is not None:
+            try:
+                if self._fd is None:
+                    self._fd = os.open(self._path, os.O_RDWR | os.O_CREAT, 0o644)
+                fcntl.flock(self._fd, fcntl.LOCK_EX)
+            except BaseException:
+                self._thread_lock.release()
+                raise
+
+    def __exit__(self, *_exc: object) -> None:
+        try:
+            if self._fd is not None:
+                fcntl.flock(self._fd, fcntl.LOCK_UN)
+        finally:
+            self._thread_lock.release()
 
 
 def alembic_config(url: str) -> Config:

@@ -136,4 +136,4 @@ class Estimate(Base):
     solve_ms: Mapped[float] = mapped_column(Float)
     status: Mapped[str] = mapped_column(String(16))
     summary_json: Mapped[str] = mapped_column(Text)
-    trajectory_json: Mapped[str] = mapped_column(Text)
+    trajectory_json: Mapped[str] = mapped_column(Text, deferred=True)  # big: loaded on demand

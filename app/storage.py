@@ -252,7 +252,14 @@ def ingest_batch(
         return BatchResult(existing, True, session.estimated_seq >= existing.seq)
     check_times(session, [r["t"] for r in rows], field)
     if kind == "ranges":
-        known = {s.station_id for s in list_stations(db, tenant)}
+        wanted = {r["station_id"] for r in rows}
+        known = set(
+            db.scalars(
+                select(m.Station.station_id).where(
+                    m.Station.tenant == tenant, m.Station.station_id.in_(wanted)
+                )
+            )
+        )
         for i, r in enumerate(rows):
             if r["station_id"] not in known:
                 raise invalid(
@@ -353,7 +360,43 @@ def load_log(
 
 
 def get_estimate(db: OrmSession, session_id: str) -> m.Estimate | None:
+    """The stored estimate without its (large) trajectory."""
     return db.get(m.Estimate, session_id)
+
+
+def get_trajectory_json(db: OrmSession, session_id: str) -> str | None:
+    q = select(m.Estimate.trajectory_json).where(m.Estimate.session_id == session_id)
+    return db.scalar(q)
+
+
+@dataclass(frozen=True)
+class PoseRow:
+    """What GET /pose needs, read in one query."""
+
+    session_id: str
+    latest_log_seq: int
+    log_seq: int | None
+    computed_at: float | None
+    summary_json: str | None
+
+
+def latest_pose_row(db: OrmSession, tenant: str, vehicle_id: str) -> PoseRow | None:
+    """The vehicle's newest session and its stored estimate summary (one query), or None."""
+    q = (
+        select(
+            m.Session.session_id,
+            m.Session.log_seq,
+            m.Estimate.log_seq,
+            m.Estimate.computed_at,
+            m.Estimate.summary_json,
+        )
+        .outerjoin(m.Estimate, m.Estimate.session_id == m.Session.session_id)
+        .where(m.Session.tenant == tenant, m.Session.vehicle_id == vehicle_id)
+        .order_by(m.Session.created_at.desc(), m.Session.session_id.desc())
+        .limit(1)
+    )
+    row = db.execute(q).first()
+    return PoseRow(*row) if row is not None else None
 
 
 def store_estimate(

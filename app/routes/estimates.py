@@ -19,17 +19,37 @@ router = APIRouter(prefix="/v1/sessions", tags=["estimates"])
 
 
 def estimate_meta(
-    session: m.Session, estimate: m.Estimate | None, now: float
+    session_id: str,
+    latest_log_seq: int,
+    log_seq: int | None,
+    computed_at: float | None,
+    summary_json: str | None,
+    now: float,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     """The common estimate fields (log_seq, age) and the stored summary ({} before any)."""
     meta = {
-        "session_id": session.session_id,
-        "log_seq": estimate.log_seq if estimate else 0,
-        "latest_log_seq": session.log_seq,
-        "computed_at": estimate.computed_at if estimate else None,
-        "age_s": max(0.0, now - estimate.computed_at) if estimate else None,
+        "session_id": session_id,
+        "log_seq": log_seq or 0,
+        "latest_log_seq": latest_log_seq,
+        "computed_at": computed_at,
+        "age_s": max(0.0, now - computed_at) if computed_at is not None else None,
     }
-    return meta, json.loads(estimate.summary_json) if estimate else {}
+    return meta, json.loads(summary_json) if summary_json else {}
+
+
+def _meta(
+    session: m.Session, estimate: m.Estimate | None, now: float
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    if estimate is None:
+        return estimate_meta(session.session_id, session.log_seq, None, None, None, now)
+    return estimate_meta(
+        session.session_id,
+        session.log_seq,
+        estimate.log_seq,
+        estimate.computed_at,
+        estimate.summary_json,
+        now,
+    )
 
 
 def _load(db: DB, tenant: str, session_id: str) -> tuple[m.Session, m.Estimate | None]:
@@ -46,7 +66,7 @@ def _load(db: DB, tenant: str, session_id: str) -> tuple[m.Session, m.Estimate |
 )
 def get_estimate(session_id: SessionId, db: DB, tenant: Tenant) -> EstimateSummaryOut:
     session, estimate = _load(db, tenant, session_id)
-    meta, summary = estimate_meta(session, estimate, time.time())
+    meta, summary = _meta(session, estimate, time.time())
     return EstimateSummaryOut(
         **meta,
         status=summary.get("status", "no_fix"),
@@ -70,7 +90,7 @@ def get_estimate(session_id: SessionId, db: DB, tenant: Tenant) -> EstimateSumma
 )
 def get_anchors(session_id: SessionId, db: DB, tenant: Tenant) -> AnchorsOut:
     session, estimate = _load(db, tenant, session_id)
-    meta, summary = estimate_meta(session, estimate, time.time())
+    meta, summary = _meta(session, estimate, time.time())
     return AnchorsOut(**meta, anchors=[AnchorOut(**a) for a in summary.get("anchors", [])])
 
 
@@ -85,7 +105,7 @@ _NO_TRANSFORM = {"status": "no_fix", "rotation": None, "translation": None, "cov
 )
 def get_transform(session_id: SessionId, db: DB, tenant: Tenant) -> TransformOut:
     session, estimate = _load(db, tenant, session_id)
-    meta, summary = estimate_meta(session, estimate, time.time())
+    meta, summary = _meta(session, estimate, time.time())
     transform = {"stations": [], **_NO_TRANSFORM, **summary.get("transform", {})}
     return TransformOut(**meta, **transform)
 
@@ -118,9 +138,12 @@ def get_trajectory(
     frame: Literal["world", "nav"] = Query("world", description="world: W; nav: the session's N."),
     format: Literal["json", "tum"] = Query("json", description="json, or TUM text for evo."),
 ) -> Any:
-    session, estimate = _load(db, tenant, session_id)
-    meta, summary = estimate_meta(session, estimate, time.time())
-    stored = json.loads(estimate.trajectory_json) if estimate else {}
+    with db.read() as s:
+        session = storage.get_session(s, tenant, session_id)
+        estimate = storage.get_estimate(s, session_id)
+        text = storage.get_trajectory_json(s, session_id) if estimate else None
+    meta, summary = _meta(session, estimate, time.time())
+    stored = json.loads(text) if text else {}
     times = stored.get("times") or []
     if frame == "world":
         poses = stored.get("world") or []

@@ -95,14 +95,19 @@ def list_sessions(vehicle_id: VehicleId, db: DB, tenant: Tenant) -> SessionList:
     responses=problems(404),
 )
 def get_vehicle_pose(vehicle_id: VehicleId, db: DB, tenant: Tenant) -> PoseOut:
-    now = time.time()
     with db.read() as s:
-        storage.get_vehicle(s, tenant, vehicle_id)
-        session = storage.latest_session(s, tenant, vehicle_id)
-        if session is None:
+        row = storage.latest_pose_row(s, tenant, vehicle_id)
+        if row is None:
+            storage.get_vehicle(s, tenant, vehicle_id)  # 404 for an unknown vehicle first
             raise storage.not_found(f"session of vehicle {vehicle_id!r}")
-        estimate = storage.get_estimate(s, session.session_id)
-    meta, summary = estimate_meta(session, estimate, now)
+    meta, summary = estimate_meta(
+        row.session_id,
+        row.latest_log_seq,
+        row.log_seq,
+        row.computed_at,
+        row.summary_json,
+        time.time(),
+    )
     current = summary.get("current") or {}
     ambiguity = current.get("ambiguity")
     return PoseOut(

@@ -1,0 +1,337 @@
+"""Service load benchmark: N simulated vehicles post 10 Hz keyframes and ranges in 1 s batches
+over loopback HTTP to uvicorn on SQLite, while one reader per vehicle polls ``/pose`` at 1 Hz.
+
+Measures sustained ingest (measurements/s), POST and GET latency (p50/p99), the estimate lag
+(from a batch's acknowledgement to the stored estimate that reflects it, on the server's own
+``computed_at`` clock) and the CPU the server (and worker) processes used. Writes
+``bench/results/service.md``.
+
+    python bench/service.py                      # 10 and 100 vehicles, 60 s each
+    python bench/service.py --vehicles 100 --duration 30 --workers process
+
+Every vehicle drives ``factors.simulate.two_station_drive`` (0.2 m keyframes at 2 m/s = 10 Hz,
+two stations, single link), one session per drive, drives back to back; vehicle starts are
+staggered over the first 20 s so that the fleet is spread over the drive's phases.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from app import replay  # noqa: E402
+from app.server import free_port  # noqa: E402
+from factors import simulate  # noqa: E402
+
+KEY = {"Authorization": "Bearer singlelink-dev-key"}
+STAGGER_S = 20.0
+
+
+@dataclass
+class Stats:
+    post_ms: list[float] = field(default_factory=list)
+    get_ms: list[float] = field(default_factory=list)
+    lag_s: list[float] = field(default_factory=list)
+    measurements: int = 0
+    post_errors: int = 0
+    get_errors: int = 0
+    behind_s: list[float] = field(default_factory=list)  # sender lateness vs its 1 s schedule
+
+
+@dataclass
+class VehicleState:
+    vehicle_id: str
+    # session -> (log_seq, ack wall time, acked inside the measured window)
+    acked: dict[str, list[tuple[int, float, bool]]] = field(default_factory=dict)
+    session_id: str | None = None
+
+
+def _drive_batches(seed: int) -> list[replay.Batch]:
+    drive = simulate.two_station_drive(seed, step_m=0.2)
+    rows = [(t, s, r, g) for (t, s, r), g in zip(drive.range_rows, drive.range_sigmas, strict=True)]
+    return list(replay.batches(drive.times, drive.vo_n, rows, 1.0))
+
+
+def _window_batches(batches: list[replay.Batch]) -> list[list[replay.Batch]]:
+    """Group a drive's batches by 1 s window (keyframes then ranges)."""
+    out: list[list[replay.Batch]] = []
+    last = None
+    for b in batches:
+        window = b.body["batch_id"][2:]
+        if window != last:
+            out.append([])
+            last = window
+        out[-1].append(b)
+    return out
+
+
+async def vehicle(
+    client: httpx.AsyncClient,
+    state: VehicleState,
+    index: int,
+    t0: float,
+    t_end: float,
+    t_measure: float,
+    stats: Stats,
+) -> None:
+    # staggered over the drive's phases, and at a random phase within the second (real
+    # vehicles are not synchronised; aligned ticks would make every batch arrive at once)
+    phase = np.random.default_rng(index).uniform(0.0, 1.0)
+    start = t0 + STAGGER_S * index / max(1, int(os.environ.get("BENCH_N", "1"))) + phase
+    await asyncio.sleep(max(0.0, start - time.monotonic()))
+    drive_no = 0
+    tick = time.monotonic()
+    while time.monotonic() < t_end:
+        windows = _window_batches(_DRIVES[(index + drive_no) % len(_DRIVES)])
+        r = await client.post(f"/v1/vehicles/{state.vehicle_id}/sessions", json={})
+        session_id = r.json()["session_id"]
+        state.session_id = session_id
+        state.acked[session_id] = []
+        for window in windows:
+            tick += 1.0
+            delay = tick - time.monotonic()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            now = time.monotonic()
+            if now >= t_end:
+                return
+            if now > t_measure:
+                stats.behind_s.append(max(0.0, -delay))
+            for b in window:
+                sent = time.perf_counter()
+                try:
+                    ack = await client.post(f"/v1/sessions/{session_id}/{b.path}", json=b.body)
+                    ack.raise_for_status()
+                except httpx.HTTPError:
+                    stats.post_errors += 1
+                    continue
+                took = time.perf_counter() - sent
+                measured = time.monotonic() > t_measure
+                state.acked[session_id].append((ack.json()["log_seq"], time.time(), measured))
+                if time.monotonic() > t_measure:
+                    stats.post_ms.append(1000.0 * took)
+                    stats.measurements += len(b.body.get("keyframes", b.body.get("ranges", [])))
+        drive_no += 1
+
+
+async def reader(
+    client: httpx.AsyncClient, state: VehicleState, t_end: float, t_measure: float, stats: Stats
+) -> None:
+    credited: dict[str, int] = {}
+    await asyncio.sleep(np.random.default_rng(hash(state.vehicle_id) % 2**32).uniform(0, 1))
+    while time.monotonic() < t_end:
+        next_at = time.monotonic() + 1.0
+        if state.session_id is not None:
+            sent = time.perf_counter()
+            try:
+                r = await client.get(f"/v1/vehicles/{state.vehicle_id}/pose")
+                r.raise_for_status()
+                pose = r.json()
+            except httpx.HTTPError:
+                stats.get_errors += 1
+                pose = None
+            took = time.perf_counter() - sent
+            if pose is not None and time.monotonic() > t_measure:
+                stats.get_ms.append(1000.0 * took)
+                sid = pose["session_id"]
+                done = credited.get(sid, 0)
+                for seq, t_ack, measured in state.acked.get(sid, []):
+                    if measured and done < seq <= pose["log_seq"] and pose["computed_at"]:
+                        stats.lag_s.append(max(0.0, pose["computed_at"] - t_ack))
+                credited[sid] = max(done, pose["log_seq"])
+        await asyncio.sleep(max(0.0, next_at - time.monotonic()))
+
+
+_DRIVES: list[list[replay.Batch]] = []
+
+
+def _cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+async def run_load(base_url: str, n: int, duration: float, warmup: float) -> Stats:
+    stats = Stats()
+    limits = httpx.Limits(max_connections=4 * n + 10, max_keepalive_connections=4 * n + 10)
+    async with httpx.AsyncClient(
+        base_url=base_url, headers=KEY, timeout=60.0, limits=limits
+    ) as client:
+        for sid, xy in _STATIONS.items():
+            (
+                await client.put(f"/v1/stations/{sid}", json={"x": xy[0], "y": xy[1]})
+            ).raise_for_status()
+        t0 = time.monotonic()
+        t_end, t_measure = t0 + duration, t0 + warmup
+        states = [VehicleState(f"veh-{i:04d}") for i in range(n)]
+        tasks = [vehicle(client, s, i, t0, t_end, t_measure, stats) for i, s in enumerate(states)]
+        tasks += [reader(client, s, t_end, t_measure, stats) for s in states]
+        await asyncio.gather(*tasks)
+    return stats
+
+
+_STATIONS: dict[str, tuple[float, float]] = {}
+
+
+def _start(cmd: list[str], env: dict[str, str]) -> subprocess.Popen:
+    return subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.DEVNULL)
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
+    except OSError:
+        return []
+    return [int(c) for c in text.split()]
+
+
+def _tree_cpu(pid: int) -> float:
+    return _cpu_seconds(pid) + sum(_tree_cpu(c) for c in _children(pid))
+
+
+def bench(
+    n: int, duration: float, warmup: float, workers: str, synchronous: str, api_workers: int
+) -> dict:
+    os.environ["BENCH_N"] = str(n)
+    with tempfile.TemporaryDirectory(prefix="singlelink-bench-") as tmp:
+        env = {
+            **os.environ,
+            "SINGLELINK_DATA_DIR": tmp,
+            "SINGLELINK_SQLITE_SYNCHRONOUS": synchronous,
+            "SINGLELINK_WORKER_THREADS": "1" if workers == "inprocess" else "0",
+            "SINGLELINK_WORKER_POLL_S": "0.2",
+        }
+        env.pop("DATABASE_URL", None)
+        port = free_port()
+        py = sys.executable
+        procs = [
+            _start(
+                [py, "-m", "app.cli", "serve", "--port", str(port), "--log-level", "warning"]
+                + ["--workers", str(api_workers)],
+                env,
+            )
+        ]
+        if workers == "process":
+            procs.append(_start([py, "-m", "app.cli", "worker", "--threads", "1"], env))
+        base = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                httpx.get(base + "/healthz").raise_for_status()
+                break
+            except httpx.HTTPError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+        time.sleep(1.0)  # let uvicorn's worker processes come up
+        cpu0 = [_tree_cpu(p.pid) for p in procs]
+        wall0, client0 = time.monotonic(), time.process_time()
+        stats = asyncio.run(run_load(base, n, duration, warmup))
+        wall = time.monotonic() - wall0
+        client_cpu = (time.process_time() - client0) / wall
+        cpu = [_tree_cpu(p.pid) - c for p, c in zip(procs, cpu0, strict=True)]
+        for p in procs:
+            p.terminate()
+            p.wait(30)
+    measured = duration - warmup
+    pct = lambda a, q: float(np.percentile(a, q)) if a else float("nan")  # noqa: E731
+    return {
+        "vehicles": n,
+        "workers": workers,
+        "api_workers": api_workers,
+        "synchronous": synchronous,
+        "duration_s": duration,
+        "ingest_per_s": stats.measurements / measured,
+        "post_p50": pct(stats.post_ms, 50),
+        "post_p99": pct(stats.post_ms, 99),
+        "get_p50": pct(stats.get_ms, 50),
+        "get_p99": pct(stats.get_ms, 99),
+        "lag_p50": pct(stats.lag_s, 50),
+        "lag_p99": pct(stats.lag_s, 99),
+        "lag_max": max(stats.lag_s) if stats.lag_s else float("nan"),
+        "behind_p99": pct(stats.behind_s, 99),
+        "posts": len(stats.post_ms),
+        "gets": len(stats.get_ms),
+        "errors": stats.post_errors + stats.get_errors,
+        "cpu_cores": [c / wall for c in cpu],
+        "client_cpu": client_cpu,
+    }
+
+
+def main() -> None:
+    global _STATIONS
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--vehicles", type=int, nargs="+", default=[10, 100])
+    parser.add_argument("--duration", type=float, default=60.0)
+    parser.add_argument("--warmup", type=float, default=20.0)
+    parser.add_argument("--workers", choices=["inprocess", "process"], default="inprocess")
+    parser.add_argument("--synchronous", choices=["FULL", "NORMAL"], default="FULL")
+    parser.add_argument("--api-workers", type=int, default=1, help="uvicorn worker processes")
+    parser.add_argument("--output", default=str(ROOT / "bench" / "results" / "service.md"))
+    parser.add_argument("--append", action="store_true", help="add rows to an existing table")
+    args = parser.parse_args()
+    # the drives' N-frame geometry is fixed and their ranges are taken in N, so one world
+    # placement of the two stations (seed 0's) is consistent with every drive
+    _STATIONS = simulate.two_station_drive(0, step_m=0.2).stations_w
+    _DRIVES[:] = [_drive_batches(seed) for seed in range(8)]
+    rows = []
+    for n in args.vehicles:
+        r = bench(n, args.duration, args.warmup, args.workers, args.synchronous, args.api_workers)
+        print(r, flush=True)
+        rows.append(r)
+    write(rows, args)
+
+
+HEADER = (
+    "| vehicles | worker | SQLite sync | ingest (meas./s) | POST p50 / p99 (ms) "
+    "| GET /pose p50 / p99 (ms) | estimate lag p50 / p99 / max (s) | sender behind p99 (s) "
+    "| errors | CPU cores (server, worker) |\n"
+    "|---:|---|---|---:|---|---|---|---:|---:|---|\n"
+)
+
+
+def _row(r: dict) -> str:
+    cpu = ", ".join(f"{c:.2f}" for c in r["cpu_cores"])
+    return (
+        f"| {r['vehicles']} | {r['workers']} | {r['synchronous']} | {r['ingest_per_s']:.0f} "
+        f"| {r['post_p50']:.1f} / {r['post_p99']:.1f} | {r['get_p50']:.1f} / {r['get_p99']:.1f} "
+        f"| {r['lag_p50']:.2f} / {r['lag_p99']:.2f} / {r['lag_max']:.2f} "
+        f"| {r['behind_p99']:.2f} | {r['errors']} | {cpu} |\n"
+    )
+
+
+def write(rows: list[dict], args: argparse.Namespace) -> None:
+    out = Path(args.output)
+    cmd = "python bench/service.py " + " ".join(sys.argv[1:])
+    body = "".join(_row(r) for r in rows)
+    if args.append and out.exists():
+        text = out.read_text()
+        marker = "<!-- rows -->\n"
+        text = text.replace(marker, body + marker) if marker in text else text + body
+        text += f"\nAlso: `{cmd}`\n"
+    else:
+        text = (
+            "# Service load: N vehicles, 10 Hz keyframes + ranges in 1 s batches, 1 Hz /pose\n\n"
+            f"Command: `{cmd}` (uvicorn on loopback, SQLite WAL; measured after a "
+            f"{args.warmup:.0f} s ramp-up, over {args.duration - args.warmup:.0f} s; the load "
+            "generator runs on the same 2 cores).\n\n" + HEADER + body + "<!-- rows -->\n"
+        )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

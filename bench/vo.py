@@ -111,6 +111,7 @@ class RunResult:
     lost_frames: int = 0
     skipped_frames: int = 0
     notes: list[str] = field(default_factory=list)
+    nees: float = float("nan")
 
 
 def _stitch(vo: StereoVO, gt_by_t: dict[float, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -124,6 +125,22 @@ def _stitch(vo: StereoVO, gt_by_t: dict[float, np.ndarray]) -> tuple[np.ndarray,
         est.append(se2.compose(anchor[kf.session], kf.pose_n))
         gt.append(g)
     return np.array(est), np.array(gt)
+
+
+def relative_nees(vo: StereoVO, gt_by_t: dict[float, np.ndarray]) -> float:
+    """Mean normalised estimation error squared of keyframe relative motions, divided by 3
+    (1 = the reported covariances match the actual errors)."""
+    vals = []
+    for a, b in zip(vo.keyframes[:-1], vo.keyframes[1:], strict=False):
+        if a.session != b.session:
+            continue
+        e = b.relative - se2.between(gt_by_t[a.t], gt_by_t[b.t])
+        e[2] = se2.wrap(e[2])
+        try:
+            vals.append(float(e @ np.linalg.solve(b.relative_cov, e)) / 3.0)
+        except np.linalg.LinAlgError:
+            continue
+    return float(np.mean(vals)) if vals else float("nan")
 
 
 def run_sequence(rig: StereoRig, path, spec: SequenceSpec, low_texture=None, seed: int = 1):
@@ -157,6 +174,7 @@ def run_sequence(rig: StereoRig, path, spec: SequenceSpec, low_texture=None, see
         t_r = time.perf_counter()
     est, gt = _stitch(vo, gt_by_t)
     ours = RunResult("ours", est, gt, n, ours_s, ours_t, vo.session + 1, lost, skipped)
+    ours.nees = relative_nees(vo, gt_by_t)
     e2, g2 = _stitch(vo_nw, gt_by_t)
     ours.notes.append(_fmt(drift_metrics(e2, g2).t_rel))
     ours.notes.append(_fmt(drift_metrics(e2, g2).ate))
@@ -172,8 +190,8 @@ def accuracy_table(rows: list[tuple[str, str, RunResult, RunResult]]) -> list[st
     out = [
         "| rig | sequence | length m | ours t_rel % | base t_rel % | ours r_rel deg/100m "
         "| base r_rel deg/100m | ours end % | base end % | ours ATE m | base ATE m "
-        "| ATE vs base | sessions | skipped/lost frames | no-window t_rel % / ATE m |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| ATE vs base | sessions | skipped/lost frames | no-window t_rel % / ATE m | NEES/3 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for rig, seq, o, b in rows:
         mo = drift_metrics(o.est, o.gt)
@@ -183,7 +201,8 @@ def accuracy_table(rows: list[tuple[str, str, RunResult, RunResult]]) -> list[st
             f"| {rig} | {seq} | {mo.length:.0f} | {_fmt(mo.t_rel)} | {_fmt(mb.t_rel)} "
             f"| {_fmt(mo.r_rel, 3)} | {_fmt(mb.r_rel, 3)} | {_fmt(mo.end_pct)} "
             f"| {_fmt(mb.end_pct)} | {_fmt(mo.ate)} | {_fmt(mb.ate)} | {red:+.0f} % "
-            f"| {o.sessions} | {o.skipped_frames}/{o.lost_frames} | {' / '.join(o.notes)} |"
+            f"| {o.sessions} | {o.skipped_frames}/{o.lost_frames} | {' / '.join(o.notes)} "
+            f"| {_fmt(o.nees)} |"
         )
     return out
 

@@ -184,7 +184,11 @@ def planar_bundle_adjust(
     S = _reduced_system(rig, poses, points, kidx, jidx, obs, n_fixed, sigma, huber)
     err_px = e * sigma
     good = err_px < 3 * huber * sigma
-    scale = 1.4826 * float(np.median(err_px[good])) / math.sqrt(3.0) if good.any() else sigma
+    # Robust per-component sigma: the norm of a 3-D N(0, s^2 I) residual has median 1.5382 s;
+    # then correct for the degrees of freedom the points and poses absorb (3 per point).
+    n_res, n_par = 3 * int(good.sum()), 3 * (M + F)
+    scale = float(np.median(err_px[good])) / 1.5382 if good.any() else sigma
+    scale *= math.sqrt(n_res / max(n_res - n_par, 1)) if n_res > n_par else 1.0
     try:
         cov = np.linalg.inv(S) * (max(scale, 0.05) / sigma) ** 2 if F else np.zeros((0, 0))
     except np.linalg.LinAlgError:

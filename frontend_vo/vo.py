@@ -116,6 +116,10 @@ class VOConfig:
     kf_max_rotation: float = math.radians(10.0)
     max_skipped: int = 2
     max_epipolar: float = 1.5
+    #: Variance inflation applied to each keyframe's relative-motion covariance: the solver's
+    #: covariance treats KLT errors as independent across frames; this factor was calibrated on
+    #: the rendered benchmark sequences so that the normalised error is about 1 (bench/vo.py).
+    covariance_scale: float = 10.0
     use_window: bool = True
     window: WindowConfig = field(default_factory=WindowConfig)
     klt: KltConfig = field(default_factory=KltConfig)
@@ -465,7 +469,8 @@ class StereoVO:
             inl = ref_idx[est.inliers]
             ids, kobs = new_ref(ref.ids[inl], obs[est.inliers])
             timings["features"] = time.perf_counter() - tic
-            kf = Keyframe(t, pose, delta, est.cov, self.session, n_in, self.frame_index)
+            cov = est.cov * cfg.covariance_scale
+            kf = Keyframe(t, pose, delta, cov, self.session, n_in, self.frame_index)
             self._add_keyframe(kf)
             kf_id = len(self.keyframes) - 1
             tic = time.perf_counter()

@@ -292,7 +292,7 @@ class Renderer:
         self.Kinv = np.linalg.inv(self.K)
         w, h = rig.width, rig.height
         self._u, self._v = np.meshgrid(
-            np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)
+            np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32)
         )
 
     def render(self, xi: np.ndarray, right: bool = False) -> np.ndarray:
@@ -382,42 +382,39 @@ class Renderer:
             mask &= pm.astype(bool)
         if not mask.any():
             return
-        # Image -> texel (level 0) homography and per-pixel level of detail.
+        # Image -> texel (level 0) homography and the level of detail from its Jacobian,
+        # evaluated on a 4-px grid (it varies slowly) and interpolated.
         Hinv = np.linalg.inv(H)
         Hinv = np.diag([1.0 / texel, 1.0 / texel, 1.0]) @ Hinv
-        p3 = Hinv[2, 0] * uu + Hinv[2, 1] * vv + Hinv[2, 2]
-        a = (Hinv[0, 0] * uu + Hinv[0, 1] * vv + Hinv[0, 2]) / p3
-        b = (Hinv[1, 0] * uu + Hinv[1, 1] * vv + Hinv[1, 2]) / p3
-        dau = (Hinv[0, 0] - a * Hinv[2, 0]) / p3
-        dav = (Hinv[0, 1] - a * Hinv[2, 1]) / p3
-        dbu = (Hinv[1, 0] - b * Hinv[2, 0]) / p3
-        dbv = (Hinv[1, 1] - b * Hinv[2, 1]) / p3
-        fu = np.hypot(dau, dbu)
-        fv = np.hypot(dav, dbv)
+        st = 4
+        uc, vc = uu[::st, ::st], vv[::st, ::st]
+        p3 = Hinv[2, 0] * uc + Hinv[2, 1] * vc + Hinv[2, 2]
+        a = (Hinv[0, 0] * uc + Hinv[0, 1] * vc + Hinv[0, 2]) / p3
+        b = (Hinv[1, 0] * uc + Hinv[1, 1] * vc + Hinv[1, 2]) / p3
+        fu = np.hypot((Hinv[0, 0] - a * Hinv[2, 0]) / p3, (Hinv[1, 0] - b * Hinv[2, 0]) / p3)
+        fv = np.hypot((Hinv[0, 1] - a * Hinv[2, 1]) / p3, (Hinv[1, 1] - b * Hinv[2, 1]) / p3)
         # Geometric mean of the footprint axes, biased toward the larger one (less aliasing).
         foot = np.maximum(fu, fv) ** 0.75 * np.minimum(fu, fv) ** 0.25
-        lod = np.clip(np.log2(np.maximum(foot[mask], 1e-6)), 0.0, _LEVELS - 1.001)
+        lod_c = np.clip(np.log2(np.maximum(foot, 1e-6)), 0.0, _LEVELS - 1.001).astype(np.float32)
+        lod = cv2.resize(lod_c, (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
+        lod = lod.reshape(y1 - y0, x1 - x0)
+        lm = lod[mask]
+        lmin, lmax = int(lm.min()), min(int(lm.max()) + 1, _LEVELS - 1)
         pyr = self.scene.pyramid(texname)
-        lmin, lmax = int(lod.min()), int(lod.max()) + 1
-        samples = np.empty((lmax - lmin + 1, lod.size), np.float32)
-        shift = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]])
-        for i, lev in enumerate(range(lmin, lmax + 1)):
+        acc = np.zeros(lod.shape, np.float32)
+        shift_inv = np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
+        for lev in range(lmin, lmax + 1):
+            wgt = np.clip(1.0 - np.abs(lod - lev), 0.0, 1.0)
             s = 2.0**-lev
             # cv2.pyrDown centres level-k texel i on level-0 texel 2^k i: x_k = x_0 / 2^k.
-            A = np.array([[s, 0, 0.0], [0, s, 0.0], [0, 0, 1.0]])
-            M = A @ Hinv @ np.linalg.inv(shift)  # ROI pixel -> level texel
+            M = np.diag([s, s, 1.0]) @ Hinv @ shift_inv  # ROI pixel -> level texel
             warped = cv2.warpPerspective(
-                pyr[min(lev, _LEVELS - 1)], M, (x1 - x0, y1 - y0),
+                pyr[lev], M, (x1 - x0, y1 - y0),
                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_WRAP,
             )  # fmt: skip
-            samples[i] = warped[mask]
-        li = np.floor(lod).astype(np.int64) - lmin
-        frac = (lod - np.floor(lod)).astype(np.float32)
-        idx = np.arange(lod.size)
-        val = samples[li, idx] * (1 - frac) + samples[li + 1, idx] * frac
-        roi = img[y0:y1, x0:x1]
-        roi[mask] = gain * val + offset
-        zbuf[y0:y1, x0:x1][mask] = invd[mask]
+            acc += wgt * warped
+        np.copyto(img[y0:y1, x0:x1], gain * acc + offset, where=mask)
+        np.copyto(zbuf[y0:y1, x0:x1], invd, where=mask)
 
 
 # ---------------------------------------------------------------------------- sequences

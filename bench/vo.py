@@ -2,8 +2,8 @@
 
 Writes ``bench/results/vo.md``. Run from the repository root::
 
-    python bench/vo.py                 # full benchmark (rendered sequences of >= 300 m)
-    python bench/vo.py --quick         # 60-frame sequences, for a smoke test
+    python -m bench.vo                 # full benchmark (rendered sequences of >= 300 m)
+    python -m bench.vo --quick         # 60-frame sequences, for a smoke test
 
 Everything runs on one core (OpenCV and BLAS threads pinned to 1). Rendered sequences come from
 ``frontend_vo.render`` (textures from scikit-image, a dev dependency).
@@ -18,15 +18,12 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "TBB_NU
 
 import argparse  # noqa: E402
 import math  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from frontend_vo import se2  # noqa: E402
 from frontend_vo.evaluate import drift_metrics  # noqa: E402
@@ -291,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
     lines = [
         "# Stereo visual odometry benchmark (`frontend_vo`)",
         "",
-        "Produced by `python bench/vo.py`" + (" --quick" if args.quick else "") + ", one core.",
+        "Produced by `python -m bench.vo`" + (" --quick" if args.quick else "") + ", one core.",
         "",
         "Metrics: `t_rel` and `r_rel` are KITTI-style mean errors over all sub-segments of "
         "100, 200 and 300 m (translation in % of the segment, heading in deg per 100 m); "

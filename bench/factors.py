@@ -97,9 +97,11 @@ def whole_graph(n, odometry, ranges, initial, ours: bool):
     return g, v
 
 
-def batch(g, v, ours: bool) -> tuple[float, float, int]:
+def batch(g, v, python_loop: bool) -> tuple[float, float, int]:
+    """Time (s), final error and iterations of one LM solve, by ``factors.optimize`` when
+    ``python_loop`` else by ``gtsam.LevenbergMarquardtOptimizer``."""
     t0 = time.perf_counter()
-    if ours:
+    if python_loop:
         result = factors.optimize(g, v, "lm")
         values, iterations = result.values, result.iterations
     else:
@@ -143,15 +145,14 @@ def main(argv: list[str] | None = None) -> None:
     batch_rows, inc_rows, inc_means = [], [], {}
     for n in args.sizes:
         truth, odometry, ranges, initial = drive(n)
-        res = {}
-        for ours in (False, True):  # C++ first, then ours, same process, same data
-            g, v = whole_graph(n, odometry, ranges, initial, ours)
-            res[ours] = batch(g, v, ours)
-        t_cpp, e_cpp, it_cpp = res[False]
-        t_ours, e_ours, it_ours = res[True]
+        graphs = {ours: whole_graph(n, odometry, ranges, initial, ours) for ours in (False, True)}
+        t_cpp, e_cpp, it_cpp = batch(*graphs[False], python_loop=False)
+        t_ours, e_ours, it_ours = batch(*graphs[True], python_loop=True)
+        t_cpp_loop, _, _ = batch(*graphs[False], python_loop=True)  # the factors' own share
         batch_rows.append(
             f"| {n:,} | {t_cpp * 1e3:.0f} ({it_cpp}) | {t_ours * 1e3:.0f} ({it_ours}) "
-            f"| {t_ours / t_cpp:.2f} | {abs(e_ours - e_cpp) / e_cpp:.1e} |"
+            f"| {t_ours / t_cpp:.2f} | {t_cpp_loop * 1e3:.0f} | {t_ours / t_cpp_loop:.2f} "
+            f"| {abs(e_ours - e_cpp) / e_cpp:.1e} |"
         )
         print(batch_rows[-1], flush=True)
         inc = {}
@@ -187,11 +188,14 @@ def main(argv: list[str] | None = None) -> None:
         "",
         "## Batch (LM)",
         "",
-        "C++: `gtsam.LevenbergMarquardtOptimizer`; ours: `factors.optimize(graph, values, 'lm')`. "
-        "Time in ms (iterations).",
+        "C++: `gtsam.LevenbergMarquardtOptimizer` on the C++ graph; ours: "
+        "`factors.optimize(graph, values, 'lm')` on our graph. Time in ms (iterations). The two "
+        "right-hand timing columns run the C++ graph through `factors.optimize` too, so that "
+        "their ratio is the cost of the factors alone, loop held equal.",
         "",
-        "| N | C++ ms (it) | ours ms (it) | ratio ours / C++ | final error rel. diff. |",
-        "|---:|---:|---:|---:|---:|",
+        "| N | C++ ms (it) | ours ms (it) | ratio ours / C++ | C++ graph in `factors.optimize` ms "
+        "| ratio, same loop | final error rel. diff. |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
         *batch_rows,
         "",
         "## Incremental (iSAM2, one keyframe per update)",

@@ -26,6 +26,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import gtsam
 import numpy as np
 
 from app.storage import SessionLog
@@ -37,6 +38,9 @@ TIME_TOLERANCE_S = 0.02  # a range this close to a keyframe is attached to it (s
 MAX_GAP_S = 2.0  # ranges inside a longer keyframe gap are not used (solve_session's)
 VO_FRACTION = 0.01  # VO sigma as a fraction of the motion when the client gives no covariance
 RESOLVE_GROWTH = 2.0  # unresolved: re-solve when the range count doubles
+# iSAM2: relinearise a variable when its update exceeds 0.1 (GTSAM's default), check at every
+# update, no extra iterations: 6x faster than 0.01/3 extra on Plaza1, ATE within 1 mm of batch
+ISAM_RELINEARIZE_THRESHOLD = 0.1
 
 
 @dataclass(frozen=True)
@@ -121,7 +125,8 @@ class SessionEstimator:
         self.applied_seq = 0
         self.times = np.empty(0)
         self.poses = np.empty((0, 3))
-        self.covs: list[Any] = []
+        self.covs = np.empty((0, 3))  # per keyframe: the client's motion sigmas, or NaN
+        self._default_sigmas = np.empty((0, 3))  # 1 % sigmas of the motions, cached
         self.rows: list[tuple[Any, ...]] = []  # (t, sid, r[, sigma]) sorted by (t, sid)
         self.stations: dict[str, tuple[float, float]] = {}
         self.result: SessionResult | None = None  # the latest solve_session result
@@ -181,23 +186,25 @@ class SessionEstimator:
         in_order = len(self.times) == 0 or new[0][0] > self.times[-1]
         times = np.concatenate([self.times, [k[0] for k in new]])
         poses = np.vstack([self.poses, [[k[1], k[2], k[3]] for k in new]])
-        covs = self.covs + [k[4] for k in new]
+        covs = np.vstack([self.covs, [_sigmas_of(k[4]) for k in new]])
         if not in_order:
+            self._default_sigmas = np.empty((0, 3))
             order = np.argsort(times, kind="stable")
-            times, poses, covs = times[order], poses[order], [covs[i] for i in order]
+            times, poses, covs = times[order], poses[order], covs[order]
         self.times, self.poses, self.covs = times, poses, covs
         return in_order
 
     def motion_sigmas(self) -> np.ndarray:
         """(K-1, 3) VO sigmas: the client's covariance diagonal where given, else 1 %."""
         motions = relative_motions(self.poses)
-        sig = odometry_sigmas(motions, VO_FRACTION) if len(motions) else np.empty((0, 3))
-        for k, cov in enumerate(self.covs[1:]):
-            if cov is not None:
-                diag = np.diag(np.asarray(cov, dtype=float))
-                if np.all(diag > 0.0):
-                    sig[k] = np.sqrt(diag)
-        return sig
+        if not len(motions):
+            return np.empty((0, 3))
+        known = len(self._default_sigmas)
+        if known < len(motions):  # keyframes only ever append here (a reorder resets the cache)
+            fresh = odometry_sigmas(motions[known:], VO_FRACTION)
+            self._default_sigmas = np.vstack([self._default_sigmas, fresh])
+        given = self.covs[1:]
+        return np.where(np.isfinite(given), given, self._default_sigmas)
 
     def _solve(self) -> None:
         self.needs_solve = False
@@ -232,8 +239,15 @@ class SessionEstimator:
 
     def _start_fusion(self) -> None:
         assert self.result is not None
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(ISAM_RELINEARIZE_THRESHOLD)
+        params.relinearizeSkip = 1
         self.fusion = IncrementalFusion(
-            self.stations, bias="shared" if self.estimate_bias else "none", robust=self.robust
+            self.stations,
+            bias="shared" if self.estimate_bias else "none",
+            robust=self.robust,
+            params=params,
+            extra_iterations=0,
         )
         assoc, sig = self._association(list(self.rows))
         self.fusion.add(
@@ -402,6 +416,14 @@ class SessionEstimator:
             "nav": clean(nav),
         }
         return EstimateOutput("resolved", summary, trajectory)
+
+
+def _sigmas_of(cov: Any) -> np.ndarray:
+    """(3,) sigmas from a client's 3x3 motion covariance (its diagonal), or NaN without one."""
+    if cov is None:
+        return np.full(3, np.nan)
+    diag = np.diag(np.asarray(cov, dtype=float))
+    return np.sqrt(diag) if np.all(diag > 0.0) else np.full(3, np.nan)
 
 
 def _range_key(r: tuple[Any, ...]) -> tuple[float, str]:

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -30,6 +30,7 @@ import gtsam
 import numpy as np
 
 from app.storage import SessionLog
+from app.vo_adapter import FrameRow, VoStream
 from factors import IncrementalFusion, SessionResult, associate_ranges, solve_session
 from factors.fusion import compose_motions, odometry_sigmas, relative_motions, tangent_to_world
 from factors.session import range_sigmas
@@ -62,6 +63,7 @@ class Entry:
     seq: int
     keyframes: list[tuple[float, float, float, float, Any]] = field(default_factory=list)
     ranges: list[tuple[float, str, float, float | None]] = field(default_factory=list)
+    frames: list[FrameRow] = field(default_factory=list)  # stereo features / image pairs
 
 
 def clean(value: Any) -> Any:
@@ -89,7 +91,14 @@ def entries_of(log: SessionLog) -> list[Entry]:
         by_seq.setdefault(r.seq, Entry(r.seq)).ranges.append(
             (r.t, r.station_id, r.range_m, r.sigma)
         )
+    for f in log.frames:
+        by_seq.setdefault(f.seq, Entry(f.seq)).frames.append(frame_row(f))
     return [by_seq[s] for s in sorted(by_seq)]
+
+
+def frame_row(f: Any) -> FrameRow:
+    """A stored frame as the front end adapter's row."""
+    return (f.t, f.kind, f.features_json, f.left_image, f.right_image)
 
 
 def stations_of(log: SessionLog) -> tuple[dict[str, tuple[float, float]], dict[str, float]]:
@@ -101,10 +110,14 @@ def stations_of(log: SessionLog) -> tuple[dict[str, tuple[float, float]], dict[s
 
 def estimate_log(log: SessionLog, default_sigma: float = 1.0) -> EstimateOutput:
     """Rebuild a session's estimate from its log, from scratch. Deterministic."""
-    estimator = SessionEstimator(log.options, default_sigma)
+    estimator = SessionEstimator(log.options, default_sigma, log.rig)
     stations, sigmas = stations_of(log)
+
+    def frames_upto(seq: int) -> list[FrameRow]:
+        return [frame_row(f) for f in log.frames if f.seq <= seq]
+
     for entry in entries_of(log):
-        estimator.fold(entry, stations, sigmas)
+        estimator.fold(entry, stations, sigmas, frames_upto)
     estimator.applied_seq = log.log_seq
     return estimator.output()
 
@@ -117,7 +130,15 @@ class SessionEstimator:
         default_sigma: range sigma, metres, when neither the range nor its station gives one.
     """
 
-    def __init__(self, options: Mapping[str, Any], default_sigma: float) -> None:
+    def __init__(
+        self,
+        options: Mapping[str, Any],
+        default_sigma: float,
+        rig: Mapping[str, Any] | None = None,
+    ) -> None:
+        self.rig = dict(rig) if rig else None
+        self.vo: VoStream | None = None
+        self.client_keyframes: list[tuple[Any, ...]] = []  # pose keyframes as received
         self.estimate_bias = bool(options.get("estimate_bias", True))
         self.robust = bool(options.get("robust", True))
         self.incremental = options.get("solver", "incremental") == "incremental"
@@ -144,13 +165,19 @@ class SessionEstimator:
         entry: Entry,
         stations_w: Mapping[str, tuple[float, float]],
         station_sigmas: Mapping[str, float],
+        frames_upto: Callable[[int], list[FrameRow]] | None = None,
     ) -> None:
-        """Apply one log entry (entries must come in increasing ``seq``)."""
+        """Apply one log entry (entries must come in increasing ``seq``). ``frames_upto(seq)``
+        returns every stored frame up to that entry (to re-run the front end in time order when
+        a frame arrives out of order)."""
         if entry.seq <= self.applied_seq:
             raise ValueError(f"entry {entry.seq} already applied (at {self.applied_seq})")
         self.stations = dict(stations_w)
         new_rows = [self._row(r, station_sigmas) for r in sorted(entry.ranges, key=_range_key)]
+        self.client_keyframes.extend(entry.keyframes)
         in_order = self._add_keyframes(sorted(entry.keyframes, key=lambda k: k[0]))
+        if entry.frames:
+            in_order = self._track_frames(entry, frames_upto) and in_order
         self.rows = sorted(self.rows + new_rows, key=_range_key)  # time order, whatever arrived
         self.applied_seq = entry.seq
         if self.fusion is not None and (
@@ -173,6 +200,28 @@ class SessionEstimator:
             self._solve()
             if self.result is not None and self.result.status == "resolved":
                 self._start_fusion()
+
+    def _track_frames(
+        self, entry: Entry, frames_upto: Callable[[int], list[FrameRow]] | None
+    ) -> bool:
+        """Run the front end on the entry's frames; False when the keyframes were rebuilt."""
+        if self.rig is None:
+            return True  # not accepted by the API without a rig; nothing to track with
+        frames = sorted(entry.frames, key=lambda f: f[0])
+        if self.vo is not None and frames[0][0] > self.vo.last_t:
+            return self._add_keyframes(self.vo.feed(frames))
+        first_time = self.vo is None
+        self.vo = VoStream(self.rig)
+        if first_time:
+            return self._add_keyframes(self.vo.feed(frames))
+        # a frame older than one already tracked: re-track all frames in time order
+        assert frames_upto is not None, "re-tracking needs the stored frames"
+        every = sorted(frames_upto(entry.seq), key=lambda f: f[0])
+        derived = self.vo.feed(every)
+        self.times, self.poses = np.empty(0), np.empty((0, 3))
+        self.covs, self._default_sigmas = np.empty((0, 3)), np.empty((0, 3))
+        self._add_keyframes(sorted(self.client_keyframes + derived, key=lambda k: k[0]))
+        return False
 
     def _row(self, r: tuple[Any, ...], station_sigmas: Mapping[str, float]) -> tuple[Any, ...]:
         t, sid, rng, sigma = r
@@ -295,6 +344,13 @@ class SessionEstimator:
             "solver": "incremental" if self.incremental else "batch",
             "keyframes": len(self.times),
             "ranges": len(self.rows),
+            "front_end": None
+            if self.vo is None
+            else {
+                "keyframes": self.vo.emitted - self.vo.lost_keyframes,
+                "rejected_frames": self.vo.rejected_frames,
+                "keyframes_after_lost_track": self.vo.lost_keyframes,
+            },
         }
 
     def _anchors(self) -> list[dict[str, Any]]:

@@ -72,7 +72,10 @@ class StereoRigIn(_Body):
     width: int = Field(gt=0, description="Image width, pixels.")
     height: int = Field(gt=0, description="Image height, pixels.")
     camera_height: Finite | None = Field(
-        default=None, description="Height of the left camera above the ground plane, metres."
+        default=None, gt=0, description="Height of the left camera above the ground, metres."
+    )
+    pitch: Finite | None = Field(
+        default=None, description="Camera pitch, radians (positive: tilted down)."
     )
 
 

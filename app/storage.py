@@ -356,6 +356,16 @@ def load_log(
     )
 
 
+def load_frames(db: OrmSession, session_id: str, upto_seq: int) -> list[m.Frame]:
+    """A session's stored frames up to log entry ``upto_seq``, by time."""
+    q = (
+        select(m.Frame)
+        .where(m.Frame.session_id == session_id, m.Frame.seq <= upto_seq)
+        .order_by(m.Frame.t)
+    )
+    return list(db.scalars(q))
+
+
 # ---------------------------------------------------------------- estimates and worker leases
 
 

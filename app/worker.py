@@ -23,9 +23,11 @@ from app.estimation import (
     SessionEstimator,
     entries_of,
     estimate_log,
+    frame_row,
     stations_of,
 )
 from app.settings import Settings
+from app.vo_adapter import FrameRow
 
 log = logging.getLogger("singlelink.worker")
 
@@ -150,10 +152,17 @@ class Worker:
         started = time.perf_counter()
         try:
             if estimator is None:
-                estimator = SessionEstimator(session_log.options, self.settings.default_range_sigma)
+                estimator = SessionEstimator(
+                    session_log.options, self.settings.default_range_sigma, session_log.rig
+                )
             stations, sigmas = stations_of(session_log)
+
+            def frames_upto(seq: int) -> list[FrameRow]:
+                with self.db.read() as s:
+                    return [frame_row(f) for f in storage.load_frames(s, session_id, seq)]
+
             for entry in entries_of(session_log):
-                estimator.fold(entry, stations, sigmas)
+                estimator.fold(entry, stations, sigmas, frames_upto)
             estimator.applied_seq = session_log.log_seq
             out = estimator.output()
         except Exception as exc:  # a failing solve must not retry forever on the same log

@@ -25,6 +25,7 @@ from app.schemas import (
     PoseKeyframeBatch,
     RangeBatch,
 )
+from app.vo_adapter import decode_image
 
 router = APIRouter(prefix="/v1/sessions", tags=["batches"])
 
@@ -102,6 +103,12 @@ def post_keyframes(
         _too_many(len(batch.frames), config.max_batch_items, "frames")
         for i, frame in enumerate(batch.frames):
             _too_many(len(frame.features), config.max_features_per_frame, f"features (frame {i})")
+            for j, row in enumerate(frame.features):
+                if row[0] < 0 or row[0] != int(row[0]):
+                    raise invalid(
+                        f"frames[{i}].features[{j}]: track_id must be a non-negative integer",
+                        ["body", "frames", i, "features", j, 0],
+                    )
         rows = [
             {
                 "t": f.t,
@@ -120,12 +127,24 @@ def post_keyframes(
 _MAGIC = {b"\x89PNG\r\n\x1a\n": "png", b"\xff\xd8\xff": "jpeg"}
 
 
-def _image_bytes(upload: UploadFile, index: int, side: str, limit: int) -> bytes:
+def _image_bytes(
+    upload: UploadFile, index: int, side: str, limit: int, size: tuple[int, int]
+) -> bytes:
+    """The image's bytes, checked: within the limit, PNG/JPEG, decodable, of the rig's size."""
     data = upload.file.read(limit + 1)
     if len(data) > limit:
         raise ProblemError(413, f"{side}[{index}] is larger than the {limit}-byte image limit")
     if not any(data.startswith(magic) for magic in _MAGIC):
         raise invalid(f"{side}[{index}] is not a PNG or JPEG image", ["body", side, index])
+    image = decode_image(data)
+    if image is None:
+        raise invalid(f"{side}[{index}] does not decode", ["body", side, index])
+    if (image.shape[1], image.shape[0]) != size:
+        raise invalid(
+            f"{side}[{index}] is {image.shape[1]}x{image.shape[0]} px; the rig's is "
+            f"{size[0]}x{size[1]}",
+            ["body", side, index],
+        )
     return data
 
 
@@ -163,11 +182,13 @@ def post_keyframe_images(
         session = storage.get_session(s, tenant, session_id)
         if session.rig_json is None:
             raise invalid("image keyframes need a session created with a stereo rig", ["rig"])
+        rig = json.loads(session.rig_json)
+    size = (int(rig["width"]), int(rig["height"]))
     rows = []
     digest = hashlib.sha256(batch_id.encode())
     for i, ti in enumerate(t):
-        left_bytes = _image_bytes(left[i], i, "left", config.max_image_bytes)
-        right_bytes = _image_bytes(right[i], i, "right", config.max_image_bytes)
+        left_bytes = _image_bytes(left[i], i, "left", config.max_image_bytes, size)
+        right_bytes = _image_bytes(right[i], i, "right", config.max_image_bytes, size)
         for part in (repr(ti).encode(), left_bytes, right_bytes):
             digest.update(hashlib.sha256(part).digest())
         rows.append(

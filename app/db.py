@@ -33,15 +33,13 @@ class Database:
         self.url = url
         self.is_sqlite = url.startswith("sqlite")
         if self.is_sqlite:
-            self.engine = create_engine(
-                url,
-                connect_args={"timeout": 30.0, "check_same_thread": False},
-                pool_size=20,
-                max_overflow=40,
-            )
-            _configure_sqlite(self.engine, sqlite_synchronous)
+            self.engine = _sqlite_engine(url, sqlite_synchronous, pool_size=20)
+            # derived state (estimates, worker leases) is rebuilt from the log, so its commits
+            # need not wait for an fsync: a separate small pool with synchronous=NORMAL
+            self.derived_engine = _sqlite_engine(url, "NORMAL", pool_size=4)
         else:
             self.engine = create_engine(url, pool_size=10, max_overflow=20, pool_pre_ping=True)
+            self.derived_engine = self.engine
         # SQLite has one writer at a time; queueing writers on a lock (threads of this process,
         # then other processes through a lock file) avoids SQLite's busy-wait back-off, which
         # sleeps up to 100 ms at a time
@@ -49,8 +47,10 @@ class Database:
             _SqliteWriteLock(url) if self.is_sqlite else nullcontext()
         )
         writer = self.engine.execution_options(singlelink_write=True)
+        derived = self.derived_engine.execution_options(singlelink_write=True)
         self._read = sessionmaker(self.engine, expire_on_commit=False)
         self._write = sessionmaker(writer, expire_on_commit=False)
+        self._write_derived = sessionmaker(derived, expire_on_commit=False)
 
     @contextmanager
     def read(self) -> Iterator[OrmSession]:
@@ -59,9 +59,14 @@ class Database:
             yield session
 
     @contextmanager
-    def write(self) -> Iterator[OrmSession]:
-        """A write transaction, committed on normal exit and rolled back on an exception."""
-        with self._write_lock, self._write() as session, session.begin():
+    def write(self, durable: bool = True) -> Iterator[OrmSession]:
+        """A write transaction, committed on normal exit and rolled back on an exception.
+
+        ``durable=False`` (derived state only: estimates, leases): on SQLite the commit does
+        not wait for an fsync; a power loss may lose it, never a measurement.
+        """
+        maker = self._write if durable else self._write_derived
+        with self._write_lock, maker() as session, session.begin():
             yield session
 
     def migrate(self) -> None:
@@ -73,6 +78,18 @@ class Database:
 
     def dispose(self) -> None:
         self.engine.dispose()
+        self.derived_engine.dispose()
+
+
+def _sqlite_engine(url: str, synchronous: str, pool_size: int) -> Engine:
+    engine = create_engine(
+        url,
+        connect_args={"timeout": 30.0, "check_same_thread": False},
+        pool_size=pool_size,
+        max_overflow=2 * pool_size,
+    )
+    _configure_sqlite(engine, synchronous)
+    return engine
 
 
 class _SqliteWriteLock:

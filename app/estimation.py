@@ -7,14 +7,15 @@ from its log exactly (:func:`estimate_log` does that from scratch).
 Two solvers (session option ``solver``):
 
 - ``incremental`` (default): until the N->W transform is resolved, ``factors.solve_session``
-  re-solves the whole log, but only at entries that bring ranges to a station not yet located
-  or that double the ranges since the last solve (between solves, the current pose follows the
-  VO and the ambiguity circle is updated). Once resolved, the session is handed to
-  ``factors.IncrementalFusion`` (iSAM2, Eq. 17): each entry adds its keyframes (initialised by
-  chaining the VO motions from the current estimate) and ranges; the anchors and the transform
-  stay those of the resolving solve. A keyframe older than the newest one already folded (out
-  of time order) or a range to a station the smoother does not know triggers a full re-solve.
-  Per-keyframe trajectory covariances are not computed on this path (the current pose's is).
+  re-solves the whole log, but only at entries after which a station not yet located has half
+  as many ranges again (and 3 more) as at the last solve, or all ranges have doubled (between
+  solves, the current pose follows the VO and the ambiguity circle is updated). Once resolved,
+  the session goes to ``factors.IncrementalFusion`` (iSAM2, Eq. 17): each entry adds its
+  keyframes (initialised by chaining the VO motions from the current estimate) and ranges; the
+  anchors and the transform stay those of the resolving solve. A keyframe older than the
+  newest one folded (out of time order) or a range to a station the smoother does not know
+  triggers a full re-solve. Per-keyframe trajectory covariances are not computed on this path
+  (the current pose's is).
 - ``batch``: every estimate is ``solve_session`` on the whole log (exact, O(log) per solve).
 """
 
@@ -39,6 +40,8 @@ TIME_TOLERANCE_S = 0.02  # a range this close to a keyframe is attached to it (s
 MAX_GAP_S = 2.0  # ranges inside a longer keyframe gap are not used (solve_session's)
 VO_FRACTION = 0.01  # VO sigma as a fraction of the motion when the client gives no covariance
 RESOLVE_GROWTH = 2.0  # unresolved: re-solve when the range count doubles
+STATION_RETRY_GROWTH = 1.5  # ... or an unlocated station's ranges grow by half
+MIN_NEW_RANGES = 3  # ... and by at least this many
 # iSAM2: relinearise a variable when its update exceeds 0.1 (GTSAM's default), check at every
 # update, no extra iterations: 6x faster than 0.01/3 extra on Plaza1, ATE within 1 mm of batch
 ISAM_RELINEARIZE_THRESHOLD = 0.1
@@ -157,6 +160,7 @@ class SessionEstimator:
         self.fused_keyframes = 0
         self.pending: list[tuple[Any, ...]] = []  # ranges newer than the newest keyframe
         self.resolved_seq: int | None = None
+        self._tried: dict[str, int] = {}  # station -> its range count at the last solve
 
     # ------------------------------------------------------------ folding
 
@@ -190,16 +194,28 @@ class SessionEstimator:
         if not self.incremental:
             self.needs_solve = True
             return
-        anchors = self.result.anchors if self.result is not None else {}
-        located = {str(sid) for sid, a in anchors.items() if a.status == "ok"}
         if (
             not in_order
-            or any(r[1] not in located for r in new_rows)
+            or self._new_station_worth_trying(new_rows)
             or len(self.rows) >= RESOLVE_GROWTH * max(self.solved_at_ranges, 1)
         ):
             self._solve()
             if self.result is not None and self.result.status == "resolved":
                 self._start_fusion()
+
+    def _new_station_worth_trying(self, new_rows: list[tuple[Any, ...]]) -> bool:
+        """True when a station not yet located has gained enough ranges since the last try
+        (half as many again, and at least MIN_NEW_RANGES): the anchor search is the costly
+        part of an unresolved solve, and it needs motion within the contact window."""
+        anchors = self.result.anchors if self.result is not None else {}
+        located = {str(sid) for sid, a in anchors.items() if a.status == "ok"}
+        fresh = {r[1] for r in new_rows} - located
+        for sid in fresh:
+            have = sum(1 for r in self.rows if r[1] == sid)
+            tried = self._tried.get(sid, 0)
+            if have >= max(STATION_RETRY_GROWTH * tried, tried + MIN_NEW_RANGES):
+                return True
+        return False
 
     def _track_frames(
         self, entry: Entry, frames_upto: Callable[[int], list[FrameRow]] | None
@@ -258,6 +274,9 @@ class SessionEstimator:
     def _solve(self) -> None:
         self.needs_solve = False
         self.solved_at_ranges = len(self.rows)
+        self._tried = {}
+        for row in self.rows:
+            self._tried[row[1]] = self._tried.get(row[1], 0) + 1
         if len(self.times) < 2 or not self.rows:
             self.result = None
             return

@@ -116,12 +116,12 @@ class Worker:
 
     def solve(self, session_id: str, owner: str) -> bool:
         """Lease, solve and store one session. False when another worker holds it."""
-        with self.db.write() as s:
+        with self.db.write(durable=False) as s:
             if not storage.claim_session(s, session_id, owner, time.time(), self.settings.lease_s):
                 return False
         try:
             out, session_log = self._estimate(session_id)
-            with self.db.write() as s:
+            with self.db.write(durable=False) as s:
                 storage.store_estimate(
                     s,
                     session_id,
@@ -135,7 +135,7 @@ class Worker:
             self.solves += 1
             return True
         except Exception:
-            with self.db.write() as s:
+            with self.db.write(durable=False) as s:
                 storage.release_session(s, session_id, owner)
             raise
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import os
 import subprocess
 import sys
@@ -38,6 +39,54 @@ from factors import simulate  # noqa: E402
 
 KEY = {"Authorization": "Bearer singlelink-dev-key"}
 STAGGER_S = 20.0
+
+
+class HttpError(Exception):
+    pass
+
+
+class Connection:
+    """A minimal keep-alive HTTP/1.1 JSON client on one loopback connection: httpx costs about
+    1 ms of client CPU per request, which on 2 shared cores would throttle the load it makes."""
+
+    def __init__(self, host: str, port: int) -> None:
+        self.host, self.port = host, port
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def request(self, method: str, path: str, body: object | None = None) -> tuple[int, dict]:
+        if self.writer is None:
+            self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+        assert self.reader is not None
+        payload = json.dumps(body).encode() if body is not None else b""
+        head = (
+            f"{method} {path} HTTP/1.1\r\nHost: {self.host}\r\n"
+            f"Authorization: {KEY['Authorization']}\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {len(payload)}\r\n\r\n"
+        ).encode()
+        self.writer.write(head + payload)
+        await self.writer.drain()
+        status_line = await self.reader.readline()
+        if not status_line:
+            self.writer = None
+            raise HttpError("connection closed")
+        status = int(status_line.split()[1])
+        length = 0
+        while True:
+            line = await self.reader.readline()
+            if line in (b"\r\n", b""):
+                break
+            name, _, value = line.decode().partition(":")
+            if name.lower() == "content-length":
+                length = int(value)
+        data = await self.reader.readexactly(length) if length else b""
+        if status >= 400:
+            raise HttpError(f"{status}: {data[:200]!r}")
+        return status, json.loads(data) if data else {}
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
 
 
 @dataclass
@@ -79,7 +128,7 @@ def _window_batches(batches: list[replay.Batch]) -> list[list[replay.Batch]]:
 
 
 async def vehicle(
-    client: httpx.AsyncClient,
+    client: Connection,
     state: VehicleState,
     index: int,
     t0: float,
@@ -96,8 +145,8 @@ async def vehicle(
     tick = time.monotonic()
     while time.monotonic() < t_end:
         windows = _window_batches(_DRIVES[(index + drive_no) % len(_DRIVES)])
-        r = await client.post(f"/v1/vehicles/{state.vehicle_id}/sessions", json={})
-        session_id = r.json()["session_id"]
+        _, created = await client.request("POST", f"/v1/vehicles/{state.vehicle_id}/sessions", {})
+        session_id = created["session_id"]
         state.session_id = session_id
         state.acked[session_id] = []
         for window in windows:
@@ -113,14 +162,15 @@ async def vehicle(
             for b in window:
                 sent = time.perf_counter()
                 try:
-                    ack = await client.post(f"/v1/sessions/{session_id}/{b.path}", json=b.body)
-                    ack.raise_for_status()
-                except httpx.HTTPError:
+                    _, ack = await client.request(
+                        "POST", f"/v1/sessions/{session_id}/{b.path}", b.body
+                    )
+                except HttpError:
                     stats.post_errors += 1
                     continue
                 took = time.perf_counter() - sent
                 measured = time.monotonic() > t_measure
-                state.acked[session_id].append((ack.json()["log_seq"], time.time(), measured))
+                state.acked[session_id].append((ack["log_seq"], time.time(), measured))
                 if time.monotonic() > t_measure:
                     stats.post_ms.append(1000.0 * took)
                     stats.measurements += len(b.body.get("keyframes", b.body.get("ranges", [])))
@@ -128,7 +178,7 @@ async def vehicle(
 
 
 async def reader(
-    client: httpx.AsyncClient, state: VehicleState, t_end: float, t_measure: float, stats: Stats
+    client: Connection, state: VehicleState, t_end: float, t_measure: float, stats: Stats
 ) -> None:
     credited: dict[str, int] = {}
     await asyncio.sleep(np.random.default_rng(hash(state.vehicle_id) % 2**32).uniform(0, 1))
@@ -137,10 +187,8 @@ async def reader(
         if state.session_id is not None:
             sent = time.perf_counter()
             try:
-                r = await client.get(f"/v1/vehicles/{state.vehicle_id}/pose")
-                r.raise_for_status()
-                pose = r.json()
-            except httpx.HTTPError:
+                _, pose = await client.request("GET", f"/v1/vehicles/{state.vehicle_id}/pose")
+            except HttpError:
                 stats.get_errors += 1
                 pose = None
             took = time.perf_counter() - sent
@@ -165,20 +213,20 @@ def _cpu_seconds(pid: int) -> float:
 
 async def run_load(base_url: str, n: int, duration: float, warmup: float) -> Stats:
     stats = Stats()
-    limits = httpx.Limits(max_connections=4 * n + 10, max_keepalive_connections=4 * n + 10)
-    async with httpx.AsyncClient(
-        base_url=base_url, headers=KEY, timeout=60.0, limits=limits
-    ) as client:
-        for sid, xy in _STATIONS.items():
-            (
-                await client.put(f"/v1/stations/{sid}", json={"x": xy[0], "y": xy[1]})
-            ).raise_for_status()
-        t0 = time.monotonic()
-        t_end, t_measure = t0 + duration, t0 + warmup
-        states = [VehicleState(f"veh-{i:04d}") for i in range(n)]
-        tasks = [vehicle(client, s, i, t0, t_end, t_measure, stats) for i, s in enumerate(states)]
-        tasks += [reader(client, s, t_end, t_measure, stats) for s in states]
-        await asyncio.gather(*tasks)
+    host, port = base_url.rsplit("//", 1)[1].split(":")
+    setup = Connection(host, int(port))
+    for sid, xy in _STATIONS.items():
+        await setup.request("PUT", f"/v1/stations/{sid}", {"x": xy[0], "y": xy[1]})
+    setup.close()
+    t0 = time.monotonic()
+    t_end, t_measure = t0 + duration, t0 + warmup
+    states = [VehicleState(f"veh-{i:04d}") for i in range(n)]
+    conns = [Connection(host, int(port)) for _ in range(2 * n)]
+    tasks = [vehicle(conns[i], s, i, t0, t_end, t_measure, stats) for i, s in enumerate(states)]
+    tasks += [reader(conns[n + i], s, t_end, t_measure, stats) for i, s in enumerate(states)]
+    await asyncio.gather(*tasks)
+    for c in conns:
+        c.close()
     return stats
 
 

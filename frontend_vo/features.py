@@ -65,20 +65,36 @@ def detect_features(
     min_distance: int = 10,
     fast_threshold: int = 12,
     border: int = 12,
+    method: str = "gftt",
 ) -> np.ndarray:
-    """FAST corners bucketed on a ``grid`` (columns, rows) for an even spatial distribution.
+    """Corners bucketed on a ``grid`` (columns, rows) for an even spatial distribution.
+
+    ``method``: ``"gftt"`` (Shi-Tomasi minimum-eigenvalue corners, the ones KLT tracks best) or
+    ``"fast"`` (FAST-9 with non-maximum suppression, cheaper).
 
     ``existing`` (n, 2) pixel positions of features already tracked: new corners closer than
     ``min_distance`` to them are dropped, and cells are filled up to an equal share of
     ``max_features``. Returns (m, 2) float32 pixel coordinates (u right, v down).
     """
     h, w = img.shape
-    fast = cv2.FastFeatureDetector_create(threshold=fast_threshold, nonmaxSuppression=True)
-    kps = fast.detect(img, None)
-    if not kps:
-        return np.zeros((0, 2), np.float32)
-    pts = np.array([k.pt for k in kps], np.float32)
-    resp = np.array([k.response for k in kps], np.float32)
+    if method == "gftt":
+        c = cv2.goodFeaturesToTrack(
+            img, maxCorners=max(6 * max_features, 1000), qualityLevel=0.002,
+            minDistance=max(min_distance // 2, 1), blockSize=5,
+        )  # fmt: skip
+        if c is None:
+            return np.zeros((0, 2), np.float32)
+        pts = c.reshape(-1, 2).astype(np.float32)
+        resp = -np.arange(len(pts), dtype=np.float32)  # returned strongest first
+    elif method == "fast":
+        fast = cv2.FastFeatureDetector_create(threshold=fast_threshold, nonmaxSuppression=True)
+        kps = fast.detect(img, None)
+        if not kps:
+            return np.zeros((0, 2), np.float32)
+        pts = np.array([k.pt for k in kps], np.float32)
+        resp = np.array([k.response for k in kps], np.float32)
+    else:
+        raise ValueError(f"unknown corner detector {method!r} (use 'gftt' or 'fast')")
     keep = (
         (pts[:, 0] >= border)
         & (pts[:, 0] < w - border)

@@ -106,6 +106,7 @@ class VOConfig:
     max_features: int = 500
     grid: tuple[int, int] = (12, 4)
     fast_threshold: int = 10
+    detector: str = "gftt"
     min_depth: float = 3.5
     max_depth: float = 70.0
     min_init_points: int = 40
@@ -368,7 +369,7 @@ class StereoVO:
         tic = time.perf_counter()
         pts = detect_features(
             Ln, self.config.max_features, grid=self.config.grid,
-            fast_threshold=self.config.fast_threshold,
+            fast_threshold=self.config.fast_threshold, method=self.config.detector,
         )  # fmt: skip
         disp, ok = match_stereo(Ln, Rn, pts, self._stereo_cfg)
         obs = np.stack([pts[ok, 0], pts[ok, 0] - disp[ok], pts[ok, 1]], axis=1).astype(float)
@@ -413,7 +414,7 @@ class StereoVO:
         cfg = self.config
         pts = detect_features(
             Ln, cfg.max_features, existing=tracked[:, [0, 2]], grid=cfg.grid,
-            fast_threshold=cfg.fast_threshold,
+            fast_threshold=cfg.fast_threshold, method=cfg.detector,
         )  # fmt: skip
         disp, ok = match_stereo(Ln, Rn, pts, self._stereo_cfg)
         new = np.stack([pts[ok, 0], pts[ok, 0] - disp[ok], pts[ok, 1]], axis=1).astype(float)

@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import fcntl
 import os
+import queue
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future
 from contextlib import AbstractContextManager, contextmanager, nullcontext
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from alembic import command
 from alembic.config import Config
@@ -24,6 +26,7 @@ from sqlalchemy.orm import Session as OrmSession
 from sqlalchemy.orm import sessionmaker
 
 MIGRATIONS_DIR = Path(__file__).parent / "migrations"
+T = TypeVar("T")
 
 
 class Database:
@@ -51,6 +54,7 @@ class Database:
         self._read = sessionmaker(self.engine, expire_on_commit=False)
         self._write = sessionmaker(writer, expire_on_commit=False)
         self._write_derived = sessionmaker(derived, expire_on_commit=False)
+        self._committer = _GroupCommitter(self) if self.is_sqlite else None
 
     @contextmanager
     def read(self) -> Iterator[OrmSession]:
@@ -69,6 +73,18 @@ class Database:
         with self._write_lock, maker() as session, session.begin():
             yield session
 
+    def write_grouped(self, job: Callable[[OrmSession], T]) -> T:
+        """Run ``job`` in a durable write transaction and return its result once committed.
+
+        On SQLite, jobs arriving together share one transaction (each in its own savepoint, so
+        one job's error rolls back only that job) and so one fsync: group commit. Elsewhere it
+        is ``with write() as s: job(s)``.
+        """
+        if self._committer is None:
+            with self.write() as session:
+                return job(session)
+        return self._committer.submit(job)
+
     def migrate(self) -> None:
         """Bring the schema to the newest migration (Alembic ``upgrade head``)."""
         with self.engine.begin() as connection:
@@ -77,6 +93,8 @@ class Database:
             command.upgrade(config, "head")
 
     def dispose(self) -> None:
+        if self._committer is not None:
+            self._committer.stop()
         self.engine.dispose()
         self.derived_engine.dispose()
 
@@ -90,6 +108,70 @@ def _sqlite_engine(url: str, synchronous: str, pool_size: int) -> Engine:
     )
     _configure_sqlite(engine, synchronous)
     return engine
+
+
+class _GroupCommitter:
+    """One thread that runs queued write jobs, as many as are waiting, per transaction."""
+
+    def __init__(self, db: Database, max_group: int = 64) -> None:
+        self._db = db
+        self._max_group = max_group
+        self._queue: queue.SimpleQueue[tuple[Callable[[OrmSession], Any], Future[Any]] | None] = (
+            queue.SimpleQueue()
+        )
+        self._thread: threading.Thread | None = None
+        self._start_lock = threading.Lock()
+
+    def submit(self, job: Callable[[OrmSession], T]) -> T:
+        with self._start_lock:
+            if self._thread is None:
+                self._thread = threading.Thread(
+                    target=self._run, name="singlelink-group-commit", daemon=True
+                )
+                self._thread.start()
+        future: Future[T] = Future()
+        self._queue.put((job, future))
+        return future.result()
+
+    def stop(self) -> None:
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join(30.0)
+            self._thread = None
+
+    def _run(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            group = [item]
+            while len(group) < self._max_group:
+                try:
+                    more = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if more is None:
+                    self._queue.put(None)  # stop after this group
+                    break
+                group.append(more)
+            outcomes: list[tuple[Future[Any], Any, BaseException | None]] = []
+            try:
+                with self._db.write() as session:
+                    for job, future in group:
+                        try:
+                            with session.begin_nested():
+                                outcomes.append((future, job(session), None))
+                        except Exception as exc:  # this job only; the others go on
+                            outcomes.append((future, None, exc))
+            except Exception as exc:  # the commit failed: nothing in the group is stored
+                for _, future in group:
+                    future.set_exception(exc)
+                continue
+            for future, result, error in outcomes:
+                if error is not None:
+                    future.set_exception(error)
+                else:
+                    future.set_result(result)
 
 
 class _SqliteWriteLock:

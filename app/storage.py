@@ -180,8 +180,22 @@ def latest_session(db: OrmSession, tenant: str, vehicle_id: str) -> m.Session | 
 
 
 @dataclass(frozen=True)
+class BatchRecord:
+    """A stored batch's acknowledgement fields."""
+
+    batch_id: str
+    kind: str
+    body_sha256: str
+    seq: int
+    received_at: float
+    n_items: int
+    n_new: int
+    n_duplicates: int
+
+
+@dataclass(frozen=True)
 class BatchResult:
-    batch: m.Batch
+    batch: BatchRecord
     replayed: bool
     applied: bool
 
@@ -230,26 +244,17 @@ def check_times(session: m.Session, times: Sequence[float], field: str) -> None:
             )
 
 
-def ingest_batch(
+def validate_batch(
     db: OrmSession,
     tenant: str,
     session_id: str,
     kind: str,
-    batch_id: str,
-    digest: str,
     rows: Sequence[dict[str, Any]],
     field: str,
-) -> BatchResult:
-    """Store a batch once: a retry (same id, same digest) returns the stored batch, a reuse of
-    the id with another body is a 409. Rows whose key (time; time and station for ranges) is
-    already in the log, or repeated inside the batch, are counted as duplicates and not stored.
-    """
-    session = get_session(db, tenant, session_id, lock=True)
-    existing = db.get(m.Batch, (session_id, batch_id))
-    if existing is not None:
-        if existing.body_sha256 != digest:
-            raise ProblemError(409, f"batch_id {batch_id!r} was already used with a different body")
-        return BatchResult(existing, True, session.estimated_seq >= existing.seq)
+) -> None:
+    """The checks that need no write lock (sessions and stations are never deleted, a
+    session's time range never changes): 404 unknown session, 422 time or station."""
+    session = get_session(db, tenant, session_id)
     check_times(session, [r["t"] for r in rows], field)
     if kind == "ranges":
         wanted = {r["station_id"] for r in rows}
@@ -266,6 +271,49 @@ def ingest_batch(
                     f"{field}[{i}].station_id {r['station_id']!r} is not a known station",
                     ["body", field, i, "station_id"],
                 )
+
+
+_BATCH_COLUMNS = (
+    m.Batch.batch_id,
+    m.Batch.kind,
+    m.Batch.body_sha256,
+    m.Batch.seq,
+    m.Batch.received_at,
+    m.Batch.n_items,
+    m.Batch.n_new,
+    m.Batch.n_duplicates,
+)
+
+
+def append_batch(
+    db: OrmSession,
+    session_id: str,
+    kind: str,
+    batch_id: str,
+    digest: str,
+    rows: Sequence[dict[str, Any]],
+) -> BatchResult:
+    """Store a validated batch once (Core statements: this runs under the write lock).
+
+    A retry (same id, same digest) returns the stored batch, a reuse of the id with another
+    body is a 409. Rows whose key (time; time and station for ranges) is already in the log,
+    or repeated inside the batch, are counted as duplicates and not stored.
+    """
+    head = db.execute(
+        select(m.Session.log_seq, m.Session.estimated_seq)
+        .where(m.Session.session_id == session_id)
+        .with_for_update()
+    ).one()
+    found = db.execute(
+        select(*_BATCH_COLUMNS).where(
+            m.Batch.session_id == session_id, m.Batch.batch_id == batch_id
+        )
+    ).first()
+    if found is not None:
+        record = BatchRecord(*found)
+        if record.body_sha256 != digest:
+            raise ProblemError(409, f"batch_id {batch_id!r} was already used with a different body")
+        return BatchResult(record, True, head.estimated_seq >= record.seq)
     seen = _existing_keys(db, kind, session_id, rows)
     fresh = []
     for r in rows:
@@ -274,36 +322,37 @@ def ingest_batch(
             seen.add(key)
             fresh.append(r)
     now = time.time()
-    seq = session.log_seq + 1
-    if session.estimated_seq >= session.log_seq:
-        session.dirty_since = now
-    session.log_seq = seq
-    session.last_batch_at = now
-    batch = m.Batch(
-        session_id=session_id,
-        batch_id=batch_id,
-        kind=kind,
-        body_sha256=digest,
-        seq=seq,
-        received_at=now,
-        n_items=len(rows),
-        n_new=len(fresh),
-        n_duplicates=len(rows) - len(fresh),
+    seq = head.log_seq + 1
+    values: dict[str, Any] = {"log_seq": seq, "last_batch_at": now}
+    if head.estimated_seq >= head.log_seq:
+        values["dirty_since"] = now
+    db.execute(
+        update(m.Session)
+        .where(m.Session.session_id == session_id)
+        .values(**values)
+        .execution_options(synchronize_session=False)
     )
-    db.add(batch)
+    record = BatchRecord(
+        batch_id, kind, digest, seq, now, len(rows), len(fresh), len(rows) - len(fresh)
+    )
+    db.execute(insert(m.Batch).values(session_id=session_id, **record.__dict__))
     if fresh:
         model = _ROW_MODELS[kind]
         db.execute(insert(model), [{**r, "session_id": session_id, "seq": seq} for r in fresh])
-    db.flush()
-    return BatchResult(batch, False, False)
+    return BatchResult(record, False, False)
 
 
 def get_batch(db: OrmSession, tenant: str, session_id: str, batch_id: str) -> BatchResult:
     session = get_session(db, tenant, session_id)
-    batch = db.get(m.Batch, (session_id, batch_id))
-    if batch is None:
+    found = db.execute(
+        select(*_BATCH_COLUMNS).where(
+            m.Batch.session_id == session_id, m.Batch.batch_id == batch_id
+        )
+    ).first()
+    if found is None:
         raise not_found(f"batch {batch_id!r}")
-    return BatchResult(batch, True, session.estimated_seq >= batch.seq)
+    record = BatchRecord(*found)
+    return BatchResult(record, True, session.estimated_seq >= record.seq)
 
 
 # ---------------------------------------------------------------- the log, for the estimator

@@ -162,6 +162,7 @@ def test_keyframe_batch_ack_retry_and_conflict(client) -> None:
     changed = {"batch_id": "k1", "keyframes": _kf([0, 1, 2], x0=0.5)}
     _problem(client.post(f"/v1/sessions/{sid}/keyframes", json=changed), 409)
     # a batch id is unique per session across kinds
+    client.put("/v1/stations/A", json={"x": 0, "y": 0})
     _problem(
         client.post(
             f"/v1/sessions/{sid}/ranges",

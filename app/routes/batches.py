@@ -13,6 +13,7 @@ import math
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, File, Form, UploadFile, status
+from sqlalchemy.orm import Session
 
 from app import storage
 from app.errors import ProblemError, invalid
@@ -62,12 +63,16 @@ def _store(
     rows: list[dict[str, Any]],
     field: str,
 ) -> BatchAck:
-    with db.write() as s:
-        result = storage.ingest_batch(s, tenant, session_id, kind, batch_id, digest, rows, field)
-        ack = _ack(session_id, result)
+    with db.read() as s:
+        storage.validate_batch(s, tenant, session_id, kind, rows, field)
+
+    def job(s: Session) -> storage.BatchResult:
+        return storage.append_batch(s, session_id, kind, batch_id, digest, rows)
+
+    result = db.write_grouped(job)  # returns once committed: only then acknowledged
     if not result.replayed:
         worker.notify()
-    return ack
+    return _ack(session_id, result)
 
 
 @router.post(

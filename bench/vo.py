@@ -63,7 +63,7 @@ class OpenCVBaseline:
     def track(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         lk = {"winSize": (21, 21), "maxLevel": 3}
         t0 = time.perf_counter()
-        if self.prev is not None:
+        if self.prev is not None and len(self.prev[2]) >= 6:
             img0, X0, p0 = self.prev
             p1, st, _ = cv2.calcOpticalFlowPyrLK(img0, left, p0, None, **lk)
             ok = st.ravel() == 1
@@ -84,7 +84,8 @@ class OpenCVBaseline:
         pts = cv2.goodFeaturesToTrack(left, 800, 0.01, 8)
         t2 = time.perf_counter()
         self._t("features", t2 - t1)
-        if pts is not None:
+        self.prev = None
+        if pts is not None and len(pts):
             pr, st, _ = cv2.calcOpticalFlowPyrLK(left, right, pts, None, **lk)
             d = pts[:, 0, 0] - pr[:, 0, 0]
             ok = (st.ravel() == 1) & (np.abs(pts[:, 0, 1] - pr[:, 0, 1]) < 1.0) & (d > 1.0)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["as_grey_u8", "normalise", "detect_features", "image_is_blank"]
+__all__ = ["as_grey_u8", "normalise", "detect_features", "image_is_blank", "image_sharpness"]
 
 
 def as_grey_u8(img: np.ndarray, name: str = "image") -> np.ndarray:
@@ -43,6 +43,12 @@ def image_is_blank(img: np.ndarray, min_std: float = 2.0) -> bool:
     """True if the image carries (almost) no texture: grey-level std below ``min_std``."""
     small = img[::4, ::4]
     return float(small.std()) < min_std
+
+
+def image_sharpness(img: np.ndarray) -> float:
+    """Mean absolute Laplacian of the half-resolution image (grey levels); drops with blur."""
+    small = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    return float(np.mean(np.abs(cv2.Laplacian(small, cv2.CV_16S, ksize=3))))
 
 
 def normalise(img: np.ndarray, target_std: float = 45.0) -> np.ndarray:

@@ -31,7 +31,7 @@ from enum import StrEnum
 import numpy as np
 
 from . import se2
-from .features import as_grey_u8, detect_features, image_is_blank, normalise
+from .features import as_grey_u8, detect_features, image_is_blank, image_sharpness, normalise
 from .pose_solver import SolverConfig, estimate_planar_motion, project_planar
 from .rig import StereoRig
 from .stereo_match import StereoMatchConfig, match_stereo, refine_disparity
@@ -110,12 +110,15 @@ class VOConfig:
     min_depth: float = 3.5
     max_depth: float = 70.0
     min_init_points: int = 40
-    min_inliers: int = 25
+    min_inliers: int = 15
     kf_inlier_ratio: float = 0.5
     kf_min_inliers: int = 100
     kf_max_translation: float = 5.0
     kf_max_rotation: float = math.radians(10.0)
     max_skipped: int = 2
+    #: A frame whose sharpness (mean |Laplacian|) is below this share of the median of the last
+    #: five frames is treated as motion-blurred and skipped.
+    blur_ratio: float = 0.6
     max_epipolar: float = 1.5
     #: Variance inflation applied to each keyframe's relative-motion covariance: the solver's
     #: covariance treats KLT errors as independent across frames; this factor was calibrated on
@@ -187,16 +190,17 @@ class StereoVO:
         self._t_in: float | None = None
         self._last_pose: np.ndarray | None = None
         self._vel = np.zeros(3)  # body-frame motion per second
+        self._vel_t: float | None = None
         self._skipped = 0
         self._kf_by_id: dict[int, int] = {}
         self._last_inliers: np.ndarray | None = None
+        self._sharpness: list[float] = []
 
     # ------------------------------------------------------------------ public
     def reset(self) -> None:
         """End the current session; the next frame starts a new one."""
         self._ref = None
         self._window.reset()
-        self._vel = np.zeros(3)
         self._skipped = 0
 
     def track(self, left: np.ndarray, right: np.ndarray, t: float) -> TrackResult:
@@ -226,6 +230,15 @@ class StereoVO:
             return self._fail(t, "blank image (no texture)", {})
         Ln, Rn = normalise(L), normalise(R)
         pl, pr = Ln, Rn
+        sharp = image_sharpness(Ln)
+        recent = float(np.median(self._sharpness)) if self._sharpness else sharp
+        self._sharpness = [*self._sharpness[-4:], sharp]
+        if sharp < self.config.blur_ratio * recent:
+            # A sudden drop against the last five frames is blur; a lasting one (a stretch of
+            # low texture) becomes the new normal after three frames.
+            return self._fail(
+                t, f"motion blur (sharpness {sharp / recent:.2f} of recent frames)", {}
+            )
         timings = {"preprocess": time.perf_counter() - tic}
         if self._ref is None:
             return self._init_images(Ln, Rn, pl, pr, t, timings)
@@ -357,10 +370,11 @@ class StereoVO:
             return TrackResult(TrackStatus.LOST, t, self.session, reason=reason, timings=timings)
         self._skipped += 1
         if self._skipped > self.config.max_skipped:
+            n = self._skipped
             self.reset()
             return TrackResult(
                 TrackStatus.LOST, t, self.session,
-                reason=f"track lost after {self._skipped} failed frames: {reason}",
+                reason=f"track lost after {n} failed frames: {reason}",
                 timings=timings,
             )  # fmt: skip
         return TrackResult(TrackStatus.SKIPPED, t, self.session, reason=reason, timings=timings)
@@ -399,7 +413,10 @@ class StereoVO:
         self._ref = _Ref(kf, ids, obs, X_c)
         self._ref.start_tracking(pl, pr)
         self._last_pose = pose.copy()
-        self._vel = np.zeros(3)
+        # The body-frame velocity is frame-invariant: keep a recent one (from before a lost
+        # track) as the seed for the next KLT prediction; it never enters a pose estimate.
+        if self._vel_t is None or t - self._vel_t > 1.0:
+            self._vel = np.zeros(3)
         self._skipped = 0
         return TrackResult(
             TrackStatus.INITIALISED, t, self.session, pose.copy(), len(ids), len(ids), kf,
@@ -494,6 +511,7 @@ class StereoVO:
             status = TrackStatus.KEYFRAME
         if prev_pose is not None and prev_t is not None and t > prev_t:
             self._vel = se2.scale_motion(se2.between(prev_pose, pose), 1.0 / (t - prev_t))
+            self._vel_t = t
         self._last_pose, self._last_t = pose, t
         return TrackResult(
             status, t, self.session, pose.copy(), n_tracks, n_in, kf, timings=timings

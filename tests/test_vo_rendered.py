@@ -67,3 +67,17 @@ def test_lost_track_restarts_new_session(frames):
     assert not any(15 <= kf.frame_index < 19 for kf in vo.keyframes)
     est, gt = _stitched(vo, frames[:40])
     assert drift_metrics(est, gt, (10.0,)).ate < 0.3
+
+
+def test_motion_blurred_frame_is_skipped_not_used(frames):
+    import cv2
+
+    vo = StereoVO(RIG)
+    for f in frames[:10]:
+        assert vo.track(f.left, f.right, f.t).ok
+    f = frames[10]
+    res = vo.track(cv2.blur(f.left, (21, 1)), cv2.blur(f.right, (21, 1)), f.t)
+    assert res.status is TrackStatus.SKIPPED and "blur" in res.reason and res.pose_n is None
+    res = vo.track(frames[11].left, frames[11].right, frames[11].t)
+    assert res.ok and res.session == 0
+    np.testing.assert_allclose(res.pose_n[:2], frames[11].pose[:2], atol=0.1)

@@ -30,7 +30,7 @@ def as_grey_u8(img: np.ndarray, name: str = "image") -> np.ndarray:
     if img.dtype == np.uint8:
         return np.ascontiguousarray(img)
     if img.dtype == np.uint16:
-        return (img >> 8).astype(np.uint8)
+        return (img // 256).astype(np.uint8)
     if img.dtype in (np.float32, np.float64):
         if not np.all(np.isfinite(img)):
             raise ValueError(f"{name} contains NaN or infinite pixels")
@@ -93,7 +93,8 @@ def detect_features(
         pts = c.reshape(-1, 2).astype(np.float32)
         resp = -np.arange(len(pts), dtype=np.float32)  # returned strongest first
     elif method == "fast":
-        fast = cv2.FastFeatureDetector_create(threshold=fast_threshold, nonmaxSuppression=True)
+        create = cv2.FastFeatureDetector_create  # type: ignore[attr-defined]
+        fast = create(threshold=fast_threshold, nonmaxSuppression=True)
         kps = fast.detect(img, None)
         if not kps:
             return np.zeros((0, 2), np.float32)

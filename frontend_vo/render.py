@@ -65,7 +65,7 @@ def default_textures() -> dict[str, np.ndarray]:
 
 
 def _pyramid(tex: np.ndarray) -> list[np.ndarray]:
-    levels = [tex.astype(np.float32)]
+    levels: list[np.ndarray] = [tex.astype(np.float32)]
     for _ in range(1, _LEVELS):
         levels.append(cv2.pyrDown(levels[-1], borderType=cv2.BORDER_WRAP))
     return levels
@@ -486,13 +486,13 @@ def render_sequence(
             im = rad * (230.0 * gain)
             if blurred:
                 L = spec.blur_length
-                ker = np.zeros((L, L), np.float32)
-                ker[L // 2, :] = 1.0 / L
-                ker = cv2.warpAffine(
-                    ker, cv2.getRotationMatrix2D((L / 2 - 0.5, L / 2 - 0.5), 20.0, 1.0), (L, L)
+                line = np.zeros((L, L), np.float32)
+                line[L // 2, :] = 1.0 / L
+                ker: np.ndarray = cv2.warpAffine(
+                    line, cv2.getRotationMatrix2D((L / 2 - 0.5, L / 2 - 0.5), 20.0, 1.0), (L, L)
                 )
                 ker /= ker.sum()
-                im = cv2.filter2D(im, -1, ker)
+                im = np.asarray(cv2.filter2D(im, -1, ker), np.float64)
             if spec.noise_sigma > 0:
                 im = im + rng.normal(0.0, spec.noise_sigma, im.shape).astype(np.float32)
             imgs.append(np.clip(np.round(im), 0, 255).astype(np.uint8))

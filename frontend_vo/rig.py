@@ -184,7 +184,7 @@ class StereoRig:
                 width=int(d["width"]),
                 height=int(d["height"]),
                 fx=float(d["fx"]),
-                fy=float(d.get("fy", d["fx"])),
+                fy=float(d["fy"] if "fy" in d else d["fx"]),
                 cx=float(d["cx"]),
                 cy=float(d["cy"]),
                 baseline=float(d["baseline"]),

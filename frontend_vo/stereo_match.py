@@ -171,8 +171,8 @@ def _lk_refine_zncc(
     rgx = cv2.Sobel(rf, cv2.CV_32F, 1, 0, ksize=1, scale=0.5, borderType=cv2.BORDER_REPLICATE)
     rboth = cv2.merge([rf, rgx])
     offs = np.arange(-r, r + 1, dtype=np.float32)
-    ox, oy = np.meshgrid(offs, offs)
-    ox, oy = ox.ravel(), oy.ravel()
+    gx_, gy_ = np.meshgrid(offs, offs)
+    ox, oy = gx_.ravel(), gy_.ravel()
     xl = pts[sel, 0, None].astype(np.float32) + ox[None, :]
     yl = pts[sel, 1, None].astype(np.float32) - y_lo + oy[None, :]
     L = _sample32(lf, xl, yl)

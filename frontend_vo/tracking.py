@@ -47,12 +47,12 @@ def klt_track(
         return np.zeros((0, 2), np.float32), np.zeros(0, bool)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.iterations, cfg.epsilon)
     flags = 0
-    p1 = None
+    init = None
     if guess is not None:
-        p1 = np.ascontiguousarray(np.asarray(guess, np.float32).reshape(-1, 1, 2))
+        init = np.ascontiguousarray(np.asarray(guess, np.float32).reshape(-1, 1, 2))
         flags = cv2.OPTFLOW_USE_INITIAL_FLOW
     p1, st, err = cv2.calcOpticalFlowPyrLK(
-        src, dst, p0, p1, winSize=(cfg.window, cfg.window), maxLevel=cfg.levels,
+        src, dst, p0, init, winSize=(cfg.window, cfg.window), maxLevel=cfg.levels,
         criteria=crit, flags=flags,
     )  # fmt: skip
     ok = (st.ravel() == 1) & (err.ravel() < cfg.max_error)

@@ -249,8 +249,9 @@ class StereoVO:
         h, w = L.shape
         bad = ~np.isfinite(P).all(axis=1) | (P[:, 0] < 0) | (P[:, 0] >= w) | (P[:, 2] < 0)
         bad |= P[:, 2] >= h
-        P[bad] = ref.prev_obs[bad]
         assert ref.alive is not None and ref.prev_obs is not None
+        assert ref.prev_l is not None and ref.prev_r is not None
+        P[bad] = ref.prev_obs[bad]
         idx = np.nonzero(ref.alive)[0]
         src = ref.prev_obs[idx]
         kc = self.config.klt

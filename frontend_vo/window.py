@@ -64,7 +64,7 @@ class SlidingWindow:
         self._kfs.append(_Kf(kf_id, np.asarray(pose, float).copy(), np.asarray(ids), obs.copy()))
         if len(self._kfs) > self.config.size:
             self._kfs.pop(0)
-        alive = set()
+        alive: set[int] = set()
         for kf in self._kfs:
             alive.update(int(i) for i in kf.ids)
         self.landmarks = {k: v for k, v in self.landmarks.items() if k in alive}

@@ -13,6 +13,7 @@ import fcntl
 import os
 import queue
 import threading
+import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future
 from contextlib import AbstractContextManager, contextmanager, nullcontext
@@ -27,6 +28,7 @@ from sqlalchemy.orm import sessionmaker
 
 MIGRATIONS_DIR = Path(__file__).parent / "migrations"
 T = TypeVar("T")
+_HANDOFF_S = 0.002
 
 
 class Database:
@@ -172,6 +174,9 @@ class _GroupCommitter:
                     future.set_exception(error)
                 else:
                     future.set_result(result)
+            # flock is not fair: leave a gap so that a writer in another process (the
+            # estimation worker) blocked on the lock gets it before the next group
+            time.sleep(_HANDOFF_S)
 
 
 class _SqliteWriteLock:

@@ -54,10 +54,6 @@ class Settings(BaseSettings):
     lease_s: float = Field(
         default=60.0, description="How long a worker's claim on a session lasts without renewal, s."
     )
-    solve_min_interval_s: float = Field(
-        default=0.0,
-        description="Least time between two solves of one session, s (coalesces bursts).",
-    )
     estimator_cache: int = Field(
         default=2000, description="Sessions whose estimator state a worker keeps in memory."
     )

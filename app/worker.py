@@ -30,6 +30,8 @@ from app.settings import Settings
 from app.vo_adapter import FrameRow
 
 log = logging.getLogger("singlelink.worker")
+PASS_SESSIONS = 64  # sessions leased per pass
+STORE_EVERY_S = 0.2  # store the estimates solved so far at least this often within a pass
 
 
 def solve_session_once(db: Database, session_id: str, default_sigma: float) -> EstimateOutput:
@@ -93,16 +95,54 @@ class Worker:
                     self._pending = False
 
     def run_once(self, owner: str) -> int:
-        """One pass: solve every session that is dirty now and not leased elsewhere."""
+        """One pass: lease every session that is dirty now and not leased elsewhere, solve them,
+        and store the estimates. Leases and estimates are written a group at a time (one
+        write transaction each), because on SQLite every write waits for the one lock."""
+        now = time.time()
         with self.db.read() as s:
-            candidates = storage.dirty_sessions(s, owner, time.time(), limit=16)
-        done = 0
-        for session_id in candidates:
-            if self._stop.is_set():
-                break
-            if self.solve(session_id, owner):
-                done += 1
-        return done
+            candidates = storage.dirty_sessions(s, owner, now, limit=PASS_SESSIONS)
+        if not candidates:
+            return 0
+        with self.db.write(durable=False) as s:
+            claimed = [
+                sid
+                for sid in candidates
+                if storage.claim_session(s, sid, owner, now, self.settings.lease_s)
+            ]
+        done: list[tuple[str, EstimateOutput, int]] = []
+        flushed_at = time.monotonic()
+        try:
+            for i, session_id in enumerate(claimed):
+                if self._stop.is_set():
+                    break
+                out, session_log = self._estimate(session_id)
+                done.append((session_id, out, session_log.log_seq))
+                if time.monotonic() - flushed_at > STORE_EVERY_S and i + 1 < len(claimed):
+                    self._store(done, owner)
+                    done, flushed_at = [], time.monotonic()
+        finally:
+            self._store(done, owner)
+            with self.db.write(durable=False) as s:  # leases of sessions not solved (stop)
+                for session_id in claimed:
+                    storage.release_session(s, session_id, owner)
+        return len(claimed)
+
+    def _store(self, done: list[tuple[str, EstimateOutput, int]], owner: str) -> None:
+        if not done:
+            return
+        with self.db.write(durable=False) as s:
+            for session_id, out, log_seq in done:
+                storage.store_estimate(
+                    s,
+                    session_id,
+                    log_seq,
+                    out.status,
+                    out.summary,
+                    out.trajectory,
+                    out.solve_ms,
+                )
+                storage.release_session(s, session_id, owner)
+        self.solves += len(done)
 
     def drain(self, max_passes: int = 100) -> int:
         """Solve in the calling thread until no session is dirty (tests, CLI). Returns solves."""
@@ -113,31 +153,6 @@ class Worker:
             if done == 0:
                 break
         return total
-
-    def solve(self, session_id: str, owner: str) -> bool:
-        """Lease, solve and store one session. False when another worker holds it."""
-        with self.db.write(durable=False) as s:
-            if not storage.claim_session(s, session_id, owner, time.time(), self.settings.lease_s):
-                return False
-        try:
-            out, session_log = self._estimate(session_id)
-            with self.db.write(durable=False) as s:
-                storage.store_estimate(
-                    s,
-                    session_id,
-                    session_log.log_seq,
-                    out.status,
-                    out.summary,
-                    out.trajectory,
-                    out.solve_ms,
-                )
-                storage.release_session(s, session_id, owner)
-            self.solves += 1
-            return True
-        except Exception:
-            with self.db.write(durable=False) as s:
-                storage.release_session(s, session_id, owner)
-            raise
 
     def _estimate(self, session_id: str) -> tuple[EstimateOutput, storage.SessionLog]:
         """Fold the session's new log entries into its cached estimator (or a fresh one)."""

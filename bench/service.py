@@ -6,8 +6,8 @@ Measures sustained ingest (measurements/s), POST and GET latency (p50/p99), the 
 ``computed_at`` clock) and the CPU the server (and worker) processes used. Writes
 ``bench/results/service.md``.
 
-    python bench/service.py                      # 10 and 100 vehicles, 60 s each
-    python bench/service.py --vehicles 100 --duration 30 --workers process
+    python -m bench.service                      # 10 and 100 vehicles, 60 s each
+    python -m bench.service --vehicles 100 --workers process --api-workers 2 --append
 
 Every vehicle drives ``factors.simulate.two_station_drive`` (0.2 m keyframes at 2 m/s = 10 Hz,
 two stations, single link), one session per drive, drives back to back; vehicle starts are
@@ -30,12 +30,11 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from app import replay
+from app.server import free_port
+from factors import simulate
 
-from app import replay  # noqa: E402
-from app.server import free_port  # noqa: E402
-from factors import simulate  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 KEY = {"Authorization": "Bearer singlelink-dev-key"}
 STAGGER_S = 20.0
@@ -284,6 +283,7 @@ def bench(
                     raise
                 time.sleep(0.2)
         time.sleep(1.0)  # let uvicorn's worker processes come up
+        load_before = os.getloadavg()[0]
         cpu0 = [_tree_cpu(p.pid) for p in procs]
         wall0, client0 = time.monotonic(), time.process_time()
         stats = asyncio.run(run_load(base, n, duration, warmup))
@@ -314,6 +314,7 @@ def bench(
         "gets": len(stats.get_ms),
         "errors": stats.post_errors + stats.get_errors,
         "cpu_cores": [c / wall for c in cpu],
+        "load_before": load_before,
         "client_cpu": client_cpu,
     }
 
@@ -343,26 +344,28 @@ def main() -> None:
 
 
 HEADER = (
-    "| vehicles | worker | SQLite sync | ingest (meas./s) | POST p50 / p99 (ms) "
-    "| GET /pose p50 / p99 (ms) | estimate lag p50 / p99 / max (s) | sender behind p99 (s) "
-    "| errors | CPU cores (server, worker) |\n"
-    "|---:|---|---|---:|---|---|---|---:|---:|---|\n"
+    "| vehicles | HTTP processes | estimation worker | SQLite sync | ingest (meas./s) "
+    "| POST p50 / p99 (ms) | GET /pose p50 / p99 (ms) | estimate lag p50 / p99 / max (s) "
+    "| sender behind p99 (s) | errors | CPU cores: server, worker, load generator "
+    "| machine load before |\n"
+    "|---:|---:|---|---|---:|---|---|---|---:|---:|---|---:|\n"
 )
 
 
 def _row(r: dict) -> str:
-    cpu = ", ".join(f"{c:.2f}" for c in r["cpu_cores"])
+    cpu = ", ".join(f"{c:.2f}" for c in r["cpu_cores"] + [r["client_cpu"]])
     return (
-        f"| {r['vehicles']} | {r['workers']} | {r['synchronous']} | {r['ingest_per_s']:.0f} "
+        f"| {r['vehicles']} | {r['api_workers']} | {r['workers']} | {r['synchronous']} "
+        f"| {r['ingest_per_s']:.0f} "
         f"| {r['post_p50']:.1f} / {r['post_p99']:.1f} | {r['get_p50']:.1f} / {r['get_p99']:.1f} "
         f"| {r['lag_p50']:.2f} / {r['lag_p99']:.2f} / {r['lag_max']:.2f} "
-        f"| {r['behind_p99']:.2f} | {r['errors']} | {cpu} |\n"
+        f"| {r['behind_p99']:.2f} | {r['errors']} | {cpu} | {r['load_before']:.1f} |\n"
     )
 
 
 def write(rows: list[dict], args: argparse.Namespace) -> None:
     out = Path(args.output)
-    cmd = "python bench/service.py " + " ".join(sys.argv[1:])
+    cmd = "python -m bench.service " + " ".join(sys.argv[1:])
     body = "".join(_row(r) for r in rows)
     if args.append and out.exists():
         text = out.read_text()

@@ -249,7 +249,13 @@ def _tree_cpu(pid: int) -> float:
 
 
 def bench(
-    n: int, duration: float, warmup: float, workers: str, synchronous: str, api_workers: int
+    n: int,
+    duration: float,
+    warmup: float,
+    workers: str,
+    synchronous: str,
+    api_workers: int,
+    worker_threads: int = 1,
 ) -> dict:
     os.environ["BENCH_N"] = str(n)
     with tempfile.TemporaryDirectory(prefix="singlelink-bench-") as tmp:
@@ -257,7 +263,7 @@ def bench(
             **os.environ,
             "SINGLELINK_DATA_DIR": tmp,
             "SINGLELINK_SQLITE_SYNCHRONOUS": synchronous,
-            "SINGLELINK_WORKER_THREADS": "1" if workers == "inprocess" else "0",
+            "SINGLELINK_WORKER_THREADS": str(worker_threads) if workers == "inprocess" else "0",
             "SINGLELINK_WORKER_POLL_S": "0.2",
         }
         env.pop("DATABASE_URL", None)
@@ -271,7 +277,8 @@ def bench(
             )
         ]
         if workers == "process":
-            procs.append(_start([py, "-m", "app.cli", "worker", "--threads", "1"], env))
+            cmd = [py, "-m", "app.cli", "worker", "--threads", str(worker_threads)]
+            procs.append(_start(cmd, env))
         base = f"http://127.0.0.1:{port}"
         deadline = time.monotonic() + 60
         while True:
@@ -299,6 +306,7 @@ def bench(
         "vehicles": n,
         "workers": workers,
         "api_workers": api_workers,
+        "worker_threads": worker_threads,
         "synchronous": synchronous,
         "duration_s": duration,
         "ingest_per_s": stats.measurements / measured,
@@ -328,6 +336,7 @@ def main() -> None:
     parser.add_argument("--workers", choices=["inprocess", "process"], default="inprocess")
     parser.add_argument("--synchronous", choices=["FULL", "NORMAL"], default="FULL")
     parser.add_argument("--api-workers", type=int, default=1, help="uvicorn worker processes")
+    parser.add_argument("--worker-threads", type=int, default=1, help="estimation threads")
     parser.add_argument("--output", default=str(ROOT / "bench" / "results" / "service.md"))
     parser.add_argument("--append", action="store_true", help="add rows to an existing table")
     args = parser.parse_args()
@@ -337,14 +346,22 @@ def main() -> None:
     _DRIVES[:] = [_drive_batches(seed) for seed in range(8)]
     rows = []
     for n in args.vehicles:
-        r = bench(n, args.duration, args.warmup, args.workers, args.synchronous, args.api_workers)
+        r = bench(
+            n,
+            args.duration,
+            args.warmup,
+            args.workers,
+            args.synchronous,
+            args.api_workers,
+            args.worker_threads,
+        )
         print(r, flush=True)
         rows.append(r)
     write(rows, args)
 
 
 HEADER = (
-    "| vehicles | HTTP processes | estimation worker | SQLite sync | ingest (meas./s) "
+    "| vehicles | HTTP processes | estimation worker x threads | SQLite sync | ingest (meas./s) "
     "| POST p50 / p99 (ms) | GET /pose p50 / p99 (ms) | estimate lag p50 / p99 / max (s) "
     "| sender behind p99 (s) | errors | CPU cores: server, worker, load generator "
     "| machine load before |\n"
@@ -355,7 +372,8 @@ HEADER = (
 def _row(r: dict) -> str:
     cpu = ", ".join(f"{c:.2f}" for c in r["cpu_cores"] + [r["client_cpu"]])
     return (
-        f"| {r['vehicles']} | {r['api_workers']} | {r['workers']} | {r['synchronous']} "
+        f"| {r['vehicles']} | {r['api_workers']} | {r['workers']} x{r['worker_threads']} "
+        f"| {r['synchronous']} "
         f"| {r['ingest_per_s']:.0f} "
         f"| {r['post_p50']:.1f} / {r['post_p99']:.1f} | {r['get_p50']:.1f} / {r['get_p99']:.1f} "
         f"| {r['lag_p50']:.2f} / {r['lag_p99']:.2f} / {r['lag_max']:.2f} "

@@ -116,6 +116,10 @@ class VOConfig:
     kf_max_translation: float = 5.0
     kf_max_rotation: float = math.radians(10.0)
     max_skipped: int = 2
+    #: A motion whose 1-sigma (after ``covariance_scale``) exceeds these is not accepted: the
+    #: frame is skipped, and a run of them ends the session (weak geometry, low texture).
+    max_position_sigma: float = 0.1
+    max_heading_sigma_deg: float = 0.2
     #: A frame whose sharpness (mean |Laplacian|) is below this share of the median of the last
     #: five frames is treated as motion-blurred and skipped.
     blur_ratio: float = 0.6
@@ -469,6 +473,18 @@ class StereoVO:
         if est is None or est.n_inliers < cfg.min_inliers:
             n = 0 if est is None else est.n_inliers
             return self._fail(t, f"too few inliers for a pose ({n})", timings)
+        sig = np.sqrt(np.maximum(np.diag(est.cov) * cfg.covariance_scale, 0.0))
+        if (
+            not np.all(np.isfinite(sig))
+            or math.hypot(sig[0], sig[1]) > cfg.max_position_sigma
+            or math.degrees(sig[2]) > cfg.max_heading_sigma_deg
+        ):
+            return self._fail(
+                t,
+                f"pose too uncertain (1-sigma {math.hypot(sig[0], sig[1]):.3f} m, "
+                f"{math.degrees(sig[2]):.3f} deg; {est.n_inliers} inliers)",
+                timings,
+            )
         self._last_inliers = est.inliers
         self._last_est = est
         delta = est.delta

@@ -118,3 +118,25 @@ def test_blank_and_corrupt_frames_report_lost():
     res = vo.track(noise_l, noise_r, 0.1)
     assert res.status is TrackStatus.LOST and "too few" in res.reason
     assert vo.keyframes == []
+
+
+def test_weak_geometry_is_rejected_not_reported_as_motion():
+    """Only a few far points (58-66 m): the motion is too uncertain, so no pose is invented."""
+    rng = np.random.default_rng(0)
+    P = np.stack([rng.uniform(58, 66, 60), rng.uniform(-3, 3, 60), rng.uniform(0.5, 3, 60)], 1)
+    vo = StereoVO(RIG)
+    statuses = []
+    for k in range(4):
+        T = np.linalg.inv(RIG.camera_pose_in_n(np.array([0.5 * k, 0.0, 0.0])))
+        uvr = RIG.project(P @ T[:3, :3].T + T[:3, 3]) + rng.normal(0, 0.3, (len(P), 3))
+        res = vo.track_features(np.column_stack([np.arange(len(P)), uvr]), 0.1 * k)
+        statuses.append(res.status)
+        if k:
+            assert res.pose_n is None and "too uncertain" in res.reason
+    assert statuses == [
+        TrackStatus.INITIALISED,
+        TrackStatus.SKIPPED,
+        TrackStatus.SKIPPED,
+        TrackStatus.LOST,
+    ]
+    assert len(vo.keyframes) == 1

@@ -57,7 +57,8 @@ def run_demo(seed: int = 7, data_dir: str | None = None) -> int:
 
 def _report(client: httpx.Client, session_id: str, drive: simulate.TwoStationDrive) -> None:
     anchors = client.get(f"/v1/sessions/{session_id}/anchors").json()["anchors"]
-    print("\nstation anchors in N (estimate vs truth, metres):")
+    print("\nstation anchors in N (estimate vs truth, metres; N is the VO's frame, so the")
+    print("error includes the VO drift up to the contact window, which the 1-sigma does not):")
     for a in anchors:
         truth = drive.stations_n[a["station_id"]]
         if a["position_n"] is None:

@@ -213,3 +213,25 @@ def test_estimator_failure_is_stored_not_retried_forever(client, monkeypatch) ->
     assert client.app.state.worker.drain() == 0
     summary = client.get(f"/v1/sessions/{sid}/estimate").json()
     assert summary["status"] == "no_fix" and "solver exploded" in summary["message"]
+
+
+def test_cli_openapi_check_and_rebuild(make_client, tmp_path, drive, monkeypatch, capsys) -> None:
+    from app import cli
+    from app.settings import get_settings
+
+    assert cli.main(["openapi", "--check"]) == 0
+    stale = tmp_path / "stale.json"
+    stale.write_text("{}")
+    assert cli.main(["openapi", "--check", "--output", str(stale)]) == 1
+    c = make_client()
+    sid, _ = _upload(c, drive)
+    c.app.state.worker.drain()
+    monkeypatch.setenv("SINGLELINK_DATA_DIR", str(c.app.state.settings.data_dir))
+    monkeypatch.delenv("DATABASE_URL", raising=False)
+    get_settings.cache_clear()
+    try:
+        capsys.readouterr()
+        assert cli.main(["rebuild", sid]) == 0
+    finally:
+        get_settings.cache_clear()
+    assert "matches" in capsys.readouterr().out

@@ -13,7 +13,6 @@ import fcntl
 import os
 import queue
 import threading
-import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future
 from contextlib import AbstractContextManager, contextmanager, nullcontext
@@ -28,7 +27,6 @@ from sqlalchemy.orm import sessionmaker
 
 MIGRATIONS_DIR = Path(__file__).parent / "migrations"
 T = TypeVar("T")
-_HANDOFF_S = 0.002
 
 
 class Database:
@@ -174,30 +172,40 @@ class _GroupCommitter:
                     future.set_exception(error)
                 else:
                     future.set_result(result)
-            # flock is not fair: leave a gap so that a writer in another process (the
-            # estimation worker) blocked on the lock gets it before the next group
-            time.sleep(_HANDOFF_S)
 
 
 class _SqliteWriteLock:
-    """A thread lock plus an ``flock`` on ``<database>.writelock`` (shared by processes)."""
+    """A thread lock plus an ``flock`` on ``<database>.writelock`` shared by processes.
+
+    ``flock`` alone is not fair: a process that releases and at once re-acquires (the upload
+    group committer) starves a waiting one (the estimation worker). A second lock file, taken
+    before the main one and dropped once it is held, makes the next taker queue behind a
+    waiter: processes alternate.
+    """
 
     def __init__(self, url: str) -> None:
         self._thread_lock = threading.Lock()
         path = make_url(url).database
         self._path = f"{path}.writelock" if path and path != ":memory:" else None
         self._fd: int | None = None
+        self._queue_fd: int | None = None
 
     def __enter__(self) -> None:
         self._thread_lock.acquire()
-        if self._path is not None:
+        if self._path is None:
+            return
+        try:
+            if self._fd is None or self._queue_fd is None:
+                self._fd = os.open(self._path, os.O_RDWR | os.O_CREAT, 0o644)
+                self._queue_fd = os.open(self._path + ".queue", os.O_RDWR | os.O_CREAT, 0o644)
+            fcntl.flock(self._queue_fd, fcntl.LOCK_EX)
             try:
-                if self._fd is None:
-                    self._fd = os.open(self._path, os.O_RDWR | os.O_CREAT, 0o644)
                 fcntl.flock(self._fd, fcntl.LOCK_EX)
-            except BaseException:
-                self._thread_lock.release()
-                raise
+            finally:
+                fcntl.flock(self._queue_fd, fcntl.LOCK_UN)
+        except BaseException:
+            self._thread_lock.release()
+            raise
 
     def __exit__(self, *_exc: object) -> None:
         try:

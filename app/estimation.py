@@ -40,8 +40,8 @@ TIME_TOLERANCE_S = 0.02  # a range this close to a keyframe is attached to it (s
 MAX_GAP_S = 2.0  # ranges inside a longer keyframe gap are not used (solve_session's)
 VO_FRACTION = 0.01  # VO sigma as a fraction of the motion when the client gives no covariance
 RESOLVE_GROWTH = 2.0  # unresolved: re-solve when the range count doubles
-STATION_RETRY_GROWTH = 1.5  # ... or an unlocated station's ranges grow by half
-MIN_NEW_RANGES = 3  # ... and by at least this many
+STATION_RETRY_GROWTH = 2.0  # ... or an unlocated station's ranges double
+MIN_NEW_RANGES = 8  # ... and grow by at least this many (an anchor needs motion)
 # iSAM2: relinearise a variable when its update exceeds 0.1 (GTSAM's default), check at every
 # update, no extra iterations: 6x faster than 0.01/3 extra on Plaza1, ATE within 1 mm of batch
 ISAM_RELINEARIZE_THRESHOLD = 0.1

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
+import anyio.to_thread
 from fastapi import FastAPI
 
 from app import __version__
@@ -31,6 +32,8 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True) 
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        # uploads hold a pool thread until their (group) commit: allow more than anyio's 40
+        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.http_threads
         db = Database(resolve_database_url(settings), settings.sqlite_synchronous)
         db.migrate()
         worker = Worker(db, settings)

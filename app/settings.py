@@ -45,6 +45,9 @@ class Settings(BaseSettings):
         default=5_000, description="Most feature rows in one stereo-feature frame (413)."
     )
     max_image_bytes: int = Field(default=4_000_000, description="Largest single image part (413).")
+    http_threads: int = Field(
+        default=100, description="Threads per HTTP process for request handlers."
+    )
     worker_threads: int = Field(
         default=1, description="In-process estimation worker threads (0: none; run `worker`)."
     )

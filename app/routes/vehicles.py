@@ -94,7 +94,14 @@ def list_sessions(vehicle_id: VehicleId, db: DB, tenant: Tenant) -> SessionList:
     summary="Current world pose of the vehicle (its newest session), with covariance and status",
     responses=problems(404),
 )
-def get_vehicle_pose(vehicle_id: VehicleId, db: DB, tenant: Tenant) -> PoseOut:
+async def get_vehicle_pose(vehicle_id: VehicleId, db: DB, tenant: Tenant) -> PoseOut:
+    # async on purpose: one indexed read (a WAL snapshot on SQLite, never waiting for writers)
+    # is cheaper on the event loop than a hop through the thread pool, where batch uploads may
+    # be queued waiting for their commit
+    return _vehicle_pose(vehicle_id, db, tenant)
+
+
+def _vehicle_pose(vehicle_id: str, db: DB, tenant: str) -> PoseOut:
     with db.read() as s:
         row = storage.latest_pose_row(s, tenant, vehicle_id)
         if row is None:

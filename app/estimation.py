@@ -7,8 +7,8 @@ from its log exactly (:func:`estimate_log` does that from scratch).
 Two solvers (session option ``solver``):
 
 - ``incremental`` (default): until the N->W transform is resolved, ``factors.solve_session``
-  re-solves the whole log, but only at entries after which a station not yet located has half
-  as many ranges again (and 3 more) as at the last solve, or all ranges have doubled (between
+  re-solves the whole log, but only at entries after which a station not yet located has twice
+  as many ranges (and 8 more) as at the last solve, or all ranges have doubled (between
   solves, the current pose follows the VO and the ambiguity circle is updated). Once resolved,
   the session goes to ``factors.IncrementalFusion`` (iSAM2, Eq. 17): each entry adds its
   keyframes (initialised by chaining the VO motions from the current estimate) and ranges; the
@@ -205,8 +205,8 @@ class SessionEstimator:
 
     def _new_station_worth_trying(self, new_rows: list[tuple[Any, ...]]) -> bool:
         """True when a station not yet located has gained enough ranges since the last try
-        (half as many again, and at least MIN_NEW_RANGES): the anchor search is the costly
-        part of an unresolved solve, and it needs motion within the contact window."""
+        (STATION_RETRY_GROWTH times as many, and MIN_NEW_RANGES more): the anchor search is the
+        costly part of an unresolved solve, and it needs motion within the contact window."""
         anchors = self.result.anchors if self.result is not None else {}
         located = {str(sid) for sid, a in anchors.items() if a.status == "ok"}
         fresh = {r[1] for r in new_rows} - located

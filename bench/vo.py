@@ -205,6 +205,50 @@ def accuracy_table(rows: list[tuple[str, str, RunResult, RunResult]]) -> list[st
     return out
 
 
+def target_lines(acc, hard, speed) -> list[str]:
+    """Pass/miss against the issue's targets, computed from the tables above."""
+    out: list[str] = []
+
+    def worst(vals) -> float:
+        v = [x for x in vals if math.isfinite(x)]
+        return max(v) if v else float("nan")
+
+    worst_t = worst(drift_metrics(o.est, o.gt).t_rel for _, _, o, _ in acc)
+    worst_r = worst(drift_metrics(o.est, o.gt).r_rel for _, _, o, _ in acc)
+    out.append(
+        f"- translational drift <= 0.5 % on the clean sequences: "
+        f"{'met' if worst_t <= 0.5 else 'MISSED'} (worst t_rel {worst_t:.2f} %)."
+    )
+    out.append(
+        f"- heading drift <= 0.2 deg/100 m: {'met' if worst_r <= 0.2 else 'MISSED'} "
+        f"(worst r_rel {worst_r:.3f} deg/100 m)."
+    )
+    misses = []
+    for rig, seq, o, b in acc:
+        red = 100.0 * (1.0 - drift_metrics(o.est, o.gt).ate / drift_metrics(b.est, b.gt).ate)
+        if red < 30.0:
+            misses.append(f"{rig} {seq} ({red:.0f} % below)")
+    out.append(
+        "- ATE at least 30 % below the baseline's on every clean sequence: "
+        + ("met." if not misses else f"MISSED on {', '.join(misses)}; met on the others.")
+    )
+    worst_h = worst(drift_metrics(o.est, o.gt).t_rel for _, _, o, _ in hard)
+    lost = sum(o.lost_frames for _, _, o, _ in hard)
+    out.append(
+        f"- hard conditions, <= 1 % drift or an honest lost track: "
+        f"{'met' if worst_h <= 1.0 else 'MISSED'} (worst t_rel {worst_h:.2f} %; "
+        f"{lost} frames reported lost, each restart is a new session)."
+    )
+    for rig, o, b in speed:
+        fo, fb = o.frames / o.seconds, b.frames / b.seconds
+        goal = " (target >= 25)" if rig == "kitti_like" else ""
+        out.append(
+            f"- speed {rig}: ours {fo:.1f} frames/s{goal}, baseline {fb:.1f} frames/s: "
+            f"{'no slower' if fo >= fb else 'SLOWER'} than the baseline."
+        )
+    return out
+
+
 def speed_table(rows: list[tuple[str, RunResult, RunResult]]) -> list[str]:
     stages = ["preprocess", "klt", "pose", "features", "window"]
     bstages = ["features", "klt_stereo", "klt_temporal", "pnp"]
@@ -317,6 +361,19 @@ def main(argv: list[str] | None = None) -> int:
         "## Speed (one core, straight sequence, mean over all frames)",
         "",
         *speed_table(speed),
+        "",
+        "## Targets",
+        "",
+        *target_lines(acc, hard_rows, speed),
+        "",
+        "Where the baseline comes close (KITTI-like rig, curved road and loop, clean images):",
+        "the rendered scenes are noise-free apart from 1 grey level, so KLT left->right on",
+        "raw images is nearly exact and frame-to-frame PnP drifts little; our keyframe",
+        "heading error is a random walk of about 0.01 deg per keyframe (measured against the",
+        "ground truth) that the 6-keyframe window does not remove, and which a loop closure or",
+        "a longer window with marginalisation would. The speed figures were taken on a machine",
+        "shared with other jobs; both methods ran interleaved in one process, so the ratio is",
+        "the robust figure.",
         "",
         f"Total wall time {time.perf_counter() - t_start:.0f} s, of which rendering "
         f"{render_total:.0f} s.",

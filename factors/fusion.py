@@ -86,8 +86,7 @@ def dead_reckoning_covariances(poses: ArrayLike, motion_sigmas: ArrayLike) -> np
 
 def odometry_sigmas(motions: ArrayLike, fraction: float = 0.01, **kwargs: float) -> np.ndarray:
     """Per-motion VO sigmas (K-1, 3) with the paper's model (:func:`factors.vo_sigmas`)."""
-    m = np.asarray(motions, dtype=float).reshape(-1, 3)
-    return np.array([vo_sigmas(gtsam.Pose2(*row), fraction, **kwargs) for row in m]).reshape(-1, 3)
+    return vo_sigmas(np.asarray(motions, dtype=float).reshape(-1, 3), fraction, **kwargs)
 
 
 def _bias_slots(station_ids: Sequence[Hashable], mode: BiasMode) -> dict[Hashable, int]:

@@ -2,31 +2,42 @@
 
 from __future__ import annotations
 
-import math
-
 import gtsam
 import numpy as np
+from numpy.typing import ArrayLike
 
 
 def vo_sigmas(
-    measured_pose2: gtsam.Pose2,
+    measured: gtsam.Pose2 | ArrayLike,
     fraction: float = 0.01,
     floor_m: float = 1e-3,
     heading_rad_per_m: float = 1e-3,
     floor_rad: float = 1e-4,
 ) -> np.ndarray:
-    """Standard deviations (x m, y m, phi rad) of a VO relative motion.
+    """Standard deviations (x m, y m, phi rad) of VO relative motions.
 
-    The translation sigma is ``fraction`` of the distance travelled (the paper's 1 %), the
-    heading sigma ``heading_rad_per_m`` per metre travelled; each has a floor so that a
-    standstill does not produce an infinitely confident factor.
+    Args:
+        measured: one motion as a ``gtsam.Pose2``, or motions ``(..., 3)`` as (x m, y m, phi rad)
+            in the body frame of the earlier keyframe.
+        fraction: translation sigma as a share of the distance travelled (the paper's 1 %).
+        floor_m, floor_rad: lower bounds, so that a standstill is not infinitely confident.
+        heading_rad_per_m: heading sigma per metre travelled.
+
+    Returns:
+        ``(3,)`` for a ``Pose2``, else ``(..., 3)``.
     """
     if not (0.0 <= fraction and floor_m > 0.0 and heading_rad_per_m >= 0.0 and floor_rad > 0.0):
         raise ValueError("vo_sigmas: fraction and heading rate must be >= 0, floors > 0")
-    distance = math.hypot(measured_pose2.x(), measured_pose2.y())
-    s_xy = max(fraction * distance, floor_m)
-    s_phi = max(heading_rad_per_m * distance, floor_rad)
-    return np.array([s_xy, s_xy, s_phi])
+    if isinstance(measured, gtsam.Pose2):
+        motions = np.array([measured.x(), measured.y(), measured.theta()])
+    else:
+        motions = np.asarray(measured, dtype=float)
+    if motions.shape[-1:] != (3,):
+        raise ValueError(f"vo_sigmas: motions must be (..., 3), got shape {motions.shape}")
+    distance = np.hypot(motions[..., 0], motions[..., 1])
+    s_xy = np.maximum(fraction * distance, floor_m)
+    s_phi = np.maximum(heading_rad_per_m * distance, floor_rad)
+    return np.stack([s_xy, s_xy, s_phi], axis=-1)
 
 
 def vo_noise(

@@ -6,8 +6,8 @@ coordinates are given in N or in the world frame W; ``T_NW`` maps N to W as
 ``p_W = R(angle) p_N + translation``. Relative motions are body-frame ``Pose2.between`` rows
 ``(x, y, phi)`` of keyframe k+1 seen from keyframe k, which are the same in N and W.
 
-Nothing here needs gtsam; everything takes a ``numpy.random.Generator`` (or a seed) so that a
-run is reproducible.
+The simulation itself is numpy (the VO noise model is :func:`factors.vo_sigmas`); everything
+takes a ``numpy.random.Generator`` (or a seed) so that a run is reproducible.
 """
 
 from __future__ import annotations
@@ -18,9 +18,11 @@ from typing import Literal
 
 import numpy as np
 
+from factors.noise import vo_sigmas
+
 TrajectoryKind = Literal["straight", "arc", "s_curve", "random_turns", "loop"]
 
-# Floors of the VO noise, the same as factors.noise.vo_sigmas, so that a standstill is not an
+# Floors of the VO noise (those of factors.vo_sigmas), so that a standstill is not an
 # infinitely confident measurement.
 _VO_FLOOR_M = 1e-3
 _VO_FLOOR_RAD = 1e-4
@@ -237,12 +239,11 @@ def vo_sigmas_array(
 ) -> np.ndarray:
     """Sigmas ``(K-1, 3)`` (m, m, rad) of VO relative motions ``(K-1, 3)``.
 
-    The vectorised twin of :func:`factors.vo_sigmas`: ``fraction`` of the distance travelled in
-    x and y, ``heading_sigma_per_m`` radians per metre in heading, each with a floor.
+    The paper's model of :func:`factors.vo_sigmas` with this module's argument order:
+    ``fraction`` of the distance travelled in x and y, ``heading_sigma_per_m`` radians per metre
+    in heading, each with a floor.
     """
-    d = np.hypot(relative[:, 0], relative[:, 1])
-    s_xy = np.maximum(fraction * d, floor_m)
-    return np.stack([s_xy, s_xy, np.maximum(heading_sigma_per_m * d, floor_rad)], axis=-1)
+    return vo_sigmas(relative, fraction, floor_m, heading_sigma_per_m, floor_rad)
 
 
 def vo_drift(

@@ -34,7 +34,7 @@ from app.storage import SessionLog
 from app.vo_adapter import FrameRow, VoStream
 from factors import IncrementalFusion, SessionResult, associate_ranges, solve_session
 from factors.fusion import compose_motions, odometry_sigmas, relative_motions, tangent_to_world
-from factors.session import range_sigmas
+from factors.session import AnchorCache, range_sigmas
 
 TIME_TOLERANCE_S = 0.02  # a range this close to a keyframe is attached to it (solve_session's)
 MAX_GAP_S = 2.0  # ranges inside a longer keyframe gap are not used (solve_session's)
@@ -76,6 +76,8 @@ def clean(value: Any) -> Any:
     if isinstance(value, list | tuple):
         return [clean(v) for v in value]
     if isinstance(value, np.ndarray):
+        if value.dtype.kind in "biu" or (value.dtype.kind == "f" and np.isfinite(value).all()):
+            return value.tolist()  # already JSON-safe: skip the per-element walk (big arrays)
         return clean(value.tolist())
     if isinstance(value, float | np.floating):
         return float(value) if math.isfinite(value) else None
@@ -161,6 +163,7 @@ class SessionEstimator:
         self.pending: list[tuple[Any, ...]] = []  # ranges newer than the newest keyframe
         self.resolved_seq: int | None = None
         self._tried: dict[str, int] = {}  # station -> its range count at the last solve
+        self._anchor_cache = AnchorCache()  # closed contact windows are not searched again
 
     # ------------------------------------------------------------ folding
 
@@ -292,6 +295,7 @@ class SessionEstimator:
             covariances=not self.incremental,
             time_tolerance=TIME_TOLERANCE_S,
             max_gap=MAX_GAP_S,
+            anchor_cache=self._anchor_cache,
         )
 
     def _association(self, rows: list[tuple[Any, ...]]) -> tuple[Any, np.ndarray]:

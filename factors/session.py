@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Hashable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any, Literal
 
 import numpy as np
@@ -166,6 +167,59 @@ def _locate_station(
     return "ok", np.asarray(est.position, dtype=float), np.asarray(est.covariance, dtype=float)
 
 
+class AnchorCache:
+    """Per-station memo of :func:`_locate_station` for repeated solves of one growing session.
+
+    An anchor is a deterministic function of its inputs (the contact window's keyframe
+    positions, ranges and sigmas, the robust flag, and in joint mode the window's VO motions),
+    so a station whose inputs are byte-for-byte those of the last solve gets the stored answer:
+    identical to recomputing it. Only the latest entry per station is kept (a station still in
+    contact changes at every solve; a closed contact window does not)."""
+
+    def __init__(self) -> None:
+        self._entries: dict[
+            Hashable, tuple[tuple[Any, ...], tuple[str, np.ndarray, np.ndarray]]
+        ] = {}
+        self.hits = 0
+        self.misses = 0
+
+    def locate(self, station_id: Hashable, *args: Any) -> tuple[str, np.ndarray, np.ndarray]:
+        """``_locate_station(*args)``, from the memo when its inputs are unchanged."""
+        key = _anchor_key(*args)
+        held = self._entries.get(station_id)
+        if held is not None and held[0] == key:
+            self.hits += 1
+            status, pos, cov = held[1]
+            return status, pos.copy(), cov.copy()
+        self.misses += 1
+        status, pos, cov = _locate_station(*args)
+        self._entries[station_id] = (key, (status, pos.copy(), cov.copy()))
+        return status, pos, cov
+
+
+def _anchor_key(
+    positions: np.ndarray,
+    ranges: np.ndarray,
+    sigmas: np.ndarray,
+    keyframes: np.ndarray,
+    motions: np.ndarray,
+    motion_sigmas: np.ndarray,
+    joint: bool,
+    robust: bool,
+) -> tuple[Any, ...]:
+    """Exact identity of an anchor's inputs (array bytes and shapes)."""
+
+    def exact(a: np.ndarray) -> tuple[Any, ...]:
+        a = np.ascontiguousarray(a)
+        return (a.dtype.str, a.shape, a.tobytes())
+
+    key: tuple[Any, ...] = (joint, robust, exact(positions), exact(ranges), exact(sigmas))
+    if joint:
+        lo, hi = int(keyframes.min()), int(keyframes.max())
+        key += (exact(keyframes - lo), exact(motions[lo:hi]), exact(motion_sigmas[lo:hi]))
+    return key
+
+
 def _nan(*shape: int) -> np.ndarray:
     return np.full(shape, np.nan)
 
@@ -201,6 +255,7 @@ def solve_session(
     max_gap: float = 2.0,
     false_alarm: float = 1e-3,
     integrity_risk: float = 1e-7,
+    anchor_cache: AnchorCache | None = None,
 ) -> SessionResult:
     """Solve a whole drive: world trajectory from VO in N and single-link ranges (Eq. 7–17).
 
@@ -223,6 +278,9 @@ def solve_session(
             which absorbs VO drift over a long contact window.
         time_tolerance, max_gap: range-to-keyframe association (:func:`associate_ranges`).
         false_alarm, integrity_risk: of the integrity tests (:mod:`factors.integrity`).
+        anchor_cache: an :class:`AnchorCache` kept across solves of the same session as it
+            grows: stations whose contact window is unchanged are not searched again (the
+            result is identical to a solve without it).
 
     Returns:
         :class:`SessionResult`.
@@ -248,7 +306,8 @@ def solve_session(
     station_of = association.station_ids
     for sid in dict.fromkeys(station_of):
         m = np.array([s == sid for s in station_of], dtype=bool)
-        status, pos, cov = _locate_station(
+        locate = _locate_station if anchor_cache is None else partial(anchor_cache.locate, sid)
+        status, pos, cov = locate(
             positions[m],
             association.ranges[m],
             sig[m],

@@ -1,0 +1,69 @@
+"""The worker's anchor memo (factors.session.AnchorCache) changes nothing but the work done."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from app.estimation import clean
+from factors import simulate, solve_session
+from factors.session import AnchorCache
+
+
+def _solve(drive, upto_s: float, cache: AnchorCache | None, joint: bool = False):
+    k = drive.times <= upto_s
+    rows = [r for r in drive.range_rows if r[0] <= upto_s]
+    return solve_session(
+        drive.times[k],
+        drive.vo_n[k],
+        rows,
+        drive.stations_w,
+        sigma_fraction=0.005,
+        covariances=False,
+        joint_anchors=joint,
+        anchor_cache=cache,
+    )
+
+
+def test_cached_solves_of_a_growing_session_equal_solves_from_scratch() -> None:
+    drive = simulate.two_station_drive(3, step_m=0.5)
+    for joint in (False, True):
+        cache = AnchorCache()
+        statuses = set()
+        for upto in np.arange(8.0, drive.times[-1] + 4.0, 4.0):
+            cached = _solve(drive, float(upto), cache, joint)
+            fresh = _solve(drive, float(upto), None, joint)
+            statuses.add(cached.status)
+            # bit-identical, NaNs included (json of the cleaned dicts compares exactly)
+            assert json.dumps(clean(cached.to_dict())) == json.dumps(clean(fresh.to_dict()))
+        assert cache.hits > 0 and cache.misses > 0  # station A's closed window was reused
+        assert {"ambiguous", "resolved"} <= statuses
+
+
+def test_a_changed_contact_window_is_searched_again() -> None:
+    drive = simulate.two_station_drive(3, step_m=0.5)
+    cache = AnchorCache()
+    _solve(drive, 20.0, cache)
+    misses = cache.misses
+    k = drive.times <= 20.0
+    rows = [(t, s, r + 0.01) for t, s, r in drive.range_rows if t <= 20.0]
+    moved = solve_session(
+        drive.times[k],
+        drive.vo_n[k],
+        rows,
+        drive.stations_w,
+        sigma_fraction=0.005,
+        covariances=False,
+        anchor_cache=cache,
+    )
+    fresh = solve_session(
+        drive.times[k],
+        drive.vo_n[k],
+        rows,
+        drive.stations_w,
+        sigma_fraction=0.005,
+        covariances=False,
+    )
+    assert cache.misses > misses
+    assert json.dumps(clean(moved.to_dict())) == json.dumps(clean(fresh.to_dict()))

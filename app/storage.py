@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import func, insert, or_, select, update
+from sqlalchemy import bindparam, func, insert, or_, select, update
 from sqlalchemy.orm import Session as OrmSession
 
 from app import models as m
@@ -212,22 +212,56 @@ def _row_key(kind: str, row: dict[str, Any]) -> tuple[Any, ...]:
     return (row["t"], row["station_id"]) if kind == "ranges" else (row["t"],)
 
 
+# Prebuilt Core statements on the tables for the upload path: it runs under the write lock,
+# where building ORM statements per request cost more CPU than the SQL itself
+_SESSIONS = m.Session.__table__
+_BATCHES = m.Batch.__table__
+_TIMES_OF = {
+    "ranges": select(m.Range.__table__.c.t, m.Range.__table__.c.station_id),
+    "keyframes": select(m.Keyframe.__table__.c.t),
+    "frames": select(m.Frame.__table__.c.t),
+}
+_IN_SPAN = {
+    kind: q.where(
+        q.selected_columns[0].table.c.session_id == bindparam("sid"),
+        q.selected_columns[0].between(bindparam("lo"), bindparam("hi")),
+    )
+    for kind, q in _TIMES_OF.items()
+}
+_HEAD = (
+    select(_SESSIONS.c.log_seq, _SESSIONS.c.estimated_seq)
+    .where(_SESSIONS.c.session_id == bindparam("sid"))
+    .with_for_update()
+)
+_FIND_BATCH = select(
+    _BATCHES.c.batch_id,
+    _BATCHES.c.kind,
+    _BATCHES.c.body_sha256,
+    _BATCHES.c.seq,
+    _BATCHES.c.received_at,
+    _BATCHES.c.n_items,
+    _BATCHES.c.n_new,
+    _BATCHES.c.n_duplicates,
+).where(_BATCHES.c.session_id == bindparam("sid"), _BATCHES.c.batch_id == bindparam("bid"))
+_ADVANCE = update(_SESSIONS).where(_SESSIONS.c.session_id == bindparam("sid"))
+_ADVANCE_CLEAN = _ADVANCE.values(log_seq=bindparam("seq"), last_batch_at=bindparam("now"))
+_ADVANCE_DIRTY = _ADVANCE_CLEAN.values(dirty_since=bindparam("now"))
+_INSERT_BATCH = insert(_BATCHES)
+_INSERT_ROWS = {kind: insert(model.__table__) for kind, model in _ROW_MODELS.items()}
+
+
 def _existing_keys(
     db: OrmSession, kind: str, session_id: str, rows: Sequence[dict[str, Any]]
 ) -> set[tuple[Any, ...]]:
     """Keys already in the log within the batch's time span. Keyframes of every form (poses,
     feature frames, image frames) share one time axis per session: one keyframe per time."""
-    t_lo = min(r["t"] for r in rows)
-    t_hi = max(r["t"] for r in rows)
+    span = {"sid": session_id, "lo": min(r["t"] for r in rows), "hi": max(r["t"] for r in rows)}
+    conn = db.connection()
     if kind == "ranges":
-        q = select(m.Range.t, m.Range.station_id).where(
-            m.Range.session_id == session_id, m.Range.t.between(t_lo, t_hi)
-        )
-        return {(t, s) for t, s in db.execute(q)}
+        return {(t, s) for t, s in conn.execute(_IN_SPAN["ranges"], span)}
     keys: set[tuple[Any, ...]] = set()
-    for model in (m.Keyframe, m.Frame):
-        q2 = select(model.t).where(model.session_id == session_id, model.t.between(t_lo, t_hi))
-        keys |= {(t,) for (t,) in db.execute(q2)}
+    for table in ("keyframes", "frames"):
+        keys |= {(t,) for (t,) in conn.execute(_IN_SPAN[table], span)}
     return keys
 
 
@@ -299,16 +333,9 @@ def append_batch(
     body is a 409. Rows whose key (time; time and station for ranges) is already in the log,
     or repeated inside the batch, are counted as duplicates and not stored.
     """
-    head = db.execute(
-        select(m.Session.log_seq, m.Session.estimated_seq)
-        .where(m.Session.session_id == session_id)
-        .with_for_update()
-    ).one()
-    found = db.execute(
-        select(*_BATCH_COLUMNS).where(
-            m.Batch.session_id == session_id, m.Batch.batch_id == batch_id
-        )
-    ).first()
+    conn = db.connection()
+    head = conn.execute(_HEAD, {"sid": session_id}).one()
+    found = conn.execute(_FIND_BATCH, {"sid": session_id, "bid": batch_id}).first()
     if found is not None:
         record = BatchRecord(*found)
         if record.body_sha256 != digest:
@@ -323,22 +350,16 @@ def append_batch(
             fresh.append(r)
     now = time.time()
     seq = head.log_seq + 1
-    values: dict[str, Any] = {"log_seq": seq, "last_batch_at": now}
-    if head.estimated_seq >= head.log_seq:
-        values["dirty_since"] = now
-    db.execute(
-        update(m.Session)
-        .where(m.Session.session_id == session_id)
-        .values(**values)
-        .execution_options(synchronize_session=False)
-    )
+    advance = _ADVANCE_DIRTY if head.estimated_seq >= head.log_seq else _ADVANCE_CLEAN
+    conn.execute(advance, {"sid": session_id, "seq": seq, "now": now})
     record = BatchRecord(
         batch_id, kind, digest, seq, now, len(rows), len(fresh), len(rows) - len(fresh)
     )
-    db.execute(insert(m.Batch).values(session_id=session_id, **record.__dict__))
+    conn.execute(_INSERT_BATCH, {"session_id": session_id, **record.__dict__})
     if fresh:
-        model = _ROW_MODELS[kind]
-        db.execute(insert(model), [{**r, "session_id": session_id, "seq": seq} for r in fresh])
+        conn.execute(
+            _INSERT_ROWS[kind], [{**r, "session_id": session_id, "seq": seq} for r in fresh]
+        )
     return BatchResult(record, False, False)
 
 
@@ -439,22 +460,26 @@ class PoseRow:
     summary_json: str | None
 
 
-def latest_pose_row(db: OrmSession, tenant: str, vehicle_id: str) -> PoseRow | None:
-    """The vehicle's newest session and its stored estimate summary (one query), or None."""
-    q = (
-        select(
-            m.Session.session_id,
-            m.Session.log_seq,
-            m.Estimate.log_seq,
-            m.Estimate.computed_at,
-            m.Estimate.summary_json,
-        )
-        .outerjoin(m.Estimate, m.Estimate.session_id == m.Session.session_id)
-        .where(m.Session.tenant == tenant, m.Session.vehicle_id == vehicle_id)
-        .order_by(m.Session.created_at.desc(), m.Session.session_id.desc())
-        .limit(1)
+_ESTIMATES = m.Estimate.__table__
+_LATEST_POSE = (
+    select(
+        _SESSIONS.c.session_id,
+        _SESSIONS.c.log_seq,
+        _ESTIMATES.c.log_seq,
+        _ESTIMATES.c.computed_at,
+        _ESTIMATES.c.summary_json,
     )
-    row = db.execute(q).first()
+    .select_from(_SESSIONS.outerjoin(_ESTIMATES, _ESTIMATES.c.session_id == _SESSIONS.c.session_id))
+    .where(_SESSIONS.c.tenant == bindparam("tenant"), _SESSIONS.c.vehicle_id == bindparam("vid"))
+    .order_by(_SESSIONS.c.created_at.desc(), _SESSIONS.c.session_id.desc())
+    .limit(1)
+)
+
+
+def latest_pose_row(db: OrmSession, tenant: str, vehicle_id: str) -> PoseRow | None:
+    """The vehicle's newest session and its stored estimate summary (one prebuilt Core query:
+    it is the polled read), or None."""
+    row = db.connection().execute(_LATEST_POSE, {"tenant": tenant, "vid": vehicle_id}).first()
     return PoseRow(*row) if row is not None else None
 
 
@@ -463,29 +488,52 @@ def store_estimate(
     session_id: str,
     log_seq: int,
     status: str,
-    summary: dict[str, Any],
-    trajectory: dict[str, Any],
+    summary: dict[str, Any] | str,
+    trajectory: dict[str, Any] | str,
     solve_ms: float,
 ) -> bool:
-    """Store an estimate unless a newer one is already stored. Returns whether it was stored."""
-    session = db.get(m.Session, session_id, with_for_update=True)
-    if session is None:
+    """Store an estimate unless a newer one is already stored. Returns whether it was stored.
+
+    ``summary`` and ``trajectory`` are JSON-able dicts or their JSON text (serialise before
+    taking the write lock: a long trajectory's text is the costly part). Core statements: this
+    runs under the write lock."""
+    head = db.execute(
+        select(m.Session.log_seq, m.Session.estimated_seq)
+        .where(m.Session.session_id == session_id)
+        .with_for_update()
+    ).first()
+    if head is None:
         return False
-    current = db.get(m.Estimate, session_id)
-    if current is not None and current.log_seq > log_seq:
+    current = db.execute(
+        select(m.Estimate.log_seq).where(m.Estimate.session_id == session_id)
+    ).scalar_one_or_none()
+    if current is not None and current > log_seq:
         return False
+    now = time.time()
+    values = {
+        "log_seq": log_seq,
+        "computed_at": now,
+        "solve_ms": solve_ms,
+        "status": status,
+        "summary_json": summary if isinstance(summary, str) else json.dumps(summary),
+        "trajectory_json": trajectory if isinstance(trajectory, str) else json.dumps(trajectory),
+    }
     if current is None:
-        current = m.Estimate(session_id=session_id)
-        db.add(current)
-    current.log_seq = log_seq
-    current.computed_at = time.time()
-    current.solve_ms = solve_ms
-    current.status = status
-    current.summary_json = json.dumps(summary)
-    current.trajectory_json = json.dumps(trajectory)
-    session.estimated_seq = max(session.estimated_seq, log_seq)
-    session.dirty_since = None if session.estimated_seq >= session.log_seq else time.time()
-    db.flush()
+        db.execute(insert(m.Estimate).values(session_id=session_id, **values))
+    else:
+        db.execute(
+            update(m.Estimate)
+            .where(m.Estimate.session_id == session_id)
+            .values(**values)
+            .execution_options(synchronize_session=False)
+        )
+    estimated = max(head.estimated_seq, log_seq)
+    db.execute(
+        update(m.Session)
+        .where(m.Session.session_id == session_id)
+        .values(estimated_seq=estimated, dirty_since=None if estimated >= head.log_seq else now)
+        .execution_options(synchronize_session=False)
+    )
     return True
 
 

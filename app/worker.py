@@ -8,6 +8,7 @@ reflects, and release the lease. A POST wakes the in-process workers; otherwise 
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import socket
@@ -130,16 +131,13 @@ class Worker:
     def _store(self, done: list[tuple[str, EstimateOutput, int]], owner: str) -> None:
         if not done:
             return
+        # JSON text first: the write lock (every upload waits for it on SQLite) is held only
+        # for the statements
+        texts = [(json.dumps(out.summary), json.dumps(out.trajectory)) for _, out, _ in done]
         with self.db.write(durable=False) as s:
-            for session_id, out, log_seq in done:
+            for (session_id, out, log_seq), (summary, trajectory) in zip(done, texts, strict=True):
                 storage.store_estimate(
-                    s,
-                    session_id,
-                    log_seq,
-                    out.status,
-                    out.summary,
-                    out.trajectory,
-                    out.solve_ms,
+                    s, session_id, log_seq, out.status, summary, trajectory, out.solve_ms
                 )
                 storage.release_session(s, session_id, owner)
         self.solves += len(done)

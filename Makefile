@@ -18,13 +18,18 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/mypy factors
+	$(BIN)/mypy factors frontend_vo
 
 test: lint
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.factors
+	$(BIN)/python -m bench.table1
+	$(BIN)/python -m bench.fig10
+	$(BIN)/python -m bench.plaza
+	$(BIN)/python -m bench.vo
+	$(BIN)/python -m bench.service
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -13,6 +13,7 @@ import time
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any
 
 from sqlalchemy import bindparam, func, insert, or_, select, update
@@ -389,10 +390,25 @@ class SessionLog:
     estimated_seq: int
     options: dict[str, Any]
     rig: dict[str, Any] | None
-    keyframes: list[m.Keyframe]
-    frames: list[m.Frame]
-    ranges: list[m.Range]
+    # records with the table's columns as attributes
+    keyframes: list[Any]
+    frames: list[Any]
+    ranges: list[Any]
     stations: dict[str, m.Station]
+
+
+def _log_rows(table: Any) -> Any:
+    c = table.c
+    return (
+        select(table)
+        .where(c.session_id == bindparam("sid"), c.seq > bindparam("after"))
+        .where(c.seq <= bindparam("upto"))
+        .order_by(*([c.t, c.station_id] if "station_id" in c else [c.t]))
+    )
+
+
+# prebuilt: the worker reads every dirty session's new entries at every pass
+_LOG_ROWS = {model: _log_rows(model.__table__) for model in (m.Keyframe, m.Frame, m.Range)}
 
 
 def load_log(
@@ -404,13 +420,12 @@ def load_log(
         raise not_found(f"session {session_id!r}")
     seq = session.log_seq if upto_seq is None else min(upto_seq, session.log_seq)
 
+    conn = db.connection()
+    span = {"sid": session_id, "after": after_seq, "upto": seq}
+
     def rows(model: Any) -> list[Any]:
-        q = (
-            select(model)
-            .where(model.session_id == session_id, model.seq > after_seq, model.seq <= seq)
-            .order_by(*([model.t, model.station_id] if model is m.Range else [model.t]))
-        )
-        return list(db.scalars(q))
+        # plain attribute records (a Core Row's ``.t`` is its tuple(), not the column)
+        return [SimpleNamespace(**r) for r in conn.execute(_LOG_ROWS[model], span).mappings()]
 
     return SessionLog(
         session_id=session_id,
@@ -537,48 +552,43 @@ def store_estimate(
     return True
 
 
+_LEASE_FREE = or_(
+    _SESSIONS.c.lease_until.is_(None),
+    _SESSIONS.c.lease_until < bindparam("now"),
+    _SESSIONS.c.lease_owner == bindparam("owner"),
+)
+_DIRTY = (
+    select(_SESSIONS.c.session_id)
+    .where(_SESSIONS.c.estimated_seq < _SESSIONS.c.log_seq, _LEASE_FREE)
+    .order_by(_SESSIONS.c.dirty_since)
+    .limit(bindparam("limit"))
+)
+_CLAIM = (
+    update(_SESSIONS)
+    .where(_SESSIONS.c.session_id == bindparam("sid"), _LEASE_FREE)
+    .values(lease_owner=bindparam("owner"), lease_until=bindparam("until"))
+)
+_RELEASE = (
+    update(_SESSIONS)
+    .where(
+        _SESSIONS.c.session_id == bindparam("sid"), _SESSIONS.c.lease_owner == bindparam("owner")
+    )
+    .values(lease_owner=None, lease_until=None)
+)
+
+
 def dirty_sessions(db: OrmSession, owner: str, now: float, limit: int = 8) -> list[str]:
     """Sessions with log entries newer than their estimate, not leased by another worker,
     oldest waiting first."""
-    q = (
-        select(m.Session.session_id)
-        .where(
-            m.Session.estimated_seq < m.Session.log_seq,
-            or_(
-                m.Session.lease_until.is_(None),
-                m.Session.lease_until < now,
-                m.Session.lease_owner == owner,
-            ),
-        )
-        .order_by(m.Session.dirty_since)
-        .limit(limit)
-    )
-    return list(db.scalars(q))
+    params = {"now": now, "owner": owner, "limit": limit}
+    return list(db.connection().execute(_DIRTY, params).scalars())
 
 
 def claim_session(db: OrmSession, session_id: str, owner: str, now: float, lease_s: float) -> bool:
     """Take the solver lease on a session (one solver per session across processes)."""
-    q = (
-        update(m.Session)
-        .where(
-            m.Session.session_id == session_id,
-            or_(
-                m.Session.lease_until.is_(None),
-                m.Session.lease_until < now,
-                m.Session.lease_owner == owner,
-            ),
-        )
-        .values(lease_owner=owner, lease_until=now + lease_s)
-        .execution_options(synchronize_session=False)
-    )
-    return db.execute(q).rowcount == 1  # type: ignore[attr-defined]
+    params = {"sid": session_id, "now": now, "owner": owner, "until": now + lease_s}
+    return db.connection().execute(_CLAIM, params).rowcount == 1
 
 
 def release_session(db: OrmSession, session_id: str, owner: str) -> None:
-    q = (
-        update(m.Session)
-        .where(m.Session.session_id == session_id, m.Session.lease_owner == owner)
-        .values(lease_owner=None, lease_until=None)
-        .execution_options(synchronize_session=False)
-    )
-    db.execute(q)
+    db.connection().execute(_RELEASE, {"sid": session_id, "owner": owner})

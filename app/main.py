@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -35,7 +34,6 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True) 
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         # uploads hold a pool thread until their (group) commit: allow more than anyio's 40
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.http_threads
-        sys.setswitchinterval(settings.switch_interval_ms / 1000.0)
         db = Database(resolve_database_url(settings), settings.sqlite_synchronous)
         db.migrate()
         worker = Worker(db, settings)

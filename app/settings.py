@@ -48,12 +48,6 @@ class Settings(BaseSettings):
     http_threads: int = Field(
         default=100, description="Threads per HTTP process for request handlers."
     )
-    switch_interval_ms: float = Field(
-        default=5.0,
-        gt=0.0,
-        description="Python's thread switch interval in the API process, ms (sys.setswitchinterval"
-        "). Smaller: a request waiting for the interpreter behind busy threads gets it sooner.",
-    )
     worker_threads: int = Field(
         default=1, description="In-process estimation worker threads (0: none; run `worker`)."
     )

@@ -1,0 +1,48 @@
+"""The worker's storage calls on SQLite: leases, dirty sessions, estimates never go back."""
+
+from __future__ import annotations
+
+import json
+
+from app import storage
+from app.db import Database
+
+
+def test_leases_dirty_sessions_and_estimate_order(tmp_path) -> None:
+    db = Database(f"sqlite:///{tmp_path / 'w.db'}")
+    db.migrate()
+    with db.write() as s:
+        session, _ = storage.create_session(s, "t", "car", None, None, None, None, {})
+        sid = session.session_id
+    rows = [
+        {"t": float(t), "x": 0.0, "y": 0.0, "phi": 0.0, "covariance_json": None} for t in (1, 2)
+    ]
+    db.write_grouped(lambda s: storage.append_batch(s, sid, "poses", "a", "d1", rows))
+    db.write_grouped(lambda s: storage.append_batch(s, sid, "poses", "b", "d2", rows[:1]))
+    with db.read() as s:
+        assert storage.dirty_sessions(s, "w1", 1000.0) == [sid]
+    with db.write(durable=False) as s:
+        assert storage.claim_session(s, sid, "w1", 1000.0, 60.0)
+    with db.read() as s:
+        assert storage.dirty_sessions(s, "w2", 1010.0) == []  # leased by w1
+        assert storage.dirty_sessions(s, "w1", 1010.0) == [sid]
+    with db.write(durable=False) as s:
+        assert not storage.claim_session(s, sid, "w2", 1010.0, 60.0)
+        summary = {"status": "no_fix", "current": {}}
+        assert storage.store_estimate(s, sid, 2, "no_fix", summary, {"times": [1.0]}, 1.0)
+        # an older estimate never replaces a newer one; pre-serialised JSON is stored as given
+        assert not storage.store_estimate(s, sid, 1, "no_fix", "{}", "{}", 1.0)
+        storage.release_session(s, sid, "w1")
+    with db.write(durable=False) as s:
+        assert storage.claim_session(s, sid, "w2", 1010.0, 60.0)  # released
+    with db.read() as s:
+        head = storage.session_by_id(s, sid)
+        assert (head.log_seq, head.estimated_seq, head.dirty_since) == (2, 2, None)
+        assert storage.dirty_sessions(s, "w2", 1020.0) == []
+        estimate = storage.get_estimate(s, sid)
+        assert estimate is not None and estimate.log_seq == 2
+        assert json.loads(estimate.summary_json) == summary
+        log = storage.load_log(s, sid, after_seq=1)
+        assert [(k.seq, k.t) for k in log.keyframes] == []  # batch b was a duplicate
+        assert [(k.seq, k.t) for k in storage.load_log(s, sid).keyframes] == [(1, 1.0), (1, 2.0)]
+    db.dispose()

@@ -394,7 +394,7 @@ class SessionLog:
     keyframes: list[Any]
     frames: list[Any]
     ranges: list[Any]
-    stations: dict[str, m.Station]
+    stations: dict[str, Any]  # station id -> record with the stations table's columns
 
 
 def _log_rows(table: Any) -> Any:
@@ -408,6 +408,8 @@ def _log_rows(table: Any) -> Any:
 
 
 # prebuilt: the worker reads every dirty session's new entries at every pass
+_STATION_TABLE = m.Station.__table__
+_TENANT_STATIONS = select(_STATION_TABLE).where(_STATION_TABLE.c.tenant == bindparam("tenant"))
 _LOG_ROWS = {model: _log_rows(model.__table__) for model in (m.Keyframe, m.Frame, m.Range)}
 
 
@@ -437,7 +439,10 @@ def load_log(
         keyframes=rows(m.Keyframe),
         frames=rows(m.Frame),
         ranges=rows(m.Range),
-        stations=stations_by_id(db, session.tenant),
+        stations={
+            r.station_id: SimpleNamespace(**r)
+            for r in conn.execute(_TENANT_STATIONS, {"tenant": session.tenant}).mappings()
+        },
     )
 
 

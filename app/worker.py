@@ -112,24 +112,31 @@ class Worker:
             ]
         done: list[tuple[str, EstimateOutput, int]] = []
         flushed_at = time.monotonic()
+        solved = 0
         try:
             for i, session_id in enumerate(claimed):
                 if self._stop.is_set():
                     break
                 out, session_log = self._estimate(session_id)
                 done.append((session_id, out, session_log.log_seq))
+                solved = i + 1
                 if time.monotonic() - flushed_at > STORE_EVERY_S and i + 1 < len(claimed):
                     self._store(done, owner)
                     done, flushed_at = [], time.monotonic()
         finally:
-            self._store(done, owner)
-            with self.db.write(durable=False) as s:  # leases of sessions not solved (stop)
-                for session_id in claimed:
-                    storage.release_session(s, session_id, owner)
+            # the last estimates and the leases of sessions not solved (stop, error): one
+            # transaction, so one wait for the write lock
+            self._store(done, owner, unsolved=claimed[solved:])
         return len(claimed)
 
-    def _store(self, done: list[tuple[str, EstimateOutput, int]], owner: str) -> None:
-        if not done:
+    def _store(
+        self,
+        done: list[tuple[str, EstimateOutput, int]],
+        owner: str,
+        unsolved: list[str] | None = None,
+    ) -> None:
+        """Store estimates and release their leases (and those of ``unsolved`` sessions)."""
+        if not done and not unsolved:
             return
         # JSON text first: the write lock (every upload waits for it on SQLite) is held only
         # for the statements
@@ -139,6 +146,8 @@ class Worker:
                 storage.store_estimate(
                     s, session_id, log_seq, out.status, summary, trajectory, out.solve_ms
                 )
+                storage.release_session(s, session_id, owner)
+            for session_id in unsolved or []:
                 storage.release_session(s, session_id, owner)
         self.solves += len(done)
 

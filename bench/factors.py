@@ -136,6 +136,12 @@ def position_rmse(values: gtsam.Values, truth) -> float:
     return float(np.sqrt(np.mean(np.square(err))))
 
 
+def _verdict(target: str, value: float, limit: float) -> str:
+    if value <= limit:
+        return f"- {target}: met (worst {value:.2f})."
+    return f"- {target}: MISSED, worst {value:.2f} ({value / limit:.1f}x the limit)."
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 4000, 10000])
@@ -143,12 +149,20 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     batch_rows, inc_rows, inc_means = [], [], {}
+    batch_ratios, inc_ratios = [], []
     for n in args.sizes:
         truth, odometry, ranges, initial = drive(n)
         graphs = {ours: whole_graph(n, odometry, ranges, initial, ours) for ours in (False, True)}
         t_cpp, e_cpp, it_cpp = batch(*graphs[False], python_loop=False)
         t_ours, e_ours, it_ours = batch(*graphs[True], python_loop=True)
         t_cpp_loop, _, _ = batch(*graphs[False], python_loop=True)  # the factors' own share
+        batch_ratios.append(t_ours / t_cpp)
+        if n == min(args.sizes):  # the pitfall of design.md §5: our graph in GTSAM's own LM
+            t_pitfall, _, _ = batch(*graphs[True], python_loop=False)
+            pitfall = (
+                f"{t_pitfall * 1e3:.0f} ms at N = {n:,} "
+                f"(ours in `factors.optimize`: {t_ours * 1e3:.0f} ms)"
+            )
         batch_rows.append(
             f"| {n:,} | {t_cpp * 1e3:.0f} ({it_cpp}) | {t_ours * 1e3:.0f} ({it_ours}) "
             f"| {t_ours / t_cpp:.2f} | {t_cpp_loop * 1e3:.0f} | {t_ours / t_cpp_loop:.2f} "
@@ -161,6 +175,7 @@ def main(argv: list[str] | None = None) -> None:
         m_cpp, m_ours = inc[False][0].mean(), inc[True][0].mean()
         last_cpp, last_ours = inc[False][0][-100:].mean(), inc[True][0][-100:].mean()
         inc_means[n] = (m_cpp, m_ours)
+        inc_ratios.append(m_ours / m_cpp)
         rmse = (position_rmse(inc[False][2], truth), position_rmse(inc[True][2], truth))
         # cost per re-eliminated variable: flat in N when each factor call is O(1)
         per_var = [inc[o][0].sum() / inc[o][1].sum() * 1e6 for o in (False, True)]
@@ -198,6 +213,9 @@ def main(argv: list[str] | None = None) -> None:
         "|---:|---:|---:|---:|---:|---:|---:|",
         *batch_rows,
         "",
+        f"Our graph in GTSAM's own `LevenbergMarquardtOptimizer` (a `Values` copy per factor "
+        f"call): {pitfall}.",
+        "",
         "## Incremental (iSAM2, one keyframe per update)",
         "",
         "C++: `gtsam.ISAM2`; ours: `factors.IncrementalSmoother`; default ISAM2Params. "
@@ -211,6 +229,26 @@ def main(argv: list[str] | None = None) -> None:
         "",
         f"Mean update time growth from N = {lo:,} to N = {hi:,}: C++ {growth[0]:.2f}x, "
         f"ours {growth[1]:.2f}x.",
+        "",
+        "## Targets",
+        "",
+        _verdict("batch ratio ours / C++ <= 1.5 at every N", max(batch_ratios), 1.5),
+        _verdict("iSAM2 ratio ours / C++ <= 1.5 at every N", max(inc_ratios), 1.5),
+        _verdict(
+            f"ours' mean iSAM2 update at N = {hi:,} within 1.5x of N = {lo:,}", growth[1], 1.5
+        ),
+        "",
+        "Why: each of our factors is a Python callback; a linearisation costs about 7 µs of "
+        "which ~4 µs is the C++/Python crossing, against ~1 µs for a C++ factor, and LM also "
+        "evaluates every factor's error once per trial step. The held-`Values` loop keeps that "
+        "cost flat in N (no O(N) copy per call), but it cannot make a Python call as cheap as a "
+        "C++ one; batch LM is dominated by those calls. In iSAM2 only the new and relinearised "
+        "factors are evaluated, so the C++ update machinery dominates and ours keeps pace (at "
+        "large N about even, as the C++ graph needs the station landmarks as variables). "
+        "The growth of iSAM2's update time with N is iSAM2's on this graph (relinearisation after "
+        "each handover reaches far back along the chain; see the re-eliminated variables), and "
+        "GTSAM's own factors grow more. Timings on this shared 2-core machine vary by about "
+        "30 % from run to run; the ratios are of runs side by side.",
         "",
     ]
     args.out.parent.mkdir(parents=True, exist_ok=True)

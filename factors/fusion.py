@@ -119,7 +119,7 @@ def range_noise(sigma: float, robust: bool) -> gtsam.noiseModel.Base:
 
 def range_factors(
     association: RangeAssociation,
-    stations_w: Mapping[Hashable, ArrayLike],
+    stations_w: Mapping[Any, ArrayLike],
     sigmas: ArrayLike,
     slots: Mapping[Hashable, int],
     robust: bool,
@@ -240,7 +240,7 @@ def tangent_to_world(poses: np.ndarray, covs: np.ndarray) -> np.ndarray:
 def _residuals(
     poses: np.ndarray,
     association: RangeAssociation,
-    stations_w: Mapping[Hashable, ArrayLike],
+    stations_w: Mapping[Any, ArrayLike],
     sigmas: np.ndarray,
     slots: Mapping[Hashable, int],
     biases: Mapping[int, float],
@@ -272,7 +272,7 @@ def fuse(
     motions: ArrayLike,
     motion_sigmas: ArrayLike,
     association: RangeAssociation,
-    stations_w: Mapping[Hashable, ArrayLike],
+    stations_w: Mapping[Any, ArrayLike],
     range_sigmas: ArrayLike,
     *,
     bias: BiasMode = "shared",
@@ -374,7 +374,7 @@ class IncrementalFusion:
 
     def __init__(
         self,
-        stations_w: Mapping[Hashable, ArrayLike],
+        stations_w: Mapping[Any, ArrayLike],
         *,
         bias: BiasMode = "shared",
         bias_prior_sigma: float = 10.0,

@@ -225,7 +225,7 @@ def _nan(*shape: int) -> np.ndarray:
 
 
 def _unknown_station_rows(
-    association: RangeAssociation, stations_w: Mapping[Hashable, ArrayLike]
+    association: RangeAssociation, stations_w: Mapping[Any, ArrayLike]
 ) -> tuple[RangeAssociation, list[tuple[int, str]]]:
     known = np.array([s in stations_w for s in association.station_ids], dtype=bool)
     rejected = [
@@ -239,7 +239,7 @@ def solve_session(
     times: ArrayLike,
     poses_n: ArrayLike,
     ranges: Iterable[Sequence[object]],
-    stations_w: Mapping[Hashable, ArrayLike],
+    stations_w: Mapping[Any, ArrayLike],
     *,
     sigma_range: float | None = None,
     estimate_bias: bool = True,

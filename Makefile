@@ -18,7 +18,7 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/mypy factors frontend_vo
+	$(BIN)/mypy factors frontend_vo app
 
 test: lint
 	$(BIN)/python -m pytest

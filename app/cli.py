@@ -53,7 +53,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def _database():  # type: ignore[no-untyped-def]
+def _database():
     from app.db import Database
     from app.settings import get_settings, resolve_database_url
 

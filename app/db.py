@@ -228,7 +228,7 @@ def _configure_sqlite(engine: Engine, synchronous: str) -> None:
         raise ValueError(f"sqlite synchronous must be FULL or NORMAL, not {synchronous!r}")
 
     @event.listens_for(engine, "connect")
-    def _on_connect(dbapi_connection, _record) -> None:  # type: ignore[no-untyped-def]
+    def _on_connect(dbapi_connection, _record) -> None:
         dbapi_connection.isolation_level = None  # we issue BEGIN ourselves, below
         cursor = dbapi_connection.cursor()
         cursor.execute("PRAGMA journal_mode=WAL")
@@ -238,7 +238,7 @@ def _configure_sqlite(engine: Engine, synchronous: str) -> None:
         cursor.close()
 
     @event.listens_for(engine, "begin")
-    def _on_begin(connection) -> None:  # type: ignore[no-untyped-def]
+    def _on_begin(connection) -> None:
         if connection.get_execution_options().get("singlelink_write"):
             connection.exec_driver_sql("BEGIN IMMEDIATE")
         else:

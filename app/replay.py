@@ -3,7 +3,7 @@ range batches of ``batch_s`` seconds each. Used by the demo, the tests and the b
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -58,7 +58,7 @@ def batches(
     t0 = float(times[0])
     windows = int(np.floor((float(times[-1]) - t0) / batch_s)) + 1
     kf_win = np.floor((np.array([k["t"] for k in kf]) - t0) / batch_s).astype(int)
-    r_win = np.floor((np.array([r["t"] for r in rr]) - t0) / batch_s).astype(int) if rr else []
+    r_win = np.floor((np.array([r["t"] for r in rr], dtype=float) - t0) / batch_s).astype(int)
     for w in range(max(windows, 1)):
         ks = [k for k, i in zip(kf, kf_win, strict=True) if i == w]
         rs = [r for r, i in zip(rr, r_win, strict=True) if i == w]
@@ -70,7 +70,7 @@ def batches(
 
 def put_stations(
     client: httpx.Client,
-    stations_w: dict[str, Sequence[float]],
+    stations_w: Mapping[str, Sequence[float]],
     coverage_radius: float | None = None,
     range_sigma: float | None = None,
 ) -> None:

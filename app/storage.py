@@ -14,9 +14,9 @@ import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
 from types import SimpleNamespace
-from typing import Any
+from typing import Any, cast
 
-from sqlalchemy import bindparam, func, insert, or_, select, update
+from sqlalchemy import Table, bindparam, func, insert, or_, select, update
 from sqlalchemy.orm import Session as OrmSession
 
 from app import models as m
@@ -215,8 +215,8 @@ def _row_key(kind: str, row: dict[str, Any]) -> tuple[Any, ...]:
 
 # Prebuilt Core statements on the tables for the upload path: it runs under the write lock,
 # where building ORM statements per request cost more CPU than the SQL itself
-_SESSIONS = m.Session.__table__
-_BATCHES = m.Batch.__table__
+_SESSIONS = cast(Table, m.Session.__table__)
+_BATCHES = cast(Table, m.Batch.__table__)
 _TIMES_OF = {
     "ranges": select(m.Range.__table__.c.t, m.Range.__table__.c.station_id),
     "keyframes": select(m.Keyframe.__table__.c.t),
@@ -248,7 +248,7 @@ _ADVANCE = update(_SESSIONS).where(_SESSIONS.c.session_id == bindparam("sid"))
 _ADVANCE_CLEAN = _ADVANCE.values(log_seq=bindparam("seq"), last_batch_at=bindparam("now"))
 _ADVANCE_DIRTY = _ADVANCE_CLEAN.values(dirty_since=bindparam("now"))
 _INSERT_BATCH = insert(_BATCHES)
-_INSERT_ROWS = {kind: insert(model.__table__) for kind, model in _ROW_MODELS.items()}
+_INSERT_ROWS = {kind: insert(cast(Table, model.__table__)) for kind, model in _ROW_MODELS.items()}
 
 
 def _existing_keys(

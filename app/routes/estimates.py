@@ -123,13 +123,13 @@ def tum_text(times: list[float], poses: list[list[float]]) -> str:
     "/{session_id}/trajectory",
     operation_id="get_trajectory",
     summary="The smoothed trajectory in W (or N), as JSON or TUM text",
-    responses={
+    responses=problems(404, 422)
+    | {
         200: {
             "description": "JSON (format=json) or TUM text (format=tum).",
             "content": {"text/plain": {"example": "0.000000 1.0 2.0 0 0 0 0.0 1.0\n"}},
         }
-    }
-    | problems(404, 422),
+    },
 )
 def get_trajectory(
     session_id: SessionId,

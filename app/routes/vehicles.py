@@ -50,8 +50,8 @@ def get_vehicle(vehicle_id: VehicleId, db: DB, tenant: Tenant) -> VehicleOut:
     operation_id="create_session",
     summary="Start a session (a new navigation frame N); the vehicle is created on first use",
     status_code=status.HTTP_201_CREATED,
-    responses={200: {"description": "The session already existed with these fields."}}
-    | problems(409, 422),
+    responses=problems(409, 422)
+    | {200: {"description": "The session already existed with these fields."}},
 )
 def create_session(
     vehicle_id: VehicleId, body: SessionCreate, db: DB, tenant: Tenant, response: Response

@@ -7,7 +7,11 @@ bound "of that geometry" an estimator reports.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
+from scipy import sparse
+from scipy.sparse import linalg as sparse_linalg
 
 
 def range_directions(positions: np.ndarray, station: np.ndarray) -> np.ndarray:
@@ -80,7 +84,7 @@ def joint_information(
     *,
     bias: bool = False,
     bias_prior_sigma: float | None = None,
-) -> np.ndarray:
+) -> sparse.csc_matrix:
     """Fisher information of ``(x, y[, b], pose_1, ..., pose_K-1)``; pose 0 is held (it fixes N).
 
     Args:
@@ -97,27 +101,46 @@ def joint_information(
     m = len(kf)
     ns = 3 if bias else 2
     dim = ns + 3 * (k - 1)
-    # the whitened Jacobian of all measurements, dense: M range rows, then 3 rows per VO motion
-    jac = np.zeros((m + 3 * (k - 1), dim))
+    # The whitened Jacobian of all measurements, sparse (a contact window can hold thousands of
+    # poses): M range rows, then 3 rows per VO motion.
     u = range_directions(poses[kf, :2], station)
     w = np.broadcast_to(1.0 / np.asarray(sigma, dtype=float), (m,))
+    rows_i, cols_i, vals = [], [], []
+
+    def put(r: np.ndarray, c: np.ndarray, v: np.ndarray) -> None:
+        rows_i.append(np.asarray(r).ravel())
+        cols_i.append(np.asarray(c).ravel())
+        vals.append(np.asarray(v, dtype=float).ravel())
+
     rows = np.arange(m)
-    jac[rows, 0], jac[rows, 1] = u[:, 0] * w, u[:, 1] * w
+    put(rows, np.zeros(m, int), u[:, 0] * w)
+    put(rows, np.ones(m, int), u[:, 1] * w)
     if bias:
-        jac[rows, 2] = w
+        put(rows, np.full(m, 2), w)
     moving = kf > 0
     col = ns + 3 * (kf[moving] - 1)
-    jac[rows[moving], col] = -u[moving, 0] * w[moving]
-    jac[rows[moving], col + 1] = -u[moving, 1] * w[moving]
+    put(rows[moving], col, -u[moving, 0] * w[moving])
+    put(rows[moving], col + 1, -u[moving, 1] * w[moving])
     ja, jb = _odometry_jacobians(poses)
     white = _odometry_whitening(odometry_cov)
     ja, jb = white @ ja, white @ jb
-    for i in range(k - 1):
-        r0 = m + 3 * i
-        jac[r0 : r0 + 3, ns + 3 * i : ns + 3 * i + 3] = jb[i]
-        if i > 0:
-            jac[r0 : r0 + 3, ns + 3 * (i - 1) : ns + 3 * i] = ja[i]
-    info = jac.T @ jac
+    i = np.arange(k - 1)
+    r3 = m + 3 * i[:, None, None] + np.arange(3)[None, :, None]  # (K-1, 3, 1) row of each entry
+    c3 = np.arange(3)[None, None, :]
+    put(
+        np.broadcast_to(r3, jb.shape), np.broadcast_to(ns + 3 * i[:, None, None] + c3, jb.shape), jb
+    )
+    later = i > 0
+    put(
+        np.broadcast_to(r3[later], ja[later].shape),
+        np.broadcast_to(ns + 3 * (i[later, None, None] - 1) + c3, ja[later].shape),
+        ja[later],
+    )
+    jac = sparse.csc_matrix(
+        (np.concatenate(vals), (np.concatenate(rows_i), np.concatenate(cols_i))),
+        shape=(m + 3 * (k - 1), dim),
+    )
+    info = (jac.T @ jac).tocsc()
     if bias and bias_prior_sigma is not None:
         info[2, 2] += 1.0 / bias_prior_sigma**2
     return info
@@ -162,11 +185,18 @@ def anchor_crlb(
     return marginal_covariance(info, 2)
 
 
-def marginal_covariance(info: np.ndarray, n: int) -> np.ndarray:
-    """The leading ``(n, n)`` block of ``info^-1``; ``inf`` if ``info`` is singular."""
+def marginal_covariance(info: np.ndarray | sparse.spmatrix, n: int) -> np.ndarray:
+    """The leading ``(n, n)`` block of ``info^-1`` (dense or sparse); ``inf`` if singular."""
     try:
-        cov = np.linalg.inv(info)[:n, :n]
-    except np.linalg.LinAlgError:
+        if sparse.issparse(info):
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", sparse_linalg.MatrixRankWarning)
+                cov = sparse_linalg.splu(sparse.csc_matrix(info)).solve(np.eye(info.shape[0], n))[
+                    :n
+                ]
+        else:
+            cov = np.linalg.inv(info)[:n, :n]
+    except (np.linalg.LinAlgError, RuntimeError, sparse_linalg.MatrixRankWarning):
         return np.full((n, n), np.inf)
     if not np.all(np.isfinite(cov)) or np.any(np.diag(cov) <= 0.0):
         return np.full((n, n), np.inf)

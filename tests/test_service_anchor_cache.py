@@ -11,9 +11,11 @@ from factors import simulate, solve_session
 from factors.session import AnchorCache
 
 
-def _solve(drive, upto_s: float, cache: AnchorCache | None, joint: bool = False):
+def _solve(drive, upto_s: float, cache: AnchorCache | None, joint: bool = False, rows=None):
+    """solve_session on the drive up to ``upto_s``; ``rows`` replaces its range rows."""
     k = drive.times <= upto_s
-    rows = [r for r in drive.range_rows if r[0] <= upto_s]
+    if rows is None:
+        rows = [r for r in drive.range_rows if r[0] <= upto_s]
     return solve_session(
         drive.times[k],
         drive.vo_n[k],
@@ -46,24 +48,8 @@ def test_a_changed_contact_window_is_searched_again() -> None:
     cache = AnchorCache()
     _solve(drive, 20.0, cache)
     misses = cache.misses
-    k = drive.times <= 20.0
     rows = [(t, s, r + 0.01) for t, s, r in drive.range_rows if t <= 20.0]
-    moved = solve_session(
-        drive.times[k],
-        drive.vo_n[k],
-        rows,
-        drive.stations_w,
-        sigma_fraction=0.005,
-        covariances=False,
-        anchor_cache=cache,
-    )
-    fresh = solve_session(
-        drive.times[k],
-        drive.vo_n[k],
-        rows,
-        drive.stations_w,
-        sigma_fraction=0.005,
-        covariances=False,
-    )
+    moved = _solve(drive, 20.0, cache, rows=rows)
+    fresh = _solve(drive, 20.0, None, rows=rows)
     assert cache.misses > misses
     assert json.dumps(clean(moved.to_dict())) == json.dumps(clean(fresh.to_dict()))

@@ -131,7 +131,8 @@ class SessionEstimator:
     """A session's estimation state, fed one log entry at a time (see the module docstring).
 
     Args:
-        options: the session's options (``estimate_bias``, ``robust``, ``solver``).
+        options: the session's options (``estimate_bias``, ``estimate_scale``, ``robust``,
+            ``solver``).
         default_sigma: range sigma, metres, when neither the range nor its station gives one.
     """
 
@@ -145,6 +146,7 @@ class SessionEstimator:
         self.vo: VoStream | None = None
         self.client_keyframes: list[tuple[Any, ...]] = []  # pose keyframes as received
         self.estimate_bias = bool(options.get("estimate_bias", True))
+        self.estimate_scale = bool(options.get("estimate_scale", False))
         self.robust = bool(options.get("robust", True))
         self.incremental = options.get("solver", "incremental") == "incremental"
         self.default_sigma = float(default_sigma)
@@ -290,6 +292,7 @@ class SessionEstimator:
             self.stations,
             sigma_range=self.default_sigma,
             estimate_bias=self.estimate_bias,
+            estimate_scale=self.estimate_scale,
             robust=self.robust,
             odometry_sigmas_n=self.motion_sigmas(),
             covariances=not self.incremental,
@@ -317,6 +320,7 @@ class SessionEstimator:
         self.fusion = IncrementalFusion(
             self.stations,
             bias="shared" if self.estimate_bias else "none",
+            estimate_scale=self.estimate_scale,
             robust=self.robust,
             params=params,
             extra_iterations=0,
@@ -451,6 +455,7 @@ class SessionEstimator:
             current=self._current(world, world_cov[-1] if world_cov is not None else None, nav),
             bias=clean(result.bias) if result else {},
             bias_sigma=clean(result.bias_sigma) if result else {},
+            scale=clean(result.scale) if result and self.estimate_scale else None,
             residuals=clean(result.residuals) if result else {},
             integrity=clean(result.integrity.to_dict()) if result and result.integrity else None,
             rejected=len(result.rejected) if result else 0,
@@ -484,6 +489,7 @@ class SessionEstimator:
             current=self._current(world, cov, nav),
             bias=clean(self.fusion.bias()),
             bias_sigma={},
+            scale=self.fusion.scale() if self.estimate_scale else None,
             residuals={},
             integrity=None,
             rejected=len(self.result.rejected),

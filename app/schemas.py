@@ -81,6 +81,11 @@ class StereoRigIn(_Body):
 
 class SessionOptions(_Body):
     estimate_bias: bool = Field(default=True, description="Estimate one shared range bias, m.")
+    estimate_scale: bool = Field(
+        default=False,
+        description="Estimate one shared range scale error k (ranges read (1 + k) x distance), "
+        "for radios whose ranges grow too long with distance.",
+    )
     robust: bool = Field(default=True, description="Huber kernel on the ranges.")
     solver: Literal["incremental", "batch"] = Field(
         default="incremental",
@@ -210,6 +215,10 @@ class EstimateSummaryOut(_EstimateMeta):
     rejected: int = Field(description="Ranges not used (outside the keyframes' span, gaps).")
     bias: dict[str, float | None] = Field(description="Estimated range bias, metres.")
     bias_sigma: dict[str, float | None] = Field(description="1-sigma of the bias, metres.")
+    scale: float | None = Field(
+        default=None,
+        description="Estimated range scale error k, dimensionless (null unless estimate_scale).",
+    )
     residuals: dict[str, Any] = Field(description="Range residual statistics, metres.")
     integrity: dict[str, Any] | None = Field(description="Residual tests, protection levels.")
     solve_ms: float | None = Field(description="Time the solve took, milliseconds.")

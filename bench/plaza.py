@@ -3,12 +3,16 @@
 For each data set and coverage radius R the single-link protocol selects the ranges; the
 odometry (DR) stands in for VO; the start pose is unknown to our solver. Reported side by side:
 
-- ours: ``factors.solve_session`` (anchors → T_NW → Eq. 17 fusion, shared bias estimated,
-  Huber), world ATE;
+- ours: ``factors.solve_session`` (anchors → T_NW → Eq. 17 fusion, a shared range bias and a
+  shared range scale error estimated, Huber), world ATE; and the same with the bias alone (the
+  range model before the scale error was found in this data), as an ablation;
 - DR: dead reckoning from the true start position with the heading of the reference's first pose;
 - reference: GTSAM's own batch LM with GTSAM's C++ ``RangeFactor2D`` to all four beacons (held
   fixed), ``BetweenFactorPose2`` odometry, Huber, the range bias removed (the GT median), the
-  start position known (its heading found by a search over the ranges, never from GT heading).
+  start position known (its heading found by a search over the ranges, never from GT heading);
+  and the same with the ranges calibrated against GT (offset and scale removed,
+  ``factors.plaza.range_error_model``), so that ours is also compared with a reference that
+  knows the range model ours estimates.
 
 ATE = sqrt(mean ||p_est - p_gt||^2) over all poses, in W, with NO alignment: the world frame is
 known from the beacon coordinates.
@@ -26,25 +30,37 @@ import gtsam
 import numpy as np
 
 from factors import solve_session
-from factors.plaza import PlazaData, ate, load_plaza, range_bias, single_link_mask
+from factors.plaza import (
+    PlazaData,
+    ate,
+    load_plaza,
+    range_bias,
+    range_error_model,
+    single_link_mask,
+)
 from factors.simulate import integrate
 
 RADII = (20.0, 30.0, 40.0)
 # odometry sigmas per DR step (x m, y m, heading rad); the same for ours and the reference
 ODO_SIGMAS = np.array([0.02, 0.02, 0.002])
-SIGMA_RANGE = 1.2  # metres: the robust std of range - truth on Plaza1 (range_bias)
+# range sigmas, metres: the robust std of range - truth about the median bias (range_bias) on
+# Plaza1, and about the fitted scale-and-offset model (range_error_model: 0.53 Plaza1, 0.56 Plaza2)
+SIGMA_RANGE_BIAS = 1.2
+SIGMA_RANGE = 0.55
 HUBER_K = 1.345
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
 
 
-def reference(data: PlazaData, bias: float) -> np.ndarray:
-    """All-beacon batch LM with GTSAM's C++ factors (known start position, bias removed)."""
+def reference(
+    data: PlazaData, rho: np.ndarray, sigma_range: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """All-beacon batch LM with GTSAM's C++ factors on corrected ranges ``rho`` (M,) m with
+    sigma ``sigma_range`` m, known start position; → (K, 2) positions, (K, 3) DR poses."""
     k_count = len(data.times)
     dr = integrate(data.motions)
     start = data.gt_xy[0]
     st = np.array([data.beacons[int(b)] for b in data.range_beacons])
     idx = np.clip(np.searchsorted(data.times, data.range_times), 0, k_count - 1)
-    rho = data.ranges - bias
     best, heading0 = np.inf, 0.0
     for h in np.linspace(-np.pi, np.pi, 180, endpoint=False):
         c, s = np.cos(h), np.sin(h)
@@ -75,7 +91,7 @@ def reference(data: PlazaData, bias: float) -> np.ndarray:
         graph.add(gtsam.PriorFactorPoint2(b(j), gtsam.Point2(*xy), fixed))
     noise = gtsam.noiseModel.Robust.Create(
         gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K),
-        gtsam.noiseModel.Isotropic.Sigma(1, SIGMA_RANGE),
+        gtsam.noiseModel.Isotropic.Sigma(1, sigma_range),
     )
     for k, j, r in zip(idx, data.range_beacons, rho, strict=True):
         graph.add(gtsam.RangeFactor2D(x(int(k)), b(int(j)), float(r), noise))
@@ -85,7 +101,9 @@ def reference(data: PlazaData, bias: float) -> np.ndarray:
     ), init
 
 
-def ours(data: PlazaData, radius: float):
+def ours(data: PlazaData, radius: float, scale: bool = True):
+    """``solve_session`` on the single-link ranges: with the range scale error estimated, or
+    (``scale=False``) the additive bias alone."""
     mask = single_link_mask(data, radius)
     sig = np.tile(ODO_SIGMAS, (len(data.motions), 1))
     t0 = time.perf_counter()
@@ -94,9 +112,10 @@ def ours(data: PlazaData, radius: float):
         data.dead_reckoning(),
         data.range_rows(mask),
         data.beacons,
-        sigma_range=SIGMA_RANGE,
+        sigma_range=SIGMA_RANGE if scale else SIGMA_RANGE_BIAS,
         odometry_sigmas_n=sig,
         estimate_bias=True,
+        estimate_scale=scale,
         robust=True,
         covariances=False,
     )
@@ -112,14 +131,21 @@ def main() -> None:
     rows = []
     for name in ("Plaza1", "Plaza2"):
         data = load_plaza(name)
-        bias, bias_std = range_bias(data)
-        ref_xy, dr_known = reference(data, bias)
+        bias, _ = range_bias(data)
+        model = range_error_model(data)
+        ref_xy, dr_known = reference(data, data.ranges - bias, SIGMA_RANGE_BIAS)
+        cal_xy, _ = reference(data, model.correct(data.ranges), SIGMA_RANGE)
         ate_ref = ate(ref_xy, data.gt_xy)
+        ate_cal = ate(cal_xy, data.gt_xy)
         ate_dr = ate(dr_known, data.gt_xy)
         fig, axes = plt.subplots(1, len(RADII), figsize=(6 * len(RADII), 6))
         for ax, radius in zip(axes, RADII, strict=True):
             res, n_used, secs = ours(data, radius)
-            ate_ours = ate(res.world_poses, data.gt_xy) if res.status == "resolved" else np.nan
+            plain, _, _ = ours(data, radius, scale=False)
+            ate_ours, ate_plain = (
+                ate(r.world_poses, data.gt_xy) if r.status == "resolved" else np.nan
+                for r in (res, plain)
+            )
             anchored = sum(a.status == "ok" for a in res.anchors.values())
             rows.append(
                 (
@@ -130,11 +156,16 @@ def main() -> None:
                     res.status,
                     anchored,
                     ate_ours,
+                    ate_plain,
                     ate_dr,
                     ate_ref,
+                    ate_cal,
                     ate_ours / ate_ref,
+                    ate_ours / ate_cal,
+                    100.0 * res.scale,
+                    100.0 * model.scale,
                     res.bias.get("shared", np.nan),
-                    bias,
+                    model.offset,
                     res.integrity.consistent if res.integrity else None,
                     secs,
                 )
@@ -143,6 +174,7 @@ def main() -> None:
             ax.plot(*data.gt_xy.T, "k-", lw=1.0, label="ground truth")
             ax.plot(*dr_known[:, :2].T, "-", color="tab:blue", lw=0.7, label="DR (known start)")
             ax.plot(*ref_xy.T, "-", color="tab:green", lw=0.7, label="all-beacon reference")
+            ax.plot(*cal_xy.T, "--", color="tab:olive", lw=0.7, label="reference, calibrated")
             if res.status == "resolved":
                 ax.plot(*res.world_poses[:, :2].T, "-", color="tab:red", lw=0.8, label="ours")
             for j, xy in data.beacons.items():
@@ -168,30 +200,41 @@ def write_table(rows: list) -> None:
         "with **no alignment** (the beacon coordinates define W; nothing is fitted to GT).",
         "",
         "- **ours**: `factors.solve_session` on the single-link ranges only (design.md §6),",
-        "  DR as VO, start pose unknown, one shared range bias estimated, Huber kernel, anchors",
+        "  DR as VO, start pose unknown, one shared range bias and one shared range scale error",
+        f"  estimated (`estimate_scale=True`), range sigma {SIGMA_RANGE} m, Huber kernel, anchors",
         "  located with the poses held fixed over each station's ranges (fixed-pose mode),",
         "  then refined by the Eq. 17 smoother whose DR poses are variables.",
+        f"- **ours, bias only**: the same without the scale, range sigma {SIGMA_RANGE_BIAS} m.",
         "- **DR**: dead reckoning from the true start position with the heading of the reference's",
         "  search (never the GT heading).",
         "- **reference**: GTSAM `LevenbergMarquardtOptimizer`, C++ `RangeFactor2D` to all four",
         "  beacons (all ranges), `BetweenFactorPose2` DR, Huber, range bias removed (GT median),",
-        "  known start position.",
-        f"- odometry sigmas per step {ODO_SIGMAS.tolist()} (m, m, rad); "
-        f"range sigma {SIGMA_RANGE} m.",
+        f"  range sigma {SIGMA_RANGE_BIAS} m, known start position (the issue's reference).",
+        "- **reference, calibrated**: the same on ranges with the GT-fitted offset and scale",
+        f"  removed (`factors.plaza.range_error_model`), range sigma {SIGMA_RANGE} m.",
+        f"- odometry sigmas per step {ODO_SIGMAS.tolist()} (m, m, rad).",
         "",
-        "| data | R m | ranges used | status | stations anchored | ATE ours m | ATE DR m "
-        "| ATE all-beacon ref m | ours / ref | bias est. m | bias GT m | integrity ok | s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| data | R m | ranges used | status | stations anchored | ATE ours m "
+        "| ATE ours, bias only m | ATE DR m | ATE ref m | ATE ref calibrated m | ours / ref "
+        "| ours / ref calibrated | scale est. % | scale GT % | bias est. m | offset GT m "
+        "| integrity ok | s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r[0]} | {r[1]:.0f} | {r[2]} / {r[3]} | {r[4]} | {r[5]} | {r[6]:.2f} | {r[7]:.2f} "
-            f"| {r[8]:.2f} | {r[9]:.2f} | {r[10]:.2f} | {r[11]:.2f} | {r[12]} | {r[13]:.1f} |"
+            f"| {r[8]:.2f} | {r[9]:.2f} | {r[10]:.2f} | {r[11]:.2f} | {r[12]:.2f} | {r[13]:.2f} "
+            f"| {r[14]:.2f} | {r[15]:.2f} | {r[16]:.2f} | {r[17]} | {r[18]:.1f} |"
         )
     lines += [
         "",
         "Targets: single-link ATE <= 1.0 m on Plaza1 at R = 30 m, and <= 1.5x the all-beacon",
         "reference everywhere.",
+        "",
+        "The range error of both data sets is mostly a scale error, not an offset: fitted",
+        "against GT, range - distance = offset + scale x distance with the values in the table",
+        "(robust residual std 0.53 m Plaza1, 0.56 m Plaza2), which is why a median bias of",
+        "about 2.8 m and a residual std of 1.2 m describe it badly.",
     ]
     with open(os.path.join(RESULTS, "plaza.md"), "w") as f:
         f.write("\n".join(lines) + "\n")

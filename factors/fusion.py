@@ -4,7 +4,8 @@ Eq. 17 writes the VO term with ``l_k`` in N against positions in W; in SE(2) the
 relative motion is frame-invariant, so the VO term here is a ``PlanarOdometryFactor`` on the
 body-frame motion (design.md §3.4). Ranges are ``SingleRangeFactor``s to the stations' known
 world coordinates (with the lever arm from :mod:`factors.association` for ranges between
-keyframes) and an optional additive range bias, one shared by the radio or one per station.
+keyframes), an optional additive range bias, one shared by the radio or one per station, and an
+optional range scale error shared by the radio (ranges read ``(1 + k)`` times the distance).
 Batch solves use :func:`factors.optimize` (LM); :class:`IncrementalFusion` feeds the same factors
 to iSAM2 through :class:`factors.IncrementalSmoother`.
 """
@@ -40,6 +41,11 @@ def pose_key(k: int) -> int:
 def bias_key(j: int) -> int:
     """GTSAM key of range-bias variable ``j`` (a 1-vector, metres)."""
     return gtsam.symbol("b", j)
+
+
+def scale_key() -> int:
+    """GTSAM key of the radio's range-scale variable ``k`` (a 1-vector, dimensionless)."""
+    return gtsam.symbol("k", 0)
 
 
 def relative_motions(poses: ArrayLike) -> np.ndarray:
@@ -124,8 +130,10 @@ def range_factors(
     slots: Mapping[Hashable, int],
     robust: bool,
     select: ArrayLike | None = None,
+    scale: bool = False,
 ) -> gtsam.NonlinearFactorGraph:
-    """The range term of Eq. 17 for the ranges in ``association`` (or the ``select``ed ones)."""
+    """The range term of Eq. 17 for the ranges in ``association`` (or the ``select``ed ones),
+    with the shared range-scale variable :func:`scale_key` when ``scale``."""
     graph = gtsam.NonlinearFactorGraph()
     sig = np.asarray(sigmas, dtype=float)
     idx = np.arange(len(association.rows)) if select is None else np.asarray(select, dtype=int)
@@ -140,6 +148,7 @@ def range_factors(
                 range_noise(sig[m], robust),
                 bias_key=None if slot is None else bias_key(slot),
                 antenna_offset=association.offset_body[m],
+                scale_key=scale_key() if scale else None,
             )
         )
     return graph
@@ -176,6 +185,18 @@ def bias_priors(slots: Mapping[Hashable, int], prior_sigma: float) -> gtsam.Nonl
     return graph
 
 
+def scale_prior(prior_sigma: float) -> gtsam.NonlinearFactorGraph:
+    """A zero-mean prior of ``prior_sigma`` (dimensionless) on the range scale error: it bounds
+    the scale when the ranges barely vary (a scale then trades off against the bias)."""
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(
+        gtsam.PriorFactorVector(
+            scale_key(), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, prior_sigma)
+        )
+    )
+    return graph
+
+
 @dataclass(frozen=True)
 class FusionResult:
     """The Eq. 17 solution.
@@ -186,7 +207,9 @@ class FusionResult:
             x/y, not the Pose2 body tangent), or ``None`` when not requested.
         bias: station id (or ``"shared"``) → estimated range bias, metres.
         bias_sigma: the same keys → its 1-sigma, metres (NaN without covariances).
-        range_residuals: (M,) ``predicted - measured`` range with the bias, metres.
+        scale: the estimated range scale error ``k`` (0.0 when not estimated); ``scale_sigma`` its
+            1-sigma (NaN without covariances or when not estimated).
+        range_residuals: (M,) ``predicted - measured`` range with the bias and scale, metres.
         range_normalised: (M,) ``range_residuals / sigma``.
         odometry_normalised: (K-1, 3) whitened VO residuals (no robust weighting).
         chi2: sum of squares of all whitened residuals without robust weighting; ``dof`` its
@@ -198,6 +221,8 @@ class FusionResult:
     covariances: np.ndarray | None
     bias: dict[Hashable, float]
     bias_sigma: dict[Hashable, float]
+    scale: float
+    scale_sigma: float
     range_residuals: np.ndarray
     range_normalised: np.ndarray
     odometry_normalised: np.ndarray
@@ -213,6 +238,8 @@ class FusionResult:
             "covariances": None if self.covariances is None else self.covariances.tolist(),
             "bias": {str(k): float(v) for k, v in self.bias.items()},
             "bias_sigma": {str(k): float(v) for k, v in self.bias_sigma.items()},
+            "scale": float(self.scale),
+            "scale_sigma": float(self.scale_sigma),
             "chi2": float(self.chi2),
             "dof": int(self.dof),
             "iterations": int(self.iterations),
@@ -246,6 +273,7 @@ def _residuals(
     biases: Mapping[int, float],
     motions: np.ndarray,
     motion_sigmas: np.ndarray,
+    scale: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Raw range residuals, whitened range residuals, whitened odometry residuals."""
     if association.rows:
@@ -257,7 +285,7 @@ def _residuals(
                 for s in association.station_ids
             ]
         )
-        res = np.hypot(*(pos - st).T) + b - association.ranges
+        res = (1.0 + scale) * np.hypot(*(pos - st).T) + b - association.ranges
     else:
         res = np.zeros(0)
     odo = np.empty((len(motions), 3))
@@ -280,6 +308,8 @@ def fuse(
     robust: bool = True,
     covariances: bool = True,
     initial_bias: float = 0.0,
+    estimate_scale: bool = False,
+    scale_prior_sigma: float = 0.1,
 ) -> FusionResult:
     """Solve Eq. 17 in batch (Levenberg-Marquardt).
 
@@ -295,6 +325,9 @@ def fuse(
         robust: Huber kernel on the ranges.
         covariances: compute per-pose marginal covariances (``gtsam.Marginals``).
         initial_bias: initial value of every bias, metres.
+        estimate_scale: estimate a range scale error ``k`` shared by the radio (a range reads
+            ``(1 + k) d + b``); observable when the ranges span a spread of distances.
+        scale_prior_sigma: zero-mean prior on ``k`` (dimensionless, 0.1 = 10 %).
     """
     init = np.asarray(initial_poses_w, dtype=float)
     mot = np.asarray(motions, dtype=float).reshape(-1, 3)
@@ -307,9 +340,14 @@ def fuse(
         raise ValueError(f"need {len(association.rows)} range sigmas, got {len(sig)}")
     slots = _bias_slots(association.station_ids, bias)
     graph = odometry_factors(mot, msig)
-    graph.push_back(range_factors(association, stations_w, sig, slots, robust))
+    graph.push_back(
+        range_factors(association, stations_w, sig, slots, robust, scale=estimate_scale)
+    )
     graph.push_back(bias_priors(slots, bias_prior_sigma))
     values = gtsam.Values()
+    if estimate_scale:
+        graph.push_back(scale_prior(scale_prior_sigma))
+        values.insert(scale_key(), np.zeros(1))
     for k, p in enumerate(init):
         values.insert(pose_key(k), gtsam.Pose2(*p))
     for slot in slots.values():
@@ -317,8 +355,10 @@ def fuse(
     result = optimize(graph, values, "lm", max_iterations=200)
     poses = values_to_poses(result.values, k_count)
     biases = {slot: float(result.values.atVector(bias_key(slot))[0]) for slot in slots.values()}
+    scale = float(result.values.atVector(scale_key())[0]) if estimate_scale else 0.0
     covs = None
     bias_sig = {sid: float("nan") for sid in slots}
+    scale_sig = float("nan")
     if covariances:
         marg = gtsam.Marginals(graph, result.values)
         tangent = np.array([marg.marginalCovariance(pose_key(k)) for k in range(k_count)])
@@ -327,15 +367,23 @@ def fuse(
             sid: float(np.sqrt(marg.marginalCovariance(bias_key(s))[0, 0]))
             for sid, s in slots.items()
         }
-    res, res_n, odo_n = _residuals(poses, association, stations_w, sig, slots, biases, mot, msig)
+        if estimate_scale:
+            scale_sig = float(np.sqrt(marg.marginalCovariance(scale_key())[0, 0]))
+    res, res_n, odo_n = _residuals(
+        poses, association, stations_w, sig, slots, biases, mot, msig, scale
+    )
     prior_n = np.array(list(biases.values())) / bias_prior_sigma
+    if estimate_scale:
+        prior_n = np.append(prior_n, scale / scale_prior_sigma)
     chi2 = float(res_n @ res_n + np.sum(odo_n**2) + prior_n @ prior_n)
-    dof = len(res) - 3  # the bias priors count as measurements of the biases
+    dof = len(res) - 3  # the bias and scale priors count as measurements of them
     return FusionResult(
         poses=poses,
         covariances=covs,
         bias={sid: biases[s] for sid, s in slots.items()},
         bias_sigma=bias_sig,
+        scale=scale,
+        scale_sigma=scale_sig,
         range_residuals=res,
         range_normalised=res_n,
         odometry_normalised=odo_n,
@@ -365,7 +413,7 @@ class IncrementalFusion:
 
     Args:
         stations_w: station id → (2,) world coordinates, metres.
-        bias, bias_prior_sigma, robust: as in :func:`fuse`.
+        bias, bias_prior_sigma, robust, estimate_scale, scale_prior_sigma: as in :func:`fuse`.
         extra_iterations: further iSAM2 updates per batch (relinearisation steps).
         start_prior_sigmas: a weak prior (x m, y m, phi rad) on the first keyframe at its initial
             value: iSAM2 must solve after every batch, also before a second station pins the
@@ -382,6 +430,8 @@ class IncrementalFusion:
         extra_iterations: int = 3,
         params: gtsam.ISAM2Params | None = None,
         start_prior_sigmas: ArrayLike = (10.0, 10.0, 1.0),
+        estimate_scale: bool = False,
+        scale_prior_sigma: float = 0.1,
     ) -> None:
         if bias not in ("shared", "per_station", "none"):
             raise ValueError(f"bias must be 'shared', 'per_station' or 'none', got {bias!r}")
@@ -394,6 +444,9 @@ class IncrementalFusion:
         self.count = 0
         self.slots: dict[Hashable, int] = {}
         self.start_prior_sigmas = np.asarray(start_prior_sigmas, dtype=float)
+        self.estimate_scale = estimate_scale
+        self.scale_prior_sigma = scale_prior_sigma
+        self._scale_added = False
 
     def add(
         self,
@@ -447,9 +500,20 @@ class IncrementalFusion:
                 self.slots[sid] = j
                 values.insert(bias_key(j), np.zeros(1))
             graph.push_back(bias_priors(new_slots, self.bias_prior_sigma))
+            if self.estimate_scale and not self._scale_added:
+                values.insert(scale_key(), np.zeros(1))
+                graph.push_back(scale_prior(self.scale_prior_sigma))
+                self._scale_added = True
             sig = np.asarray(range_sigmas, dtype=float).reshape(-1)
             graph.push_back(
-                range_factors(association, self.stations_w, sig, self.slots, self.robust)
+                range_factors(
+                    association,
+                    self.stations_w,
+                    sig,
+                    self.slots,
+                    self.robust,
+                    scale=self.estimate_scale,
+                )
             )
         self.smoother.update(graph, values, extra_iterations=self.extra_iterations)
 
@@ -460,6 +524,12 @@ class IncrementalFusion:
     def bias(self) -> dict[Hashable, float]:
         est = self.smoother.estimate()
         return {sid: float(est.atVector(bias_key(j))[0]) for sid, j in self.slots.items()}
+
+    def scale(self) -> float:
+        """The current range scale error ``k`` (0.0 when not estimated or before any range)."""
+        if not self._scale_added:
+            return 0.0
+        return float(self.smoother.estimate().atVector(scale_key())[0])
 
     def covariances(self) -> np.ndarray:
         """(K, 3, 3) marginal covariances in W axes."""

@@ -146,6 +146,43 @@ def range_bias(data: PlazaData) -> tuple[float, float]:
     return med, float(1.4826 * np.median(np.abs(err - med)))
 
 
+@dataclass(frozen=True)
+class RangeErrorModel:
+    """``range = (1 + scale) d + offset + noise`` fitted against ground truth.
+
+    Attributes:
+        offset: additive range error, metres.
+        scale: range scale error, dimensionless (0.066 = ranges read 6.6 % long).
+        sigma: robust std (1.4826 MAD) of the residual about the fit, metres.
+        inliers: how many ranges the final fit used (residual within 3 sigma).
+    """
+
+    offset: float
+    scale: float
+    sigma: float
+    inliers: int
+
+    def correct(self, ranges: np.ndarray) -> np.ndarray:
+        """Measured ranges (M,) → distances (M,) with the fitted offset and scale removed."""
+        return (np.asarray(ranges, dtype=float) - self.offset) / (1.0 + self.scale)
+
+
+def range_error_model(data: PlazaData, iterations: int = 3) -> RangeErrorModel:
+    """Fit :class:`RangeErrorModel` to ``range - true distance`` (GT positions), trimming
+    residuals beyond 3 robust sigmas and refitting ``iterations`` times (NLOS outliers)."""
+    pos = data.gt_at(data.range_times)
+    st = np.array([data.beacons[int(b)] for b in data.range_beacons])
+    d = np.hypot(*(pos - st).T)
+    err = data.ranges - d
+    keep = np.ones(len(d), dtype=bool)
+    for _ in range(iterations + 1):
+        scale, offset = np.polyfit(d[keep], err[keep], 1)
+        res = err - (scale * d + offset)
+        sigma = float(1.4826 * np.median(np.abs(res[keep] - np.median(res[keep]))))
+        keep = np.abs(res) < 3.0 * sigma
+    return RangeErrorModel(float(offset), float(scale), sigma, int(keep.sum()))
+
+
 def ate(estimate_xy: np.ndarray, truth_xy: np.ndarray) -> float:
     """Absolute trajectory error without alignment: ``sqrt(mean ||p_est - p_gt||^2)``, metres.
 

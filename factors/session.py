@@ -87,6 +87,8 @@ class SessionResult:
         nav_poses: (K, 3) the fused trajectory expressed in N by ``transform`` (the anchors'
             Eq. 14 estimate; NaN unless resolved).
         bias: station id or ``"shared"`` → range bias, metres; ``bias_sigma`` its 1-sigma.
+        scale: the range scale error ``k`` (ranges read ``(1 + k)`` times the distance; 0.0
+            unless ``estimate_scale``); ``scale_sigma`` its 1-sigma (NaN when not estimated).
         residuals: range residual statistics (metres: rms, mean, max_abs; chi2, dof).
         integrity: the residual tests and protection levels, or ``None`` unless resolved.
         ambiguity: the circle of possible positions when one station was heard.
@@ -102,6 +104,8 @@ class SessionResult:
     nav_poses: np.ndarray
     bias: dict[Hashable, float] = field(default_factory=dict)
     bias_sigma: dict[Hashable, float] = field(default_factory=dict)
+    scale: float = 0.0
+    scale_sigma: float = float("nan")
     residuals: dict[str, Any] = field(default_factory=dict)
     integrity: IntegrityReport | None = None
     ambiguity: AmbiguityCircle | None = None
@@ -121,6 +125,8 @@ class SessionResult:
             "nav_poses": _floats(self.nav_poses),
             "bias": {str(k): float(v) for k, v in self.bias.items()},
             "bias_sigma": {str(k): float(v) for k, v in self.bias_sigma.items()},
+            "scale": float(self.scale),
+            "scale_sigma": float(self.scale_sigma),
             "residuals": self.residuals,
             "integrity": self.integrity.to_dict() if self.integrity else None,
             "ambiguity": self.ambiguity.to_dict() if self.ambiguity else None,
@@ -249,6 +255,8 @@ def solve_session(
     odometry_sigmas_n: ArrayLike | None = None,
     bias: BiasMode | None = None,
     bias_prior_sigma: float = 10.0,
+    estimate_scale: bool = False,
+    scale_prior_sigma: float = 0.1,
     covariances: bool = True,
     joint_anchors: bool = False,
     time_tolerance: float = 0.02,
@@ -273,6 +281,10 @@ def solve_session(
             unless ``odometry_sigmas_n`` (K-1, 3) gives the per-motion sigmas.
         bias: ``shared``, ``per_station`` or ``none``; overrides ``estimate_bias``.
         bias_prior_sigma: zero-mean prior on each bias, metres (bounds a weakly observed bias).
+        estimate_scale: estimate a range scale error shared by the radio in the fusion (a range
+            reads ``(1 + k) d + b``; the Plaza radios read 6.6 % long). The anchor search does
+            not model it; the fusion, with the stations' world coordinates, does.
+        scale_prior_sigma: zero-mean prior on ``k`` (dimensionless).
         covariances: compute per-pose marginal covariances (and protection levels).
         joint_anchors: locate stations with the VO poses as variables (issue 3's joint mode),
             which absorbs VO drift over a long contact window.
@@ -355,6 +367,8 @@ def solve_session(
         bias_prior_sigma=bias_prior_sigma,
         robust=robust,
         covariances=covariances,
+        estimate_scale=estimate_scale,
+        scale_prior_sigma=scale_prior_sigma,
     )
     transform = alignment.transform
     integrity = check_integrity(
@@ -380,6 +394,8 @@ def solve_session(
         transform.inverse_poses(fusion.poses),
         bias=fusion.bias,
         bias_sigma=fusion.bias_sigma,
+        scale=fusion.scale,
+        scale_sigma=fusion.scale_sigma,
         residuals=_residual_stats(fusion, association),
         integrity=integrity,
         alignment=alignment,

@@ -281,6 +281,7 @@ def ranges(
     outlier_fraction: float = 0.0,
     outlier_range: tuple[float, float] = (5.0, 20.0),
     bias: float = 0.0,
+    scale: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Simulated ranges (Eq. 6) from the keyframes ``truth`` ``(K, 2 or 3)`` to one station.
 
@@ -292,6 +293,7 @@ def ranges(
         outlier_fraction: share of the ranges (rounded) that get a positive NLOS error drawn
             uniformly from ``outlier_range`` (metres).
         bias: additive offset, metres, on every range.
+        scale: range scale error: the range reads ``(1 + scale)`` times the distance.
 
     Returns:
         ``(indices (M,) of the keyframes ranged, ranges (M,) metres)``; ranges are clipped at 0.
@@ -308,7 +310,7 @@ def ranges(
         std = std + sigma**2
     if sigma_fraction is not None:
         std = std + (sigma_fraction * d) ** 2
-    rho = d + gen.normal(size=d.shape) * np.sqrt(std) + bias
+    rho = (1.0 + scale) * d + gen.normal(size=d.shape) * np.sqrt(std) + bias
     n_out = int(round(outlier_fraction * len(idx)))
     if n_out:
         which = gen.choice(len(idx), size=n_out, replace=False)
@@ -389,6 +391,7 @@ def two_station_drive(
     turn_radius_m: float = 5.0,
     bias: float = 0.0,
     outlier_fraction: float = 0.0,
+    scale: float = 0.0,
 ) -> TwoStationDrive:
     """Simulate the paper's Fig. 7/10 drive: station A's 10 m circle, a dead zone, station B's.
 
@@ -424,6 +427,7 @@ def two_station_drive(
             sigma_fraction=sigma_fraction,
             outlier_fraction=outlier_fraction,
             bias=bias,
+            scale=scale,
         )
         d = dist[on[idx], j]
         std = np.sqrt((sigma or 0.0) ** 2 + ((sigma_fraction or 0.0) * d) ** 2)
@@ -446,5 +450,5 @@ def two_station_drive(
         stations_n={sid: (float(p[0]), float(p[1])) for sid, p in zip(ids, st_n, strict=True)},
         T_NW=(angle, translation),
         coverage_radius=coverage_radius,
-        meta={"speed_mps": speed_mps, "step_m": step_m, "bias": bias},
+        meta={"speed_mps": speed_mps, "step_m": step_m, "bias": bias, "scale": scale},
     )

@@ -130,6 +130,7 @@ def test_sessions_and_vehicles(client) -> None:
     assert [s["session_id"] for s in listed] == [s1["session_id"], "drive-2"]
     assert client.get("/v1/sessions/drive-2").json()["options"] == {
         "estimate_bias": True,
+        "estimate_scale": False,
         "robust": False,
         "solver": "incremental",
     }

@@ -280,6 +280,8 @@ def test_bad_construction_raises() -> None:
         SingleRangeFactor(X(0), (np.nan, 0.0), 1.0, RANGE_NOISE)
     with pytest.raises(ValueError, match="distinct"):
         SingleRangeFactor(X(0), (0.0, 0.0), 1.0, RANGE_NOISE, bias_key=X(0))
+    with pytest.raises(ValueError, match="distinct"):
+        SingleRangeFactor(X(0), (0.0, 0.0), 1.0, RANGE_NOISE, bias_key=Z(0), scale_key=Z(0))
     with pytest.raises(ValueError, match="dimension 3"):
         PlanarOdometryFactor(X(0), X(1), gtsam.Pose2(), RANGE_NOISE)
     with pytest.raises(ValueError, match="finite"):

@@ -16,7 +16,7 @@ from tests.factor_helpers import noise_models, numeric_factor, random_pose
 
 N_CONFIGS = 120
 MODELS = ["gaussian", "huber", "cauchy"]
-P, Q, C, A, B = 1, 2, 3, 10, 20  # keys: pose, pose, centre pose, anchor, bias
+P, Q, C, A, B, S = 1, 2, 3, 10, 20, 30  # keys: pose, pose, centre pose, anchor, bias, scale
 
 
 def _assert_same_linearization(ours: gtsam.NonlinearFactor, ref, values: gtsam.Values) -> None:
@@ -42,7 +42,8 @@ def _range_configs(rng: np.random.Generator):
 
 @pytest.mark.parametrize("model", MODELS)
 @pytest.mark.parametrize("with_bias", [False, True])
-def test_single_range_jacobians(model: str, with_bias: bool) -> None:
+@pytest.mark.parametrize("with_scale", [False, True])
+def test_single_range_jacobians(model: str, with_bias: bool, with_scale: bool) -> None:
     rng = np.random.default_rng(1)
     for i, pose, station in _range_configs(rng):
         offset = (0.0, 0.0) if i % 2 else tuple(rng.uniform(-1, 1, 2))
@@ -54,15 +55,25 @@ def test_single_range_jacobians(model: str, with_bias: bool) -> None:
         if with_bias:
             values.insert(B, np.array([rng.normal(0, 2)]))
             keys.append(B)
+        if with_scale:
+            values.insert(S, np.array([rng.normal(0, 0.1)]))
+            keys.append(S)
         ours = SingleRangeFactor(
-            P, station, measured, noise, bias_key=B if with_bias else None, antenna_offset=offset
+            P,
+            station,
+            measured,
+            noise,
+            bias_key=B if with_bias else None,
+            antenna_offset=offset,
+            scale_key=S if with_scale else None,
         )
 
         def error(v: gtsam.Values, station=station, offset=offset, measured=measured):
             p = v.atPose2(P)
             antenna = p.transformFrom(np.asarray(offset, float))
             b = v.atVector(B)[0] if with_bias else 0.0
-            return np.array([np.linalg.norm(antenna - station) + b - measured])
+            k = v.atVector(S)[0] if with_scale else 0.0
+            return np.array([(1.0 + k) * np.linalg.norm(antenna - station) + b - measured])
 
         _assert_same_linearization(ours, numeric_factor(noise, keys, error), values)
 

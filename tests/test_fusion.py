@@ -63,3 +63,46 @@ def test_incremental_matches_batch_within_1_cm() -> None:
     )
     # the batch solution equals what solve_session returns
     np.testing.assert_allclose(batch.poses, session.world_poses, atol=1e-6)
+
+
+def _world_rmse(result, drive) -> float:
+    e = result.world_poses[:, :2] - drive.truth_w[:, :2]
+    return float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
+
+
+def test_range_scale_error_recovered_within_three_sigma() -> None:
+    # radios reading 5 % long; a scale-blind solution absorbs it into the bias and the poses
+    with_scale, without = [], []
+    for seed in range(10):
+        drive = simulate.two_station_drive(seed, scale=0.05, sigma=0.1, sigma_fraction=0.0)
+        args = (drive.times, drive.vo_n, drive.range_rows, drive.stations_w)
+        fitted = solve_session(*args, sigma_range=0.1, estimate_scale=True)
+        plain = solve_session(*args, sigma_range=0.1)
+        assert fitted.status == plain.status == "resolved"
+        assert abs(fitted.scale - 0.05) < 3.0 * fitted.scale_sigma
+        assert plain.scale == 0.0 and np.isnan(plain.scale_sigma)
+        with_scale.append(_world_rmse(fitted, drive))
+        without.append(_world_rmse(plain, drive))
+    assert np.mean(with_scale) < 0.6 * np.mean(without)
+
+
+def test_incremental_with_scale_matches_batch() -> None:
+    drive = simulate.two_station_drive(3, scale=0.05, sigma=0.1, sigma_fraction=0.0)
+    session = solve_session(
+        drive.times, drive.vo_n, drive.range_rows, drive.stations_w, sigma_range=0.1
+    )
+    assert session.transform is not None
+    assoc = associate_ranges(drive.times, drive.vo_n, drive.range_rows)
+    sig = np.full(len(assoc.rows), 0.1)
+    motions = relative_motions(drive.vo_n)
+    msig = odometry_sigmas(motions)
+    coarse = session.transform.apply_poses(drive.vo_n)
+    batch = fuse(coarse, motions, msig, assoc, drive.stations_w, sig, estimate_scale=True)
+    inc = IncrementalFusion(drive.stations_w, estimate_scale=True)
+    assert inc.scale() == 0.0  # no range yet: no scale variable
+    half = len(drive.times) // 2
+    first = assoc.keyframe < half
+    inc.add(coarse[:half], motions[: half - 1], msig[: half - 1], assoc.select(first), sig[first])
+    inc.add(coarse[half:], motions[half - 1 :], msig[half - 1 :], assoc.select(~first), sig[~first])
+    assert abs(inc.scale() - batch.scale) < 1e-3
+    assert np.hypot(*(inc.poses()[:, :2] - batch.poses[:, :2]).T).max() < 0.01

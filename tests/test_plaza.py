@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from factors import solve_session
-from factors.plaza import ate, load_plaza, range_bias, single_link_mask
+from factors.plaza import ate, load_plaza, range_bias, range_error_model, single_link_mask
 
 
 @pytest.fixture(scope="module")
@@ -22,6 +22,18 @@ def test_loader_shapes_and_bias(plaza1) -> None:
     assert 1800.0 < path < 1900.0
     bias, std = range_bias(d)
     assert 2.5 < bias < 3.1 and 0.8 < std < 1.6
+
+
+def test_range_error_is_a_scale_error(plaza1) -> None:
+    # the ~2.8 m "bias" of design.md §6 is a ~7 % scale: the residual about the fit halves
+    model = range_error_model(plaza1)
+    assert 0.06 < model.scale < 0.08 and abs(model.offset) < 0.3
+    assert model.sigma < 0.6 < range_bias(plaza1)[1]
+    assert model.inliers > 0.98 * len(plaza1.ranges)
+    pos = plaza1.gt_at(plaza1.range_times)
+    st = np.array([plaza1.beacons[int(b)] for b in plaza1.range_beacons])
+    corrected = model.correct(plaza1.ranges) - np.hypot(*(pos - st).T)
+    assert abs(np.median(corrected)) < 0.1
 
 
 def test_single_link_uses_one_beacon_at_a_time(plaza1) -> None:

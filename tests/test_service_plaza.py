@@ -11,7 +11,7 @@ from factors import solve_session
 from factors.plaza import ate, load_plaza, single_link_mask
 
 ODO_SIGMAS = (0.02, 0.02, 0.002)  # per DR step: x m, y m, heading rad (bench/plaza.py's)
-SIGMA_RANGE = 1.2  # metres (bench/plaza.py's)
+SIGMA_RANGE = 0.55  # metres, with the range scale error estimated (bench/plaza.py's)
 RADIUS = 30.0
 BATCH_S = 30.0
 
@@ -28,18 +28,19 @@ def plaza():
         rows,
         stations,
         sigma_range=SIGMA_RANGE,
+        estimate_scale=True,
         odometry_sigmas_n=np.tile(ODO_SIGMAS, (len(data.motions), 1)),
         covariances=False,
     )
     assert direct.status == "resolved"
-    return data, poses, rows, stations, ate(direct.world_poses, data.gt_xy)
+    return data, poses, rows, stations, direct
 
 
 def _upload(client, data, poses, rows, stations, solver: str) -> str:
     for sid, xy in stations.items():
         body = {"x": xy[0], "y": xy[1], "range_sigma": SIGMA_RANGE}
         assert client.put(f"/v1/stations/{sid}", json=body).status_code == 200
-    session = {"options": {"solver": solver}}
+    session = {"options": {"solver": solver, "estimate_scale": True}}
     sid = client.post("/v1/vehicles/plaza1/sessions", json=session).json()["session_id"]
     cov = np.diag(np.square(ODO_SIGMAS)).tolist()
     for b in replay.batches(data.times, poses, rows, BATCH_S):
@@ -52,7 +53,8 @@ def _upload(client, data, poses, rows, stations, solver: str) -> str:
 
 @pytest.mark.parametrize(("solver", "tolerance_m"), [("batch", 1e-9), ("incremental", 0.05)])
 def test_plaza1_single_link_through_the_api(client, plaza, solver, tolerance_m) -> None:
-    data, poses, rows, stations, direct_ate = plaza
+    data, poses, rows, stations, direct = plaza
+    direct_ate = ate(direct.world_poses, data.gt_xy)
     sid = _upload(client, data, poses, rows, stations, solver)
     client.app.state.worker.drain()
     traj = client.get(f"/v1/sessions/{sid}/trajectory").json()
@@ -61,3 +63,5 @@ def test_plaza1_single_link_through_the_api(client, plaza, solver, tolerance_m) 
     # batch: the very same solve; incremental: iSAM2 folded batch by batch, same graph
     assert api_ate == pytest.approx(direct_ate, abs=tolerance_m)
     assert api_ate < 1.0  # the Plaza1 R = 30 m target of bench/plaza.py
+    scale = client.get(f"/v1/sessions/{sid}/estimate").json()["scale"]
+    assert scale == pytest.approx(direct.scale, abs=tolerance_m / 10.0)

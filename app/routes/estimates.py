@@ -61,7 +61,7 @@ def _load(db: DB, tenant: str, session_id: str) -> tuple[m.Session, m.Estimate |
 @router.get(
     "/{session_id}/estimate",
     operation_id="get_estimate",
-    summary="The stored estimate's status, message, range bias, residuals and integrity",
+    summary="The stored estimate's status, message, range bias and scale, residuals and integrity",
     responses=problems(404),
 )
 def get_estimate(session_id: SessionId, db: DB, tenant: Tenant) -> EstimateSummaryOut:
@@ -76,6 +76,7 @@ def get_estimate(session_id: SessionId, db: DB, tenant: Tenant) -> EstimateSumma
         rejected=summary.get("rejected", 0),
         bias=summary.get("bias") or {},
         bias_sigma=summary.get("bias_sigma") or {},
+        scale=summary.get("scale"),
         residuals=summary.get("residuals") or {},
         integrity=summary.get("integrity"),
         solve_ms=estimate.solve_ms if estimate else None,

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -69,19 +71,65 @@ def _cmd_migrate(_args: argparse.Namespace) -> int:
     return 0
 
 
+def _shard(text: str) -> tuple[int, int]:
+    """``"i/n"`` → ``(i, n)`` with ``0 <= i < n``."""
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"shard must be i/n, got {text!r}") from None
+    if not 0 <= i < n:
+        raise argparse.ArgumentTypeError(f"shard must have 0 <= i < n, got {text!r}")
+    return i, n
+
+
+def _stop_on_sigterm() -> None:
+    def handler(_signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, handler)
+
+
 def _cmd_worker(args: argparse.Namespace) -> int:
+    if args.processes < 1:
+        print("--processes must be >= 1", file=sys.stderr)
+        return 2
+    _stop_on_sigterm()
+    if args.processes > 1:
+        return _run_worker_processes(args.processes, args.threads)
     from app.worker import Worker
 
     settings, db = _database()
-    worker = Worker(db, settings)
+    worker = Worker(db, settings, shard=args.shard)
     worker.start(args.threads)
-    print(f"worker running with {args.threads} thread(s); Ctrl-C stops", flush=True)
+    shard = f", shard {args.shard[0]}/{args.shard[1]}" if args.shard else ""
+    print(f"worker running with {args.threads} thread(s){shard}; Ctrl-C stops", flush=True)
     try:
         while True:
             time.sleep(1.0)
     except KeyboardInterrupt:
         worker.stop()
     return 0
+
+
+def _run_worker_processes(count: int, threads: int) -> int:
+    """One worker process per shard; stop them all on Ctrl-C or SIGTERM, or when one exits."""
+    _database()  # migrate once, before the shards start
+    cmd = [sys.executable, "-m", "app.cli", "worker", "--threads", str(threads)]
+    procs = [subprocess.Popen(cmd + ["--shard", f"{i}/{count}"]) for i in range(count)]
+    code = 0
+    try:
+        while all(p.poll() is None for p in procs):
+            time.sleep(0.5)
+        code = next(p.returncode for p in procs if p.returncode is not None) or 1
+        print("a worker process exited; stopping the others", file=sys.stderr, flush=True)
+    except KeyboardInterrupt:
+        pass
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        p.wait(60)
+    return code
 
 
 def _cmd_rebuild(args: argparse.Namespace) -> int:
@@ -116,6 +164,10 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=_cmd_serve)
     p = sub.add_parser("worker", help="run estimation workers only (shared database)")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument(
+        "--processes", type=int, default=1, help="worker processes, one shard of sessions each"
+    )
+    p.add_argument("--shard", type=_shard, default=None, help="i/n: only shard i of n")
     p.set_defaults(func=_cmd_worker)
     p = sub.add_parser("openapi", help="write (or --check) openapi/openapi.json")
     p.add_argument("--output", default=str(OPENAPI_PATH))

@@ -54,6 +54,10 @@ class Settings(BaseSettings):
     worker_poll_s: float = Field(
         default=0.5, description="How often an idle worker looks for sessions with new data, s."
     )
+    worker_steal_after_s: float = Field(
+        default=10.0,
+        description="A sharded worker also takes another shard's session waiting this long, s.",
+    )
     lease_s: float = Field(
         default=60.0, description="How long a worker's claim on a session lasts without renewal, s."
     )

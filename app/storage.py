@@ -11,6 +11,7 @@ import hashlib
 import json
 import time
 import uuid
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from types import SimpleNamespace
@@ -563,7 +564,7 @@ _LEASE_FREE = or_(
     _SESSIONS.c.lease_owner == bindparam("owner"),
 )
 _DIRTY = (
-    select(_SESSIONS.c.session_id)
+    select(_SESSIONS.c.session_id, _SESSIONS.c.dirty_since)
     .where(_SESSIONS.c.estimated_seq < _SESSIONS.c.log_seq, _LEASE_FREE)
     .order_by(_SESSIONS.c.dirty_since)
     .limit(bindparam("limit"))
@@ -582,11 +583,39 @@ _RELEASE = (
 )
 
 
-def dirty_sessions(db: OrmSession, owner: str, now: float, limit: int = 8) -> list[str]:
+def shard_of(session_id: str, shards: int) -> int:
+    """The worker shard ``0 .. shards-1`` that owns a session (stable across processes)."""
+    return zlib.crc32(session_id.encode()) % shards
+
+
+def dirty_sessions(
+    db: OrmSession,
+    owner: str,
+    now: float,
+    limit: int = 8,
+    shard: tuple[int, int] | None = None,
+    steal_after_s: float = 10.0,
+) -> list[str]:
     """Sessions with log entries newer than their estimate, not leased by another worker,
-    oldest waiting first."""
-    params = {"now": now, "owner": owner, "limit": limit}
-    return list(db.connection().execute(_DIRTY, params).scalars())
+    oldest waiting first.
+
+    With ``shard = (i, n)`` only sessions of shard ``i`` of ``n`` (:func:`shard_of`), so that
+    each worker process keeps the estimator state of its own sessions; a session of another
+    shard is taken too once it has waited ``steal_after_s`` seconds (its worker is down or
+    behind), so no session waits forever on a stopped process.
+    """
+    if shard is None:
+        params = {"now": now, "owner": owner, "limit": limit}
+        return [sid for sid, _ in db.connection().execute(_DIRTY, params)]
+    index, count = shard
+    params = {"now": now, "owner": owner, "limit": limit * count * 2}
+    rows = db.connection().execute(_DIRTY, params)
+    mine = [
+        sid
+        for sid, since in rows
+        if shard_of(sid, count) == index or (since is not None and now - since > steal_after_s)
+    ]
+    return mine[:limit]
 
 
 def claim_session(db: OrmSession, session_id: str, owner: str, now: float, lease_s: float) -> bool:

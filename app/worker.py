@@ -4,6 +4,11 @@ Workers look for sessions whose log is newer than their stored estimate, take a 
 (a row update, so several processes sharing PostgreSQL never solve one session at once), solve
 its log with :func:`app.estimation.estimate_log`, store the estimate with the log sequence it
 reflects, and release the lease. A POST wakes the in-process workers; otherwise they poll.
+
+Several worker processes share the load by shards (``singlelink worker --processes N``): each
+takes the sessions of its shard (:func:`app.storage.shard_of`), so that a session's estimator
+state stays in one process's memory, and any session another shard has left waiting longer than
+``worker_steal_after_s``.
 """
 
 from __future__ import annotations
@@ -45,9 +50,14 @@ def solve_session_once(db: Database, session_id: str, default_sigma: float) -> E
 class Worker:
     """A pool of estimation threads over one database."""
 
-    def __init__(self, db: Database, settings: Settings) -> None:
+    def __init__(
+        self, db: Database, settings: Settings, shard: tuple[int, int] | None = None
+    ) -> None:
+        if shard is not None and not 0 <= shard[0] < shard[1]:
+            raise ValueError(f"shard must be (i, n) with 0 <= i < n, got {shard}")
         self.db = db
         self.settings = settings
+        self.shard = shard if shard is not None and shard[1] > 1 else None
         self._wake = threading.Condition()
         self._pending = False
         self._stop = threading.Event()
@@ -101,7 +111,14 @@ class Worker:
         write transaction each), because on SQLite every write waits for the one lock."""
         now = time.time()
         with self.db.read() as s:
-            candidates = storage.dirty_sessions(s, owner, now, limit=PASS_SESSIONS)
+            candidates = storage.dirty_sessions(
+                s,
+                owner,
+                now,
+                limit=PASS_SESSIONS,
+                shard=self.shard,
+                steal_after_s=self.settings.worker_steal_after_s,
+            )
         if not candidates:
             return 0
         with self.db.write(durable=False) as s:

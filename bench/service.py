@@ -256,6 +256,7 @@ def bench(
     synchronous: str,
     api_workers: int,
     worker_threads: int = 1,
+    worker_processes: int = 1,
 ) -> dict:
     os.environ["BENCH_N"] = str(n)
     with tempfile.TemporaryDirectory(prefix="singlelink-bench-") as tmp:
@@ -278,6 +279,7 @@ def bench(
         ]
         if workers == "process":
             cmd = [py, "-m", "app.cli", "worker", "--threads", str(worker_threads)]
+            cmd += ["--processes", str(worker_processes)]
             procs.append(_start(cmd, env))
         base = f"http://127.0.0.1:{port}"
         deadline = time.monotonic() + 60
@@ -307,6 +309,7 @@ def bench(
         "workers": workers,
         "api_workers": api_workers,
         "worker_threads": worker_threads,
+        "worker_processes": worker_processes,
         "synchronous": synchronous,
         "duration_s": duration,
         "ingest_per_s": stats.measurements / measured,
@@ -337,6 +340,9 @@ def main() -> None:
     parser.add_argument("--synchronous", choices=["FULL", "NORMAL"], default="FULL")
     parser.add_argument("--api-workers", type=int, default=1, help="uvicorn worker processes")
     parser.add_argument("--worker-threads", type=int, default=1, help="estimation threads")
+    parser.add_argument(
+        "--worker-processes", type=int, default=1, help="sharded `singlelink worker` processes"
+    )
     parser.add_argument("--output", default=str(ROOT / "bench" / "results" / "service.md"))
     parser.add_argument("--append", action="store_true", help="add rows to an existing table")
     args = parser.parse_args()
@@ -354,6 +360,7 @@ def main() -> None:
             args.synchronous,
             args.api_workers,
             args.worker_threads,
+            args.worker_processes,
         )
         print(r, flush=True)
         rows.append(r)
@@ -371,8 +378,10 @@ HEADER = (
 
 def _row(r: dict) -> str:
     cpu = ", ".join(f"{c:.2f}" for c in r["cpu_cores"] + [r["client_cpu"]])
+    procs = r.get("worker_processes", 1)
+    workers = r["workers"] if procs == 1 else f"{procs} processes"
     return (
-        f"| {r['vehicles']} | {r['api_workers']} | {r['workers']} x{r['worker_threads']} "
+        f"| {r['vehicles']} | {r['api_workers']} | {workers} x{r['worker_threads']} "
         f"| {r['synchronous']} "
         f"| {r['ingest_per_s']:.0f} "
         f"| {r['post_p50']:.1f} / {r['post_p99']:.1f} | {r['get_p50']:.1f} / {r['get_p99']:.1f} "

@@ -46,3 +46,29 @@ def test_leases_dirty_sessions_and_estimate_order(tmp_path) -> None:
         assert [(k.seq, k.t) for k in log.keyframes] == []  # batch b was a duplicate
         assert [(k.seq, k.t) for k in storage.load_log(s, sid).keyframes] == [(1, 1.0), (1, 2.0)]
     db.dispose()
+
+
+def test_shards_partition_dirty_sessions_and_steal_the_stale(tmp_path) -> None:
+    db = Database(f"sqlite:///{tmp_path / 'w.db'}")
+    db.migrate()
+    ids = []
+    row = [{"t": 1.0, "x": 0.0, "y": 0.0, "phi": 0.0, "covariance_json": None}]
+    for i in range(12):
+        with db.write() as s:
+            session, _ = storage.create_session(s, "t", "car", f"s{i}", None, None, None, {})
+            ids.append(session.session_id)
+        db.write_grouped(
+            lambda s, sid=ids[-1]: storage.append_batch(s, sid, "poses", "a", "d", row)
+        )
+    with db.read() as s:
+        since = storage.session_by_id(s, ids[0]).dirty_since
+        fresh = since + 1.0
+        got = [storage.dirty_sessions(s, "w", fresh, 64, shard=(i, 3)) for i in range(3)]
+        assert sorted(sum(got, [])) == sorted(ids)  # every session in exactly one shard
+        for i, part in enumerate(got):
+            assert part and all(storage.shard_of(sid, 3) == i for sid in part)
+        # waiting longer than steal_after_s: any shard takes it, oldest first
+        stale = storage.dirty_sessions(s, "w", since + 60.0, 64, shard=(0, 3), steal_after_s=30.0)
+        assert stale == storage.dirty_sessions(s, "w", since + 60.0, 64)
+        assert len(storage.dirty_sessions(s, "w", fresh, 2, shard=(1, 3))) == 2  # the limit holds
+    db.dispose()

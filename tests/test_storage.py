@@ -74,3 +74,41 @@ def test_acknowledged_batches_survive_a_kill_9(tmp_path, make_client) -> None:
     after.app.state.worker.drain()
     traj = after.get("/v1/sessions/s1/trajectory", params={"frame": "nav"}).json()
     assert traj["times"] == [float(i) for i in range(20)]
+
+
+def test_sharded_worker_processes_solve_every_session(tmp_path, make_client) -> None:
+    from factors import simulate
+
+    c = make_client()
+    drive = simulate.two_station_drive(2)
+    replay.put_stations(c, drive.stations_w)
+    sessions = []
+    for i in range(4):
+        sid = c.post("/v1/vehicles/car/sessions", json={"session_id": f"d{i}"}).json()
+        sessions.append(sid["session_id"])
+        for b in replay.batches(drive.times, drive.vo_n, drive.range_rows, 5.0):
+            assert c.post(f"/v1/sessions/{sessions[-1]}/{b.path}", json=b.body).status_code == 202
+    env = {
+        **os.environ,
+        "SINGLELINK_DATA_DIR": str(tmp_path / "db"),
+        "SINGLELINK_WORKER_POLL_S": "0.1",
+    }
+    env.pop("DATABASE_URL", None)
+    env.pop("SINGLELINK_DATABASE_URL", None)
+    cmd = [sys.executable, "-m", "app.cli", "worker", "--processes", "2"]
+    proc = subprocess.Popen(cmd, env=env)
+    try:
+        deadline = time.monotonic() + 120.0
+        while not all(
+            c.get(f"/v1/sessions/{s}").json()["estimated_seq"]
+            == c.get(f"/v1/sessions/{s}").json()["log_seq"]
+            for s in sessions
+        ):
+            assert proc.poll() is None and time.monotonic() < deadline, "workers did not finish"
+            time.sleep(0.2)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == 0
+    poses = [c.get(f"/v1/sessions/{s}/trajectory").json() for s in sessions]
+    assert all(p["status"] == "resolved" for p in poses)
+    assert all(p["poses"] == poses[0]["poses"] for p in poses)  # same data, same answer

@@ -29,6 +29,9 @@ MIGRATIONS_DIR = Path(__file__).parent / "migrations"
 T = TypeVar("T")
 
 
+_MIGRATION_LOCK_ID = 0x51A6_1E11  # PostgreSQL advisory lock key of schema migrations
+
+
 class Database:
     """A database: a read sessionmaker and a write sessionmaker over one connection pool."""
 
@@ -86,8 +89,17 @@ class Database:
         return self._committer.submit(job)
 
     def migrate(self) -> None:
-        """Bring the schema to the newest migration (Alembic ``upgrade head``)."""
-        with self.engine.begin() as connection:
+        """Bring the schema to the newest migration (Alembic ``upgrade head``).
+
+        Safe when several processes start at once on one database (HTTP workers and estimation
+        workers all migrate at start-up): on SQLite under the cross-process write lock in an
+        immediate transaction, on PostgreSQL under a transaction-scoped advisory lock, so that
+        one process migrates and the others then find the schema at head.
+        """
+        writer = self.engine.execution_options(singlelink_write=True)
+        with self._write_lock, writer.begin() as connection:
+            if not self.is_sqlite:
+                connection.exec_driver_sql(f"SELECT pg_advisory_xact_lock({_MIGRATION_LOCK_ID})")
             config = alembic_config(self.url)
             config.attributes["connection"] = connection
             command.upgrade(config, "head")

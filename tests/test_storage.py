@@ -112,3 +112,27 @@ def test_sharded_worker_processes_solve_every_session(tmp_path, make_client) -> 
     poses = [c.get(f"/v1/sessions/{s}/trajectory").json() for s in sessions]
     assert all(p["status"] == "resolved" for p in poses)
     assert all(p["poses"] == poses[0]["poses"] for p in poses)  # same data, same answer
+
+
+def test_processes_starting_together_migrate_one_fresh_database(tmp_path) -> None:
+    # each process imports first, then all migrate at the same instant (as uvicorn's worker
+    # processes and `singlelink worker` do at start-up)
+    url = f"sqlite:///{tmp_path / 'fresh.db'}"
+    start = time.time() + 8.0
+    code = (
+        "import sys, time\n"
+        "from app.db import Database\n"
+        "db = Database(sys.argv[1])\n"
+        "time.sleep(max(0.0, float(sys.argv[2]) - time.time()))\n"
+        "db.migrate()\n"
+    )
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code, url, str(start)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
+        for _ in range(6)
+    ]
+    outcomes = [(p.wait(120), p.stderr.read().decode() if p.stderr else "") for p in procs]
+    assert [c for c, _ in outcomes] == [0] * 6, [err for _, err in outcomes]

@@ -7,7 +7,9 @@ link (the link changes every 100 keyframes). Built twice:
 - ours: ``SingleRangeFactor`` to the known station + ``PlanarOdometryFactor``;
 - C++:  ``RangeFactor2D`` to a landmark held fixed by a tight prior + ``BetweenFactorPose2``.
 
-Batch: ours with ``factors.optimize`` (LM), C++ with ``gtsam.LevenbergMarquardtOptimizer``.
+Batch: ours with ``factors.optimize`` (LM; our factors linearised vectorised, the graph built in a
+``factors.FactorGraph``), C++ with ``gtsam.LevenbergMarquardtOptimizer``; also ours with one
+Python call per factor (``vectorize=False``) and the C++ graph in ``factors.optimize``.
 Incremental: ours with ``factors.IncrementalSmoother``, C++ with ``gtsam.ISAM2``, one keyframe
 (its odometry and range factors) per update. Both sides run in the same process, interleaved.
 
@@ -59,7 +61,7 @@ def keyframe_factors(k, odometry, ranges, ours: bool) -> gtsam.NonlinearFactorGr
     """The factors that arrive with keyframe k."""
     odo_noise = gtsam.noiseModel.Diagonal.Sigmas(ODO_SIGMAS)
     range_noise = gtsam.noiseModel.Isotropic.Sigma(1, RANGE_SIGMA)
-    g = gtsam.NonlinearFactorGraph()
+    g = factors.FactorGraph() if ours else gtsam.NonlinearFactorGraph()
     if k == 0:
         g.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, 0.1)))
         if not ours:
@@ -90,19 +92,20 @@ def keyframe_values(k, initial, ours: bool) -> gtsam.Values:
 
 
 def whole_graph(n, odometry, ranges, initial, ours: bool):
-    g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    g = factors.FactorGraph() if ours else gtsam.NonlinearFactorGraph()
+    v = gtsam.Values()
     for k in range(n):
         g.push_back(keyframe_factors(k, odometry, ranges, ours))
         v.insert(keyframe_values(k, initial, ours))
     return g, v
 
 
-def batch(g, v, python_loop: bool) -> tuple[float, float, int]:
+def batch(g, v, python_loop: bool, vectorize: bool | None = None) -> tuple[float, float, int]:
     """Time (s), final error and iterations of one LM solve, by ``factors.optimize`` when
     ``python_loop`` else by ``gtsam.LevenbergMarquardtOptimizer``."""
     t0 = time.perf_counter()
     if python_loop:
-        result = factors.optimize(g, v, "lm")
+        result = factors.optimize(g, v, "lm", vectorize=vectorize)
         values, iterations = result.values, result.iterations
     else:
         opt = gtsam.LevenbergMarquardtOptimizer(g, v)
@@ -155,7 +158,8 @@ def main(argv: list[str] | None = None) -> None:
         graphs = {ours: whole_graph(n, odometry, ranges, initial, ours) for ours in (False, True)}
         t_cpp, e_cpp, it_cpp = batch(*graphs[False], python_loop=False)
         t_ours, e_ours, it_ours = batch(*graphs[True], python_loop=True)
-        t_cpp_loop, _, _ = batch(*graphs[False], python_loop=True)  # the factors' own share
+        t_calls, _, _ = batch(*graphs[True], python_loop=True, vectorize=False)
+        t_cpp_loop, _, _ = batch(*graphs[False], python_loop=True)  # the loop's own share
         batch_ratios.append(t_ours / t_cpp)
         if n == min(args.sizes):  # the pitfall of design.md §5: our graph in GTSAM's own LM
             t_pitfall, _, _ = batch(*graphs[True], python_loop=False)
@@ -165,8 +169,8 @@ def main(argv: list[str] | None = None) -> None:
             )
         batch_rows.append(
             f"| {n:,} | {t_cpp * 1e3:.0f} ({it_cpp}) | {t_ours * 1e3:.0f} ({it_ours}) "
-            f"| {t_ours / t_cpp:.2f} | {t_cpp_loop * 1e3:.0f} | {t_ours / t_cpp_loop:.2f} "
-            f"| {abs(e_ours - e_cpp) / e_cpp:.1e} |"
+            f"| {t_ours / t_cpp:.2f} | {t_calls * 1e3:.0f} ({t_calls / t_cpp:.2f}) "
+            f"| {t_cpp_loop * 1e3:.0f} | {abs(e_ours - e_cpp) / e_cpp:.1e} |"
         )
         print(batch_rows[-1], flush=True)
         inc = {}
@@ -204,12 +208,15 @@ def main(argv: list[str] | None = None) -> None:
         "## Batch (LM)",
         "",
         "C++: `gtsam.LevenbergMarquardtOptimizer` on the C++ graph; ours: "
-        "`factors.optimize(graph, values, 'lm')` on our graph. Time in ms (iterations). The two "
-        "right-hand timing columns run the C++ graph through `factors.optimize` too, so that "
-        "their ratio is the cost of the factors alone, loop held equal.",
+        "`factors.optimize(graph, values, 'lm')` on our graph, built in a `factors.FactorGraph` "
+        "so that our factors are linearised vectorised (`factors.vectorized`: one numpy pass "
+        "per factor type, SciPy's sparse LU in GTSAM's COLAMD order). Time in ms (iterations). "
+        "For reference: ours with one Python call per factor (`vectorize=False`, the path any "
+        "graph whose factor objects are gone takes; ratio to C++ in brackets), and the C++ graph "
+        "in `factors.optimize`.",
         "",
-        "| N | C++ ms (it) | ours ms (it) | ratio ours / C++ | C++ graph in `factors.optimize` ms "
-        "| ratio, same loop | final error rel. diff. |",
+        "| N | C++ ms (it) | ours ms (it) | ratio ours / C++ | ours, a Python call per factor ms "
+        "| C++ graph in `factors.optimize` ms | final error rel. diff. |",
         "|---:|---:|---:|---:|---:|---:|---:|",
         *batch_rows,
         "",
@@ -238,11 +245,11 @@ def main(argv: list[str] | None = None) -> None:
             f"ours' mean iSAM2 update at N = {hi:,} within 1.5x of N = {lo:,}", growth[1], 1.5
         ),
         "",
-        "Why: each of our factors is a Python callback; a linearisation costs about 7 µs of "
-        "which ~4 µs is the C++/Python crossing, against ~1 µs for a C++ factor, and LM also "
-        "evaluates every factor's error once per trial step. The held-`Values` loop keeps that "
-        "cost flat in N (no O(N) copy per call), but it cannot make a Python call as cheap as a "
-        "C++ one; batch LM is dominated by those calls. In iSAM2 only the new and relinearised "
+        "Batch: with one Python call per factor, a linearisation costs about 7 µs of which ~4 µs "
+        "is the C++/Python crossing, against ~1 µs for a C++ factor, and batch LM is dominated "
+        "by those calls; the vectorised linearisation removes them (the same iterations, final "
+        "errors equal to the C++ graph's to the printed precision). iSAM2 has no vectorised "
+        "path (it relinearises a few factors per update). In iSAM2 only the new and relinearised "
         "factors are evaluated, so the C++ update machinery dominates and ours keeps pace (at "
         "large N about even, as the C++ graph needs the station landmarks as variables). "
         "The growth of iSAM2's update time with N is iSAM2's on this graph (relinearisation after "

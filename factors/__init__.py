@@ -18,11 +18,13 @@ from factors.polar_anchor import PolarAnchorFactor
 from factors.session import SessionResult, solve_session
 from factors.single_range import SingleRangeFactor
 from factors.trilateration import trilaterate
+from factors.vectorized import FactorGraph
 
 __all__ = [
     "AnchorEstimate",
     "Alignment",
     "AmbiguityCircle",
+    "FactorGraph",
     "FrameTransform",
     "FusionResult",
     "IncrementalFusion",

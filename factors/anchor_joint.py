@@ -19,6 +19,7 @@ from factors.anchor_solver import Kernel
 from factors.optimize import optimize
 from factors.planar_odometry import PlanarOdometryFactor
 from factors.polar_anchor import PolarAnchorFactor
+from factors.vectorized import FactorGraph
 
 ANCHOR_KEY = gtsam.symbol("z", 0)
 BIAS_KEY = gtsam.symbol("b", 0)
@@ -72,7 +73,7 @@ def build_graph(
     of each range, ``rho``/``sigma`` (M,) metres, ``relative`` (K-1, 3) body-frame VO motions
     with ``odometry_noise`` (K-1, 3) sigmas or (K-1, 3, 3) covariances.
     """
-    graph = gtsam.NonlinearFactorGraph()
+    graph = FactorGraph()
     held = gtsam.noiseModel.Isotropic.Sigma(3, _HELD_SIGMA)
     center = pose_key(int(keyframes[0]))
     if relative is None:

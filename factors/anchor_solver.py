@@ -133,17 +133,26 @@ def to_parameters(
     return theta
 
 
-def _linearize(problem: Problem, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Whitened residuals ``(H, M)`` and Jacobians ``(H, M, n)`` at ``theta`` ``(H, n)``."""
+def _offsets(problem: Problem, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Station-minus-position vectors ``(H, M, 2)`` and their lengths ``(H, M)``."""
     x = station_of(problem, theta)
     d = x[:, None, :] - problem.positions[None, :, :]
-    dist = np.hypot(d[..., 0], d[..., 1])
-    safe = np.maximum(dist, 1e-12)
-    u = d / safe[..., None]
+    return d, np.hypot(d[..., 0], d[..., 1])
+
+
+def _whitened_residuals(problem: Problem, theta: np.ndarray, dist: np.ndarray) -> np.ndarray:
     e = dist - problem.rho[None, :]
     if problem.bias:
         e = e + theta[:, 2:3]
-    jac = np.empty((*e.shape, problem.dim))
+    return e * problem.inv_sigma[None, :]
+
+
+def _linearize(problem: Problem, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Whitened residuals ``(H, M)`` and Jacobians ``(H, M, n)`` at ``theta`` ``(H, n)``."""
+    d, dist = _offsets(problem, theta)
+    safe = np.maximum(dist, 1e-12)
+    u = d / safe[..., None]
+    jac = np.empty((*dist.shape, problem.dim))
     if problem.parameterization == "cartesian":
         jac[..., 0], jac[..., 1] = u[..., 0], u[..., 1]
     else:
@@ -153,7 +162,7 @@ def _linearize(problem: Problem, theta: np.ndarray) -> tuple[np.ndarray, np.ndar
     if problem.bias:
         jac[..., 2] = 1.0
     w = problem.inv_sigma[None, :]
-    return e * w, jac * w[..., None]
+    return _whitened_residuals(problem, theta, dist), jac * w[..., None]
 
 
 def _cost(problem: Problem, theta: np.ndarray, ew: np.ndarray) -> np.ndarray:
@@ -164,7 +173,7 @@ def _cost(problem: Problem, theta: np.ndarray, ew: np.ndarray) -> np.ndarray:
 
 
 def _residual_cost(problem: Problem, theta: np.ndarray) -> np.ndarray:
-    return _cost(problem, theta, _linearize(problem, theta)[0])
+    return _cost(problem, theta, _whitened_residuals(problem, theta, _offsets(problem, theta)[1]))
 
 
 def normal_equations(problem: Problem, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

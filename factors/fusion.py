@@ -26,6 +26,7 @@ from factors.noise import vo_sigmas
 from factors.optimize import optimize
 from factors.planar_odometry import PlanarOdometryFactor
 from factors.single_range import SingleRangeFactor
+from factors.vectorized import FactorGraph
 
 BiasMode = Literal["shared", "per_station", "none"]
 
@@ -134,7 +135,7 @@ def range_factors(
 ) -> gtsam.NonlinearFactorGraph:
     """The range term of Eq. 17 for the ranges in ``association`` (or the ``select``ed ones),
     with the shared range-scale variable :func:`scale_key` when ``scale``."""
-    graph = gtsam.NonlinearFactorGraph()
+    graph = FactorGraph()
     sig = np.asarray(sigmas, dtype=float)
     idx = np.arange(len(association.rows)) if select is None else np.asarray(select, dtype=int)
     for m in idx:
@@ -158,7 +159,7 @@ def odometry_factors(
     motions: np.ndarray, sigmas: np.ndarray, first: int = 0
 ) -> gtsam.NonlinearFactorGraph:
     """The VO term of Eq. 17: motion ``i`` links keyframes ``first + i`` and ``first + i + 1``."""
-    graph = gtsam.NonlinearFactorGraph()
+    graph = FactorGraph()
     for i, (m, s) in enumerate(zip(motions, sigmas, strict=True)):
         k = first + i
         graph.add(
@@ -175,7 +176,7 @@ def odometry_factors(
 def bias_priors(slots: Mapping[Hashable, int], prior_sigma: float) -> gtsam.NonlinearFactorGraph:
     """A zero-mean prior of ``prior_sigma`` metres on each bias: it bounds a bias that the data
     barely observe (design.md §6: a free per-station bias trades off against range)."""
-    graph = gtsam.NonlinearFactorGraph()
+    graph = FactorGraph()
     for slot in slots.values():
         graph.add(
             gtsam.PriorFactorVector(
@@ -188,7 +189,7 @@ def bias_priors(slots: Mapping[Hashable, int], prior_sigma: float) -> gtsam.Nonl
 def scale_prior(prior_sigma: float) -> gtsam.NonlinearFactorGraph:
     """A zero-mean prior of ``prior_sigma`` (dimensionless) on the range scale error: it bounds
     the scale when the ranges barely vary (a scale then trades off against the bias)."""
-    graph = gtsam.NonlinearFactorGraph()
+    graph = FactorGraph()
     graph.add(
         gtsam.PriorFactorVector(
             scale_key(), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, prior_sigma)
@@ -472,7 +473,7 @@ class IncrementalFusion:
         need = len(init) - 1 if first and len(init) else len(init)
         if len(mot) != need or len(msig) != need:
             raise ValueError(f"need {need} motions and sigmas for {len(init)} new keyframes")
-        graph = gtsam.NonlinearFactorGraph()
+        graph = FactorGraph()
         values = gtsam.Values()
         for i, p in enumerate(init):
             values.insert(pose_key(self.count + i), gtsam.Pose2(*p))

@@ -6,6 +6,11 @@ per call (design.md §5). Here the nonlinear loop runs in Python on a ``Values``
 ``graph.linearize(values)`` and the sparse elimination stay in C++ and each factor call is O(1).
 The iterations follow GTSAM's Gauss-Newton, Levenberg-Marquardt (default parameters) and Powell
 Dogleg optimisers, so the answers agree with theirs to the convergence tolerance.
+
+For LM and Gauss-Newton, a graph whose ``SingleRangeFactor``s and ``PlanarOdometryFactor``s are
+alive (built in a :class:`factors.FactorGraph`) is linearised vectorised instead
+(:mod:`factors.vectorized`): the same iterations on the same linear system, without a Python
+call per factor.
 """
 
 from __future__ import annotations
@@ -13,10 +18,12 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from math import sqrt
-from typing import Literal
+from typing import Any, Literal
 
 import gtsam
 import numpy as np
+
+from factors.vectorized import build_system
 
 Method = Literal["lm", "gn", "dogleg"]
 
@@ -65,6 +72,7 @@ def optimize(
     lambda_upper_bound: float = 1e5,
     delta_initial: float = 1.0,
     ordering: gtsam.Ordering | None = None,
+    vectorize: bool | None = None,
 ) -> OptimizeResult:
     """Optimise ``graph`` from ``initial`` with Levenberg-Marquardt, Gauss-Newton or Dogleg.
 
@@ -72,6 +80,11 @@ def optimize(
     the fast way to solve graphs that hold Python factors. Parameters mirror GTSAM's
     ``LevenbergMarquardtParams`` / ``GaussNewtonParams`` / ``DoglegParams`` defaults
     (``delta_initial`` is the Dogleg trust-region radius in tangent units).
+
+    ``vectorize``: ``None`` (default) linearises our range and odometry factors vectorised for
+    LM and Gauss-Newton when the graph allows it (:func:`factors.vectorized.build_system`),
+    ``False`` never, ``True`` requires it (``ValueError`` when it does not apply). ``ordering``
+    applies to GTSAM's elimination only.
 
     Raises:
         ValueError: unknown method, or a variable of the graph is missing from ``initial``.
@@ -84,39 +97,113 @@ def optimize(
     if missing:
         names = ", ".join(gtsam.DefaultKeyFormatter(k) for k in missing[:5])
         raise ValueError(f"initial values lack {len(missing)} variable(s) of the graph: {names}")
-    order = ordering if ordering is not None else graph.orderingCOLAMD()
-    values = gtsam.Values(initial)
-    error = initial_error = graph.error(values)
-    loops: dict[str, Callable[..., tuple[gtsam.Values, float, int, bool]]] = {
+    tolerances = (relative_error_tol, absolute_error_tol, error_tol)
+    system: Any = None
+    if vectorize is not False and method in ("lm", "gn"):
+        system = build_system(graph, initial)
+    if system is None and vectorize:
+        raise ValueError("vectorize=True, but the graph holds none of our factors alive")
+    if method == "dogleg" or system is None:
+        order = ordering if ordering is not None else graph.orderingCOLAMD()
+        if method == "dogleg":
+            values = gtsam.Values(initial)
+            error = initial_error = graph.error(values)
+            values, error, iterations, converged = _dogleg_loop(
+                graph,
+                values,
+                error,
+                order,
+                max_iterations=max_iterations,
+                tolerances=tolerances,
+                delta_initial=delta_initial,
+            )
+            return OptimizeResult(values, error, initial_error, iterations, converged)
+        system = _GtsamSystem(graph, initial, order)
+    state = system.initial_state()
+    error = initial_error = system.error(state)
+    loops: dict[str, Callable[..., tuple[Any, float, int, bool]]] = {
         "lm": _lm_loop,
         "gn": _gn_loop,
-        "dogleg": _dogleg_loop,
     }
-    step = loops[method]
-    values, error, iterations, converged = step(
-        graph,
-        values,
+    state, error, iterations, converged = loops[method](
+        system,
+        state,
         error,
-        order,
         max_iterations=max_iterations,
-        tolerances=(relative_error_tol, absolute_error_tol, error_tol),
+        tolerances=tolerances,
         lambdas=(lambda_initial, lambda_factor, lambda_upper_bound),
-        delta_initial=delta_initial,
     )
-    return OptimizeResult(values, error, initial_error, iterations, converged)
+    return OptimizeResult(system.values(state), error, initial_error, iterations, converged)
 
 
-def _gn_loop(graph, values, error, order, *, max_iterations, tolerances, **_):
+class _GtsamLinear:
+    """GTSAM's linearised graph, damped and eliminated in C++."""
+
+    def __init__(self, linear: gtsam.GaussianFactorGraph, system: _GtsamSystem) -> None:
+        self.linear = linear
+        self.system = system
+        self.error0 = linear.error(system.zero)
+
+    def error(self, delta: gtsam.VectorValues) -> float:
+        return self.linear.error(delta)
+
+    def solve(self, lam: float) -> gtsam.VectorValues | None:
+        """The step damped by ``lam`` (None when singular); ``lam == 0`` raises GTSAM's error
+        naming the unconstrained variable."""
+        if lam == 0.0:
+            return self.linear.optimize(self.system.order)
+        damped = self.linear.clone()
+        damped.push_back(self.system.damping(lam))
+        try:
+            return damped.optimize(self.system.order)
+        except RuntimeError:
+            return None
+
+
+class _GtsamSystem:
+    """A graph linearised by GTSAM on a ``Values`` that Python holds (design.md §5)."""
+
+    def __init__(
+        self, graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, order: gtsam.Ordering
+    ) -> None:
+        self.graph = graph
+        self.initial = initial
+        self.order = order
+        self.damping = _Damping(initial)
+        self.zero = initial.zeroVectors()
+
+    def initial_state(self) -> gtsam.Values:
+        return gtsam.Values(self.initial)
+
+    def error(self, values: gtsam.Values) -> float:
+        return self.graph.error(values)
+
+    def linearize(self, values: gtsam.Values) -> _GtsamLinear:
+        return _GtsamLinear(self.graph.linearize(values), self)
+
+    def retract(self, values: gtsam.Values, delta: gtsam.VectorValues) -> gtsam.Values:
+        return values.retract(delta)
+
+    def values(self, values: gtsam.Values) -> gtsam.Values:
+        return values
+
+
+def _gn_loop(system, state, error, *, max_iterations, tolerances, **_):
     converged = error <= tolerances[2]
     iterations = 0
     while not converged and iterations < max_iterations:
-        linear = graph.linearize(values)
-        values = values.retract(linear.optimize(order))
-        new_error = graph.error(values)
+        linear = system.linearize(state)
+        delta = linear.solve(0.0)
+        if delta is None:
+            names = ", ".join(gtsam.DefaultKeyFormatter(k) for k in linear.unconstrained()[:5])
+            detail = f": unconstrained variable(s) {names}" if names else " (ill-conditioned)"
+            raise RuntimeError(f"singular linear system{detail}")
+        state = system.retract(state, delta)
+        new_error = system.error(state)
         iterations += 1
         converged = _converged(error, new_error, *tolerances)
         error = new_error
-    return values, error, iterations, converged
+    return state, error, iterations, converged
 
 
 class _Damping:
@@ -142,39 +229,31 @@ class _Damping:
         return damping
 
 
-def _lm_loop(graph, values, error, order, *, max_iterations, tolerances, lambdas, **_):
+def _lm_loop(system, state, error, *, max_iterations, tolerances, lambdas, **_):
     """GTSAM's LM with default parameters: fixed lambda factor, model fidelity 1e-3."""
     lam, factor, upper = lambdas
-    damping = _Damping(values)
     converged = error <= tolerances[2]
     iterations = 0
     while not converged and iterations < max_iterations:
-        linear = graph.linearize(values)
+        linear = system.linearize(state)
         iterations += 1
-        zero = values.zeroVectors()
-        linear_error0 = linear.error(zero)
         while True:
-            damped = linear.clone()
-            damped.push_back(damping(lam))
-            try:
-                delta = damped.optimize(order)
-            except RuntimeError:
-                delta = None
+            delta = linear.solve(lam)
             if delta is not None:
-                new_values = values.retract(delta)
-                new_error = graph.error(new_values)
-                model_decrease = linear_error0 - linear.error(delta)
+                new_state = system.retract(state, delta)
+                new_error = system.error(new_state)
+                model_decrease = linear.error0 - linear.error(delta)
                 fidelity = (error - new_error) / model_decrease if model_decrease > 0 else -1.0
                 if model_decrease > 0 and fidelity >= 1e-3 and new_error <= error:
                     lam = max(lam / factor, 0.0)
                     converged = _converged(error, new_error, *tolerances)
-                    values, error = new_values, new_error
+                    state, error = new_state, new_error
                     break
             if lam >= upper:
                 # no step decreases the error any more: a minimum to numerical precision
-                return values, error, iterations, True
+                return state, error, iterations, True
             lam *= factor
-    return values, error, iterations, converged
+    return state, error, iterations, converged
 
 
 def _dogleg_step(

@@ -43,6 +43,8 @@ class PlanarOdometryFactor(gtsam.CustomFactor):
         distinct_keys([key_i, key_j], "PlanarOdometryFactor")
         super().__init__(noise_model, [key_i, key_j], _odometry_error(key_i, key_j, mx, my, mt))
         self.measured = gtsam.Pose2(mx, my, mt)
+        self.measured_xyt = (mx, my, mt)
+        self.noise = noise_model  # read by factors.vectorized
         self.key_i = key_i
         self.key_j = key_j
 

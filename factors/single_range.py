@@ -55,6 +55,7 @@ class SingleRangeFactor(gtsam.CustomFactor):
         error = _range_error(pose_key, bias_key, scale_key, sx, sy, ax, ay, rho)
         super().__init__(noise_model, keys, error)
         self.measured = rho
+        self.noise = noise_model  # read by factors.vectorized (the C++ side has no getter cost)
         self.station_xy = np.array([sx, sy])
         self.antenna_offset = np.array([ax, ay])
         self.pose_key = pose_key

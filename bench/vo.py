@@ -39,6 +39,7 @@ from frontend_vo.render import (  # noqa: E402
 from frontend_vo.rig import StereoRig, kitti_like_rig, wvga_rig  # noqa: E402
 from frontend_vo.stereo_match import StereoMatchConfig, match_stereo  # noqa: E402
 from frontend_vo.vo import StereoVO, TrackStatus, VOConfig  # noqa: E402
+from frontend_vo.window import WindowConfig  # noqa: E402
 
 cv2.setNumThreads(1)
 
@@ -141,10 +142,20 @@ def relative_nees(vo: StereoVO, gt_by_t: dict[float, np.ndarray]) -> float:
     return float(np.mean(vals)) if vals else float("nan")
 
 
-def run_sequence(rig: StereoRig, path, spec: SequenceSpec, low_texture=None, seed: int = 1):
+#: Variants run beside ours on the same frames: no sliding window, and the longer 6-keyframe
+#: window ours used before the window was shortened to 3 (see the note in the results).
+VARIANTS = {
+    "no-window": VOConfig(use_window=False),
+    "6-kf window": VOConfig(window=WindowConfig(size=6)),
+}
+
+
+def run_sequence(
+    rig: StereoRig, path, spec: SequenceSpec, low_texture=None, seed: int = 1, variants=VARIANTS
+):
     scene = build_street_scene(path, seed=seed, low_texture=low_texture)
     vo = StereoVO(rig)
-    vo_nw = StereoVO(rig, VOConfig(use_window=False))
+    others = {name: StereoVO(rig, cfg) for name, cfg in variants.items()}
     base = OpenCVBaseline(rig)
     ours_t: dict[str, float] = {}
     ours_s = base_s = 0.0
@@ -164,7 +175,8 @@ def run_sequence(rig: StereoRig, path, spec: SequenceSpec, low_texture=None, see
             ours_t[k] = ours_t.get(k, 0.0) + v
         lost += res.status is TrackStatus.LOST
         skipped += res.status is TrackStatus.SKIPPED
-        vo_nw.track(fr.left, fr.right, fr.t)
+        for v in others.values():
+            v.track(fr.left, fr.right, fr.t)
         t0 = time.perf_counter()
         base_est.append(base.track(fr.left, fr.right))
         base_s += time.perf_counter() - t0
@@ -173,9 +185,12 @@ def run_sequence(rig: StereoRig, path, spec: SequenceSpec, low_texture=None, see
     est, gt = _stitch(vo, gt_by_t)
     ours = RunResult("ours", est, gt, n, ours_s, ours_t, vo.session + 1, lost, skipped)
     ours.nees = relative_nees(vo, gt_by_t)
-    e2, g2 = _stitch(vo_nw, gt_by_t)
-    ours.notes.append(_fmt(drift_metrics(e2, g2).t_rel))
-    ours.notes.append(_fmt(drift_metrics(e2, g2).ate))
+    for name in VARIANTS:
+        if name in others:
+            m = drift_metrics(*_stitch(others[name], gt_by_t))
+            ours.notes.append(f"{_fmt(m.t_rel)} / {_fmt(m.ate)}")
+        else:
+            ours.notes.append("-")
     bl = RunResult("baseline", np.array(base_est), np.array(gt_all), n, base_s, base.timings)
     return ours, bl, render_s
 
@@ -188,8 +203,10 @@ def accuracy_table(rows: list[tuple[str, str, RunResult, RunResult]]) -> list[st
     out = [
         "| rig | sequence | length m | ours t_rel % | base t_rel % | ours r_rel deg/100m "
         "| base r_rel deg/100m | ours end % | base end % | ours ATE m | base ATE m "
-        "| ATE vs base | sessions | skipped/lost frames | no-window t_rel % / ATE m | NEES/3 |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| ATE vs base | sessions | skipped/lost frames "
+        + "".join(f"| {name} t_rel % / ATE m " for name in VARIANTS)
+        + "| NEES/3 |",
+        "|---" * (15 + len(VARIANTS)) + "|",
     ]
     for rig, seq, o, b in rows:
         mo = drift_metrics(o.est, o.gt)
@@ -199,7 +216,7 @@ def accuracy_table(rows: list[tuple[str, str, RunResult, RunResult]]) -> list[st
             f"| {rig} | {seq} | {mo.length:.0f} | {_fmt(mo.t_rel)} | {_fmt(mb.t_rel)} "
             f"| {_fmt(mo.r_rel, 3)} | {_fmt(mb.r_rel, 3)} | {_fmt(mo.end_pct)} "
             f"| {_fmt(mb.end_pct)} | {_fmt(mo.ate)} | {_fmt(mb.ate)} | {red:+.0f} % "
-            f"| {o.sessions} | {o.skipped_frames}/{o.lost_frames} | {' / '.join(o.notes)} "
+            f"| {o.sessions} | {o.skipped_frames}/{o.lost_frames} | {' | '.join(o.notes)} "
             f"| {_fmt(o.nees)} |"
         )
     return out
@@ -326,7 +343,10 @@ def main(argv: list[str] | None = None) -> int:
                 speed.append((rname, o, b))
             print(accuracy_table([acc[-1]])[-1], flush=True)
         for pname in () if args.no_hard else ("curved", "loop"):
-            o, b, rs = run_sequence(rig, paths[pname], hard, low_texture=(150.0, 190.0), seed=3)
+            o, b, rs = run_sequence(
+                rig, paths[pname], hard, low_texture=(150.0, 190.0), seed=3,
+                variants={"no-window": VARIANTS["no-window"]},
+            )  # fmt: skip
             render_total += rs
             hard_rows.append((rname, pname + " (hard)", o, b))
             print(accuracy_table([hard_rows[-1]])[-1], flush=True)
@@ -366,14 +386,25 @@ def main(argv: list[str] | None = None) -> int:
         "",
         *target_lines(acc, hard_rows, speed),
         "",
-        "Where the baseline comes close (KITTI-like rig, curved road and loop, clean images):",
-        "the rendered scenes are noise-free apart from 1 grey level, so KLT left->right on",
-        "raw images is nearly exact and frame-to-frame PnP drifts little; our keyframe",
-        "heading error is a random walk of about 0.01 deg per keyframe (measured against the",
-        "ground truth) that the 6-keyframe window does not remove, and which a loop closure or",
-        "a longer window with marginalisation would. The speed figures were taken on a machine",
-        "shared with other jobs; both methods ran interleaved in one process, so the ratio is",
-        "the robust figure.",
+        "Robust scale and window length. The two-view motion and the sliding window weight "
+        "the reprojection residuals at their own robust scale (median residual norm / 1.5382) "
+        "under a Cauchy kernel. KLT errors on these images are heavy-tailed (0.1-0.4 px "
+        "typically, with a tail of 0.5-2 px from patches tracked across perspective changes) "
+        "and the residual scale is 2-3 times below the rig's nominal `pixel_sigma` of 0.5 px, "
+        "so a Huber kernel at the nominal scale (as before) left that tail at full weight; "
+        "that tail was the main source of the keyframe heading random walk, with or without "
+        "the window. The window holds 3 keyframes: a track chained frame to frame by KLT "
+        "drifts (in a diagnostic run against the rendered ground truth, the error of one "
+        "track between keyframes k and k+n grew from 0.20 px at n = 1 to 0.45 px at n = 6), "
+        "so observations of one track several keyframes apart are not independent "
+        "measurements of one fixed point, as the bundle adjustment assumes. The window "
+        "length matters less than the kernel: no variant is best on every sequence "
+        "(`no-window` and `6-kf window` columns: the same front end without the window and "
+        "with the previous 6-keyframe window; hard conditions: no-window only); 3 keyframes "
+        "gave the largest worst-case margin over the baseline and the cheapest window.",
+        "",
+        "The speed figures were taken on a machine shared with other jobs; both methods ran "
+        "interleaved in one process, so the ratio is the robust figure.",
         "",
         f"Total wall time {time.perf_counter() - t_start:.0f} s, of which rendering "
         f"{render_total:.0f} s.",

@@ -3,7 +3,8 @@
 Variables: body poses ``p_k = (x, y, phi)`` in N (the first ``n_fixed`` are held fixed, which
 fixes the gauge) and points ``X_j`` in N (m). Each observation ``(k, j, mu)`` with
 ``mu = [u_L, u_R, v]`` (px) contributes the stereo reprojection residual of Eq. 1-2,
-``pi_k(X_j) - mu``, weighted by ``1 / pixel_sigma^2`` and a Huber kernel on its norm.
+``pi_k(X_j) - mu``, weighted by ``1 / sigma^2`` and a robust kernel (Huber or Cauchy) on its
+norm; ``sigma`` is the rig's ``pixel_sigma`` or the robust scale of the residuals themselves.
 
 Treating the points as unknowns removes the bias that Eq. 5 has when the points triangulated at
 time k are held fixed (noise in the "regressors" shrinks and skews the estimated motion). With
@@ -22,7 +23,13 @@ import numpy as np
 
 from .rig import StereoRig
 
-__all__ = ["BundleResult", "planar_bundle_adjust", "stereo_residuals"]
+__all__ = [
+    "BundleResult",
+    "planar_bundle_adjust",
+    "robust_cost",
+    "robust_weight",
+    "stereo_residuals",
+]
 
 
 @dataclass
@@ -96,13 +103,20 @@ def planar_bundle_adjust(
     obs: np.ndarray,
     n_fixed: int = 1,
     iterations: int = 8,
-    huber: float = 1.345,
+    width: float = 1.345,
     pixel_sigma: float | None = None,
+    kernel: str = "huber",
+    adapt_sigma: bool = False,
 ) -> BundleResult:
     """Levenberg-Marquardt over free poses and all points (see module docstring).
 
     ``poses`` (K, 3); ``points`` (M, 3); observation arrays of length n. Points must be seen by
-    at least one observation. Returns a :class:`BundleResult`.
+    at least one observation. ``kernel`` is ``"huber"`` or ``"cauchy"`` with ``width`` in
+    sigmas of the residual norm. The residuals are weighted by ``1 / pixel_sigma`` (px,
+    default the rig's); with ``adapt_sigma`` that sigma is instead the robust scale of the
+    initial residuals (median norm / 1.5382, at least 0.05 px), so the kernel acts at the
+    residual level the data actually has rather than at a nominal one. Returns a
+    :class:`BundleResult`.
     """
     poses = np.array(poses, float)
     points = np.array(points, float)
@@ -112,6 +126,12 @@ def planar_bundle_adjust(
     K, M = len(poses), len(points)
     F = K - n_fixed
     sigma = float(pixel_sigma if pixel_sigma is not None else rig.pixel_sigma)
+    if adapt_sigma and len(obs):
+        r0 = stereo_residuals(rig, poses, points, kidx, jidx, obs)
+        e0 = np.sqrt(np.sum(r0 * r0, axis=1))
+        e0 = e0[np.isfinite(e0)]
+        if len(e0):
+            sigma = max(float(np.median(e0)) / 1.5382, 0.05)
     lam = 1e-3
     free_obs = kidx >= n_fixed
 
@@ -120,8 +140,7 @@ def planar_bundle_adjust(
         e = np.sqrt(np.sum(r * r, axis=1)) / sigma
         ok = np.isfinite(e)
         e = np.where(ok, e, 1e3)
-        rho = np.where(e <= huber, 0.5 * e * e, huber * (e - 0.5 * huber))
-        return float(rho.sum()), e
+        return float(robust_cost(e, kernel, width).sum()), e
 
     cost, e = cost_of(poses, points)
     S = np.zeros((3 * F, 3 * F))
@@ -130,8 +149,7 @@ def planar_bundle_adjust(
         pred, Jpose, Jpt, _ = _project_and_jacobians(rig, poses, points, kidx, jidx)
         r = (pred - obs) / sigma
         en = np.sqrt(np.sum(r * r, axis=1))
-        w = np.where(en <= huber, 1.0, huber / np.maximum(en, 1e-12))
-        w = np.where(np.isfinite(en), w, 0.0)
+        w = robust_weight(en, kernel, width)
         r = np.where(np.isfinite(r), r, 0.0)
         Jpose = Jpose / sigma
         Jpt = Jpt / sigma
@@ -181,9 +199,9 @@ def planar_bundle_adjust(
         if F and np.abs(dp).max() < 1e-7:
             break
     poses[:, 2] = np.arctan2(np.sin(poses[:, 2]), np.cos(poses[:, 2]))
-    S = _reduced_system(rig, poses, points, kidx, jidx, obs, n_fixed, sigma, huber)
+    S = _reduced_system(rig, poses, points, kidx, jidx, obs, n_fixed, sigma, width, kernel)
     err_px = e * sigma
-    good = err_px < 3 * huber * sigma
+    good = err_px < 3 * width * sigma
     # Robust per-component sigma: the norm of a 3-D N(0, s^2 I) residual has median 1.5382 s;
     # then correct for the degrees of freedom the points and poses absorb (3 per point).
     n_res, n_par = 3 * int(good.sum()), 3 * (M + F)
@@ -196,7 +214,27 @@ def planar_bundle_adjust(
     return BundleResult(poses, points, err_px, scale, cov, it)
 
 
-def _reduced_system(rig, poses, points, kidx, jidx, obs, n_fixed, sigma, huber) -> np.ndarray:
+def robust_cost(e: np.ndarray, kernel: str, k: float) -> np.ndarray:
+    """Robust cost rho(e) of residual norms ``e`` in sigmas: ``"huber"`` (quadratic up to ``k``,
+    then linear) or ``"cauchy"`` (``k^2/2 log(1 + (e/k)^2)``, which redescends: a residual of
+    several sigmas has almost no pull)."""
+    if kernel == "cauchy":
+        return 0.5 * k * k * np.log1p((e / k) ** 2)
+    return np.where(e <= k, 0.5 * e * e, k * (e - 0.5 * k))
+
+
+def robust_weight(e: np.ndarray, kernel: str, k: float) -> np.ndarray:
+    """IRLS weights rho'(e) / e of :func:`robust_cost`; zero for non-finite residuals."""
+    if kernel == "cauchy":
+        w = 1.0 / (1.0 + (e / k) ** 2)
+    else:
+        w = np.where(e <= k, 1.0, k / np.maximum(e, 1e-12))
+    return np.where(np.isfinite(e), w, 0.0)
+
+
+def _reduced_system(
+    rig, poses, points, kidx, jidx, obs, n_fixed, sigma, width, kernel="huber"
+) -> np.ndarray:
     """Undamped Schur complement (information of the free poses, points marginalised)."""
     K, M = len(poses), len(points)
     F = K - n_fixed
@@ -205,8 +243,7 @@ def _reduced_system(rig, poses, points, kidx, jidx, obs, n_fixed, sigma, huber) 
     pred, Jpose, Jpt, _ = _project_and_jacobians(rig, poses, points, kidx, jidx)
     r = (pred - obs) / sigma
     en = np.sqrt(np.sum(r * r, axis=1))
-    w = np.where(en <= huber, 1.0, huber / np.maximum(en, 1e-12))
-    w = np.where(np.isfinite(en), w, 0.0)
+    w = robust_weight(en, kernel, width)
     Jpose, Jpt = Jpose / sigma, Jpt / sigma
     wJpt = Jpt * w[:, None, None]
     Hll = np.zeros((M, 3, 3))

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .bundle import planar_bundle_adjust
+from .bundle import planar_bundle_adjust, robust_weight
 from .rig import StereoRig
 
 __all__ = ["PoseEstimate", "project_planar", "estimate_planar_motion", "SolverConfig"]
@@ -32,10 +32,14 @@ class SolverConfig:
 
     ransac_iterations: int = 100
     inlier_threshold: float = 2.0
-    huber: float = 1.5
     gn_iterations: int = 4
     ba_iterations: int = 3
     min_inliers: int = 12
+    #: Robust kernel ("cauchy" or "huber") and its width in sigmas of the residual norm, sigma
+    #: being the robust scale of the residuals (not the rig's nominal ``pixel_sigma``): KLT errors
+    #: are heavy-tailed, 0.1-0.4 px typically with a tail to 2 px (bench/results/vo.md).
+    kernel: str = "cauchy"
+    kernel_width: float = 1.5
 
 
 @dataclass
@@ -173,7 +177,8 @@ def estimate_planar_motion(
         o2 = np.vstack([np.asarray(obs_ref, float)[sel], obs[sel]])
         ba = planar_bundle_adjust(
             rig, np.array([np.zeros(3), delta]), Xb[sel], kidx, jidx, o2, n_fixed=1,
-            iterations=cfg.ba_iterations, huber=cfg.huber, pixel_sigma=rig.pixel_sigma,
+            iterations=cfg.ba_iterations, width=cfg.kernel_width, kernel=cfg.kernel,
+            adapt_sigma=True,
         )  # fmt: skip
         if np.all(np.isfinite(ba.poses[1])) and np.all(np.isfinite(ba.pose_cov)):
             delta, cov, scale = ba.poses[1].copy(), ba.pose_cov, ba.scale
@@ -216,8 +221,7 @@ def _refine(rig: StereoRig, Xb: np.ndarray, obs: np.ndarray, x0: np.ndarray, cfg
             )
         e = np.sqrt(np.sum(r.reshape(-1, 3) ** 2, axis=1))
         scale = max(1.4826 * float(np.median(e)) / math.sqrt(3.0), 0.05)
-        k_h = cfg.huber * max(scale, 0.3)
-        w = np.where(e <= k_h * math.sqrt(3.0), 1.0, k_h * math.sqrt(3.0) / np.maximum(e, 1e-12))
+        w = robust_weight(e / max(scale, 0.3), cfg.kernel, cfg.kernel_width * math.sqrt(3.0))
         W = np.repeat(w, 3)
         A = J.T @ (J * W[:, None])
         b = J.T @ (W * r)

@@ -1,11 +1,11 @@
 """Sliding-window refinement of recent keyframe poses and points (planar bundle adjustment).
 
-Each keyframe contributes its stereo measurements ``[u_L, u_R, v]`` (Eq. 4, isotropic
-``pixel_sigma``, Huber kernel) of the points it shares with other keyframes in the window; poses
-have the three planar parameters of Eq. 3 and points three coordinates in N, solved jointly by
-:func:`frontend_vo.bundle.planar_bundle_adjust` (Eq. 5 over several keyframes). The oldest
-keyframe in the window is held fixed, which fixes the gauge; everything older has left the
-window and is final.
+Each keyframe contributes its stereo measurements ``[u_L, u_R, v]`` (Eq. 4, isotropic noise at
+the residuals' robust scale, Cauchy kernel) of the points it shares with other keyframes in the
+window; poses have the three planar parameters of Eq. 3 and points three coordinates in N,
+solved jointly by :func:`frontend_vo.bundle.planar_bundle_adjust` (Eq. 5 over several
+keyframes). The oldest keyframe in the window is held fixed, which fixes the gauge; everything
+older has left the window and is final.
 
 (GTSAM's ``GenericStereoFactor3D`` on ``Pose3`` with a planar prior gives the same optimum but
 was about 10x slower here per window and needs the planarity as a soft prior; the dedicated
@@ -27,11 +27,20 @@ __all__ = ["SlidingWindow", "WindowConfig"]
 
 @dataclass(frozen=True)
 class WindowConfig:
-    """Window size (keyframes), LM iterations and the robust kernel width (in sigmas)."""
+    """Window size (keyframes), LM iterations and the robust kernel (width in sigmas of the
+    residual norm, sigma being the robust scale of the window's residuals).
 
-    size: int = 6
+    Three keyframes: a feature tracked by chained KLT drifts like a random walk (its error
+    against the ground truth grows about as the square root of its age in keyframes), so its
+    observations several keyframes apart are not independent measurements of one fixed point,
+    which is what the bundle adjustment assumes; a longer window gave a larger heading drift
+    (bench/results/vo.md).
+    """
+
+    size: int = 3
     iterations: int = 4
-    huber: float = 1.345
+    kernel: str = "cauchy"
+    kernel_width: float = 1.5
     max_points: int = 400
 
 
@@ -112,7 +121,8 @@ class SlidingWindow:
         points = np.array([self.landmarks[i] for i in pids])
         res = planar_bundle_adjust(
             self.rig, poses, points, np.array(kidx), np.array(jidx), np.array(obs),
-            n_fixed=1, iterations=self.config.iterations, huber=self.config.huber,
+            n_fixed=1, iterations=self.config.iterations, width=self.config.kernel_width,
+            kernel=self.config.kernel, adapt_sigma=True,
         )  # fmt: skip
         if not np.all(np.isfinite(res.poses)):
             return {kf.kf_id: kf.pose for kf in self._kfs}

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from frontend_vo import estimate_planar_motion, kitti_like_rig, planar_bundle_adjust, wvga_rig
+from frontend_vo.bundle import robust_cost, robust_weight
 from frontend_vo.pose_solver import project_planar
 
 RIG = kitti_like_rig()
@@ -74,3 +75,52 @@ def test_bundle_adjustment_converges_exactly():
     np.testing.assert_allclose(res.poses, poses, atol=1e-7)
     np.testing.assert_allclose(res.points, P, atol=1e-5)
     assert res.pose_cov.shape == (6, 6)
+
+
+def test_robust_kernels_exact():
+    e = np.array([0.0, 0.5, 1.5, 4.0, np.nan])
+    k = 1.5
+    np.testing.assert_allclose(robust_cost(e[:4], "huber", k), [0.0, 0.125, 1.125, 4.875])
+    np.testing.assert_allclose(
+        robust_cost(e[:4], "cauchy", k), 0.5 * k * k * np.log1p((e[:4] / k) ** 2)
+    )
+    np.testing.assert_allclose(robust_weight(e, "huber", k), [1.0, 1.0, 1.0, 0.375, 0.0])
+    np.testing.assert_allclose(
+        robust_weight(e, "cauchy", k), [1.0, 0.9, 0.5, 0.1233, 0.0], atol=1e-4
+    )
+
+
+def _two_view(rng, tail_share):
+    """Two-view problem: 0.1 px noise, plus a heavy tail (0.6-2 px on u_L and u_R, the shift
+    of a mis-tracked left feature whose right match follows it) on ``tail_share`` of the
+    current observations."""
+    X = _scene(rng, 250)
+    delta = np.array([1.0, 0.02, 0.01])
+    obs_ref = RIG.project(X) + rng.normal(0, 0.1, (len(X), 3))
+    obs = project_planar(RIG, X, delta) + rng.normal(0, 0.1, (len(X), 3))
+    tail = rng.random(len(X)) < tail_share
+    shift = rng.uniform(0.6, 2.0, tail.sum()) * rng.choice([-1, 1], tail.sum())
+    obs[tail, 0] += shift
+    obs[tail, 1] += shift
+    m = len(X)
+    Xb = X @ RIG.T_BC[:3, :3].T + RIG.T_BC[:3, 3]
+    args = (np.array([np.zeros(3), delta]), Xb, np.repeat([0, 1], m), np.tile(np.arange(m), 2))
+    return args, np.vstack([obs_ref, obs]), delta
+
+
+def test_adaptive_scale_cauchy_resists_a_heavy_tail():
+    """At the rig's nominal 0.5 px a Huber kernel keeps the 0.6-2 px tail at full weight; at the
+    residuals' own scale a Cauchy kernel does not, and the heading error drops."""
+    err = {"nominal huber": [], "adaptive cauchy": []}
+    for seed in range(12):
+        (poses, Xb, kidx, jidx), obs, delta = _two_view(np.random.default_rng(seed), 0.15)
+        fixed = planar_bundle_adjust(RIG, poses, Xb, kidx, jidx, obs, width=1.345)
+        robust = planar_bundle_adjust(
+            RIG, poses, Xb, kidx, jidx, obs, width=1.5, kernel="cauchy", adapt_sigma=True
+        )
+        err["nominal huber"].append(fixed.poses[1, 2] - delta[2])
+        err["adaptive cauchy"].append(robust.poses[1, 2] - delta[2])
+        # The adapted scale is the inliers' noise level, not the nominal 0.5 px.
+        assert 0.07 < robust.scale < 0.2
+    rms = {k: float(np.sqrt(np.mean(np.square(v)))) for k, v in err.items()}
+    assert rms["adaptive cauchy"] < 0.7 * rms["nominal huber"], rms

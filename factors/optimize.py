@@ -23,7 +23,7 @@ from typing import Any, Literal
 import gtsam
 import numpy as np
 
-from factors.vectorized import build_system
+from factors.vectorized import MIN_FACTORS, build_system
 
 Method = Literal["lm", "gn", "dogleg"]
 
@@ -82,8 +82,9 @@ def optimize(
     (``delta_initial`` is the Dogleg trust-region radius in tangent units).
 
     ``vectorize``: ``None`` (default) linearises our range and odometry factors vectorised for
-    LM and Gauss-Newton when the graph allows it (:func:`factors.vectorized.build_system`),
-    ``False`` never, ``True`` requires it (``ValueError`` when it does not apply). ``ordering``
+    LM and Gauss-Newton when the graph allows it and holds at least
+    :data:`factors.vectorized.MIN_FACTORS` of them (:func:`factors.vectorized.build_system`),
+    ``False`` never, ``True`` whenever it applies (``ValueError`` when it does not). ``ordering``
     applies to GTSAM's elimination only.
 
     Raises:
@@ -100,7 +101,7 @@ def optimize(
     tolerances = (relative_error_tol, absolute_error_tol, error_tol)
     system: Any = None
     if vectorize is not False and method in ("lm", "gn"):
-        system = build_system(graph, initial)
+        system = build_system(graph, initial, min_factors=1 if vectorize else MIN_FACTORS)
     if system is None and vectorize:
         raise ValueError("vectorize=True, but the graph holds none of our factors alive")
     if method == "dogleg" or system is None:

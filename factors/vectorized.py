@@ -491,15 +491,21 @@ class _LinearSystem:
         ]
 
 
+# Below this many vectorisable factors the fixed cost of the numpy and SciPy calls (about 2 ms
+# a solve) exceeds what the Python calls cost (measured crossover: 30-100 factors).
+MIN_FACTORS = 64
+
+
 def build_system(
     graph: gtsam.NonlinearFactorGraph,
     initial: gtsam.Values,
     ordering: gtsam.Ordering | None = None,
+    min_factors: int = 1,
 ) -> VectorizedSystem | None:
     """Split ``graph`` into vectorised blocks and a GTSAM remainder, or ``None`` when
-    vectorising does not apply (no factor of ours alive in the graph, or a variable that is
-    neither a ``Pose2`` nor a vector). Columns follow ``ordering`` (default: GTSAM's COLAMD
-    ordering of the graph, as its own optimisers use)."""
+    vectorising does not apply (fewer than ``min_factors`` of our factors alive in the graph,
+    or a variable that is neither a ``Pose2`` nor a vector). Columns follow ``ordering``
+    (default: GTSAM's COLAMD ordering of the graph, as its own optimisers use)."""
     ranges: list[SingleRangeFactor] = []
     range_noise: list[_Noise] = []
     odometry: list[PlanarOdometryFactor] = []
@@ -526,7 +532,7 @@ def build_system(
             odo_noise.append(n)
         else:
             rest.add(f)
-    if not ranges and not odometry:
+    if len(ranges) + len(odometry) < max(min_factors, 1):
         return None
     order = ordering if ordering is not None else graph.orderingCOLAMD()
     keys = [order.at(i) for i in range(order.size())]

@@ -8,7 +8,13 @@ import pytest
 
 import factors
 from factors import PlanarOdometryFactor, PolarAnchorFactor, SingleRangeFactor
-from factors.vectorized import FactorGraph, build_system, expmap_compose, logmap_between
+from factors.vectorized import (
+    MIN_FACTORS,
+    FactorGraph,
+    build_system,
+    expmap_compose,
+    logmap_between,
+)
 
 X = gtsam.symbol_shorthand.X
 B = gtsam.symbol("b", 0)
@@ -233,3 +239,13 @@ def test_expmap_and_logmap_match_gtsam() -> None:
     for p, o, b in zip(poses, out, back, strict=True):
         ref = gtsam.Pose2.Logmap(gtsam.Pose2(*p).between(gtsam.Pose2(*o)))
         np.testing.assert_allclose(b, ref, atol=1e-10)
+
+
+def test_small_graphs_stay_on_the_gtsam_path_unless_asked() -> None:
+    graph, values = _mixed_graph(2, n=4)  # 3 odometry + 8 range factors of ours
+    assert build_system(graph, values, min_factors=MIN_FACTORS) is None
+    assert build_system(graph, values) is not None
+    auto = factors.optimize(graph, values, "lm")
+    forced = factors.optimize(graph, values, "lm", vectorize=True)
+    assert auto.iterations == forced.iterations
+    assert auto.error == pytest.approx(forced.error, rel=1e-9)

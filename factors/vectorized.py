@@ -30,6 +30,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from factors.anchor_solver import Kernel
 from factors.planar_odometry import PlanarOdometryFactor
 from factors.single_range import SingleRangeFactor
 
@@ -91,26 +92,29 @@ def _parse_noise(noise: gtsam.noiseModel.Base) -> _Noise | None:
     return _Noise(np.asarray(noise.R(), dtype=float), kernel, k)
 
 
-def _robust(kernel: np.ndarray, k: np.ndarray, norm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per factor ``(sqrt weight, loss)`` of whitened-error norms ``norm`` (GTSAM's rules:
-    the system is scaled by ``sqrt(weight(|e|))``, the error is ``loss(|e|)``)."""
-    w = np.ones_like(norm)
-    loss = 0.5 * norm * norm
-    hub = kernel == 1
-    if hub.any():
-        kk, a = k[hub], norm[hub]
-        out = a > kk
-        w[hub] = np.where(out, kk / np.maximum(a, 1e-300), 1.0)
-        loss[hub] = np.where(out, kk * a - 0.5 * kk * kk, 0.5 * a * a)
-    cau = kernel == 2
-    if cau.any():
-        kk, a = k[cau], norm[cau]
-        w[cau] = kk * kk / (kk * kk + a * a)
-        loss[cau] = 0.5 * kk * kk * np.log1p((a / kk) ** 2)
-    return np.sqrt(w), loss
+class _Kernels:
+    """The robust kernels of a block's factors, grouped by (kernel, width) once: per factor
+    ``(sqrt weight, loss)`` of whitened-error norms, by GTSAM's rules (the system is scaled by
+    ``sqrt(weight(|e|))``, the error is ``loss(|e|)``), with :class:`factors.anchor_solver.Kernel`
+    doing the arithmetic."""
 
+    def __init__(self, noises: list[_Noise]) -> None:
+        groups: dict[tuple[str, float], list[int]] = {}
+        for i, n in enumerate(noises):
+            groups.setdefault((n.kernel, n.k), []).append(i)
+        self.groups = [
+            (Kernel(name, k), np.array(idx, dtype=int))  # type: ignore[arg-type]
+            for (name, k), idx in groups.items()
+            if name != "gaussian"
+        ]
 
-_KERNELS = {"gaussian": 0, "huber": 1, "cauchy": 2}
+    def __call__(self, norm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        w = np.ones_like(norm)
+        loss = 0.5 * norm * norm
+        for kernel, idx in self.groups:
+            w[idx] = kernel.weight(norm[idx])
+            loss[idx] = kernel.loss(norm[idx])
+        return np.sqrt(w), loss
 
 
 def _wrap(angle: np.ndarray) -> np.ndarray:
@@ -165,8 +169,7 @@ class _RangeBlock:
         self.offset = np.array([f.antenna_offset for f in factors], dtype=float)
         self.rho = np.array([f.measured for f in factors], dtype=float)
         self.inv_sigma = np.array([n.R[0, 0] for n in noises])
-        self.kernel = np.array([_KERNELS[n.kernel] for n in noises])
-        self.k = np.array([n.k for n in noises])
+        self.robust = _Kernels(noises)
 
     def evaluate(self, state: _State, jacobians: bool):
         p = state.poses[self.pose]
@@ -178,7 +181,7 @@ class _RangeBlock:
         padded = np.append(state.vectors, 0.0)  # index -1: no bias / scale variable
         gain = 1.0 + padded[self.scale]
         e = (gain * r - self.rho + padded[self.bias]) * self.inv_sigma
-        sqrt_w, loss = _robust(self.kernel, self.k, np.abs(e))
+        sqrt_w, loss = self.robust(np.abs(e))
         if not jacobians:
             return loss
         ok = r > _DEGENERATE_RANGE
@@ -214,8 +217,7 @@ class _OdometryBlock:
         self.mx, self.my, self.mt = m[:, 0], m[:, 1], m[:, 2]
         self.cm, self.sm = np.cos(self.mt), np.sin(self.mt)
         self.R = np.array([n.R for n in noises]).reshape(-1, 3, 3)
-        self.kernel = np.array([_KERNELS[n.kernel] for n in noises])
-        self.k = np.array([n.k for n in noises])
+        self.robust = _Kernels(noises)
 
     def evaluate(self, state: _State, jacobians: bool):
         pi_, pj = state.poses[self.i], state.poses[self.j]
@@ -234,7 +236,7 @@ class _OdometryBlock:
         dalpha = np.where(small, -th / 6.0, 0.5 / t2 - 0.5 * hs / np.sin(hs) ** 2)
         err = np.column_stack([alpha * tx + half * ty, alpha * ty - half * tx, th])
         e = np.einsum("fab,fb->fa", self.R, err)
-        sqrt_w, loss = _robust(self.kernel, self.k, np.linalg.norm(e, axis=1))
+        sqrt_w, loss = self.robust(np.linalg.norm(e, axis=1))
         if not jacobians:
             return loss
         ce, se = np.cos(th), np.sin(th)

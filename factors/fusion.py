@@ -250,6 +250,9 @@ class FusionResult:
 
 def values_to_poses(values: gtsam.Values, count: int) -> np.ndarray:
     """(count, 3) poses ``(x, y, phi)`` of keys ``x0 .. x{count-1}``."""
+    poses = gtsam.utilities.allPose2s(values)
+    if poses.size() == count and list(poses.keys()) == [pose_key(k) for k in range(count)]:
+        return gtsam.utilities.extractPose2(poses).reshape(count, 3)  # one C++ call, key order
     out = np.empty((count, 3))
     for k in range(count):
         p = values.atPose2(pose_key(k))

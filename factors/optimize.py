@@ -84,13 +84,14 @@ def optimize(
     ``vectorize``: ``None`` (default) linearises our range and odometry factors vectorised for
     LM and Gauss-Newton when the graph allows it and holds at least
     :data:`factors.vectorized.MIN_FACTORS` of them (:func:`factors.vectorized.build_system`),
-    ``False`` never, ``True`` whenever it applies (``ValueError`` when it does not). ``ordering``
-    applies to GTSAM's elimination only.
+    ``False`` never, ``True`` whenever it applies (``ValueError`` when it does not, or for
+    Dogleg). ``ordering`` is the elimination ordering (default COLAMD) on either path.
 
     Raises:
-        ValueError: unknown method, or a variable of the graph is missing from ``initial``.
-        RuntimeError: the linear system is singular (an unconstrained variable), with GTSAM's
-            message naming the variable.
+        ValueError: unknown method, a variable of the graph missing from ``initial``, or
+            ``vectorize=True`` where it does not apply.
+        RuntimeError: Gauss-Newton on a singular linear system (an unconstrained variable),
+            with a message naming the variable.
     """
     if method not in ("lm", "gn", "dogleg"):
         raise ValueError(f"method must be 'lm', 'gn' or 'dogleg', got {method!r}")
@@ -98,10 +99,13 @@ def optimize(
     if missing:
         names = ", ".join(gtsam.DefaultKeyFormatter(k) for k in missing[:5])
         raise ValueError(f"initial values lack {len(missing)} variable(s) of the graph: {names}")
+    if vectorize and method == "dogleg":
+        raise ValueError("vectorize=True applies to 'lm' and 'gn', not 'dogleg'")
     tolerances = (relative_error_tol, absolute_error_tol, error_tol)
     system: Any = None
     if vectorize is not False and method in ("lm", "gn"):
-        system = build_system(graph, initial, min_factors=1 if vectorize else MIN_FACTORS)
+        minimum = 1 if vectorize else MIN_FACTORS
+        system = build_system(graph, initial, ordering, min_factors=minimum)
     if system is None and vectorize:
         raise ValueError("vectorize=True, but the graph holds none of our factors alive")
     if method == "dogleg" or system is None:

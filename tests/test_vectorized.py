@@ -205,6 +205,8 @@ def test_dead_factor_wrappers_fall_back_to_gtsam() -> None:
     assert build_system(plain, values) is None
     with pytest.raises(ValueError, match="vectorize=True"):
         factors.optimize(plain, values, "lm", vectorize=True)
+    with pytest.raises(ValueError, match="dogleg"):
+        factors.optimize(plain, values, "dogleg", vectorize=True)
     assert factors.optimize(plain, values, "lm").converged
 
 
@@ -249,3 +251,17 @@ def test_small_graphs_stay_on_the_gtsam_path_unless_asked() -> None:
     forced = factors.optimize(graph, values, "lm", vectorize=True)
     assert auto.iterations == forced.iterations
     assert auto.error == pytest.approx(forced.error, rel=1e-9)
+
+
+def test_a_given_ordering_is_used_and_checked() -> None:
+    graph, values = _mixed_graph(4, n=30)
+    natural = gtsam.Ordering()
+    for key in sorted(set(graph.keyVector())):
+        natural.push_back(key)
+    ordered = factors.optimize(graph, values, "lm", ordering=natural, vectorize=True)
+    default = factors.optimize(graph, values, "lm", vectorize=True)
+    assert ordered.error == pytest.approx(default.error, rel=1e-9)
+    partial = gtsam.Ordering()
+    partial.push_back(X(0))
+    with pytest.raises(ValueError, match="ordering"):
+        factors.optimize(graph, values, "lm", ordering=partial, vectorize=True)

@@ -112,8 +112,8 @@ def _cmd_worker(args: argparse.Namespace) -> int:
 
 
 def _run_worker_processes(count: int, threads: int) -> int:
-    """One worker process per shard; stop them all on Ctrl-C or SIGTERM, or when one exits."""
-    _database()  # migrate once, before the shards start
+    """One worker process per shard (each migrates; migrations are safe to run at once); stop
+    them all on Ctrl-C or SIGTERM, or when one exits."""
     cmd = [sys.executable, "-m", "app.cli", "worker", "--threads", str(threads)]
     procs = [subprocess.Popen(cmd + ["--shard", f"{i}/{count}"]) for i in range(count)]
     code = 0

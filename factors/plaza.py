@@ -137,11 +137,16 @@ def single_link_mask(data: PlazaData, radius: float) -> np.ndarray:
     return link[k] == beacon_col
 
 
-def range_bias(data: PlazaData) -> tuple[float, float]:
-    """Median and robust std (1.4826 MAD) of ``range - true distance``, metres (GT positions)."""
+def _true_distances(data: PlazaData) -> np.ndarray:
+    """(M,) ground-truth distance of each range's pose to its beacon, metres."""
     pos = data.gt_at(data.range_times)
     st = np.array([data.beacons[int(b)] for b in data.range_beacons])
-    err = data.ranges - np.hypot(*(pos - st).T)
+    return np.hypot(*(pos - st).T)
+
+
+def range_bias(data: PlazaData) -> tuple[float, float]:
+    """Median and robust std (1.4826 MAD) of ``range - true distance``, metres (GT positions)."""
+    err = data.ranges - _true_distances(data)
     med = float(np.median(err))
     return med, float(1.4826 * np.median(np.abs(err - med)))
 
@@ -170,9 +175,7 @@ class RangeErrorModel:
 def range_error_model(data: PlazaData, iterations: int = 3) -> RangeErrorModel:
     """Fit :class:`RangeErrorModel` to ``range - true distance`` (GT positions), trimming
     residuals beyond 3 robust sigmas and refitting ``iterations`` times (NLOS outliers)."""
-    pos = data.gt_at(data.range_times)
-    st = np.array([data.beacons[int(b)] for b in data.range_beacons])
-    d = np.hypot(*(pos - st).T)
+    d = _true_distances(data)
     err = data.ranges - d
     keep = np.ones(len(d), dtype=bool)
     for _ in range(iterations + 1):

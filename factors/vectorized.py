@@ -31,12 +31,11 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from factors.anchor_solver import Kernel
-from factors.planar_odometry import PlanarOdometryFactor
-from factors.single_range import SingleRangeFactor
+from factors.planar_odometry import _SMALL_ANGLE, PlanarOdometryFactor
+from factors.simulate import between, compose
+from factors.single_range import _DEGENERATE_RANGE, SingleRangeFactor
 
-_SMALL_ANGLE = 1e-4  # PlanarOdometryFactor's series switch for V^-1(theta)
 _EXPMAP_SMALL = 1e-10  # gtsam::Pose2::Expmap's
-_DEGENERATE_RANGE = 1e-9  # SingleRangeFactor's
 
 
 _add = gtsam.NonlinearFactorGraph.add  # bound once: add is called per factor
@@ -132,22 +131,12 @@ def expmap_compose(poses: np.ndarray, xi: np.ndarray) -> np.ndarray:
     ox, oy = -vy, vx  # R(pi/2) v
     tx = np.where(small, vx, (ox - (c * ox - s * oy)) / ws)
     ty = np.where(small, vy, (oy - (s * ox + c * oy)) / ws)
-    th = poses[:, 2]
-    ct, st = np.cos(th), np.sin(th)
-    out = np.empty_like(poses)
-    out[:, 0] = poses[:, 0] + ct * tx - st * ty
-    out[:, 1] = poses[:, 1] + st * tx + ct * ty
-    t = th + w
-    out[:, 2] = np.arctan2(np.sin(t), np.cos(t))
-    return out
+    return compose(poses, np.column_stack([tx, ty, w]))
 
 
 def logmap_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``Pose2.Logmap(a^-1 b)`` for (P, 3) poses: the tangent taking ``a`` to ``b``."""
-    ca, sa = np.cos(a[:, 2]), np.sin(a[:, 2])
-    dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
-    tx, ty = ca * dx + sa * dy, -sa * dx + ca * dy
-    th = np.arctan2(np.sin(b[:, 2] - a[:, 2]), np.cos(b[:, 2] - a[:, 2]))
+    tx, ty, th = between(a, b).T
     half = 0.5 * th
     small = np.abs(th) < _EXPMAP_SMALL
     alpha = np.where(small, 1.0, half / np.tan(np.where(small, 1.0, half)))

@@ -8,10 +8,12 @@ from factors.alignment import Alignment, AmbiguityCircle, FrameTransform, align_
 from factors.anchor import AnchorEstimate, estimate_anchor
 from factors.association import RangeAssociation, associate_ranges
 from factors.crlb import anchor_crlb
+from factors.fixed_lag import FixedLagConfig, FixedLagFusion
 from factors.fusion import FusionResult, IncrementalFusion, fuse
 from factors.incremental import IncrementalSmoother
 from factors.integrity import IntegrityReport, check_integrity, protection_levels
 from factors.noise import vo_noise, vo_sigmas
+from factors.online import OnlineConfig, OnlineSession
 from factors.optimize import OptimizeResult, optimize
 from factors.planar_odometry import PlanarOdometryFactor
 from factors.polar_anchor import PolarAnchorFactor
@@ -25,10 +27,14 @@ __all__ = [
     "Alignment",
     "AmbiguityCircle",
     "FactorGraph",
+    "FixedLagConfig",
+    "FixedLagFusion",
     "FrameTransform",
     "FusionResult",
     "IncrementalFusion",
     "IntegrityReport",
+    "OnlineConfig",
+    "OnlineSession",
     "RangeAssociation",
     "SessionResult",
     "align_frames",

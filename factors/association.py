@@ -90,7 +90,7 @@ class RangeAssociation:
         )
 
 
-def parse_range_rows(rows: Iterable[Sequence[object]]) -> list[RangeRow]:
+def parse_range_rows(rows: Iterable[Sequence[object] | RangeRow]) -> list[RangeRow]:
     """Validate ``(t, station_id, range_m[, sigma])`` rows.
 
     Raises:
@@ -154,7 +154,7 @@ def validate_keyframes(times: ArrayLike, poses: ArrayLike) -> tuple[np.ndarray, 
 def associate_ranges(
     times: ArrayLike,
     poses: ArrayLike,
-    rows: Iterable[Sequence[object]],
+    rows: Iterable[Sequence[object] | RangeRow],
     *,
     tolerance: float = 0.02,
     max_gap: float = 2.0,

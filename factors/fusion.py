@@ -155,21 +155,26 @@ def range_factors(
     return graph
 
 
+def odometry_factor(
+    key_i: int, key_j: int, motion: ArrayLike, sigmas: ArrayLike
+) -> PlanarOdometryFactor:
+    """One VO term of Eq. 17: body-frame ``motion`` (3,) from pose ``key_i`` to ``key_j`` with
+    ``sigmas`` (3,) (m, m, rad)."""
+    return PlanarOdometryFactor(
+        key_i,
+        key_j,
+        gtsam.Pose2(*np.asarray(motion, dtype=float)),
+        gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=float)),
+    )
+
+
 def odometry_factors(
     motions: np.ndarray, sigmas: np.ndarray, first: int = 0
 ) -> gtsam.NonlinearFactorGraph:
     """The VO term of Eq. 17: motion ``i`` links keyframes ``first + i`` and ``first + i + 1``."""
     graph = FactorGraph()
     for i, (m, s) in enumerate(zip(motions, sigmas, strict=True)):
-        k = first + i
-        graph.add(
-            PlanarOdometryFactor(
-                pose_key(k),
-                pose_key(k + 1),
-                gtsam.Pose2(*m),
-                gtsam.noiseModel.Diagonal.Sigmas(np.asarray(s, dtype=float)),
-            )
-        )
+        graph.add(odometry_factor(pose_key(first + i), pose_key(first + i + 1), m, s))
     return graph
 
 

@@ -452,3 +452,210 @@ def two_station_drive(
         coverage_radius=coverage_radius,
         meta={"speed_mps": speed_mps, "step_m": step_m, "bias": bias, "scale": scale},
     )
+
+
+@dataclass(frozen=True)
+class StreetGridDrive(TwoStationDrive):
+    """A long drive on a square street grid with a ranging station at every intersection.
+
+    The attributes and their meaning are those of :class:`TwoStationDrive` (``ranges_of``
+    included); W is the grid frame (intersection ``(i, j)`` at ``(i block_m, j block_m)``, station
+    id ``"s_ii_jj"`` by column ``i`` and row ``j``), N the frame of the first true pose.
+    """
+
+
+# Grid directions, counter-clockwise: a left turn is +1, a right turn -1 (mod 4).
+_GRID_DIRS = np.array([(1, 0), (0, 1), (-1, 0), (0, -1)])
+# Keyframes per chunk of the single-link pass (bounds the dense distance arrays).
+_GRID_CHUNK = 4096
+
+
+def _grid_route(gen: np.random.Generator, blocks: int, n_edges: int) -> np.ndarray:
+    """Intersections ``(n_edges + 1, 2)`` (integer grid indices) of a random route on the grid.
+
+    The first edge is drawn uniformly (start node and a direction staying in the grid); at
+    every further intersection the route goes straight, left or right, uniformly among the moves
+    that stay in ``[0, blocks]^2`` (never a U-turn).
+    """
+    node = gen.integers(0, blocks + 1, 2)
+    first = [
+        d
+        for d in range(4)
+        if np.all((node + _GRID_DIRS[d] >= 0) & (node + _GRID_DIRS[d] <= blocks))
+    ]
+    d = first[int(gen.integers(len(first)))]
+    nodes = np.empty((n_edges + 1, 2), dtype=int)
+    nodes[0], nodes[1] = node, node + _GRID_DIRS[d]
+    u = gen.random(n_edges)
+    for e in range(1, n_edges):
+        here = nodes[e]
+        options = [
+            c
+            for c in (d, (d + 1) % 4, (d + 3) % 4)
+            if 0 <= here[0] + _GRID_DIRS[c, 0] <= blocks
+            and 0 <= here[1] + _GRID_DIRS[c, 1] <= blocks
+        ]
+        d = options[int(u[e] * len(options))]
+        nodes[e + 1] = here + _GRID_DIRS[d]
+    return nodes
+
+
+def _grid_single_link(
+    pos_w: np.ndarray,
+    pos_n: np.ndarray,
+    st_n: np.ndarray,
+    blocks: int,
+    block_m: float,
+    radius: float,
+) -> np.ndarray:
+    """:func:`single_link` over all grid stations, computed against nearby stations only.
+
+    Keyframes are taken in chunks of ``_GRID_CHUNK``; in each, the candidates of a keyframe are
+    the intersections of a small window around it (every station within ``radius`` is in it),
+    and :func:`single_link` runs on the ``(chunk, stations in coverage in the chunk)`` array. The
+    link is carried into the next chunk by a leading row where only the current station is in
+    coverage. Returns ``(K,)`` flat station indices ``i (blocks + 1) + j``, -1 for no link.
+    """
+    n = blocks + 1
+    width = int(np.floor(2.0 * radius / block_m)) + 2
+    offsets = np.arange(width)
+    link = np.full(len(pos_w), -1)
+    current = -1
+    for start in range(0, len(pos_w), _GRID_CHUNK):
+        w, p = pos_w[start : start + _GRID_CHUNK], pos_n[start : start + _GRID_CHUNK]
+        lo = np.floor((w - radius) / block_m).astype(int)
+        ii = lo[:, 0, None, None] + offsets[None, :, None]
+        jj = lo[:, 1, None, None] + offsets[None, None, :]
+        ii, jj = np.broadcast_arrays(ii, jj)
+        ii, jj = ii.reshape(len(w), -1), jj.reshape(len(w), -1)
+        valid = (ii >= 0) & (ii < n) & (jj >= 0) & (jj < n)
+        flat = np.where(valid, ii * n + jj, 0)
+        dist = np.hypot(p[:, None, 0] - st_n[flat, 0], p[:, None, 1] - st_n[flat, 1])
+        inside = valid & (dist <= radius)
+        cols = np.unique(flat[inside])
+        if len(cols) == 0:
+            current = -1
+            continue
+        dense = np.full((len(w) + 1, len(cols)), np.inf)
+        rows, which = np.nonzero(inside)
+        dense[rows + 1, np.searchsorted(cols, flat[rows, which])] = dist[rows, which]
+        carry = int(np.searchsorted(cols, current)) if current >= 0 else -1
+        if carry >= 0 and (carry == len(cols) or cols[carry] != current):
+            carry = -1
+        if carry >= 0:
+            dense[0, carry] = 0.0
+        got = single_link(dense, radius)[1:]
+        link[start : start + len(w)] = np.where(got >= 0, cols[np.maximum(got, 0)], -1)
+        current = int(link[start + len(w) - 1])
+    return link
+
+
+def street_grid_drive(
+    duration_s: float,
+    rng: np.random.Generator | int | None = None,
+    *,
+    speed_mps: float = 5.0,
+    keyframe_hz: float = 2.0,
+    block_m: float = 100.0,
+    blocks: int = 8,
+    turn_radius_m: float = 8.0,
+    coverage_radius: float = 30.0,
+    sigma: float = 0.3,
+    vo_fraction: float = 0.01,
+    heading_sigma_per_m: float = 1e-3,
+    bias: float = 0.0,
+    scale: float = 0.0,
+    outlier_fraction: float = 0.0,
+) -> StreetGridDrive:
+    """Simulate an all-day drive on a ``blocks`` x ``blocks`` street grid, stations at corners.
+
+    Streets run every ``block_m`` metres in x and y of W over ``[0, blocks block_m]^2``. The route
+    starts in the middle of a random street, heading along it; at each intersection it goes
+    straight, left or right at random, never a U-turn and never leaving the grid (so it keeps
+    revisiting the same streets); turns are arcs of ``turn_radius_m`` (:func:`from_waypoints`).
+    Keyframes come at ``keyframe_hz`` at constant ``speed_mps`` for ``duration_s`` seconds
+    (``floor(duration_s keyframe_hz)`` of them, times from 0). VO is :func:`vo_drift`. Each
+    keyframe gets one range (:func:`ranges`: ``sigma`` m absolute, ``bias``, ``scale``,
+    ``outlier_fraction``) to its current single link (:func:`single_link` over the stations
+    within ``coverage_radius``), or none in the dead zones between intersections. ``T_NW`` is the
+    first true pose in W. Runs in O(K) time and memory: distances are only computed to the
+    stations near each keyframe.
+    """
+    n_kf = int(np.floor(duration_s * keyframe_hz + 1e-9))
+    if n_kf < 2 or speed_mps <= 0.0 or keyframe_hz <= 0.0:
+        raise ValueError("street_grid_drive: need speed, rate > 0 and at least two keyframes")
+    if blocks < 1 or block_m <= 0.0 or not 0.0 <= turn_radius_m <= 0.5 * block_m:
+        raise ValueError(
+            "street_grid_drive: need blocks >= 1, block_m > 0, turn_radius_m <= block_m/2"
+        )
+    if coverage_radius <= 0.0 or sigma < 0.0:
+        raise ValueError("street_grid_drive: need coverage_radius > 0 and sigma >= 0")
+    gen = _rng(rng)
+    step = speed_mps / keyframe_hz
+    length = (n_kf - 1) * step
+    # each turn shortens a block by (2 - pi/2) turn_radius_m; two spare blocks for the tail
+    n_edges = int(np.ceil(length / (block_m - (2.0 - 0.5 * np.pi) * turn_radius_m))) + 2
+    nodes = _grid_route(gen, blocks, n_edges)
+    way_w = np.concatenate([[0.5 * (nodes[0] + nodes[1])], nodes[1:]]) * block_m
+    d0 = way_w[1] - way_w[0]
+    angle = float(np.arctan2(d0[1], d0[0]))
+    translation = way_w[0].copy()
+    way_n = transform_poses(way_w - translation, -angle, (0.0, 0.0))
+    truth_n = from_waypoints(way_n.tolist(), step, turn_radius_m)[:n_kf]
+    if len(truth_n) < n_kf:
+        raise RuntimeError("street_grid_drive: route too short (a bug)")
+    truth_w = transform_poses(truth_n, angle, translation)
+    times = np.arange(n_kf) / keyframe_hz
+    vo_n, vo_rel, vo_sig = vo_drift(truth_n, vo_fraction, gen, heading_sigma_per_m)
+
+    n = blocks + 1
+    grid = np.arange(n) * block_m
+    st_w = np.stack(np.meshgrid(grid, grid, indexing="ij"), axis=-1).reshape(-1, 2)
+    st_n = transform_poses(st_w - translation, -angle, (0.0, 0.0))
+    ids = [f"s_{i:02d}_{j:02d}" for i in range(n) for j in range(n)]
+    link = _grid_single_link(truth_w[:, :2], truth_n[:, :2], st_n, blocks, block_m, coverage_radius)
+
+    # one ranges() call per station over the keyframes linked to it; every keyframe is
+    # ranged at most once, so the results are gathered by keyframe (time order)
+    linked = np.flatnonzero(link >= 0)
+    by_station = linked[np.argsort(link[linked], kind="stable")]
+    stations, starts = np.unique(link[by_station], return_index=True)
+    rho = np.full(n_kf, np.nan)
+    for j, on in zip(stations, np.split(by_station, starts[1:]), strict=True):
+        idx, r = ranges(
+            truth_n[on],
+            st_n[j],
+            gen,
+            sigma=sigma,
+            outlier_fraction=outlier_fraction,
+            bias=bias,
+            scale=scale,
+        )
+        rho[on[idx]] = r
+    return StreetGridDrive(
+        times=times,
+        truth_n=truth_n,
+        truth_w=truth_w,
+        vo_n=vo_n,
+        vo_relative=vo_rel,
+        vo_sigmas=vo_sig,
+        range_rows=[(float(times[k]), ids[link[k]], float(rho[k])) for k in linked.tolist()],
+        range_keyframes=linked,
+        range_sigmas=np.full(len(linked), float(sigma)),
+        stations_w={sid: (float(p[0]), float(p[1])) for sid, p in zip(ids, st_w, strict=True)},
+        stations_n={sid: (float(p[0]), float(p[1])) for sid, p in zip(ids, st_n, strict=True)},
+        T_NW=(angle, translation),
+        coverage_radius=coverage_radius,
+        meta={
+            "duration_s": float(duration_s),
+            "speed_mps": speed_mps,
+            "keyframe_hz": keyframe_hz,
+            "step_m": step,
+            "block_m": block_m,
+            "blocks": float(blocks),
+            "turn_radius_m": turn_radius_m,
+            "sigma": sigma,
+            "bias": bias,
+            "scale": scale,
+        },
+    )

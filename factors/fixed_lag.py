@@ -1,0 +1,566 @@
+"""Eq. 17 over a sliding time window: bounded state and per-update cost on drives of any length.
+
+:class:`FixedLagFusion` smooths the last ``lag_s`` seconds of keyframes with iSAM2 and
+marginalises older keyframes into a Gaussian prior on the window's first pose, the range bias
+and the range scale. Those three are the only variables that the past shares with the window,
+so the window plus that prior is exactly the information of the whole drive, up to the
+linearisation of the past at its final estimate (the standard fixed-lag approximation, as in
+GTSAM's ``IncrementalFixedLagSmoother``). A keyframe that leaves the window keeps its last
+smoothed pose: that is the drive's history (:meth:`FixedLagFusion.drain_rows`).
+
+Marginalisation is explicit rather than GTSAM's in-tree ``marginalizeLeaves``: every
+``hop_s`` seconds the keyframes older than the lag are eliminated from the factors that touch
+them (``eliminatePartialMultifrontal``), the remaining dense factor on (first pose, bias, scale)
+becomes the new prior (a ``LinearContainerFactor``), and iSAM2 is rebuilt on the window. This
+costs O(window) once per hop and makes the estimator's state a small, JSON-able
+:meth:`FixedLagFusion.state` (prior, window keyframes and ranges, their current estimates) from
+which :meth:`FixedLagFusion.from_state` rebuilds an identical smoother: a checkpoint. A keyframe
+that arrives late but inside the window is inserted and the window rebuilt from its prior
+(bounded); keyframes and ranges older than the window are counted in ``ignored`` and not used.
+
+Frames: keyframe poses arrive in the session's N (VO), the estimate is in W; a range's station
+is at known W coordinates. Units: metres, radians, seconds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Hashable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gtsam
+import numpy as np
+from numpy.typing import ArrayLike
+
+from factors.association import RangeAssociation, RangeRow, associate_ranges, parse_range_rows
+from factors.fusion import (
+    bias_key,
+    odometry_factor,
+    pose_key,
+    range_factors,
+    relative_motions,
+    scale_key,
+    tangent_to_world,
+)
+from factors.incremental import IncrementalSmoother
+from factors.noise import vo_sigmas
+from factors.vectorized import FactorGraph
+
+DEFAULT_LAG_S = 30.0
+START_PRIOR_SIGMAS = (10.0, 10.0, 1.0)  # weak prior on the first keyframe (m, m, rad)
+_MIN_WINDOW = 2  # keyframes kept in the window whatever the lag
+
+
+@dataclass
+class _Keyframe:
+    """A keyframe in the window: its id (GTSAM key index), time s, VO pose in N and the client's
+    motion sigmas into it (NaN: the VO model's)."""
+
+    kid: int
+    t: float
+    nav: np.ndarray
+    sigmas: np.ndarray
+
+
+@dataclass
+class _Range:
+    """A range in the window, attached to keyframe ``kid`` with a body-frame lever arm."""
+
+    row: RangeRow
+    sigma: float
+    kid: int
+    offset: np.ndarray
+
+
+@dataclass(frozen=True)
+class FixedLagConfig:
+    """Options of :class:`FixedLagFusion`.
+
+    Attributes:
+        lag_s: seconds of keyframes smoothed jointly; older ones are marginalised.
+        hop_s: marginalise when the window spans ``lag_s + hop_s`` (default ``lag_s / 2``).
+        bias: estimate one additive range bias shared by the radio (metres).
+        estimate_scale: estimate the radio's range scale error ``k`` (ranges read ``(1+k) d``).
+        robust: Huber kernel on the ranges.
+        bias_prior_sigma, scale_prior_sigma: zero-mean priors (m; dimensionless).
+        vo_fraction: VO sigma as a fraction of the motion where the client gives none.
+        default_sigma: range sigma, metres, where a row gives none.
+        time_tolerance, max_gap: range-to-keyframe association (:func:`associate_ranges`).
+        relinearize_threshold: iSAM2's.
+    """
+
+    lag_s: float = DEFAULT_LAG_S
+    hop_s: float | None = None
+    bias: bool = True
+    estimate_scale: bool = False
+    robust: bool = True
+    bias_prior_sigma: float = 10.0
+    scale_prior_sigma: float = 0.1
+    vo_fraction: float = 0.01
+    default_sigma: float = 0.5
+    time_tolerance: float = 0.02
+    max_gap: float = 2.0
+    relinearize_threshold: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.lag_s) and self.lag_s > 0.0):
+            raise ValueError(f"lag_s must be a positive number of seconds, got {self.lag_s}")
+        if self.hop_s is not None and not (np.isfinite(self.hop_s) and self.hop_s > 0.0):
+            raise ValueError(f"hop_s must be positive, got {self.hop_s}")
+
+    @property
+    def hop(self) -> float:
+        return self.hop_s if self.hop_s is not None else 0.5 * self.lag_s
+
+
+@dataclass
+class _Prior:
+    """A dense Gaussian factor ``|R local(x) - d|^2`` on (first pose, bias, scale), linearised
+    at ``lin`` = the pose (3,) and the bias and scale values (those in use)."""
+
+    kid: int
+    lin: np.ndarray  # (3 + n_extra,) pose x, y, phi then bias, scale
+    r: np.ndarray  # (n, n) upper triangular square-root information
+    d: np.ndarray  # (n,)
+
+
+class FixedLagFusion:
+    """The fixed-lag smoother of Eq. 17 in W (see the module docstring).
+
+    Args:
+        stations_w: station id -> (2,) world coordinates, metres.
+        config: :class:`FixedLagConfig`.
+
+    Feed it with :meth:`start` (the first keyframes with initial world poses), then
+    :meth:`add` per batch; read :meth:`current`, :meth:`bias`, :meth:`scale` (O(1)) and
+    :meth:`drain_rows` (the rows whose estimate changed since the last drain).
+    """
+
+    def __init__(self, stations_w: Mapping[Any, ArrayLike], config: FixedLagConfig) -> None:
+        self.stations_w = {k: tuple(map(float, np.asarray(v)[:2])) for k, v in stations_w.items()}
+        self.config = config
+        self.window: list[_Keyframe] = []
+        self.ranges: list[_Range] = []
+        self.pending: list[tuple[RangeRow, float]] = []  # newer than the newest keyframe
+        self.prior: _Prior | None = None
+        self.ignored = {"keyframes": 0, "ranges": 0}  # older than the window: not used
+        self.next_kid = 0
+        self.smoother = IncrementalSmoother(self._params())
+        self._dirty: dict[int, float] = {}  # kid -> t of rows to report
+        self._final: list[tuple[float, np.ndarray]] = []  # rows that left the window
+        self._values_at_rebuild: dict[int, np.ndarray] = {}
+        self.rebuilds = 0
+
+    # ------------------------------------------------------------ set-up
+
+    def _params(self) -> gtsam.ISAM2Params:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.config.relinearize_threshold)
+        params.relinearizeSkip = 1
+        return params
+
+    @property
+    def extra_keys(self) -> list[int]:
+        """Keys of the bias and scale variables in use (in the prior's order)."""
+        keys = [bias_key(0)] if self.config.bias else []
+        return keys + ([scale_key()] if self.config.estimate_scale else [])
+
+    def start(
+        self,
+        times: ArrayLike,
+        poses_n: ArrayLike,
+        poses_w: ArrayLike,
+        sigmas: ArrayLike | None = None,
+        ranges: Iterable[Sequence[object]] = (),
+    ) -> None:
+        """Begin with keyframes ``times`` (K,), VO poses (K, 3) in N and their initial world
+        poses (K, 3) in W (e.g. a resolved :func:`factors.solve_session`), client motion
+        sigmas (K, 3) (NaN rows: VO model) and ranges; then marginalise down to the lag."""
+        if self.window:
+            raise ValueError("start() on a smoother that already has keyframes")
+        t = np.asarray(times, dtype=float).reshape(-1)
+        nav = np.asarray(poses_n, dtype=float).reshape(-1, 3)
+        world = np.asarray(poses_w, dtype=float).reshape(-1, 3)
+        sig = np.full((len(t), 3), np.nan) if sigmas is None else np.asarray(sigmas, dtype=float)
+        if not (len(t) == len(nav) == len(world) == len(sig)) or len(t) == 0:
+            raise ValueError("start() needs as many times, nav poses, world poses and sigmas")
+        self.window = [self._new_keyframe(t[i], nav[i], sig[i]) for i in range(len(t))]
+        first = world[0]
+        lin = np.concatenate([first, np.zeros(len(self.extra_keys))])
+        prior_sig = [*START_PRIOR_SIGMAS]
+        prior_sig += [self.config.bias_prior_sigma] if self.config.bias else []
+        prior_sig += [self.config.scale_prior_sigma] if self.config.estimate_scale else []
+        self.prior = _Prior(self.window[0].kid, lin, np.diag(1.0 / np.array(prior_sig)), 0 * lin)
+        init = {k.kid: world[i] for i, k in enumerate(self.window)}
+        self._attach(parse_range_rows(ranges))
+        self._rebuild(init, np.zeros(len(self.extra_keys)))
+        self._slide_if_due()
+
+    def _new_keyframe(self, t: float, nav: np.ndarray, sigmas: np.ndarray) -> _Keyframe:
+        kf = _Keyframe(self.next_kid, float(t), np.asarray(nav, float), np.asarray(sigmas, float))
+        self.next_kid += 1
+        self._dirty[kf.kid] = kf.t
+        return kf
+
+    # ------------------------------------------------------------ adding data
+
+    def add(
+        self,
+        times: ArrayLike,
+        poses_n: ArrayLike,
+        sigmas: ArrayLike | None = None,
+        ranges: Iterable[Sequence[object]] = (),
+    ) -> None:
+        """Add keyframes (times (n,), VO poses (n, 3) in N, client motion sigmas (n, 3) or NaN)
+        and ranges ``(t, station_id, range m[, sigma m])`` in any time order.
+
+        In-order keyframes are chained from the current estimate and added to iSAM2; a keyframe
+        older than the newest but inside the window is inserted and the window is rebuilt from
+        its prior; older ones are ignored (counted). Ranges wait for the keyframe after them."""
+        if not self.window:
+            raise ValueError("add() before start()")
+        t = np.asarray(times, dtype=float).reshape(-1)
+        nav = np.asarray(poses_n, dtype=float).reshape(-1, 3)
+        sig = np.full((len(t), 3), np.nan) if sigmas is None else np.asarray(sigmas, dtype=float)
+        sig = sig.reshape(-1, 3)
+        order = np.argsort(t, kind="stable")
+        newest = self.window[-1].t
+        late = False
+        fresh: list[_Keyframe] = []
+        for i in order:
+            if t[i] > (fresh[-1].t if fresh else newest):
+                fresh.append(self._new_keyframe(t[i], nav[i], sig[i]))
+            elif t[i] > self.window[0].t and not any(k.t == t[i] for k in self.window + fresh):
+                self._insert(self._new_keyframe(t[i], nav[i], sig[i]))
+                late = True
+            else:
+                self.ignored["keyframes"] += 1
+        rows = parse_range_rows(ranges)
+        if late:
+            self.window.extend(fresh)
+            self._attach(rows, reassociate=True)
+            self._rebuild(self._interpolated_values(), self._extra_values())
+        else:
+            self._extend(fresh, rows)
+        self._slide_if_due()
+
+    def _insert(self, kf: _Keyframe) -> None:
+        at = next(i for i, k in enumerate(self.window) if k.t > kf.t)
+        self.window.insert(at, kf)
+
+    def _extend(self, fresh: list[_Keyframe], rows: list[RangeRow]) -> None:
+        """Append in-order keyframes and new ranges to iSAM2 (the O(1) path)."""
+        graph = FactorGraph()
+        values = gtsam.Values()
+        prev = self.window[-1]
+        last = self.smoother.isam.calculateEstimatePose2(pose_key(prev.kid))
+        for kf in fresh:
+            motion, msig = self._motion(prev, kf)
+            last = last.compose(gtsam.Pose2(*motion))
+            values.insert(pose_key(kf.kid), last)
+            graph.add(odometry_factor(pose_key(prev.kid), pose_key(kf.kid), motion, msig))
+            prev = kf
+        self.window.extend(fresh)
+        graph.push_back(self._range_graph(self._attach(rows)))
+        if graph.size() or values.size():
+            self.smoother.update(graph, values)
+
+    def _motion(self, a: _Keyframe, b: _Keyframe) -> tuple[np.ndarray, np.ndarray]:
+        """Body-frame VO motion a -> b and its sigmas (the client's, else the VO model's)."""
+        motion = relative_motions(np.vstack([a.nav, b.nav]))[0]
+        model = vo_sigmas(motion, self.config.vo_fraction)
+        return motion, np.where(np.isfinite(b.sigmas), b.sigmas, model)
+
+    def _attach(self, rows: list[RangeRow], reassociate: bool = False) -> list[_Range]:
+        """Associate the ranges that have a keyframe after them to the window's keyframes
+        (and, with ``reassociate``, every range already in the window). Returns the new ones."""
+        cfg = self.config
+        known = [r for r in rows if r.station_id in self.stations_w]
+        self.ignored["ranges"] += len(rows) - len(known)
+        waiting = [(r, s) for r, s in self.pending] + [
+            (r, r.sigma if np.isfinite(r.sigma) else cfg.default_sigma) for r in known
+        ]
+        if reassociate:
+            waiting += [(x.row, x.sigma) for x in self.ranges]
+            self.ranges = []
+        t_max = self.window[-1].t + cfg.time_tolerance
+        t_min = self.window[0].t - cfg.time_tolerance
+        self.pending = [(r, s) for r, s in waiting if r.t > t_max]
+        ready = [(r, s) for r, s in waiting if t_min <= r.t <= t_max]
+        self.ignored["ranges"] += len(waiting) - len(self.pending) - len(ready)
+        if not ready:
+            return []
+        # only the keyframes around the ranges: O(batch), not O(window), on the in-order path
+        t_lo = min(r.t for r, _ in ready)
+        first = len(self.window) - 1
+        while first > 0 and self.window[first].t > t_lo:
+            first -= 1
+        span = self.window[first:]
+        times = np.array([k.t for k in span])
+        navs = np.array([k.nav for k in span])
+        assoc = associate_ranges(
+            times, navs, [r for r, _ in ready], tolerance=cfg.time_tolerance, max_gap=cfg.max_gap
+        )
+        self.ignored["ranges"] += len(assoc.rejected)
+        new = [
+            _Range(row, ready[int(i)][1], span[int(k)].kid, np.asarray(off, float))
+            for row, i, k, off in zip(
+                assoc.rows, assoc.row_index, assoc.keyframe, assoc.offset_body, strict=True
+            )
+        ]
+        self.ranges.extend(new)
+        return new
+
+    def _range_graph(self, ranges: Sequence[_Range]) -> gtsam.NonlinearFactorGraph:
+        if not ranges:
+            return FactorGraph()
+        assoc = RangeAssociation(
+            tuple(x.row for x in ranges),
+            np.arange(len(ranges)),
+            np.array([x.kid for x in ranges], dtype=int),
+            np.array([x.offset for x in ranges], dtype=float).reshape(-1, 2),
+        )
+        slots: dict[Hashable, int] = {"shared": 0} if self.config.bias else {}
+        sig = np.array([x.sigma for x in ranges])
+        return range_factors(
+            assoc,
+            self.stations_w,
+            sig,
+            slots,
+            self.config.robust,
+            scale=self.config.estimate_scale,
+        )
+
+    # ------------------------------------------------------------ the window
+
+    def _prior_factor(self) -> gtsam.NonlinearFactor:
+        """The marginalised past as a ``LinearContainerFactor`` on (first pose, bias, scale)."""
+        assert self.prior is not None
+        p = self.prior
+        keys = [pose_key(p.kid), *self.extra_keys]
+        dims = [3] + [1] * len(self.extra_keys)
+        cols = np.cumsum([0, *dims])
+        blocks: list[Any] = []
+        for key, a, b in zip(keys, cols[:-1], cols[1:], strict=True):
+            blocks += [key, p.r[:, a:b]]
+        model = gtsam.noiseModel.Unit.Create(len(p.d))
+        jf = gtsam.JacobianFactor(*blocks, p.d.reshape(-1, 1), model)  # type: ignore[call-overload]
+        lin = gtsam.Values()
+        lin.insert(keys[0], gtsam.Pose2(*p.lin[:3]))
+        for j, key in enumerate(self.extra_keys):
+            lin.insert(key, np.array([p.lin[3 + j]]))
+        return gtsam.LinearContainerFactor(jf, lin)
+
+    def _window_graph(self, keyframes: Sequence[_Keyframe]) -> gtsam.NonlinearFactorGraph:
+        """The prior, the VO factors between consecutive ``keyframes`` and their ranges."""
+        graph = FactorGraph()
+        graph.add(self._prior_factor())
+        for a, b in zip(keyframes[:-1], keyframes[1:], strict=True):
+            motion, msig = self._motion(a, b)
+            graph.add(odometry_factor(pose_key(a.kid), pose_key(b.kid), motion, msig))
+        kids = {k.kid for k in keyframes}
+        graph.push_back(self._range_graph([x for x in self.ranges if x.kid in kids]))
+        return graph
+
+    def _rebuild(self, poses: Mapping[int, np.ndarray], extra: np.ndarray) -> None:
+        """A fresh iSAM2 on the window from the prior and initial values (the checkpoint)."""
+        values = gtsam.Values()
+        for k in self.window:
+            values.insert(pose_key(k.kid), gtsam.Pose2(*poses[k.kid]))
+        for j, key in enumerate(self.extra_keys):
+            values.insert(key, np.array([extra[j]]))
+        self._values_at_rebuild = {k.kid: np.asarray(poses[k.kid], float) for k in self.window}
+        self._extra_at_rebuild = np.asarray(extra, dtype=float).copy()
+        self.smoother = IncrementalSmoother(self._params())
+        self.smoother.update(self._window_graph(self.window), values)
+        self.rebuilds += 1
+        for k in self.window:
+            self._dirty[k.kid] = k.t
+        self._checkpoint = self._snapshot()
+
+    def _slide_if_due(self) -> None:
+        """Marginalise the keyframes older than the lag once the window spans lag + hop."""
+        cfg = self.config
+        if self.window[-1].t - self.window[0].t <= cfg.lag_s + cfg.hop:
+            return
+        cut = self.window[-1].t - cfg.lag_s
+        n_old = min(sum(1 for k in self.window if k.t < cut), len(self.window) - _MIN_WINDOW)
+        if n_old <= 0:
+            return
+        estimate = self.smoother.isam.calculateEstimate()
+        poses = {k.kid: _pose_array(estimate.atPose2(pose_key(k.kid))) for k in self.window}
+        extra = self._extra_values(estimate)
+        old, kept = self.window[:n_old], self.window[n_old:]
+        self.prior = self._marginal(old, kept[0], estimate)
+        for k in old:
+            self._final.append((k.t, poses[k.kid]))
+            self._dirty.pop(k.kid, None)
+        old_ids = {k.kid for k in old}
+        self.ranges = [x for x in self.ranges if x.kid not in old_ids]
+        self.window = kept
+        self._rebuild(poses, extra)
+
+    def _marginal(self, old: list[_Keyframe], first: _Keyframe, estimate: gtsam.Values) -> _Prior:
+        """Eliminate ``old`` keyframes from the factors touching them: the dense factor left on
+        (``first``'s pose, bias, scale), linearised at ``estimate``."""
+        graph = self._window_graph([*old, first])
+        old_keys = {pose_key(k.kid) for k in old}
+        sub = gtsam.NonlinearFactorGraph()
+        for i in range(graph.size()):
+            if any(key in old_keys for key in graph.at(i).keys()):
+                sub.add(graph.at(i))
+        linear = sub.linearize(estimate)
+        ordering = gtsam.Ordering()
+        for k in old:
+            ordering.push_back(pose_key(k.kid))
+        _, remaining = linear.eliminatePartialMultifrontal(ordering)
+        keep = gtsam.Ordering()
+        keep.push_back(pose_key(first.kid))
+        for key in self.extra_keys:
+            keep.push_back(key)
+        a, b = remaining.jacobian(keep)
+        n = a.shape[1]
+        r = np.asarray(np.linalg.qr(np.column_stack([a, b]), mode="r"))
+        if r.shape[0] < n:  # cannot happen: the prior has full rank
+            raise RuntimeError("marginal prior is rank deficient")
+        lin = np.concatenate(
+            [_pose_array(estimate.atPose2(pose_key(first.kid))), self._extra_values(estimate)]
+        )
+        return _Prior(first.kid, lin, r[:n, :n].copy(), r[:n, n].copy())
+
+    def _extra_values(self, estimate: gtsam.Values | None = None) -> np.ndarray:
+        """Current bias and scale values (those in use)."""
+        if estimate is None:
+            isam = self.smoother.isam
+            return np.array([isam.calculateEstimateVector(k)[0] for k in self.extra_keys])
+        return np.array([estimate.atVector(k)[0] for k in self.extra_keys])
+
+    def _interpolated_values(self) -> dict[int, np.ndarray]:
+        """Initial values for a rebuild after late keyframes: the current estimate where known,
+        new keyframes chained by VO from the keyframe before them."""
+        estimate = self.smoother.isam.calculateEstimate()
+        out: dict[int, np.ndarray] = {}
+        prev: _Keyframe | None = None
+        for k in self.window:
+            if estimate.exists(pose_key(k.kid)):
+                out[k.kid] = _pose_array(estimate.atPose2(pose_key(k.kid)))
+            else:
+                assert prev is not None  # the first window keyframe is always known
+                step = gtsam.Pose2(*relative_motions(np.vstack([prev.nav, k.nav]))[0])
+                out[k.kid] = _pose_array(gtsam.Pose2(*out[prev.kid]).compose(step))
+            prev = k
+        return out
+
+    # ------------------------------------------------------------ reading
+
+    def current(self) -> tuple[float, np.ndarray, np.ndarray]:
+        """The newest keyframe: ``(t s, pose (3,) in W, covariance (3, 3) in W axes)``."""
+        kf = self.window[-1]
+        pose = _pose_array(self.smoother.isam.calculateEstimatePose2(pose_key(kf.kid)))
+        tangent = self.smoother.marginal_covariance(pose_key(kf.kid))
+        return kf.t, pose, tangent_to_world(pose[None], tangent[None])[0]
+
+    def bias(self) -> float:
+        """The shared range bias, metres (0.0 when not estimated)."""
+        return float(self._extra_values()[0]) if self.config.bias else 0.0
+
+    def scale(self) -> float:
+        """The range scale error ``k`` (0.0 when not estimated)."""
+        return float(self._extra_values()[-1]) if self.config.estimate_scale else 0.0
+
+    def drain_rows(self) -> list[tuple[float, np.ndarray]]:
+        """``(t, world pose (3,))`` of every keyframe whose stored estimate should change since
+        the last call: new keyframes, keyframes that left the window (their final smoothed
+        pose) and, after a rebuild, the whole window. In time order."""
+        out = list(self._final)
+        isam = self.smoother.isam
+        for kid, t in self._dirty.items():
+            out.append((t, _pose_array(isam.calculateEstimatePose2(pose_key(kid)))))
+        self._final, self._dirty = [], {}
+        return sorted(out, key=lambda r: r[0])
+
+    def window_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(times (W,), world poses (W, 3))`` of the window's keyframes (O(window))."""
+        estimate = self.smoother.isam.calculateEstimate()
+        poses = np.array([_pose_array(estimate.atPose2(pose_key(k.kid))) for k in self.window])
+        return np.array([k.t for k in self.window]), poses.reshape(-1, 3)
+
+    @property
+    def newest_t(self) -> float:
+        return self.window[-1].t
+
+    # ------------------------------------------------------------ checkpoints
+
+    def checkpoint(self) -> dict[str, Any]:
+        """The smoother's state at its last rebuild (``rebuilds`` counts them), from which
+        :meth:`from_state` builds an identical smoother; adding the data that came after it
+        gives the same estimates as this smoother. JSON-able, floats exact. O(window)."""
+        return self._checkpoint
+
+    def _snapshot(self) -> dict[str, Any]:
+        assert self.prior is not None
+        p = self.prior
+        return {
+            "next_kid": self.next_kid,
+            "ignored": dict(self.ignored),
+            "prior": {"kid": p.kid, "lin": p.lin.tolist(), "r": p.r.tolist(), "d": p.d.tolist()},
+            "window": [[k.kid, k.t, k.nav.tolist(), _nan_list(k.sigmas)] for k in self.window],
+            "ranges": [
+                [x.row.t, x.row.station_id, x.row.range_m, _nan_float(x.row.sigma), x.sigma]
+                + [x.kid, x.offset.tolist()]
+                for x in self.ranges
+            ],
+            "pending": [
+                [r.t, r.station_id, r.range_m, _nan_float(r.sigma), s] for r, s in self.pending
+            ],
+            "values": [[k, v.tolist()] for k, v in self._values_at_rebuild.items()],
+            "extra": self._extra_at_rebuild.tolist(),
+        }
+
+    @classmethod
+    def from_state(
+        cls, stations_w: Mapping[Any, ArrayLike], config: FixedLagConfig, state: Mapping[str, Any]
+    ) -> FixedLagFusion:
+        """Rebuild a smoother from :meth:`checkpoint`; the window's rows are reported
+        by the next :meth:`drain_rows`."""
+        fl = cls(stations_w, config)
+        fl.next_kid = int(state["next_kid"])
+        fl.ignored = {k: int(v) for k, v in state["ignored"].items()}
+        p = state["prior"]
+        fl.prior = _Prior(int(p["kid"]), np.array(p["lin"]), np.array(p["r"]), np.array(p["d"]))
+        fl.window = [
+            _Keyframe(int(kid), float(t), np.array(nav, float), _from_nan_list(sig))
+            for kid, t, nav, sig in state["window"]
+        ]
+        fl.ranges = [
+            _Range(RangeRow(t, sid, rng, _from_nan(own)), float(s), int(kid), np.array(off))
+            for t, sid, rng, own, s, kid, off in state["ranges"]
+        ]
+        fl.pending = [
+            (RangeRow(t, sid, rng, _from_nan(own)), float(s))
+            for t, sid, rng, own, s in state["pending"]
+        ]
+        values = {int(k): np.array(v, float) for k, v in state["values"]}
+        fl._rebuild(values, np.array(state["extra"], dtype=float))
+        fl.rebuilds = 0
+        return fl
+
+
+def _pose_array(p: gtsam.Pose2) -> np.ndarray:
+    return np.array([p.x(), p.y(), p.theta()])
+
+
+def _nan_float(x: float) -> float | None:
+    return None if not np.isfinite(x) else float(x)
+
+
+def _from_nan(x: float | None) -> float:
+    return float("nan") if x is None else float(x)
+
+
+def _nan_list(a: np.ndarray) -> list[float | None]:
+    return [_nan_float(float(v)) for v in a]
+
+
+def _from_nan_list(a: Sequence[float | None]) -> np.ndarray:
+    return np.array([_from_nan(v) for v in a], dtype=float)

@@ -1,0 +1,562 @@
+"""A vehicle session estimated online: batches of keyframes and ranges in, world pose out.
+
+:class:`OnlineSession` is what the REST service runs per session, and what a GTSAM user drives
+directly: ``add()`` a batch of keyframes (VO poses in N) and ranges, read ``summary()`` (status,
+anchors, transform, current pose, bias, scale) and ``drain_rows()`` (the trajectory rows that
+changed). Two phases:
+
+- **Unresolved** (the N->W transform not yet known): :func:`factors.solve_session` re-solves the
+  data so far, but only when a station not yet located has gained enough ranges (twice as many,
+  and 8 more) or all ranges have doubled since the last solve: the anchor search needs motion
+  within the contact window, and this keeps the total cost O(N log N). Between solves the
+  current pose follows the VO and the ambiguity circle is updated.
+- **Resolved**: a :class:`factors.FixedLagFusion` (Eq. 17 over the last ``lag_s`` seconds, the
+  past marginalised into a prior) starts from the resolving solve's world poses; each batch
+  costs O(1) in the drive's length, late data inside the window are folded in, data older than
+  the window are counted and not used. The anchors and the transform stay those of the
+  resolving solve. :meth:`OnlineSession.checkpoint` gives the state (O(window)) from which
+  :meth:`OnlineSession.from_checkpoint` resumes exactly.
+
+With ``solver="batch"`` every estimate is instead :func:`factors.solve_session` on everything
+(exact, O(N) per estimate, for short sessions and reference runs).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from factors.alignment import FrameTransform
+from factors.fixed_lag import DEFAULT_LAG_S, FixedLagConfig, FixedLagFusion
+from factors.fusion import odometry_sigmas, relative_motions
+from factors.session import AnchorCache, SessionResult, solve_session
+
+TIME_TOLERANCE_S = 0.02  # a range this close to a keyframe is attached to it
+MAX_GAP_S = 2.0  # ranges inside a longer keyframe gap are not used
+RESOLVE_GROWTH = 2.0  # unresolved: re-solve when the range count doubles
+STATION_RETRY_GROWTH = 2.0  # ... or an unlocated station's ranges double
+MIN_NEW_RANGES = 8  # ... and grow by at least this many (an anchor needs motion)
+CHECKPOINT_VERSION = 1
+
+# (t, x, y, phi, covariance 3x3 | None): a VO keyframe in N, with the client's motion covariance
+KeyframeRow = tuple[float, float, float, float, Any]
+# (t, station_id, range m, sigma m | None)
+RangeInput = tuple[float, str, float, float | None]
+# (t, world pose (3,) | None, nav pose (3,), world covariance (3, 3) | None)
+TrajectoryRow = tuple[float, np.ndarray | None, np.ndarray, np.ndarray | None]
+
+
+@dataclass(frozen=True)
+class OnlineConfig:
+    """Options of an :class:`OnlineSession` (the service's session options).
+
+    Attributes:
+        estimate_bias: estimate a range bias shared by the radio, metres.
+        estimate_scale: estimate the radio's range scale error.
+        robust: Huber kernel on the ranges.
+        solver: ``incremental`` (fixed-lag, bounded cost) or ``batch`` (whole solve each time).
+        lag_s: seconds of keyframes smoothed jointly once resolved.
+        default_sigma: range sigma, metres, when neither the range nor its station gives one.
+        vo_fraction: VO sigma as a fraction of the motion when the client gives no covariance.
+    """
+
+    estimate_bias: bool = True
+    estimate_scale: bool = False
+    robust: bool = True
+    solver: Literal["incremental", "batch"] = "incremental"
+    lag_s: float = DEFAULT_LAG_S
+    default_sigma: float = 1.0
+    vo_fraction: float = 0.01
+
+    def fixed_lag(self) -> FixedLagConfig:
+        return FixedLagConfig(
+            lag_s=self.lag_s,
+            bias=self.estimate_bias,
+            estimate_scale=self.estimate_scale,
+            robust=self.robust,
+            vo_fraction=self.vo_fraction,
+            default_sigma=self.default_sigma,
+            time_tolerance=TIME_TOLERANCE_S,
+            max_gap=MAX_GAP_S,
+        )
+
+
+@dataclass
+class _Resolved:
+    """What the resolving solve found and the online phase keeps (small, O(stations))."""
+
+    message: str
+    anchors: list[dict[str, Any]]
+    transform: FrameTransform
+    stations: list[str]
+    rejected: int
+
+
+class OnlineSession:
+    """One session's online estimator (see the module docstring).
+
+    Args:
+        stations_w: station id -> (2,) world coordinates, metres.
+        config: :class:`OnlineConfig`.
+        station_sigmas: station id -> range sigma, metres, for ranges that give none.
+    """
+
+    def __init__(
+        self,
+        stations_w: Mapping[str, ArrayLike],
+        config: OnlineConfig | None = None,
+        station_sigmas: Mapping[str, float] | None = None,
+    ) -> None:
+        self.config = config or OnlineConfig()
+        self.set_stations(stations_w, station_sigmas)
+        self.n_keyframes = 0
+        self.range_counts: dict[str, int] = {}
+        self.last_t: float | None = None
+        self.last_nav: np.ndarray | None = None
+        # unresolved phase: everything so far (emptied once resolved)
+        self.times = np.empty(0)
+        self.poses = np.empty((0, 3))
+        self.sigmas = np.empty((0, 3))  # client motion sigmas into each keyframe, or NaN
+        self.rows: list[tuple[Any, ...]] = []  # (t, sid, r[, sigma]) sorted by (t, sid)
+        self.result: SessionResult | None = None
+        self.solved_at_ranges = 0
+        self._tried: dict[str, int] = {}
+        self._anchor_cache = AnchorCache()
+        self._needs_solve = False
+        # resolved phase
+        self.fusion: FixedLagFusion | None = None
+        self.resolved: _Resolved | None = None
+        self._rows_out: dict[float, TrajectoryRow] = {}
+        self._checkpoint: dict[str, Any] | None = None
+        self._rebuilds_seen = 0
+
+    def set_stations(
+        self, stations_w: Mapping[str, ArrayLike], station_sigmas: Mapping[str, float] | None
+    ) -> None:
+        """Station coordinates (m, W) and range sigmas (m); a station added later is used from
+        the next batch on (once resolved, a range to a station unknown at resolution is not)."""
+        self.stations = {
+            str(k): tuple(map(float, np.asarray(v)[:2])) for k, v in stations_w.items()
+        }
+        self.station_sigmas = dict(station_sigmas or {})
+
+    @property
+    def status(self) -> str:
+        if self.fusion is not None:
+            return "resolved"
+        return self.result.status if self.result is not None else "no_fix"
+
+    # ------------------------------------------------------------ adding data
+
+    def add(self, keyframes: Sequence[KeyframeRow], ranges: Sequence[RangeInput]) -> None:
+        """Add one batch: keyframes ``(t, x, y, phi, cov 3x3 | None)`` (VO in N) and ranges
+        ``(t, station_id, range m, sigma m | None)``, any time order."""
+        keyframes = sorted(keyframes, key=lambda k: k[0])
+        rows = [self._row(r) for r in sorted(ranges, key=_range_key)]
+        for r in rows:
+            self.range_counts[r[1]] = self.range_counts.get(r[1], 0) + 1
+        self.n_keyframes += len(keyframes)
+        if keyframes and (self.last_t is None or keyframes[-1][0] > self.last_t):
+            self.last_t = float(keyframes[-1][0])
+            self.last_nav = np.array(keyframes[-1][1:4], dtype=float)
+        if self.fusion is not None:
+            self._add_resolved(keyframes, rows)
+            return
+        in_order = self._add_unresolved(keyframes, rows)
+        if self.config.solver == "batch":
+            self._needs_solve = True
+            return
+        if (
+            not in_order
+            or self._new_station_worth_trying(rows)
+            or len(self.rows) >= RESOLVE_GROWTH * max(self.solved_at_ranges, 1)
+        ):
+            self._solve()
+            if self.result is not None and self.result.status == "resolved":
+                self._start_fusion()
+
+    def _row(self, r: Sequence[Any]) -> tuple[Any, ...]:
+        t, sid, rng, sigma = r[0], str(r[1]), r[2], (r[3] if len(r) > 3 else None)
+        sigma = sigma or self.station_sigmas.get(sid)
+        return (float(t), sid, float(rng)) + ((float(sigma),) if sigma else ())
+
+    def _add_unresolved(self, new: Sequence[KeyframeRow], rows: list[tuple[Any, ...]]) -> bool:
+        """Merge keyframes and ranges by time; False when a keyframe is older than the newest."""
+        self.rows = sorted(self.rows + rows, key=_range_key) if rows else self.rows
+        if not new:
+            return True
+        in_order = len(self.times) == 0 or new[0][0] > self.times[-1]
+        times = np.concatenate([self.times, [k[0] for k in new]])
+        poses = np.vstack([self.poses, [[k[1], k[2], k[3]] for k in new]])
+        sigmas = np.vstack([self.sigmas, [_sigmas_of(k[4]) for k in new]])
+        if not in_order:
+            order = np.argsort(times, kind="stable")
+            times, poses, sigmas = times[order], poses[order], sigmas[order]
+        self.times, self.poses, self.sigmas = times, poses, sigmas
+        for k in new:
+            self._rows_out[float(k[0])] = (float(k[0]), None, np.array(k[1:4], float), None)
+        return in_order
+
+    def _new_station_worth_trying(self, new_rows: list[tuple[Any, ...]]) -> bool:
+        """True when a station not yet located has gained enough ranges since the last try."""
+        anchors = self.result.anchors if self.result is not None else {}
+        located = {str(sid) for sid, a in anchors.items() if a.status == "ok"}
+        for sid in {r[1] for r in new_rows} - located:
+            have, tried = self.range_counts.get(sid, 0), self._tried.get(sid, 0)
+            if have >= max(STATION_RETRY_GROWTH * tried, tried + MIN_NEW_RANGES):
+                return True
+        return False
+
+    def motion_sigmas(self) -> np.ndarray:
+        """(K-1, 3) VO sigmas of the held keyframes: the client's where given, else the model."""
+        motions = relative_motions(self.poses)
+        if not len(motions):
+            return np.empty((0, 3))
+        given = self.sigmas[1:]
+        return np.where(
+            np.isfinite(given), given, odometry_sigmas(motions, self.config.vo_fraction)
+        )
+
+    def _solve(self) -> None:
+        self._needs_solve = False
+        self.solved_at_ranges = len(self.rows)
+        self._tried = dict(self.range_counts)
+        if len(self.times) < 2 or not self.rows:
+            self.result = None
+            return
+        self.result = solve_session(
+            self.times,
+            self.poses,
+            self.rows,
+            self.stations,
+            sigma_range=self.config.default_sigma,
+            estimate_bias=self.config.estimate_bias,
+            estimate_scale=self.config.estimate_scale,
+            robust=self.config.robust,
+            odometry_sigmas_n=self.motion_sigmas(),
+            covariances=self.config.solver == "batch",
+            time_tolerance=TIME_TOLERANCE_S,
+            max_gap=MAX_GAP_S,
+            anchor_cache=self._anchor_cache,
+        )
+        if self.config.solver == "batch":
+            self._batch_rows()
+
+    def _batch_rows(self) -> None:
+        """Every row, from the whole solve (the batch solver rewrites the trajectory)."""
+        r = self.result
+        ok = r is not None and r.status == "resolved" and len(r.world_poses) == len(self.times)
+        for i, t in enumerate(self.times):
+            world = r.world_poses[i] if ok and r is not None else None
+            cov = r.world_covariances[i] if ok and r is not None else None
+            nav = r.nav_poses[i] if ok and r is not None else self.poses[i]
+            if cov is not None and not np.all(np.isfinite(cov)):
+                cov = None
+            self._rows_out[float(t)] = (float(t), world, nav, cov)
+
+    def _start_fusion(self) -> None:
+        """Resolved: hand the solve's world trajectory to the fixed-lag smoother and drop the
+        unresolved phase's arrays (memory stays bounded from here on)."""
+        r = self.result
+        assert r is not None and r.transform is not None and r.alignment is not None
+        self.resolved = _Resolved(
+            message=r.message,
+            anchors=self._anchor_list(),
+            transform=r.transform,
+            stations=[str(s) for s in r.alignment.stations],
+            rejected=len(r.rejected),
+        )
+        self.fusion = FixedLagFusion(self.stations, self.config.fixed_lag())
+        self.fusion.start(self.times, self.poses, r.world_poses, self.sigmas, self.rows)
+        self.times, self.poses, self.sigmas = np.empty(0), np.empty((0, 3)), np.empty((0, 3))
+        self.rows, self.result = [], None
+        self._anchor_cache = AnchorCache()
+        self._take_fusion_rows()
+
+    def _add_resolved(self, keyframes: Sequence[KeyframeRow], rows: list[tuple[Any, ...]]) -> None:
+        assert self.fusion is not None
+        known = [r for r in rows if r[1] in self.fusion.stations_w]
+        if len(known) < len(rows):
+            self.fusion.ignored["ranges"] += len(rows) - len(known)
+        self.fusion.add(
+            [k[0] for k in keyframes],
+            np.array([k[1:4] for k in keyframes], dtype=float).reshape(-1, 3),
+            np.array([_sigmas_of(k[4]) for k in keyframes]).reshape(-1, 3),
+            known,
+        )
+        self._take_fusion_rows()
+
+    def _take_fusion_rows(self) -> None:
+        assert self.fusion is not None and self.resolved is not None
+        rows = self.fusion.drain_rows()
+        if rows:
+            world = np.array([p for _, p in rows])
+            nav = self.resolved.transform.inverse_poses(world)
+            for (t, _), w, n in zip(rows, world, nav, strict=True):
+                self._rows_out[t] = (t, w, n, None)
+        if self.fusion.rebuilds != self._rebuilds_seen:
+            self._rebuilds_seen = self.fusion.rebuilds
+            self._checkpoint = self._snapshot()
+
+    # ------------------------------------------------------------ reading
+
+    def drain_rows(self) -> list[TrajectoryRow]:
+        """The trajectory rows whose estimate changed since the last call, by time: new
+        keyframes, keyframes leaving the fixed-lag window (final), the window after a rebuild;
+        at resolution (and with the batch solver) every row."""
+        if self._needs_solve:
+            self._solve()
+        out = [self._rows_out[t] for t in sorted(self._rows_out)]
+        self._rows_out = {}
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        """Status, message, anchors, transform, current pose, bias, scale and counts
+        (plain Python values and numpy arrays; O(stations), not O(drive))."""
+        if self._needs_solve:
+            self._solve()
+        if self.fusion is not None:
+            return self._resolved_summary()
+        return self._unresolved_summary()
+
+    def _base(self, status: str, message: str) -> dict[str, Any]:
+        return {
+            "status": status,
+            "message": message,
+            "solver": self.config.solver,
+            "keyframes": self.n_keyframes,
+            "ranges": sum(self.range_counts.values()),
+        }
+
+    def _anchor_list(self) -> list[dict[str, Any]]:
+        found = {str(s): a for s, a in (self.result.anchors if self.result else {}).items()}
+        out = []
+        for sid in sorted(self.range_counts):
+            a = found.get(sid)
+            ok = a is not None and a.status == "ok"
+            out.append(
+                {
+                    "station_id": sid,
+                    "status": a.status if a is not None else "not_solved",
+                    "position_n": a.position_n if ok and a is not None else None,
+                    "covariance_n": a.covariance_n if ok and a is not None else None,
+                    "ranges": self.range_counts[sid],
+                }
+            )
+        return out
+
+    def _unresolved_summary(self) -> dict[str, Any]:
+        r = self.result
+        if r is None:
+            why = "fewer than two keyframes" if len(self.times) < 2 else "no ranges yet"
+            status, message = "no_fix", why
+        else:
+            status, message = r.status, r.message
+        resolved = r is not None and status == "resolved" and len(r.world_poses) == len(self.times)
+        out = self._base(status, message)
+        current: dict[str, Any] = {"t": None, "pose": None, "covariance": None, "pose_n": None}
+        current["ambiguity"] = None
+        if len(self.times):
+            current.update(t=float(self.times[-1]), pose_n=self.poses[-1])
+            if resolved and r is not None:
+                current.update(
+                    pose=r.world_poses[-1],
+                    covariance=r.world_covariances[-1],
+                    pose_n=r.nav_poses[-1],
+                )
+            elif r is not None and r.ambiguity is not None:
+                amb = r.ambiguity
+                current["ambiguity"] = {
+                    "station_id": str(amb.station_id),
+                    "center_w": amb.center_w,
+                    "radius": float(amb.radii(self.poses[-1:, :2])[0]),
+                }
+        tf = r.transform if r is not None else None
+        stations = [str(s) for s in r.alignment.stations] if r and r.alignment and tf else []
+        out.update(
+            anchors=self._anchor_list(),
+            transform=_transform_dict(status, tf, stations),
+            current=current,
+            bias=r.bias if r else {},
+            bias_sigma=r.bias_sigma if r else {},
+            scale=r.scale if r and self.config.estimate_scale else None,
+            residuals=r.residuals if r else {},
+            integrity=r.integrity.to_dict() if r and r.integrity else None,
+            rejected=len(r.rejected) if r else 0,
+            ignored={"keyframes": 0, "ranges": 0},
+        )
+        return out
+
+    def _resolved_summary(self) -> dict[str, Any]:
+        fl, res = self.fusion, self.resolved
+        assert fl is not None and res is not None
+        t, pose, cov = fl.current()
+        message = (
+            f"{res.message}; fixed-lag smoothing over the last {self.config.lag_s:g} s"
+            f" ({len(fl.pending)} ranges wait for a newer keyframe)"
+        )
+        if fl.ignored["keyframes"] or fl.ignored["ranges"]:
+            message += (
+                f"; not used: {fl.ignored['keyframes']} keyframes, {fl.ignored['ranges']} ranges"
+                " older than the window or to stations unknown at resolution"
+            )
+        out = self._base("resolved", message)
+        counts = self.range_counts
+        anchors = [{**a, "ranges": counts.get(a["station_id"], 0)} for a in res.anchors]
+        seen = {a["station_id"] for a in anchors}
+        anchors += [
+            {"station_id": s, "status": "not_solved", "position_n": None, "covariance_n": None}
+            | {"ranges": counts[s]}
+            for s in sorted(counts)
+            if s not in seen
+        ]
+        out.update(
+            anchors=anchors,
+            transform=_transform_dict("resolved", res.transform, res.stations),
+            current={
+                "t": t,
+                "pose": pose,
+                "covariance": cov,
+                "pose_n": res.transform.inverse_poses(pose[None])[0],
+                "ambiguity": None,
+            },
+            bias={"shared": fl.bias()} if self.config.estimate_bias else {},
+            bias_sigma={},
+            scale=fl.scale() if self.config.estimate_scale else None,
+            residuals={},
+            integrity=None,
+            rejected=res.rejected,
+            ignored=dict(fl.ignored),
+        )
+        return out
+
+    # ------------------------------------------------------------ checkpoints
+
+    def checkpoint(self) -> dict[str, Any] | None:
+        """The state at the smoother's last rebuild (JSON-able, O(window)), or ``None`` before
+        the session is resolved (then only the whole data rebuild it). Adding the batches that
+        came after it to :meth:`from_checkpoint`'s session gives this session's estimates."""
+        return self._checkpoint
+
+    def _snapshot(self) -> dict[str, Any]:
+        assert self.fusion is not None and self.resolved is not None
+        res = self.resolved
+        return {
+            "version": CHECKPOINT_VERSION,
+            "config": asdict(self.config),
+            "n_keyframes": self.n_keyframes,
+            "range_counts": dict(self.range_counts),
+            "last_t": self.last_t,
+            "last_nav": None if self.last_nav is None else self.last_nav.tolist(),
+            "resolved": {
+                "message": res.message,
+                "anchors": [_plain(a) for a in res.anchors],
+                "transform": res.transform.to_dict(),
+                "stations": res.stations,
+                "rejected": res.rejected,
+            },
+            "fusion": self.fusion.checkpoint(),
+        }
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        state: Mapping[str, Any],
+        stations_w: Mapping[str, ArrayLike],
+        station_sigmas: Mapping[str, float] | None = None,
+    ) -> OnlineSession:
+        """Resume from :meth:`checkpoint` (its config is the session's); the window's rows are
+        reported by the next :meth:`drain_rows`.
+
+        Raises:
+            ValueError: a checkpoint of another version.
+        """
+        if state.get("version") != CHECKPOINT_VERSION:
+            raise ValueError(f"checkpoint version {state.get('version')!r} is not supported")
+        session = cls(stations_w, OnlineConfig(**state["config"]), station_sigmas)
+        session.n_keyframes = int(state["n_keyframes"])
+        session.range_counts = {str(k): int(v) for k, v in state["range_counts"].items()}
+        session.last_t = state["last_t"]
+        session.last_nav = None if state["last_nav"] is None else np.array(state["last_nav"])
+        res, tf = state["resolved"], state["resolved"]["transform"]
+        session.resolved = _Resolved(
+            message=res["message"],
+            anchors=[dict(a) for a in res["anchors"]],
+            transform=FrameTransform(
+                float(tf["theta"]), np.array(tf["translation"]), np.array(tf["covariance"])
+            ),
+            stations=list(res["stations"]),
+            rejected=int(res["rejected"]),
+        )
+        session.fusion = FixedLagFusion.from_state(
+            session.stations, session.config.fixed_lag(), state["fusion"]
+        )
+        session._checkpoint = dict(state)
+        session._take_fusion_rows()
+        return session
+
+
+def _transform_dict(status: str, tf: FrameTransform | None, stations: list[str]) -> dict[str, Any]:
+    return {
+        "status": status,
+        "rotation": float(tf.theta) if tf is not None else None,
+        "translation": tf.translation if tf is not None else None,
+        "covariance": tf.covariance if tf is not None else None,
+        "stations": stations if tf is not None else [],
+    }
+
+
+def _plain(value: Any) -> Any:
+    """Arrays to lists (for a JSON-able checkpoint)."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value
+
+
+def _xy(value: ArrayLike) -> tuple[float, float]:
+    a = np.asarray(value, dtype=float).reshape(-1)
+    return float(a[0]), float(a[1])
+
+
+def _sigmas_of(cov: Any) -> np.ndarray:
+    """(3,) sigmas from a client's 3x3 motion covariance (its diagonal), or NaN without one."""
+    if cov is None:
+        return np.full(3, np.nan)
+    diag = np.diag(np.asarray(cov, dtype=float))
+    return np.sqrt(diag) if np.all(diag > 0.0) else np.full(3, np.nan)
+
+
+def _range_key(r: Sequence[Any]) -> tuple[float, str]:
+    return (float(r[0]), str(r[1]))
+
+
+def feed(
+    session: OnlineSession,
+    times: ArrayLike,
+    poses_n: ArrayLike,
+    ranges: Iterable[Sequence[Any]],
+    batch_s: float = 1.0,
+) -> None:
+    """Feed a whole drive to ``session`` in batches of ``batch_s`` seconds, in time order:
+    keyframes ``times`` (K,), VO poses (K, 3) in N, range rows ``(t, station_id, range[, sigma])``
+    (a convenience for replaying logs and for tests)."""
+    t = np.asarray(times, dtype=float)
+    p = np.asarray(poses_n, dtype=float)
+    rows = sorted(ranges, key=_range_key)
+    edges = np.arange(t[0], t[-1] + batch_s, batch_s)
+    j = 0
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        sel = np.flatnonzero((t >= lo) & (t < hi) if hi < edges[-1] else (t >= lo))
+        batch: list[RangeInput] = []
+        while j < len(rows) and (rows[j][0] < hi or hi >= edges[-1]):
+            r = rows[j]
+            batch.append((float(r[0]), str(r[1]), float(r[2]), r[3] if len(r) > 3 else None))
+            j += 1
+        kfs = [(float(t[i]), *map(float, p[i]), None) for i in sel]
+        session.add(kfs, batch)  # type: ignore[arg-type]

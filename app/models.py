@@ -136,4 +136,37 @@ class Estimate(Base):
     solve_ms: Mapped[float] = mapped_column(Float)
     status: Mapped[str] = mapped_column(String(16))
     summary_json: Mapped[str] = mapped_column(Text)
-    trajectory_json: Mapped[str] = mapped_column(Text, deferred=True)  # big: loaded on demand
+
+
+class TrajectoryRow(Base):
+    """One keyframe of a session's estimated trajectory (derived state): the world pose (x, y
+    metres, phi radians in W; null until resolved), the pose in N, the world covariance (3x3
+    JSON, or null), and the log entry of the estimate that last wrote it. Rows are written as
+    they change (new keyframes, keyframes leaving the fixed-lag window), never all at once."""
+
+    __tablename__ = "trajectory_rows"
+    session_id: Mapped[str] = mapped_column(
+        ForeignKey("sessions.session_id", ondelete="CASCADE"), primary_key=True
+    )
+    t: Mapped[float] = mapped_column(Float, primary_key=True)
+    x: Mapped[float | None] = mapped_column(Float, nullable=True)
+    y: Mapped[float | None] = mapped_column(Float, nullable=True)
+    phi: Mapped[float | None] = mapped_column(Float, nullable=True)
+    nav_x: Mapped[float] = mapped_column(Float)
+    nav_y: Mapped[float] = mapped_column(Float)
+    nav_phi: Mapped[float] = mapped_column(Float)
+    covariance_json: Mapped[str | None] = mapped_column(Text, nullable=True)
+    log_seq: Mapped[int] = mapped_column(Integer)
+
+
+class Checkpoint(Base):
+    """The estimator's latest checkpoint of a session (derived state, O(fixed-lag window)): the
+    estimate as of log entry ``log_seq`` resumes from it plus the entries after it."""
+
+    __tablename__ = "checkpoints"
+    session_id: Mapped[str] = mapped_column(
+        ForeignKey("sessions.session_id", ondelete="CASCADE"), primary_key=True
+    )
+    log_seq: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[float] = mapped_column(Float)
+    state_json: Mapped[str] = mapped_column(Text)

@@ -89,8 +89,16 @@ class SessionOptions(_Body):
     robust: bool = Field(default=True, description="Huber kernel on the ranges.")
     solver: Literal["incremental", "batch"] = Field(
         default="incremental",
-        description="incremental: iSAM2 once resolved (per-keyframe covariances omitted); "
-        "batch: re-solve the whole log for every estimate.",
+        description="incremental: once resolved, a fixed-lag smoother over the last lag_s "
+        "seconds (bounded cost per batch; per-keyframe covariances omitted); batch: re-solve "
+        "the whole log for every estimate (cost grows with the drive).",
+    )
+    lag_s: float = Field(
+        default=30.0,
+        gt=0.0,
+        le=3600.0,
+        description="incremental solver: seconds of keyframes smoothed jointly; older keyframes "
+        "keep their smoothed pose, and data arriving older than the window are not used online.",
     )
 
 
@@ -221,7 +229,13 @@ class EstimateSummaryOut(_EstimateMeta):
     )
     residuals: dict[str, Any] = Field(description="Range residual statistics, metres.")
     integrity: dict[str, Any] | None = Field(description="Residual tests, protection levels.")
-    solve_ms: float | None = Field(description="Time the solve took, milliseconds.")
+    ignored: dict[str, int] = Field(
+        default_factory=dict,
+        description="keyframes and ranges in the log that the online (fixed-lag) estimate does "
+        "not use: older than its window when they arrived, or to a station added after the "
+        "session was resolved. A rebuild with solver=batch uses them.",
+    )
+    solve_ms: float | None = Field(description="Time the last estimate took, milliseconds.")
 
 
 class AnchorOut(BaseModel):
@@ -257,7 +271,11 @@ class TrajectoryOut(_EstimateMeta):
     times: list[float] = Field(description="Keyframe times, s.")
     poses: list[list[float]] = Field(description="(x, y, phi) per keyframe: metres, radians.")
     covariances: list[list[list[float]]] | None = Field(
-        description="3x3 marginal covariance per keyframe (world frame), or null."
+        description="3x3 marginal covariance per keyframe (world frame), or null (the "
+        "incremental solver stores the current pose's only, see the pose endpoint)."
+    )
+    next_cursor: str | None = Field(
+        None, description="Pass as cursor for the next page; null on the last page."
     )
 
 

@@ -18,6 +18,8 @@ from types import SimpleNamespace
 from typing import Any, cast
 
 from sqlalchemy import Table, bindparam, func, insert, or_, select, update
+from sqlalchemy.dialects.postgresql import insert as pg_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session as OrmSession
 
 from app import models as m
@@ -461,13 +463,85 @@ def load_frames(db: OrmSession, session_id: str, upto_seq: int) -> list[m.Frame]
 
 
 def get_estimate(db: OrmSession, session_id: str) -> m.Estimate | None:
-    """The stored estimate without its (large) trajectory."""
+    """The stored estimate summary."""
     return db.get(m.Estimate, session_id)
 
 
-def get_trajectory_json(db: OrmSession, session_id: str) -> str | None:
-    q = select(m.Estimate.trajectory_json).where(m.Estimate.session_id == session_id)
-    return db.scalar(q)
+# ---------------------------------------------------------------- trajectory rows, checkpoints
+
+_TRAJ = cast(Table, m.TrajectoryRow.__table__)
+_CKPT = cast(Table, m.Checkpoint.__table__)
+_TRAJ_COLUMNS = ("x", "y", "phi", "nav_x", "nav_y", "nav_phi", "covariance_json", "log_seq")
+
+
+def _upsert(db: OrmSession, table: Table, keys: Sequence[str], columns: Sequence[str]) -> Any:
+    """``INSERT .. ON CONFLICT (keys) DO UPDATE`` for SQLite and PostgreSQL."""
+    q: Any = (pg_insert if db.get_bind().dialect.name == "postgresql" else sqlite_insert)(table)
+    return q.on_conflict_do_update(
+        index_elements=list(keys), set_={c: q.excluded[c] for c in columns}
+    )
+
+
+def store_rows(
+    db: OrmSession, session_id: str, log_seq: int, rows: Sequence[dict[str, Any]], reset: bool
+) -> None:
+    """Insert or update trajectory rows (dicts with ``t`` and :class:`app.models.TrajectoryRow`'s
+    columns); with ``reset`` the session's other rows are deleted first."""
+    conn = db.connection()
+    if reset:
+        conn.execute(_TRAJ.delete().where(_TRAJ.c.session_id == session_id))
+    if rows:
+        values = [{**r, "session_id": session_id, "log_seq": log_seq} for r in rows]
+        conn.execute(_upsert(db, _TRAJ, ("session_id", "t"), _TRAJ_COLUMNS), values)
+
+
+def store_checkpoint(db: OrmSession, session_id: str, log_seq: int, state_json: str) -> None:
+    """Keep the session's newest checkpoint (one row per session)."""
+    row = {"session_id": session_id, "log_seq": log_seq, "created_at": time.time()}
+    row["state_json"] = state_json
+    query = _upsert(db, _CKPT, ("session_id",), ("log_seq", "created_at", "state_json"))
+    db.connection().execute(query, row)
+
+
+def get_checkpoint(db: OrmSession, session_id: str) -> tuple[int, str] | None:
+    """``(log_seq, state JSON)`` of the session's checkpoint, or None."""
+    q = select(_CKPT.c.log_seq, _CKPT.c.state_json).where(_CKPT.c.session_id == session_id)
+    row = db.connection().execute(q).first()
+    return (int(row[0]), str(row[1])) if row is not None else None
+
+
+def delete_derived(db: OrmSession, session_id: str) -> None:
+    """Drop a session's estimate, trajectory rows and checkpoint (a rebuild starts over)."""
+    conn = db.connection()
+    for table in (cast(Table, m.Estimate.__table__), _TRAJ, _CKPT):
+        conn.execute(table.delete().where(table.c.session_id == session_id))
+
+
+def trajectory_page(
+    db: OrmSession,
+    session_id: str,
+    since: float | None = None,
+    until: float | None = None,
+    after: float | None = None,
+    limit: int | None = None,
+    changed_after_seq: int | None = None,
+) -> list[Any]:
+    """Trajectory rows with ``since <= t <= until``, ``t > after`` (a cursor) and written by an
+    estimate after log entry ``changed_after_seq``, by time, at most ``limit``."""
+    c = _TRAJ.c
+    q = select(_TRAJ).where(c.session_id == session_id)
+    if changed_after_seq is not None:
+        q = q.where(c.log_seq > changed_after_seq)
+    if since is not None:
+        q = q.where(c.t >= since)
+    if until is not None:
+        q = q.where(c.t <= until)
+    if after is not None:
+        q = q.where(c.t > after)
+    q = q.order_by(c.t)
+    if limit is not None:
+        q = q.limit(limit)
+    return [SimpleNamespace(**r) for r in db.connection().execute(q).mappings()]
 
 
 @dataclass(frozen=True)
@@ -510,14 +584,12 @@ def store_estimate(
     log_seq: int,
     status: str,
     summary: dict[str, Any] | str,
-    trajectory: dict[str, Any] | str,
     solve_ms: float,
 ) -> bool:
-    """Store an estimate unless a newer one is already stored. Returns whether it was stored.
-
-    ``summary`` and ``trajectory`` are JSON-able dicts or their JSON text (serialise before
-    taking the write lock: a long trajectory's text is the costly part). Core statements: this
-    runs under the write lock."""
+    """Store an estimate summary unless a newer one is already stored. Returns whether it was
+    stored. ``summary`` is a JSON-able dict or its JSON text (serialise before taking the write
+    lock). Its trajectory rows and checkpoint go in with :func:`store_rows` and
+    :func:`store_checkpoint` in the same transaction."""
     head = db.execute(
         select(m.Session.log_seq, m.Session.estimated_seq)
         .where(m.Session.session_id == session_id)
@@ -537,7 +609,6 @@ def store_estimate(
         "solve_ms": solve_ms,
         "status": status,
         "summary_json": summary if isinstance(summary, str) else json.dumps(summary),
-        "trajectory_json": trajectory if isinstance(trajectory, str) else json.dumps(trajectory),
     }
     if current is None:
         db.execute(insert(m.Estimate).values(session_id=session_id, **values))

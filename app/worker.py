@@ -21,19 +21,23 @@ import threading
 import time
 import uuid
 from collections import OrderedDict
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
 
 from app import storage
 from app.db import Database
 from app.estimation import (
+    Entry,
     EstimateOutput,
     SessionEstimator,
     entries_of,
     estimate_log,
-    frame_row,
+    failed_output,
     stations_of,
 )
 from app.settings import Settings
-from app.vo_adapter import FrameRow
 
 log = logging.getLogger("singlelink.worker")
 PASS_SESSIONS = 64  # sessions leased per pass
@@ -152,17 +156,22 @@ class Worker:
         owner: str,
         unsolved: list[str] | None = None,
     ) -> None:
-        """Store estimates and release their leases (and those of ``unsolved`` sessions)."""
+        """Store estimates (summary, changed trajectory rows, new checkpoint) and release their
+        leases (and those of ``unsolved`` sessions), in one transaction."""
         if not done and not unsolved:
             return
         # JSON text first: the write lock (every upload waits for it on SQLite) is held only
         # for the statements
-        texts = [(json.dumps(out.summary), json.dumps(out.trajectory)) for _, out, _ in done]
+        texts = [_texts(out) for _, out, _ in done]
         with self.db.write(durable=False) as s:
-            for (session_id, out, log_seq), (summary, trajectory) in zip(done, texts, strict=True):
-                storage.store_estimate(
-                    s, session_id, log_seq, out.status, summary, trajectory, out.solve_ms
+            for (session_id, out, log_seq), (summary, rows, ckpt) in zip(done, texts, strict=True):
+                stored = storage.store_estimate(
+                    s, session_id, log_seq, out.status, summary, out.solve_ms
                 )
+                if stored:
+                    storage.store_rows(s, session_id, log_seq, rows, out.reset)
+                    if ckpt is not None:
+                        storage.store_checkpoint(s, session_id, *ckpt)
                 storage.release_session(s, session_id, owner)
             for session_id in unsolved or []:
                 storage.release_session(s, session_id, owner)
@@ -179,37 +188,52 @@ class Worker:
         return total
 
     def _estimate(self, session_id: str) -> tuple[EstimateOutput, storage.SessionLog]:
-        """Fold the session's new log entries into its cached estimator (or a fresh one)."""
+        """Fold the session's new log entries into its cached estimator, else into one resumed
+        from the stored checkpoint, else into a fresh one (the whole log)."""
         with self._cache_lock:
             estimator = self._cache.pop(session_id, None)
         with self.db.read() as s:
             head = storage.session_by_id(s, session_id)
             if estimator is not None and estimator.applied_seq > head.estimated_seq:
-                estimator = None  # the stored estimate was reset (rebuild): start over
+                estimator = None  # the stored estimate was reset (rebuild) or not stored
+            checkpoint = None
+            if estimator is None and head.estimated_seq > 0:
+                checkpoint = storage.get_checkpoint(s, session_id)
             after = estimator.applied_seq if estimator is not None else 0
+            if checkpoint is not None and checkpoint[0] <= head.estimated_seq:
+                after = checkpoint[0]
+            else:
+                checkpoint = None
             session_log = storage.load_log(s, session_id, after_seq=after)
         started = time.perf_counter()
         try:
-            if estimator is None:
+            stations, sigmas = stations_of(session_log)
+            if checkpoint is not None:
+                estimator = SessionEstimator.from_checkpoint(
+                    session_log.options,
+                    self.settings.default_range_sigma,
+                    checkpoint[0],
+                    json.loads(checkpoint[1]),
+                    stations,
+                    sigmas,
+                )
+            elif estimator is None:
                 estimator = SessionEstimator(
                     session_log.options, self.settings.default_range_sigma, session_log.rig
                 )
-            stations, sigmas = stations_of(session_log)
 
-            def frames_upto(seq: int) -> list[FrameRow]:
+            def entries_upto(seq: int) -> list[Entry]:
                 with self.db.read() as s:
-                    return [frame_row(f) for f in storage.load_frames(s, session_id, seq)]
+                    return entries_of(storage.load_log(s, session_id, upto_seq=seq))
 
             for entry in entries_of(session_log):
-                estimator.fold(entry, stations, sigmas, frames_upto)
+                estimator.fold(entry, stations, sigmas, entries_upto)
             estimator.applied_seq = session_log.log_seq
             out = estimator.output()
         except Exception as exc:  # a failing solve must not retry forever on the same log
             log.exception("estimate of session %s failed", session_id)
-            out, estimator = _failed(str(exc)), None
-        out = EstimateOutput(
-            out.status, out.summary, out.trajectory, 1000.0 * (time.perf_counter() - started)
-        )
+            out, estimator = failed_output(str(exc)), None
+        out = replace(out, solve_ms=1000.0 * (time.perf_counter() - started))
         if estimator is not None:
             with self._cache_lock:
                 self._cache[session_id] = estimator
@@ -218,18 +242,22 @@ class Worker:
         return out, session_log
 
 
-def _failed(message: str) -> EstimateOutput:
-    summary = {
-        "status": "no_fix",
-        "message": f"estimator failed: {message}",
-        "anchors": [],
-        "transform": {
-            "status": "no_fix",
-            "rotation": None,
-            "translation": None,
-            "covariance": None,
-            "stations": [],
-        },
-        "current": {"t": None, "pose": None, "covariance": None, "pose_n": None, "ambiguity": None},
-    }
-    return EstimateOutput("no_fix", summary, {"times": [], "world": None, "nav": []})
+def _texts(out: EstimateOutput) -> tuple[str, list[dict[str, Any]], tuple[int, str] | None]:
+    """The summary's JSON, the rows as table rows and the checkpoint's JSON."""
+    rows = [
+        {
+            "t": t,
+            "x": None if w is None else float(w[0]),
+            "y": None if w is None else float(w[1]),
+            "phi": None if w is None else float(w[2]),
+            "nav_x": float(n[0]),
+            "nav_y": float(n[1]),
+            "nav_phi": float(n[2]),
+            "covariance_json": None if c is None else json.dumps(np.asarray(c).tolist()),
+        }
+        for t, w, n, c in out.rows
+    ]
+    ckpt = None
+    if out.checkpoint is not None:
+        ckpt = (out.checkpoint[0], json.dumps(out.checkpoint[1]))
+    return json.dumps(out.summary), rows, ckpt

@@ -47,6 +47,7 @@ from factors.noise import vo_sigmas
 from factors.vectorized import FactorGraph
 
 DEFAULT_LAG_S = 30.0
+ROW_TOLERANCE_M = 0.01  # drain_rows reports a window pose once it moved this much
 START_PRIOR_SIGMAS = (10.0, 10.0, 1.0)  # weak prior on the first keyframe (m, m, rad)
 _MIN_WINDOW = 2  # keyframes kept in the window whatever the lag
 
@@ -87,6 +88,8 @@ class FixedLagConfig:
         default_sigma: range sigma, metres, where a row gives none.
         time_tolerance, max_gap: range-to-keyframe association (:func:`associate_ranges`).
         relinearize_threshold: iSAM2's.
+        extra_iterations: further iSAM2 updates after each batch (relinearisation steps: a
+            batch of keyframes chained from drifting VO is far from the optimum).
     """
 
     lag_s: float = DEFAULT_LAG_S
@@ -101,6 +104,7 @@ class FixedLagConfig:
     time_tolerance: float = 0.02
     max_gap: float = 2.0
     relinearize_threshold: float = 0.1
+    extra_iterations: int = 1
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.lag_s) and self.lag_s > 0.0):
@@ -146,7 +150,7 @@ class FixedLagFusion:
         self.ignored = {"keyframes": 0, "ranges": 0}  # older than the window: not used
         self.next_kid = 0
         self.smoother = IncrementalSmoother(self._params())
-        self._dirty: dict[int, float] = {}  # kid -> t of rows to report
+        self._reported: dict[int, np.ndarray] = {}  # kid -> pose last given by drain_rows
         self._final: list[tuple[float, np.ndarray]] = []  # rows that left the window
         self._values_at_rebuild: dict[int, np.ndarray] = {}
         self.rebuilds = 0
@@ -199,7 +203,6 @@ class FixedLagFusion:
     def _new_keyframe(self, t: float, nav: np.ndarray, sigmas: np.ndarray) -> _Keyframe:
         kf = _Keyframe(self.next_kid, float(t), np.asarray(nav, float), np.asarray(sigmas, float))
         self.next_kid += 1
-        self._dirty[kf.kid] = kf.t
         return kf
 
     # ------------------------------------------------------------ adding data
@@ -263,7 +266,7 @@ class FixedLagFusion:
         self.window.extend(fresh)
         graph.push_back(self._range_graph(self._attach(rows)))
         if graph.size() or values.size():
-            self.smoother.update(graph, values)
+            self.smoother.update(graph, values, self.config.extra_iterations)
 
     def _motion(self, a: _Keyframe, b: _Keyframe) -> tuple[np.ndarray, np.ndarray]:
         """Body-frame VO motion a -> b and its sigmas (the client's, else the VO model's)."""
@@ -374,8 +377,6 @@ class FixedLagFusion:
         self.smoother = IncrementalSmoother(self._params())
         self.smoother.update(self._window_graph(self.window), values)
         self.rebuilds += 1
-        for k in self.window:
-            self._dirty[k.kid] = k.t
         self._checkpoint = self._snapshot()
 
     def _slide_if_due(self) -> None:
@@ -394,7 +395,7 @@ class FixedLagFusion:
         self.prior = self._marginal(old, kept[0], estimate)
         for k in old:
             self._final.append((k.t, poses[k.kid]))
-            self._dirty.pop(k.kid, None)
+            self._reported.pop(k.kid, None)
         old_ids = {k.kid for k in old}
         self.ranges = [x for x in self.ranges if x.kid not in old_ids]
         self.window = kept
@@ -468,22 +469,39 @@ class FixedLagFusion:
         """The range scale error ``k`` (0.0 when not estimated)."""
         return float(self._extra_values()[-1]) if self.config.estimate_scale else 0.0
 
-    def drain_rows(self) -> list[tuple[float, np.ndarray]]:
-        """``(t, world pose (3,))`` of every keyframe whose stored estimate should change since
-        the last call: new keyframes, keyframes that left the window (their final smoothed
-        pose) and, after a rebuild, the whole window. In time order."""
+    def drain_rows(self, tolerance_m: float | None = None) -> list[tuple[float, np.ndarray]]:
+        """``(t, world pose (3,))`` of the keyframes whose estimate moved since the last call by
+        more than ``tolerance_m`` (default :data:`ROW_TOLERANCE_M`; heading: that over 10 m) or
+        that are new, and of the keyframes that left the window (their final smoothed pose).
+        In time order. O(window): what a store of the trajectory needs to stay within the
+        tolerance of the smoother's estimate."""
+        tol = ROW_TOLERANCE_M if tolerance_m is None else float(tolerance_m)
         out = list(self._final)
-        isam = self.smoother.isam
-        for kid, t in self._dirty.items():
-            out.append((t, _pose_array(isam.calculateEstimatePose2(pose_key(kid)))))
-        self._final, self._dirty = [], {}
+        self._final = []
+        kids = np.array([k.kid for k in self.window])
+        times = np.array([k.t for k in self.window])
+        poses = self._window_array(kids)
+        held = np.array([self._reported.get(int(k), (np.nan,) * 3) for k in kids], dtype=float)
+        moved = ~(
+            (np.hypot(*(poses[:, :2] - held[:, :2]).T) <= tol)
+            & (np.abs(_wrap(poses[:, 2] - held[:, 2])) <= tol / 10.0)
+        )
+        for i in np.flatnonzero(moved):
+            self._reported[int(kids[i])] = poses[i]
+            out.append((float(times[i]), poses[i]))
         return sorted(out, key=lambda r: r[0])
+
+    def _window_array(self, kids: np.ndarray) -> np.ndarray:
+        """(W, 3) current world poses of keyframes ``kids`` (one C++ extraction)."""
+        values = gtsam.utilities.allPose2s(self.smoother.isam.calculateEstimate())
+        index = {int(gtsam.Symbol(key).index()): i for i, key in enumerate(values.keys())}
+        array = gtsam.utilities.extractPose2(values).reshape(-1, 3)
+        return array[[index[int(k)] for k in kids]]
 
     def window_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """``(times (W,), world poses (W, 3))`` of the window's keyframes (O(window))."""
-        estimate = self.smoother.isam.calculateEstimate()
-        poses = np.array([_pose_array(estimate.atPose2(pose_key(k.kid))) for k in self.window])
-        return np.array([k.t for k in self.window]), poses.reshape(-1, 3)
+        kids = np.array([k.kid for k in self.window])
+        return np.array([k.t for k in self.window]), self._window_array(kids)
 
     @property
     def newest_t(self) -> float:
@@ -544,6 +562,10 @@ class FixedLagFusion:
         fl._rebuild(values, np.array(state["extra"], dtype=float))
         fl.rebuilds = 0
         return fl
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def _pose_array(p: gtsam.Pose2) -> np.ndarray:

@@ -133,6 +133,7 @@ def test_sessions_and_vehicles(client) -> None:
         "estimate_scale": False,
         "robust": False,
         "solver": "incremental",
+        "lag_s": 30.0,
     }
     assert client.get("/v1/vehicles/car-1").json()["sessions"] == 2
     assert [v["vehicle_id"] for v in client.get("/v1/vehicles").json()["vehicles"]] == ["car-1"]

@@ -79,8 +79,9 @@ def test_incremental_solver_tracks_the_batch_solution(client, drive) -> None:
     assert client.app.state.worker.drain() == 1
     world = client.get(f"/v1/sessions/{sid}/trajectory").json()
     assert world["status"] == "resolved" and world["covariances"] is None
-    # iSAM2 vs batch LM on the same graph: equal to within the relinearisation tolerance
-    np.testing.assert_allclose(world["poses"], direct.world_poses, atol=0.01)
+    # fixed-lag smoothing (30 s of this 37 s drive) vs batch LM on the same graph: poses that
+    # left the window were final before the last ranges came in (measured: 1.1 cm at most)
+    np.testing.assert_allclose(world["poses"], direct.world_poses, atol=0.02)
     pose = client.get("/v1/vehicles/car/pose").json()
     assert pose["status"] == "resolved" and pose["log_seq"] == seq
     np.testing.assert_allclose(pose["pose"], direct.world_poses[-1], atol=0.01)
@@ -88,7 +89,7 @@ def test_incremental_solver_tracks_the_batch_solution(client, drive) -> None:
     # and against the truth: the paper's Fig. 10 regime (0.1-0.3 m RMSE), seed fixed
     err = np.hypot(*(np.asarray(world["poses"])[:, :2] - drive.truth_w[:, :2]).T)
     assert np.sqrt(np.mean(err**2)) < 0.5
-    assert "incremental" in client.get(f"/v1/sessions/{sid}/estimate").json()["message"]
+    assert "fixed-lag" in client.get(f"/v1/sessions/{sid}/estimate").json()["message"]
 
 
 def test_incremental_estimate_is_the_same_however_the_worker_batches_it(make_client, drive):
@@ -113,12 +114,17 @@ def test_incremental_estimate_is_the_same_however_the_worker_batches_it(make_cli
 @pytest.mark.parametrize("solver", ["batch", "incremental"])
 def test_out_of_order_and_retried_batches(make_client, tmp_path, drive, solver) -> None:
     """Shuffled arrival, retries and re-sent keyframes: the batch solver gives the in-order
-    estimate exactly; the incremental one folds in another order, so equal within 1 cm."""
+    estimate exactly; the incremental one folds late data inside its window in another order,
+    so equal within 2 cm (data older than the window: the next test)."""
     a = make_client()
     sid_a, _ = _upload(a, drive, "in-order", solver=solver)
     a.app.state.worker.drain()
     n = len(list(replay.batches(drive.times, drive.vo_n, _rows(drive))))
-    shuffled = np.random.default_rng(5).permutation(n)
+    if solver == "batch":
+        shuffled = np.random.default_rng(5).permutation(n)
+    else:  # late by up to 8 batches (4 s): inside the fixed-lag window, folded in
+        delay = np.arange(n) + np.random.default_rng(5).uniform(0.0, 8.0, n)
+        shuffled = np.argsort(delay, kind="stable")
     b = make_client(data_dir=tmp_path / "other")
     sid_b, _ = _upload(b, drive, "shuffled", order=shuffled, solver=solver)
     # retries of already stored batches, and a re-send of old keyframes under a new batch id
@@ -138,7 +144,8 @@ def test_out_of_order_and_retried_batches(make_client, tmp_path, drive, solver) 
         assert eb["anchors"]["anchors"] == ea["anchors"]["anchors"]
         assert eb["transform"]["rotation"] == ea["transform"]["rotation"]
     else:
-        np.testing.assert_allclose(eb["world"]["poses"], ea["world"]["poses"], atol=0.01)
+        # poses leave the window (and become final) at other moments: within 2 cm
+        np.testing.assert_allclose(eb["world"]["poses"], ea["world"]["poses"], atol=0.02)
     assert eb["world"]["status"] == "resolved"
 
 

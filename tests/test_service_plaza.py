@@ -40,7 +40,9 @@ def _upload(client, data, poses, rows, stations, solver: str) -> str:
     for sid, xy in stations.items():
         body = {"x": xy[0], "y": xy[1], "range_sigma": SIGMA_RANGE}
         assert client.put(f"/v1/stations/{sid}", json=body).status_code == 200
-    session = {"options": {"solver": solver, "estimate_scale": True}}
+    # Plaza1 drives at ~1 m/s with long dead zones: a 120 s fixed-lag window (the default 30 s
+    # gives 0.41 m against 0.35 m)
+    session = {"options": {"solver": solver, "estimate_scale": True, "lag_s": 120.0}}
     sid = client.post("/v1/vehicles/plaza1/sessions", json=session).json()["session_id"]
     cov = np.diag(np.square(ODO_SIGMAS)).tolist()
     for b in replay.batches(data.times, poses, rows, BATCH_S):
@@ -60,7 +62,7 @@ def test_plaza1_single_link_through_the_api(client, plaza, solver, tolerance_m) 
     traj = client.get(f"/v1/sessions/{sid}/trajectory").json()
     assert traj["status"] == "resolved" and len(traj["poses"]) == len(data.times)
     api_ate = ate(np.asarray(traj["poses"]), data.gt_xy)
-    # batch: the very same solve; incremental: iSAM2 folded batch by batch, same graph
+    # batch: the very same solve; incremental: fixed-lag iSAM2 folded batch by batch
     assert api_ate == pytest.approx(direct_ate, abs=tolerance_m)
     assert api_ate < 1.0  # the Plaza1 R = 30 m target of bench/plaza.py
     scale = client.get(f"/v1/sessions/{sid}/estimate").json()["scale"]

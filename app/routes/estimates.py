@@ -5,13 +5,15 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Iterator
 from typing import Any, Literal
 
 from fastapi import APIRouter, Query
-from fastapi.responses import PlainTextResponse
+from fastapi.responses import StreamingResponse
 
 from app import models as m
 from app import storage
+from app.errors import invalid
 from app.routes.deps import DB, SessionId, Tenant, problems
 from app.schemas import AnchorOut, AnchorsOut, EstimateSummaryOut, TrajectoryOut, TransformOut
 
@@ -79,6 +81,7 @@ def get_estimate(session_id: SessionId, db: DB, tenant: Tenant) -> EstimateSumma
         scale=summary.get("scale"),
         residuals=summary.get("residuals") or {},
         integrity=summary.get("integrity"),
+        ignored=summary.get("ignored") or {},
         solve_ms=estimate.solve_ms if estimate else None,
     )
 
@@ -111,23 +114,83 @@ def get_transform(session_id: SessionId, db: DB, tenant: Tenant) -> TransformOut
     return TransformOut(**meta, **transform)
 
 
+def tum_line(t: float, x: float, y: float, phi: float) -> str:
+    """One TUM trajectory line: ``t tx ty tz qx qy qz qw`` (z = 0, yaw-only rotation)."""
+    qz, qw = math.sin(phi / 2.0), math.cos(phi / 2.0)
+    return f"{t:.6f} {x:.6f} {y:.6f} 0.000000 0.000000 0.000000 {qz:.9f} {qw:.9f}\n"
+
+
 def tum_text(times: list[float], poses: list[list[float]]) -> str:
-    """TUM trajectory format: ``t tx ty tz qx qy qz qw`` per line (z = 0, yaw-only rotation)."""
-    lines = []
-    for t, (x, y, phi) in zip(times, poses, strict=True):
-        qz, qw = math.sin(phi / 2.0), math.cos(phi / 2.0)
-        lines.append(f"{t:.6f} {x:.6f} {y:.6f} 0.000000 0.000000 0.000000 {qz:.9f} {qw:.9f}")
-    return "\n".join(lines) + ("\n" if lines else "")
+    """TUM trajectory text of poses ``(x, y, phi)`` at ``times``."""
+    return "".join(tum_line(t, *p) for t, p in zip(times, poses, strict=True))
+
+
+PAGE_DEFAULT = 10_000
+PAGE_MAX = 100_000
+TUM_CHUNK = 5_000
+
+
+def _row_pose(row: Any, frame: str) -> list[float] | None:
+    if frame == "world":
+        return None if row.x is None else [row.x, row.y, row.phi]
+    return [row.nav_x, row.nav_y, row.nav_phi]
+
+
+def _parse_cursor(cursor: str | None) -> float | None:
+    if cursor is None:
+        return None
+    try:
+        value = float(cursor)
+    except ValueError:
+        value = float("nan")
+    if not math.isfinite(value):
+        raise invalid(f"cursor {cursor!r} is not one this API returned", ["query", "cursor"])
+    return value
+
+
+def _rows(
+    db: DB,
+    session_id: str,
+    frame: str,
+    window: tuple[float | None, float | None, int | None],
+    after: float | None,
+    limit: int,
+) -> list[Any]:
+    """Up to ``limit`` stored rows after the cursor, in the time window, that have a pose in
+    ``frame`` (world rows exist once the session is resolved)."""
+    since, until, changed_after = window
+    with db.read() as s:
+        rows = storage.trajectory_page(s, session_id, since, until, after, limit, changed_after)
+    return [r for r in rows if frame == "nav" or r.x is not None]
+
+
+def _tum_stream(
+    db: DB, session_id: str, frame: str, window: tuple[float | None, float | None, int | None]
+) -> Iterator[str]:
+    """The TUM text in chunks, one short read transaction per chunk (keyset pagination)."""
+    after: float | None = None
+    while True:
+        with db.read() as s:
+            page = storage.trajectory_page(s, session_id, *window[:2], after, TUM_CHUNK, window[2])
+        if not page:
+            return
+        after = page[-1].t
+        yield "".join(
+            tum_line(r.t, *pose) for r in page if (pose := _row_pose(r, frame)) is not None
+        )
+        if len(page) < TUM_CHUNK:
+            return
 
 
 @router.get(
     "/{session_id}/trajectory",
     operation_id="get_trajectory",
-    summary="The smoothed trajectory in W (or N), as JSON or TUM text",
+    summary="The smoothed trajectory in W (or N), as JSON pages or streamed TUM text",
     responses=problems(404, 422)
     | {
         200: {
-            "description": "JSON (format=json) or TUM text (format=tum).",
+            "description": "JSON (format=json, one page; next_cursor for the next) or the "
+            "whole selection as TUM text (format=tum, streamed).",
             "content": {"text/plain": {"example": "0.000000 1.0 2.0 0 0 0 0.0 1.0\n"}},
         }
     },
@@ -138,31 +201,42 @@ def get_trajectory(
     tenant: Tenant,
     frame: Literal["world", "nav"] = Query("world", description="world: W; nav: the session's N."),
     format: Literal["json", "tum"] = Query("json", description="json, or TUM text for evo."),
+    since: float | None = Query(None, description="Only keyframes at t >= since (s, client)."),
+    until: float | None = Query(None, description="Only keyframes at t <= until (s, client)."),
+    changed_after_seq: int | None = Query(
+        None,
+        ge=0,
+        description="Only rows whose estimate was written after this log entry (a client that "
+        "read the trajectory at log_seq S asks for changed_after_seq=S to get what changed).",
+    ),
+    cursor: str | None = Query(None, description="next_cursor of the previous page."),
+    limit: int = Query(PAGE_DEFAULT, ge=1, le=PAGE_MAX, description="Rows per JSON page."),
 ) -> Any:
+    window = (since, until, changed_after_seq)
+    after = _parse_cursor(cursor)
     with db.read() as s:
         session = storage.get_session(s, tenant, session_id)
         estimate = storage.get_estimate(s, session_id)
-        text = storage.get_trajectory_json(s, session_id) if estimate else None
     meta, summary = _meta(session, estimate, time.time())
-    stored = json.loads(text) if text else {}
-    times = stored.get("times") or []
-    if frame == "world":
-        poses = stored.get("world") or []
-        covariances = stored.get("world_covariances")
-        if not poses:
-            times = []
-    else:
-        poses = stored.get("nav") or []
-        covariances = None
     if format == "tum":
-        return PlainTextResponse(
-            tum_text(times, poses), headers={"X-Log-Seq": str(meta["log_seq"])}
+        return StreamingResponse(
+            _tum_stream(db, session_id, frame, window),
+            media_type="text/plain",
+            headers={"X-Log-Seq": str(meta["log_seq"])},
         )
+    rows = _rows(db, session_id, frame, window, after, limit + 1)
+    page, more = rows[:limit], len(rows) > limit
+    covariances: list[Any] = [
+        json.loads(r.covariance_json) if r.covariance_json else None for r in page
+    ]
     return TrajectoryOut(
         **meta,
         frame=frame,
         status=summary.get("status", "no_fix"),
-        times=times,
-        poses=poses,
-        covariances=covariances,
+        times=[r.t for r in page],
+        poses=[p for r in page if (p := _row_pose(r, frame)) is not None],
+        covariances=covariances
+        if frame == "world" and page and all(c is not None for c in covariances)
+        else None,
+        next_cursor=repr(page[-1].t) if more and page else None,
     )

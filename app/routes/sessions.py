@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 from fastapi import APIRouter, status
-from sqlalchemy import delete, update
+from sqlalchemy import update
 
 from app import models as m
 from app import storage
@@ -47,7 +47,7 @@ def get_session(session_id: SessionId, db: DB, tenant: Tenant) -> SessionOut:
 def rebuild_session(session_id: SessionId, db: DB, tenant: Tenant, worker: Workers) -> SessionOut:
     with db.write() as s:
         session = storage.get_session(s, tenant, session_id, lock=True)
-        s.execute(delete(m.Estimate).where(m.Estimate.session_id == session_id))
+        storage.delete_derived(s, session_id)
         s.execute(
             update(m.Session)
             .where(m.Session.session_id == session_id)

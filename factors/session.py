@@ -23,6 +23,7 @@ from numpy.typing import ArrayLike
 from factors.alignment import Alignment, AmbiguityCircle, FrameTransform, align_frames
 from factors.anchor import estimate_anchor
 from factors.association import RangeAssociation, associate_ranges, validate_keyframes
+from factors.fixed_lag import FixedLagConfig, FixedLagFusion
 from factors.fusion import (
     BiasMode,
     FusionResult,
@@ -34,6 +35,8 @@ from factors.fusion import (
 from factors.integrity import IntegrityReport, check_integrity
 
 SessionStatus = Literal["resolved", "ambiguous", "no_fix"]
+Initialization = Literal["auto", "coarse", "chained"]
+CHAIN_AFTER_S = 60.0  # auto initialisation: drives longer than this also start from a chain
 
 DEFAULT_SIGMA_RANGE = 0.5  # metres, when neither the call nor the rows give one
 _SIGMA_FLOOR = 1e-3  # metres
@@ -264,6 +267,8 @@ def solve_session(
     false_alarm: float = 1e-3,
     integrity_risk: float = 1e-7,
     anchor_cache: AnchorCache | None = None,
+    initialization: Initialization = "auto",
+    initial_poses_w: ArrayLike | None = None,
 ) -> SessionResult:
     """Solve a whole drive: world trajectory from VO in N and single-link ranges (Eq. 7–17).
 
@@ -293,6 +298,14 @@ def solve_session(
         anchor_cache: an :class:`AnchorCache` kept across solves of the same session as it
             grows: stations whose contact window is unchanged are not searched again (the
             result is identical to a solve without it).
+        initialization: where the fusion's LM starts. ``coarse``: the VO poses moved by the
+            anchors' ``T_NW`` (Eq. 15-16), right on short drives but a local minimum on long
+            ones (VO drift); ``chained``: a :class:`factors.FixedLagFusion` pass over the drive
+            (each pose starts from its neighbours' smoothed estimate, O(N)); ``auto``: both when
+            the drive is longer than ``CHAIN_AFTER_S``, keeping the lower robust cost, else
+            ``coarse``.
+        initial_poses_w: (K, 3) world poses to start from instead (e.g. the truth, for a
+            reference), overriding ``initialization``.
 
     Returns:
         :class:`SessionResult`.
@@ -355,21 +368,19 @@ def solve_session(
             rejected=rejected,
         )
     mode: BiasMode = bias if bias is not None else ("shared" if estimate_bias else "none")
-    coarse = alignment.transform.apply_poses(p)  # Eq. 15-16
-    fusion = fuse(
-        coarse,
-        motions,
-        motion_sigmas,
-        association,
-        stations_w,
-        sig,
-        bias=mode,
-        bias_prior_sigma=bias_prior_sigma,
-        robust=robust,
-        covariances=covariances,
-        estimate_scale=estimate_scale,
-        scale_prior_sigma=scale_prior_sigma,
+    fuse_args = (motions, motion_sigmas, association, stations_w, sig)
+    fuse_kwargs: dict[str, Any] = {
+        "bias": mode,
+        "bias_prior_sigma": bias_prior_sigma,
+        "robust": robust,
+        "covariances": covariances,
+        "estimate_scale": estimate_scale,
+        "scale_prior_sigma": scale_prior_sigma,
+    }
+    starts = _initial_trajectories(
+        initialization, initial_poses_w, alignment.transform, t, p, fuse_args, fuse_kwargs
     )
+    fusion = min((fuse(start, *fuse_args, **fuse_kwargs) for start in starts), key=_cost)
     transform = alignment.transform
     integrity = check_integrity(
         fusion.range_normalised,
@@ -401,6 +412,83 @@ def solve_session(
         alignment=alignment,
         rejected=rejected,
     )
+
+
+def _cost(fusion: FusionResult) -> float:
+    return float(fusion.error)
+
+
+def _initial_trajectories(
+    initialization: Initialization,
+    given: ArrayLike | None,
+    transform: FrameTransform,
+    times: np.ndarray,
+    poses_n: np.ndarray,
+    fuse_args: tuple[Any, ...],
+    fuse_kwargs: Mapping[str, Any],
+) -> list[np.ndarray]:
+    """The LM start points (K, 3) in W of ``solve_session``'s fusion."""
+    if given is not None:
+        start = np.asarray(given, dtype=float)
+        if start.shape != poses_n.shape:
+            raise ValueError(f"initial_poses_w must be {poses_n.shape}, got {start.shape}")
+        return [start]
+    if initialization not in ("auto", "coarse", "chained"):
+        raise ValueError(f"initialization must be auto, coarse or chained: {initialization!r}")
+    coarse = transform.apply_poses(poses_n)  # Eq. 15-16
+    long_drive = times[-1] - times[0] > CHAIN_AFTER_S
+    out = [] if initialization == "chained" else [coarse]
+    if initialization == "chained" or (initialization == "auto" and long_drive):
+        out.append(chained_trajectory(times, poses_n, coarse[0], *fuse_args, **fuse_kwargs))
+    return out
+
+
+def chained_trajectory(
+    times: np.ndarray,
+    poses_n: np.ndarray,
+    start_w: np.ndarray,
+    motions: np.ndarray,
+    motion_sigmas: np.ndarray,
+    association: RangeAssociation,
+    stations_w: Mapping[Any, ArrayLike],
+    sigmas: np.ndarray,
+    *,
+    bias: BiasMode = "shared",
+    estimate_scale: bool = False,
+    robust: bool = True,
+    chunk_s: float = 5.0,
+    **_: Any,
+) -> np.ndarray:
+    """World poses (K, 3) from a :class:`factors.FixedLagFusion` pass over the drive, started at
+    ``start_w`` (3,) with its weak prior and fed ``chunk_s`` seconds at a time: every pose is
+    initialised from the smoothed poses before it, so VO drift never accumulates into the
+    start point (the per-station bias mode is chained with one shared bias)."""
+    config = FixedLagConfig(bias=bias != "none", estimate_scale=estimate_scale, robust=robust)
+    fl = FixedLagFusion(stations_w, config)
+    sig_in = np.vstack([np.full((1, 3), np.nan), motion_sigmas])  # sigma of the motion into k
+    rows = [
+        (r.t, r.station_id, r.range_m, float(s))
+        for r, s in zip(association.rows, sigmas, strict=True)
+    ]
+    rows.sort(key=lambda r: r[0])
+    first = np.flatnonzero(times <= times[0])
+    fl.start(times[first], poses_n[first], np.asarray(start_w)[None], sig_in[first])
+    out: dict[float, np.ndarray] = {}
+    j, lo = 0, times[0]
+    while lo < times[-1]:
+        hi = lo + chunk_s
+        sel = np.flatnonzero((times > lo) & (times <= hi))
+        batch = []
+        while j < len(rows) and rows[j][0] <= hi:
+            batch.append(rows[j])
+            j += 1
+        fl.add(times[sel], poses_n[sel], sig_in[sel], batch)
+        out.update(fl.drain_rows())
+        lo = hi
+    fl.add([], np.empty((0, 3)), None, rows[j:])
+    out.update(fl.drain_rows())
+    out.update(zip(*fl.window_poses(), strict=True))
+    return np.array([out[float(t)] for t in times])
 
 
 def _with_drift(

@@ -1,0 +1,176 @@
+"""FixedLagFusion and OnlineSession: bounded state, the batch answer where the window holds
+everything, exact resume from a checkpoint, late data inside the window used, older counted."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from factors import (
+    FixedLagConfig,
+    FixedLagFusion,
+    OnlineConfig,
+    OnlineSession,
+    simulate,
+    solve_session,
+)
+from factors.online import feed
+
+
+@pytest.fixture(scope="module")
+def grid() -> simulate.StreetGridDrive:
+    return simulate.street_grid_drive(600.0, 3)
+
+
+def _batches(drive, batch_s: float = 1.0):
+    """1 s batches of keyframes (t, x, y, phi, None) and ranges (t, sid, r, None)."""
+    t = drive.times
+    rows = sorted(drive.range_rows)
+    j = 0
+    for lo in np.arange(0.0, t[-1] + batch_s, batch_s):
+        sel = np.flatnonzero((t >= lo) & (t < lo + batch_s))
+        out = []
+        while j < len(rows) and rows[j][0] < lo + batch_s:
+            out.append((*rows[j], None))
+            j += 1
+        yield [(float(t[i]), *map(float, drive.vo_n[i]), None) for i in sel], out
+
+
+def _run(session: OnlineSession, batches) -> dict[float, np.ndarray]:
+    stored: dict[float, np.ndarray] = {}
+    for kfs, rng in batches:
+        session.add(kfs, rng)
+        for t, world, _nav, _cov in session.drain_rows():
+            if world is not None:
+                stored[t] = world
+    return stored
+
+
+def _ate(stored: dict[float, np.ndarray], drive) -> float:
+    idx = {float(t): i for i, t in enumerate(drive.times)}
+    err = [np.hypot(*(p[:2] - drive.truth_w[idx[t], :2])) for t, p in stored.items()]
+    return float(np.sqrt(np.mean(np.square(err))))
+
+
+def test_window_longer_than_the_drive_is_the_batch_solution() -> None:
+    """Nothing marginalised: the online smoother ends at the batch optimum of the same graph."""
+    d = simulate.two_station_drive(4)
+    rows = [(t, s, r, sg) for (t, s, r), sg in zip(d.range_rows, d.range_sigmas, strict=True)]
+    batch = solve_session(d.times, d.vo_n, rows, d.stations_w, covariances=False)
+    fl = FixedLagFusion(d.stations_w, FixedLagConfig(lag_s=1e3, extra_iterations=3))
+    fl.start(d.times[:1], d.vo_n[:1], batch.world_poses[:1])
+    fl.add(d.times[1:], d.vo_n[1:], None, rows)
+    for _ in range(3):
+        fl.smoother.update(None, None, 2)
+    times, poses = fl.window_poses()
+    assert len(times) == len(d.times)
+    np.testing.assert_allclose(poses[:, :2], batch.world_poses[:, :2], atol=0.02)
+
+
+def test_state_is_bounded_and_accuracy_holds_on_a_long_drive(grid) -> None:
+    session = OnlineSession(grid.stations_w, OnlineConfig(lag_s=20.0, default_sigma=0.3))
+    stored = _run(session, _batches(grid))
+    fl = session.fusion
+    assert session.status == "resolved" and fl is not None
+    # the window holds lag + hop seconds of keyframes at 2 Hz, whatever the drive's length
+    assert len(fl.window) <= (20.0 + 10.0) * 2 + 2
+    assert all(k.t >= grid.times[-1] - 31.0 for k in fl.window)
+    assert len(fl.ranges) <= len(fl.window)
+    assert len(session.times) == 0 and session.rows == []  # unresolved arrays released
+    assert len(stored) == len(grid.times)  # every keyframe has a stored world pose
+    # 0.29 m measured (0.27 m the whole-drive batch from the truth): 10 min, 1 % VO, 0.3 m
+    assert _ate(stored, grid) < 0.45
+    summary = session.summary()
+    assert summary["ignored"] == {"keyframes": 0, "ranges": 0}
+    assert summary["keyframes"] == len(grid.times)
+    assert summary["ranges"] == len(grid.range_rows)
+
+
+def test_resume_from_checkpoint_is_exact(grid) -> None:
+    """A session resumed from its JSON checkpoint and fed the batches after it gives the very
+    estimates of the session that never stopped."""
+    config = OnlineConfig(lag_s=20.0, default_sigma=0.3, estimate_scale=True)
+    batches = list(_batches(grid))
+    live = OnlineSession(grid.stations_w, config)
+    checkpoints: list[tuple[int, dict]] = []
+    for i, (kfs, rng) in enumerate(batches[:400]):
+        live.add(kfs, rng)
+        state = live.checkpoint()
+        if state is not None and (not checkpoints or checkpoints[-1][1] is not state):
+            checkpoints.append((i, state))
+    at, state = checkpoints[-1]
+    assert at < 399  # the checkpoint is older than the last batch: the rest is refolded
+    resumed = OnlineSession.from_checkpoint(json.loads(json.dumps(state)), grid.stations_w)
+    for kfs, rng in batches[at + 1 : 400]:
+        resumed.add(kfs, rng)
+    a, b = live.summary(), resumed.summary()
+    np.testing.assert_allclose(b["current"]["pose"], a["current"]["pose"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(
+        b["current"]["covariance"], a["current"]["covariance"], rtol=1e-9, atol=1e-12
+    )
+    assert b["scale"] == pytest.approx(a["scale"], abs=1e-12)
+    assert b["keyframes"] == a["keyframes"] and b["ranges"] == a["ranges"]
+    for x, y in zip(a["anchors"], b["anchors"], strict=True):
+        assert (x["station_id"], x["status"], x["ranges"]) == (
+            y["station_id"],
+            y["status"],
+            y["ranges"],
+        )
+        if x["position_n"] is not None:
+            np.testing.assert_array_equal(y["position_n"], x["position_n"])
+    # the resumed session reports its window's rows (the store refreshes them)
+    rows = resumed.drain_rows()
+    assert len(rows) >= len(resumed.fusion.window) - 1
+
+
+def test_checkpoint_of_another_version_is_refused(grid) -> None:
+    with pytest.raises(ValueError, match="version"):
+        OnlineSession.from_checkpoint({"version": 99}, grid.stations_w)
+
+
+def test_late_keyframes_inside_the_window_are_used_older_ones_counted(grid) -> None:
+    config = OnlineConfig(lag_s=20.0, default_sigma=0.3)
+    batches = list(_batches(grid))
+    in_order = _run(OnlineSession(grid.stations_w, config), batches)
+    late = batches[:300] + batches[301:306] + [batches[300]] + batches[306:]
+    session = OnlineSession(grid.stations_w, config)
+    stored = _run(session, late)
+    assert session.summary()["ignored"] == {"keyframes": 0, "ranges": 0}
+    assert set(stored) == set(in_order)
+    assert _ate(stored, grid) == pytest.approx(_ate(in_order, grid), rel=0.05)
+    # a batch older than the window: not used, counted, said
+    too_late = batches[:300] + batches[301:400] + [batches[300]]
+    session = OnlineSession(grid.stations_w, config)
+    _run(session, too_late)
+    summary = session.summary()
+    assert summary["ignored"]["keyframes"] == len(batches[300][0]) > 0
+    assert summary["ignored"]["ranges"] == len(batches[300][1])
+    assert "older than the window" in summary["message"]
+
+
+def test_feed_helper_and_bad_config(grid) -> None:
+    with pytest.raises(ValueError, match="lag_s"):
+        FixedLagConfig(lag_s=0.0)
+    session = OnlineSession(grid.stations_w, OnlineConfig(default_sigma=0.3))
+    k = grid.times < 120.0
+    feed(session, grid.times[k], grid.vo_n[k], [r for r in grid.range_rows if r[0] < 120.0])
+    assert session.summary()["keyframes"] == int(k.sum())
+
+
+def test_whole_drive_solve_starts_from_the_chain() -> None:
+    """Long drive: the chained start reaches the optimum that the truth start reaches."""
+    d = simulate.street_grid_drive(900.0, 5)
+    rows = [(t, s, r, 0.3) for t, s, r in d.range_rows]
+    chained = solve_session(
+        d.times, d.vo_n, rows, d.stations_w, covariances=False, initialization="chained"
+    )
+    truth = solve_session(
+        d.times, d.vo_n, rows, d.stations_w, covariances=False, initial_poses_w=d.truth_w
+    )
+    err_c = np.hypot(*(chained.world_poses[:, :2] - d.truth_w[:, :2]).T)
+    err_t = np.hypot(*(truth.world_poses[:, :2] - d.truth_w[:, :2]).T)
+    assert np.sqrt(np.mean(err_c**2)) <= 1.2 * np.sqrt(np.mean(err_t**2))
+    with pytest.raises(ValueError, match="initialization"):
+        solve_session(d.times, d.vo_n, rows, d.stations_w, initialization="nope")  # type: ignore[arg-type]

@@ -29,9 +29,9 @@ def test_leases_dirty_sessions_and_estimate_order(tmp_path) -> None:
     with db.write(durable=False) as s:
         assert not storage.claim_session(s, sid, "w2", 1010.0, 60.0)
         summary = {"status": "no_fix", "current": {}}
-        assert storage.store_estimate(s, sid, 2, "no_fix", summary, {"times": [1.0]}, 1.0)
+        assert storage.store_estimate(s, sid, 2, "no_fix", summary, 1.0)
         # an older estimate never replaces a newer one; pre-serialised JSON is stored as given
-        assert not storage.store_estimate(s, sid, 1, "no_fix", "{}", "{}", 1.0)
+        assert not storage.store_estimate(s, sid, 1, "no_fix", "{}", 1.0)
         storage.release_session(s, sid, "w1")
     with db.write(durable=False) as s:
         assert storage.claim_session(s, sid, "w2", 1010.0, 60.0)  # released

@@ -25,8 +25,7 @@ import numpy as np
 
 from app.storage import SessionLog
 from app.vo_adapter import FrameRow, VoStream
-from factors import OnlineConfig, OnlineSession
-from factors.online import KeyframeRow, RangeInput, TrajectoryRow
+from factors import KeyframeRow, OnlineConfig, OnlineSession, RangeInput, TrajectoryRow
 
 CHECKPOINT_FORMAT = 1  # of the service's checkpoint wrapper around OnlineSession's
 

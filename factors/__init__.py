@@ -13,7 +13,7 @@ from factors.fusion import FusionResult, IncrementalFusion, fuse
 from factors.incremental import IncrementalSmoother
 from factors.integrity import IntegrityReport, check_integrity, protection_levels
 from factors.noise import vo_noise, vo_sigmas
-from factors.online import OnlineConfig, OnlineSession
+from factors.online import KeyframeRow, OnlineConfig, OnlineSession, RangeInput, TrajectoryRow
 from factors.optimize import OptimizeResult, optimize
 from factors.planar_odometry import PlanarOdometryFactor
 from factors.polar_anchor import PolarAnchorFactor
@@ -33,8 +33,11 @@ __all__ = [
     "FusionResult",
     "IncrementalFusion",
     "IntegrityReport",
+    "KeyframeRow",
     "OnlineConfig",
     "OnlineSession",
+    "RangeInput",
+    "TrajectoryRow",
     "RangeAssociation",
     "SessionResult",
     "align_frames",

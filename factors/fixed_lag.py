@@ -55,22 +55,27 @@ _MIN_WINDOW = 2  # keyframes kept in the window whatever the lag
 @dataclass
 class _Keyframe:
     """A keyframe in the window: its id (GTSAM key index), time s, VO pose in N and the client's
-    motion sigmas into it (NaN: the VO model's)."""
+    motion sigmas into it (NaN: the VO model's); ``odometry`` caches the VO factor from the
+    keyframe before it (``odometry_from``), which a window rebuild reuses."""
 
     kid: int
     t: float
     nav: np.ndarray
     sigmas: np.ndarray
+    odometry: gtsam.NonlinearFactor | None = None
+    odometry_from: int = -1
 
 
 @dataclass
 class _Range:
-    """A range in the window, attached to keyframe ``kid`` with a body-frame lever arm."""
+    """A range in the window, attached to keyframe ``kid`` with a body-frame lever arm
+    (``factor``: its cached range factor)."""
 
     row: RangeRow
     sigma: float
     kid: int
     offset: np.ndarray
+    factor: gtsam.NonlinearFactor | None = None
 
 
 @dataclass(frozen=True)
@@ -88,8 +93,9 @@ class FixedLagConfig:
         default_sigma: range sigma, metres, where a row gives none.
         time_tolerance, max_gap: range-to-keyframe association (:func:`associate_ranges`).
         relinearize_threshold: iSAM2's.
-        extra_iterations: further iSAM2 updates after each batch (relinearisation steps: a
-            batch of keyframes chained from drifting VO is far from the optimum).
+        extra_iterations: further iSAM2 updates after a batch of keyframes spanning more than
+            ``extra_after_s`` seconds (relinearisation steps: a long batch chained from drifting
+            VO starts far from the optimum; short batches are relinearised by the next one).
     """
 
     lag_s: float = DEFAULT_LAG_S
@@ -105,6 +111,7 @@ class FixedLagConfig:
     max_gap: float = 2.0
     relinearize_threshold: float = 0.1
     extra_iterations: int = 1
+    extra_after_s: float = 5.0
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.lag_s) and self.lag_s > 0.0):
@@ -256,23 +263,31 @@ class FixedLagFusion:
         graph = FactorGraph()
         values = gtsam.Values()
         prev = self.window[-1]
+        prev_t = prev.t
         last = self.smoother.isam.calculateEstimatePose2(pose_key(prev.kid))
         for kf in fresh:
-            motion, msig = self._motion(prev, kf)
+            motion = self._odometry(prev, kf)
             last = last.compose(gtsam.Pose2(*motion))
             values.insert(pose_key(kf.kid), last)
-            graph.add(odometry_factor(pose_key(prev.kid), pose_key(kf.kid), motion, msig))
+            graph.add(kf.odometry)
             prev = kf
         self.window.extend(fresh)
         graph.push_back(self._range_graph(self._attach(rows)))
         if graph.size() or values.size():
-            self.smoother.update(graph, values, self.config.extra_iterations)
+            long_batch = bool(fresh) and fresh[-1].t - prev_t > self.config.extra_after_s
+            extra = self.config.extra_iterations if long_batch else 0
+            self.smoother.update(graph, values, extra)
 
-    def _motion(self, a: _Keyframe, b: _Keyframe) -> tuple[np.ndarray, np.ndarray]:
-        """Body-frame VO motion a -> b and its sigmas (the client's, else the VO model's)."""
+    def _odometry(self, a: _Keyframe, b: _Keyframe) -> np.ndarray:
+        """Body-frame VO motion a -> b (3,); makes (or reuses) ``b``'s VO factor from ``a``
+        with the client's sigmas, else the VO model's."""
         motion = relative_motions(np.vstack([a.nav, b.nav]))[0]
-        model = vo_sigmas(motion, self.config.vo_fraction)
-        return motion, np.where(np.isfinite(b.sigmas), b.sigmas, model)
+        if b.odometry is None or b.odometry_from != a.kid:
+            model = vo_sigmas(motion, self.config.vo_fraction)
+            sig = np.where(np.isfinite(b.sigmas), b.sigmas, model)
+            b.odometry = odometry_factor(pose_key(a.kid), pose_key(b.kid), motion, sig)
+            b.odometry_from = a.kid
+        return motion
 
     def _attach(self, rows: list[RangeRow], reassociate: bool = False) -> list[_Range]:
         """Associate the ranges that have a keyframe after them to the window's keyframes
@@ -315,24 +330,32 @@ class FixedLagFusion:
         return new
 
     def _range_graph(self, ranges: Sequence[_Range]) -> gtsam.NonlinearFactorGraph:
-        if not ranges:
-            return FactorGraph()
-        assoc = RangeAssociation(
-            tuple(x.row for x in ranges),
-            np.arange(len(ranges)),
-            np.array([x.kid for x in ranges], dtype=int),
-            np.array([x.offset for x in ranges], dtype=float).reshape(-1, 2),
-        )
-        slots: dict[Hashable, int] = {"shared": 0} if self.config.bias else {}
-        sig = np.array([x.sigma for x in ranges])
-        return range_factors(
-            assoc,
-            self.stations_w,
-            sig,
-            slots,
-            self.config.robust,
-            scale=self.config.estimate_scale,
-        )
+        """The range factors of ``ranges`` (made once per range, then reused)."""
+        fresh = [x for x in ranges if x.factor is None]
+        if fresh:
+            assoc = RangeAssociation(
+                tuple(x.row for x in fresh),
+                np.arange(len(fresh)),
+                np.array([x.kid for x in fresh], dtype=int),
+                np.array([x.offset for x in fresh], dtype=float).reshape(-1, 2),
+            )
+            slots: dict[Hashable, int] = {"shared": 0} if self.config.bias else {}
+            sig = np.array([x.sigma for x in fresh])
+            made = range_factors(
+                assoc,
+                self.stations_w,
+                sig,
+                slots,
+                self.config.robust,
+                scale=self.config.estimate_scale,
+            )
+            assert isinstance(made, FactorGraph)
+            for x, factor in zip(fresh, made._held, strict=True):
+                x.factor = factor
+        graph = FactorGraph()
+        for x in ranges:
+            graph.add(x.factor)
+        return graph
 
     # ------------------------------------------------------------ the window
 
@@ -359,8 +382,8 @@ class FixedLagFusion:
         graph = FactorGraph()
         graph.add(self._prior_factor())
         for a, b in zip(keyframes[:-1], keyframes[1:], strict=True):
-            motion, msig = self._motion(a, b)
-            graph.add(odometry_factor(pose_key(a.kid), pose_key(b.kid), motion, msig))
+            self._odometry(a, b)
+            graph.add(b.odometry)
         kids = {k.kid for k in keyframes}
         graph.push_back(self._range_graph([x for x in self.ranges if x.kid in kids]))
         return graph

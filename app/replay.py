@@ -59,9 +59,14 @@ def batches(
     windows = int(np.floor((float(times[-1]) - t0) / batch_s)) + 1
     kf_win = np.floor((np.array([k["t"] for k in kf]) - t0) / batch_s).astype(int)
     r_win = np.floor((np.array([r["t"] for r in rr], dtype=float) - t0) / batch_s).astype(int)
+    by_kf: dict[int, list[dict[str, Any]]] = {}
+    by_r: dict[int, list[dict[str, Any]]] = {}
+    for k, i in zip(kf, kf_win, strict=True):
+        by_kf.setdefault(int(i), []).append(k)
+    for r, i in zip(rr, r_win, strict=True):
+        by_r.setdefault(int(i), []).append(r)
     for w in range(max(windows, 1)):
-        ks = [k for k, i in zip(kf, kf_win, strict=True) if i == w]
-        rs = [r for r, i in zip(rr, r_win, strict=True) if i == w]
+        ks, rs = by_kf.get(w, []), by_r.get(w, [])
         if ks:
             yield Batch("keyframes", {"batch_id": f"{prefix}k{w}", "keyframes": ks}, ks[-1]["t"])
         if rs:

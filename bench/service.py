@@ -11,7 +11,10 @@ Measures sustained ingest (measurements/s), POST and GET latency (p50/p99), the 
 
 Every vehicle drives ``factors.simulate.two_station_drive`` (0.2 m keyframes at 2 m/s = 10 Hz,
 two stations, single link), one session per drive, drives back to back; vehicle starts are
-staggered over the first 20 s so that the fleet is spread over the drive's phases.
+staggered over the first 20 s so that the fleet is spread over the drive's phases. With
+``--long-drive-s S`` each vehicle instead drives a street grid (10 Hz keyframes at 5 m/s, a
+station every 100 m): its session is first seeded with the drive's first S seconds (60 s
+batches, waited for until estimated), then the measured load goes on with the same drive.
 """
 
 from __future__ import annotations
@@ -105,6 +108,8 @@ class VehicleState:
     # session -> (log_seq, ack wall time, acked inside the measured window)
     acked: dict[str, list[tuple[int, float, bool]]] = field(default_factory=dict)
     session_id: str | None = None
+    # long drives: the session seeded with the drive's first part, and its remaining windows
+    windows: list[list[replay.Batch]] | None = None
 
 
 def _drive_batches(seed: int) -> list[replay.Batch]:
@@ -143,10 +148,15 @@ async def vehicle(
     drive_no = 0
     tick = time.monotonic()
     while time.monotonic() < t_end:
-        windows = _window_batches(_DRIVES[(index + drive_no) % len(_DRIVES)])
-        _, created = await client.request("POST", f"/v1/vehicles/{state.vehicle_id}/sessions", {})
-        session_id = created["session_id"]
-        state.session_id = session_id
+        if state.windows is not None:  # a long drive: go on with the seeded session
+            assert state.session_id is not None
+            windows, session_id = state.windows, state.session_id
+        else:
+            windows = _window_batches(_DRIVES[(index + drive_no) % len(_DRIVES)])
+            path = f"/v1/vehicles/{state.vehicle_id}/sessions"
+            _, created = await client.request("POST", path, {})
+            session_id = created["session_id"]
+            state.session_id = session_id
         state.acked[session_id] = []
         for window in windows:
             tick += 1.0
@@ -174,6 +184,46 @@ async def vehicle(
                     stats.post_ms.append(1000.0 * took)
                     stats.measurements += len(b.body.get("keyframes", b.body.get("ranges", [])))
         drive_no += 1
+        if state.windows is not None:
+            return
+
+
+async def seed(base_url: str, states: list[VehicleState], seed_s: float) -> float:
+    """Long drives: create each vehicle's session and upload its drive's first ``seed_s``
+    seconds in 60 s batches, then wait until every session's estimate has caught up. Sets each
+    state's remaining 1 s windows. Returns the seconds it took."""
+    host, port = base_url.rsplit("//", 1)[1].split(":")
+    started = time.monotonic()
+
+    async def one(i: int, state: VehicleState, conn: Connection) -> None:
+        drive = _LONG[i % len(_LONG)]
+        early = drive.times < seed_s
+        rows = [r for r in drive.range_rows if r[0] < seed_s]
+        path = f"/v1/vehicles/{state.vehicle_id}/sessions"
+        _, created = await conn.request("POST", path, {"session_id": f"long-{i:04d}"})
+        state.session_id = created["session_id"]
+        for b in replay.batches(drive.times[early], drive.vo_n[early], rows, 60.0, "s"):
+            await conn.request("POST", f"/v1/sessions/{state.session_id}/{b.path}", b.body)
+        late = ~early
+        rest = [r for r in drive.range_rows if r[0] >= drive.times[late][0]]
+        batches = replay.batches(drive.times[late], drive.vo_n[late], rest, 1.0)
+        state.windows = _window_batches(list(batches))
+
+    conns = [Connection(host, int(port)) for _ in range(8)]
+    for lo in range(0, len(states), len(conns)):
+        group = list(enumerate(states))[lo : lo + len(conns)]
+        await asyncio.gather(*(one(i, st, conns[j]) for j, (i, st) in enumerate(group)))
+    while True:  # until every seeded session is estimated
+        behind = 0
+        for st in states:
+            _, head = await conns[0].request("GET", f"/v1/sessions/{st.session_id}")
+            behind += head["estimated_seq"] < head["log_seq"]
+        if not behind:
+            break
+        await asyncio.sleep(2.0)
+    for c in conns:
+        c.close()
+    return time.monotonic() - started
 
 
 async def reader(
@@ -210,16 +260,29 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-async def run_load(base_url: str, n: int, duration: float, warmup: float) -> Stats:
-    stats = Stats()
+async def prepare(base_url: str, n: int, seed_s: float) -> tuple[list[VehicleState], float]:
+    """Stations, and with long drives the seeded sessions (:func:`seed`): ``(states, s)``."""
     host, port = base_url.rsplit("//", 1)[1].split(":")
     setup = Connection(host, int(port))
     for sid, xy in _STATIONS.items():
-        await setup.request("PUT", f"/v1/stations/{sid}", {"x": xy[0], "y": xy[1]})
+        body: dict = {"x": xy[0], "y": xy[1]}
+        if _LONG:
+            body["range_sigma"] = _RANGE_SIGMA
+        await setup.request("PUT", f"/v1/stations/{sid}", body)
     setup.close()
+    states = [VehicleState(f"veh-{i:04d}") for i in range(n)]
+    seeded_in = await seed(base_url, states, seed_s) if _LONG else 0.0
+    return states, seeded_in
+
+
+async def run_load(
+    base_url: str, states: list[VehicleState], duration: float, warmup: float
+) -> Stats:
+    stats = Stats()
+    n = len(states)
+    host, port = base_url.rsplit("//", 1)[1].split(":")
     t0 = time.monotonic()
     t_end, t_measure = t0 + duration, t0 + warmup
-    states = [VehicleState(f"veh-{i:04d}") for i in range(n)]
     conns = [Connection(host, int(port)) for _ in range(2 * n)]
     tasks = [vehicle(conns[i], s, i, t0, t_end, t_measure, stats) for i, s in enumerate(states)]
     tasks += [reader(conns[n + i], s, t_end, t_measure, stats) for i, s in enumerate(states)]
@@ -230,6 +293,8 @@ async def run_load(base_url: str, n: int, duration: float, warmup: float) -> Sta
 
 
 _STATIONS: dict[str, tuple[float, float]] = {}
+_LONG: list[simulate.StreetGridDrive] = []  # long-drive mode: one street-grid drive per seed
+_RANGE_SIGMA = 0.3  # metres, the street-grid drives' range noise
 
 
 def _start(cmd: list[str], env: dict[str, str]) -> subprocess.Popen:
@@ -257,6 +322,7 @@ def bench(
     api_workers: int,
     worker_threads: int = 1,
     worker_processes: int = 1,
+    seed_s: float = 0.0,
 ) -> dict:
     os.environ["BENCH_N"] = str(n)
     with tempfile.TemporaryDirectory(prefix="singlelink-bench-") as tmp:
@@ -292,10 +358,11 @@ def bench(
                     raise
                 time.sleep(0.2)
         time.sleep(1.0)  # let uvicorn's worker processes come up
+        states, seeded_in = asyncio.run(prepare(base, n, seed_s))
         load_before = os.getloadavg()[0]
         cpu0 = [_tree_cpu(p.pid) for p in procs]
         wall0, client0 = time.monotonic(), time.process_time()
-        stats = asyncio.run(run_load(base, n, duration, warmup))
+        stats = asyncio.run(run_load(base, states, duration, warmup))
         wall = time.monotonic() - wall0
         client_cpu = (time.process_time() - client0) / wall
         cpu = [_tree_cpu(p.pid) - c for p, c in zip(procs, cpu0, strict=True)]
@@ -327,6 +394,8 @@ def bench(
         "cpu_cores": [c / wall for c in cpu],
         "load_before": load_before,
         "client_cpu": client_cpu,
+        "seed_s": seed_s,
+        "seeded_in_s": seeded_in,
     }
 
 
@@ -343,13 +412,29 @@ def main() -> None:
     parser.add_argument(
         "--worker-processes", type=int, default=1, help="sharded `singlelink worker` processes"
     )
+    parser.add_argument(
+        "--long-drive-s",
+        type=float,
+        default=0.0,
+        help="0: short two-station drives back to back; else each vehicle's session is first "
+        "seeded with this many seconds of a street-grid drive (10 Hz keyframes, 5 m/s, uploaded "
+        "in 60 s batches and estimated) and the load goes on with that drive",
+    )
     parser.add_argument("--output", default=str(ROOT / "bench" / "results" / "service.md"))
     parser.add_argument("--append", action="store_true", help="add rows to an existing table")
     args = parser.parse_args()
     # the drives' N-frame geometry is fixed and their ranges are taken in N, so one world
     # placement of the two stations (seed 0's) is consistent with every drive
-    _STATIONS = simulate.two_station_drive(0, step_m=0.2).stations_w
-    _DRIVES[:] = [_drive_batches(seed) for seed in range(8)]
+    if args.long_drive_s > 0:
+        total = args.long_drive_s + args.duration + STAGGER_S + 5.0
+        _LONG[:] = [
+            simulate.street_grid_drive(total, seed, keyframe_hz=10.0, sigma=_RANGE_SIGMA)
+            for seed in range(8)
+        ]
+        _STATIONS = _LONG[0].stations_w  # the same grid of stations for every seed
+    else:
+        _STATIONS = simulate.two_station_drive(0, step_m=0.2).stations_w
+        _DRIVES[:] = [_drive_batches(seed) for seed in range(8)]
     rows = []
     for n in args.vehicles:
         r = bench(
@@ -361,6 +446,7 @@ def main() -> None:
             args.api_workers,
             args.worker_threads,
             args.worker_processes,
+            args.long_drive_s,
         )
         print(r, flush=True)
         rows.append(r)
@@ -368,11 +454,12 @@ def main() -> None:
 
 
 HEADER = (
-    "| vehicles | HTTP processes | estimation worker x threads | SQLite sync | ingest (meas./s) "
+    "| vehicles | drive | HTTP processes | estimation worker x threads | SQLite sync "
+    "| ingest (meas./s) "
     "| POST p50 / p99 (ms) | GET /pose p50 / p99 (ms) | estimate lag p50 / p99 / max (s) "
     "| sender behind p99 (s) | errors | CPU cores: server, worker, load generator "
     "| machine load before |\n"
-    "|---:|---:|---|---|---:|---|---|---|---:|---:|---|---:|\n"
+    "|---:|---|---:|---|---|---:|---|---|---|---:|---:|---|---:|\n"
 )
 
 
@@ -380,8 +467,10 @@ def _row(r: dict) -> str:
     cpu = ", ".join(f"{c:.2f}" for c in r["cpu_cores"] + [r["client_cpu"]])
     procs = r.get("worker_processes", 1)
     workers = r["workers"] if procs == 1 else f"{procs} processes"
+    seed_s = r.get("seed_s", 0.0)
+    drive = f"{seed_s / 60:g} min in (seeded in {r['seeded_in_s']:.0f} s)" if seed_s else "short"
     return (
-        f"| {r['vehicles']} | {r['api_workers']} | {workers} x{r['worker_threads']} "
+        f"| {r['vehicles']} | {drive} | {r['api_workers']} | {workers} x{r['worker_threads']} "
         f"| {r['synchronous']} "
         f"| {r['ingest_per_s']:.0f} "
         f"| {r['post_p50']:.1f} / {r['post_p99']:.1f} | {r['get_p50']:.1f} / {r['get_p99']:.1f} "

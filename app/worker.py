@@ -206,18 +206,14 @@ class Worker:
                 checkpoint = None
             session_log = storage.load_log(s, session_id, after_seq=after)
         started = time.perf_counter()
+        if checkpoint is not None:
+            estimator = self._resume(session_log, checkpoint)
+            if estimator is None:  # unusable checkpoint: the whole log
+                with self.db.read() as s:
+                    session_log = storage.load_log(s, session_id)
         try:
             stations, sigmas = stations_of(session_log)
-            if checkpoint is not None:
-                estimator = SessionEstimator.from_checkpoint(
-                    session_log.options,
-                    self.settings.default_range_sigma,
-                    checkpoint[0],
-                    json.loads(checkpoint[1]),
-                    stations,
-                    sigmas,
-                )
-            elif estimator is None:
+            if estimator is None:
                 estimator = SessionEstimator(
                     session_log.options, self.settings.default_range_sigma, session_log.rig
                 )
@@ -240,6 +236,31 @@ class Worker:
                 while len(self._cache) > self.settings.estimator_cache:
                     self._cache.popitem(last=False)
         return out, session_log
+
+
+    def _resume(
+        self, session_log: storage.SessionLog, checkpoint: tuple[int, str]
+    ) -> SessionEstimator | None:
+        """An estimator from the stored checkpoint, or None (logged) when it cannot be read (a
+        checkpoint of another version, or damaged): then the session is refolded from its log."""
+        stations, sigmas = stations_of(session_log)
+        try:
+            return SessionEstimator.from_checkpoint(
+                session_log.options,
+                self.settings.default_range_sigma,
+                checkpoint[0],
+                json.loads(checkpoint[1]),
+                stations,
+                sigmas,
+            )
+        except Exception:
+            log.warning(
+                "checkpoint of session %s (log entry %d) not usable; re-estimating from the log",
+                session_log.session_id,
+                checkpoint[0],
+                exc_info=True,
+            )
+            return None
 
 
 def _texts(out: EstimateOutput) -> tuple[str, list[dict[str, Any]], tuple[int, str] | None]:

@@ -117,3 +117,22 @@ def test_rebuild_starts_over_from_the_log(client, grid) -> None:
     after = client.get(f"/v1/sessions/{sid}/trajectory").json()
     assert after["times"] == before["times"]
     np.testing.assert_allclose(after["poses"], before["poses"], atol=0.02)
+
+
+def test_unusable_checkpoint_falls_back_to_the_whole_log(make_client, grid) -> None:
+    live = make_client()
+    sid, batches = _start(live, grid)
+    _drive(live, sid, batches[:200])
+    other = make_client(data_dir=live.app.state.settings.data_dir.parent / "damaged")
+    _start(other, grid)
+    _drive(other, sid, batches[:180])
+    other.app.state.worker._cache.clear()
+    with other.app.state.db.write() as s:  # a checkpoint this version cannot read
+        assert storage.get_checkpoint(s, sid) is not None
+        storage.store_checkpoint(s, sid, 1, '{"format": 99}')
+    _post(other, sid, batches[180:200])
+    assert other.app.state.worker.drain() == 1
+    a = live.get("/v1/vehicles/car/pose").json()
+    b = other.get("/v1/vehicles/car/pose").json()
+    assert b["status"] == "resolved" and b["log_seq"] == a["log_seq"]
+    np.testing.assert_allclose(b["pose"], a["pose"], rtol=0, atol=1e-9)

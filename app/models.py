@@ -93,6 +93,7 @@ class Keyframe(Base):
     phi: Mapped[float] = mapped_column(Float)
     covariance_json: Mapped[str | None] = mapped_column(Text, nullable=True)
     seq: Mapped[int] = mapped_column(Integer)
+    __table_args__ = (Index("ix_keyframes_session_seq", "session_id", "seq"),)
 
 
 class Frame(Base):
@@ -108,6 +109,7 @@ class Frame(Base):
     left_image: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
     right_image: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
     seq: Mapped[int] = mapped_column(Integer)
+    __table_args__ = (Index("ix_frames_session_seq", "session_id", "seq"),)
 
 
 class Range(Base):
@@ -122,6 +124,7 @@ class Range(Base):
     range_m: Mapped[float] = mapped_column(Float)
     sigma: Mapped[float | None] = mapped_column(Float, nullable=True)
     seq: Mapped[int] = mapped_column(Integer)
+    __table_args__ = (Index("ix_ranges_session_seq", "session_id", "seq"),)
 
 
 class Estimate(Base):
@@ -157,6 +160,7 @@ class TrajectoryRow(Base):
     nav_phi: Mapped[float] = mapped_column(Float)
     covariance_json: Mapped[str | None] = mapped_column(Text, nullable=True)
     log_seq: Mapped[int] = mapped_column(Integer)
+    __table_args__ = (Index("ix_trajectory_rows_session_seq", "session_id", "log_seq"),)
 
 
 class Checkpoint(Base):

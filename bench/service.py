@@ -301,6 +301,19 @@ def _start(cmd: list[str], env: dict[str, str]) -> subprocess.Popen:
     return subprocess.Popen(cmd, env=env, cwd=ROOT, stdout=subprocess.DEVNULL)
 
 
+def wait_healthy(base: str, procs: list[subprocess.Popen], timeout_s: float = 60.0) -> None:
+    """Until ``GET /healthz`` answers (raises when it does not in time or a process exits)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            httpx.get(base + "/healthz").raise_for_status()
+            return
+        except httpx.HTTPError:
+            if time.monotonic() > deadline or any(p.poll() is not None for p in procs):
+                raise
+            time.sleep(0.2)
+
+
 def _children(pid: int) -> list[int]:
     try:
         text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
@@ -348,15 +361,7 @@ def bench(
             cmd += ["--processes", str(worker_processes)]
             procs.append(_start(cmd, env))
         base = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                httpx.get(base + "/healthz").raise_for_status()
-                break
-            except httpx.HTTPError:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.2)
+        wait_healthy(base, procs)
         time.sleep(1.0)  # let uvicorn's worker processes come up
         states, seeded_in = asyncio.run(prepare(base, n, seed_s))
         load_before = os.getloadavg()[0]

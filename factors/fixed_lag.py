@@ -93,6 +93,8 @@ class FixedLagConfig:
         default_sigma: range sigma, metres, where a row gives none.
         time_tolerance, max_gap: range-to-keyframe association (:func:`associate_ranges`).
         relinearize_threshold: iSAM2's.
+        refresh_s: :meth:`FixedLagFusion.drain_rows` re-reports the window's moved keyframes
+            at most this often (seconds of drive time) between rebuilds.
         extra_iterations: further iSAM2 updates after a batch of keyframes spanning more than
             ``extra_after_s`` seconds (relinearisation steps: a long batch chained from drifting
             VO starts far from the optimum; short batches are relinearised by the next one).
@@ -112,6 +114,7 @@ class FixedLagConfig:
     relinearize_threshold: float = 0.1
     extra_iterations: int = 1
     extra_after_s: float = 5.0
+    refresh_s: float = 5.0
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.lag_s) and self.lag_s > 0.0):
@@ -158,6 +161,8 @@ class FixedLagFusion:
         self.next_kid = 0
         self.smoother = IncrementalSmoother(self._params())
         self._reported: dict[int, np.ndarray] = {}  # kid -> pose last given by drain_rows
+        self._refreshed_t = -np.inf  # drive time of the last full refresh of drain_rows
+        self._refreshed_rebuilds = -1
         self._final: list[tuple[float, np.ndarray]] = []  # rows that left the window
         self._values_at_rebuild: dict[int, np.ndarray] = {}
         self.rebuilds = 0
@@ -492,18 +497,36 @@ class FixedLagFusion:
         """The range scale error ``k`` (0.0 when not estimated)."""
         return float(self._extra_values()[-1]) if self.config.estimate_scale else 0.0
 
-    def drain_rows(self, tolerance_m: float | None = None) -> list[tuple[float, np.ndarray]]:
-        """``(t, world pose (3,))`` of the keyframes whose estimate moved since the last call by
-        more than ``tolerance_m`` (default :data:`ROW_TOLERANCE_M`; heading: that over 10 m) or
-        that are new, and of the keyframes that left the window (their final smoothed pose).
-        In time order. O(window): what a store of the trajectory needs to stay within the
-        tolerance of the smoother's estimate."""
+    def drain_rows(
+        self, tolerance_m: float | None = None, refresh: bool | None = None
+    ) -> list[tuple[float, np.ndarray]]:
+        """``(t, world pose (3,))`` of the keyframes to (re)store, in time order: new keyframes,
+        keyframes that left the window (their final smoothed pose) and, on a refresh, every
+        window keyframe whose estimate moved by more than ``tolerance_m`` (default
+        :data:`ROW_TOLERANCE_M`; heading: that over 10 m) since it was last reported.
+
+        ``refresh=None`` refreshes after each window rebuild and otherwise at most every
+        ``config.refresh_s`` seconds of drive time, so that a store of the trajectory writes
+        O(new keyframes) rows per update and is never staler than that (O(window) work)."""
         tol = ROW_TOLERANCE_M if tolerance_m is None else float(tolerance_m)
         out = list(self._final)
         self._final = []
-        kids = np.array([k.kid for k in self.window])
-        times = np.array([k.t for k in self.window])
-        poses = self._window_array(kids)
+        newest = self.window[-1].t
+        if refresh is None:
+            due = newest - self._refreshed_t >= self.config.refresh_s
+            refresh = due or self.rebuilds != self._refreshed_rebuilds
+        fresh = []  # new keyframes are at the end (a late one makes a rebuild: a refresh)
+        for k in reversed(self.window):
+            if k.kid in self._reported:
+                break
+            fresh.append(k)
+        fresh.reverse()
+        chosen = self.window if refresh else fresh
+        if not chosen:
+            return sorted(out, key=lambda r: r[0])
+        kids = np.array([k.kid for k in chosen])
+        times = np.array([k.t for k in chosen])
+        poses = self._window_array(kids) if refresh else self._poses_of(kids)
         held = np.array([self._reported.get(int(k), (np.nan,) * 3) for k in kids], dtype=float)
         moved = ~(
             (np.hypot(*(poses[:, :2] - held[:, :2]).T) <= tol)
@@ -512,7 +535,14 @@ class FixedLagFusion:
         for i in np.flatnonzero(moved):
             self._reported[int(kids[i])] = poses[i]
             out.append((float(times[i]), poses[i]))
+        if refresh:
+            self._refreshed_t, self._refreshed_rebuilds = newest, self.rebuilds
         return sorted(out, key=lambda r: r[0])
+
+    def _poses_of(self, kids: np.ndarray) -> np.ndarray:
+        """(n, 3) current world poses of a few keyframes (``calculateEstimatePose2`` each)."""
+        isam = self.smoother.isam
+        return np.array([_pose_array(isam.calculateEstimatePose2(pose_key(int(k)))) for k in kids])
 
     def _window_array(self, kids: np.ndarray) -> np.ndarray:
         """(W, 3) current world poses of keyframes ``kids`` (one C++ extraction)."""

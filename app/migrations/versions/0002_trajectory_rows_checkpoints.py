@@ -40,6 +40,11 @@ def upgrade() -> None:
         sa.ForeignKeyConstraint(["session_id"], ["sessions.session_id"], ondelete="CASCADE"),
         sa.PrimaryKeyConstraint("session_id"),
     )
+    # the worker reads a session's log entries after a sequence number (after its checkpoint,
+    # or the entries new since its last pass): without these, a scan of the session's rows
+    for table in ("keyframes", "ranges", "frames"):
+        op.create_index(f"ix_{table}_session_seq", table, ["session_id", "seq"])
+    op.create_index("ix_trajectory_rows_session_seq", "trajectory_rows", ["session_id", "log_seq"])
     # estimates are derived state: drop them (workers re-estimate every session from its log,
     # writing trajectory rows) together with the old whole-trajectory column
     op.execute("DELETE FROM estimates")
@@ -53,5 +58,8 @@ def downgrade() -> None:
         batch_op.add_column(
             sa.Column("trajectory_json", sa.Text(), nullable=False, server_default="{}")
         )
+    op.drop_index("ix_trajectory_rows_session_seq", table_name="trajectory_rows")
+    for table in ("keyframes", "ranges", "frames"):
+        op.drop_index(f"ix_{table}_session_seq", table_name=table)
     op.drop_table("checkpoints")
     op.drop_table("trajectory_rows")

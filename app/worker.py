@@ -237,7 +237,6 @@ class Worker:
                     self._cache.popitem(last=False)
         return out, session_log
 
-
     def _resume(
         self, session_log: storage.SessionLog, checkpoint: tuple[int, str]
     ) -> SessionEstimator | None:

@@ -30,6 +30,7 @@ bench: $(STAMP)
 	$(BIN)/python -m bench.plaza
 	$(BIN)/python -m bench.vo
 	$(BIN)/python -m bench.service
+	$(BIN)/python -m bench.longdrive
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -57,6 +57,20 @@ class Connection:
         self.writer: asyncio.StreamWriter | None = None
 
     async def request(self, method: str, path: str, body: object | None = None) -> tuple[int, dict]:
+        try:
+            return await self._request(method, path, body)
+        except (HttpError, ConnectionError) as exc:
+            if "connection closed" not in str(exc) and not isinstance(exc, ConnectionError):
+                raise
+            # the server closes a keep-alive connection idle for longer than its timeout;
+            # every request the benchmark makes is idempotent, so send it again once
+            self.close()
+            self.writer = None
+            return await self._request(method, path, body)
+
+    async def _request(
+        self, method: str, path: str, body: object | None = None
+    ) -> tuple[int, dict]:
         if self.writer is None:
             self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
         assert self.reader is not None

@@ -525,11 +525,15 @@ def trajectory_page(
     after: float | None = None,
     limit: int | None = None,
     changed_after_seq: int | None = None,
+    world_only: bool = False,
 ) -> list[Any]:
-    """Trajectory rows with ``since <= t <= until``, ``t > after`` (a cursor) and written by an
-    estimate after log entry ``changed_after_seq``, by time, at most ``limit``."""
+    """Trajectory rows with ``since <= t <= until``, ``t > after`` (a cursor), written by an
+    estimate after log entry ``changed_after_seq`` and, with ``world_only``, with a world pose;
+    by time, at most ``limit``."""
     c = _TRAJ.c
     q = select(_TRAJ).where(c.session_id == session_id)
+    if world_only:
+        q = q.where(c.x.is_not(None))
     if changed_after_seq is not None:
         q = q.where(c.log_seq > changed_after_seq)
     if since is not None:

@@ -165,6 +165,7 @@ class FixedLagFusion:
         self._refreshed_rebuilds = -1
         self._final: list[tuple[float, np.ndarray]] = []  # rows that left the window
         self._values_at_rebuild: dict[int, np.ndarray] = {}
+        self._extra_at_rebuild = np.zeros(0)
         self.rebuilds = 0
 
     # ------------------------------------------------------------ set-up
@@ -555,10 +556,6 @@ class FixedLagFusion:
         """``(times (W,), world poses (W, 3))`` of the window's keyframes (O(window))."""
         kids = np.array([k.kid for k in self.window])
         return np.array([k.t for k in self.window]), self._window_array(kids)
-
-    @property
-    def newest_t(self) -> float:
-        return self.window[-1].t
 
     # ------------------------------------------------------------ checkpoints
 

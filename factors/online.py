@@ -115,8 +115,6 @@ class OnlineSession:
         self.set_stations(stations_w, station_sigmas)
         self.n_keyframes = 0
         self.range_counts: dict[str, int] = {}
-        self.last_t: float | None = None
-        self.last_nav: np.ndarray | None = None
         # unresolved phase: everything so far (emptied once resolved)
         self.times = np.empty(0)
         self.poses = np.empty((0, 3))
@@ -160,9 +158,6 @@ class OnlineSession:
         for r in rows:
             self.range_counts[r[1]] = self.range_counts.get(r[1], 0) + 1
         self.n_keyframes += len(keyframes)
-        if keyframes and (self.last_t is None or keyframes[-1][0] > self.last_t):
-            self.last_t = float(keyframes[-1][0])
-            self.last_nav = np.array(keyframes[-1][1:4], dtype=float)
         if self.fusion is not None:
             self._add_resolved(keyframes, rows)
             return
@@ -278,15 +273,12 @@ class OnlineSession:
         self._take_fusion_rows()
 
     def _add_resolved(self, keyframes: Sequence[KeyframeRow], rows: list[tuple[Any, ...]]) -> None:
-        assert self.fusion is not None
-        known = [r for r in rows if r[1] in self.fusion.stations_w]
-        if len(known) < len(rows):
-            self.fusion.ignored["ranges"] += len(rows) - len(known)
+        assert self.fusion is not None  # it counts ranges to stations it does not know as ignored
         self.fusion.add(
             [k[0] for k in keyframes],
             np.array([k[1:4] for k in keyframes], dtype=float).reshape(-1, 3),
             np.array([_sigmas_of(k[4]) for k in keyframes]).reshape(-1, 3),
-            known,
+            rows,
         )
         self._take_fusion_rows()
 
@@ -450,8 +442,6 @@ class OnlineSession:
             "config": asdict(self.config),
             "n_keyframes": self.n_keyframes,
             "range_counts": dict(self.range_counts),
-            "last_t": self.last_t,
-            "last_nav": None if self.last_nav is None else self.last_nav.tolist(),
             "resolved": {
                 "message": res.message,
                 "anchors": [_plain(a) for a in res.anchors],
@@ -480,8 +470,6 @@ class OnlineSession:
         session = cls(stations_w, OnlineConfig(**state["config"]), station_sigmas)
         session.n_keyframes = int(state["n_keyframes"])
         session.range_counts = {str(k): int(v) for k, v in state["range_counts"].items()}
-        session.last_t = state["last_t"]
-        session.last_nav = None if state["last_nav"] is None else np.array(state["last_nav"])
         res, tf = state["resolved"], state["resolved"]["transform"]
         session.resolved = _Resolved(
             message=res["message"],

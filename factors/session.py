@@ -380,7 +380,8 @@ def solve_session(
     starts = _initial_trajectories(
         initialization, initial_poses_w, alignment.transform, t, p, fuse_args, fuse_kwargs
     )
-    fusion = min((fuse(start, *fuse_args, **fuse_kwargs) for start in starts), key=_cost)
+    fits = (fuse(start, *fuse_args, **fuse_kwargs) for start in starts)
+    fusion = min(fits, key=lambda f: f.error)  # the lower robust cost
     transform = alignment.transform
     integrity = check_integrity(
         fusion.range_normalised,
@@ -412,10 +413,6 @@ def solve_session(
         alignment=alignment,
         rejected=rejected,
     )
-
-
-def _cost(fusion: FusionResult) -> float:
-    return float(fusion.error)
 
 
 def _initial_trajectories(
@@ -471,8 +468,7 @@ def chained_trajectory(
         for r, s in zip(association.rows, sigmas, strict=True)
     ]
     rows.sort(key=lambda r: r[0])
-    first = np.flatnonzero(times <= times[0])
-    fl.start(times[first], poses_n[first], np.asarray(start_w)[None], sig_in[first])
+    fl.start(times[:1], poses_n[:1], np.asarray(start_w)[None], sig_in[:1])
     out: dict[float, np.ndarray] = {}
     j, lo = 0, times[0]
     while lo < times[-1]:

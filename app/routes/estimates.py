@@ -130,9 +130,10 @@ PAGE_MAX = 100_000
 TUM_CHUNK = 5_000
 
 
-def _row_pose(row: Any, frame: str) -> list[float] | None:
+def _row_pose(row: Any, frame: str) -> list[float]:
+    """(x, y, phi) of a stored row in W (rows read with ``world_only``) or in N."""
     if frame == "world":
-        return None if row.x is None else [row.x, row.y, row.phi]
+        return [row.x, row.y, row.phi]
     return [row.nav_x, row.nav_y, row.nav_phi]
 
 
@@ -160,8 +161,9 @@ def _rows(
     ``frame`` (world rows exist once the session is resolved)."""
     since, until, changed_after = window
     with db.read() as s:
-        rows = storage.trajectory_page(s, session_id, since, until, after, limit, changed_after)
-    return [r for r in rows if frame == "nav" or r.x is not None]
+        return storage.trajectory_page(
+            s, session_id, since, until, after, limit, changed_after, world_only=frame == "world"
+        )
 
 
 def _tum_stream(
@@ -169,15 +171,9 @@ def _tum_stream(
 ) -> Iterator[str]:
     """The TUM text in chunks, one short read transaction per chunk (keyset pagination)."""
     after: float | None = None
-    while True:
-        with db.read() as s:
-            page = storage.trajectory_page(s, session_id, *window[:2], after, TUM_CHUNK, window[2])
-        if not page:
-            return
+    while page := _rows(db, session_id, frame, window, after, TUM_CHUNK):
         after = page[-1].t
-        yield "".join(
-            tum_line(r.t, *pose) for r in page if (pose := _row_pose(r, frame)) is not None
-        )
+        yield "".join(tum_line(r.t, *_row_pose(r, frame)) for r in page)
         if len(page) < TUM_CHUNK:
             return
 
@@ -234,7 +230,7 @@ def get_trajectory(
         frame=frame,
         status=summary.get("status", "no_fix"),
         times=[r.t for r in page],
-        poses=[p for r in page if (p := _row_pose(r, frame)) is not None],
+        poses=[_row_pose(r, frame) for r in page],
         covariances=covariances
         if frame == "world" and page and all(c is not None for c in covariances)
         else None,

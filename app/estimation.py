@@ -147,6 +147,7 @@ class SessionEstimator:
         self._checkpoint_seen: dict[str, Any] | None = None
         self._pending_checkpoint: tuple[int, dict[str, Any]] | None = None
         self._reset = True  # the first output replaces whatever rows are stored
+        self._stations_seen: Mapping[str, tuple[float, float]] | None = None
 
     @classmethod
     def from_checkpoint(
@@ -191,8 +192,9 @@ class SessionEstimator:
         if self.online is None:
             config = online_config(self.options, self.default_sigma)
             self.online = OnlineSession(stations_w, config, station_sigmas)
-        else:
+        elif stations_w is not self._stations_seen:  # the same map for every entry of a pass
             self.online.set_stations(stations_w, station_sigmas)
+        self._stations_seen = stations_w
         keyframes = list(entry.keyframes)
         frames = sorted(entry.frames, key=lambda f: f[0])
         if frames and self.rig is not None:

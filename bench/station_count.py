@@ -1,0 +1,66 @@
+"""Per-update cost of the service's estimator against the number of stations the tenant has.
+
+The worker hands every log entry the tenant's whole station map (``stations_of``), and the
+estimator copies it (``OnlineSession.set_stations``): O(stations) per entry. This measures that
+cost on the 10 min street-grid drive with the grid's 81 stations plus N unused far-away ones.
+
+    python -m bench.station_count            # N = 0, 1,000, 10,000
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from app.estimation import Entry, SessionEstimator
+from factors import simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(extra: int, drive: simulate.StreetGridDrive) -> tuple[float, float]:
+    """(p50, p99) ms of fold + output over the resolved updates, with ``extra`` stations."""
+    stations = dict(drive.stations_w)
+    stations.update({f"far-{i}": (1e6 + i, 1e6) for i in range(extra)})
+    est = SessionEstimator({}, 0.3)
+    rows = sorted(drive.range_rows)
+    times, j, took = drive.times, 0, []
+    for seq, lo in enumerate(range(int(times[-1]) + 1), start=1):
+        sel = np.flatnonzero((times >= lo) & (times < lo + 1))
+        batch = []
+        while j < len(rows) and rows[j][0] < lo + 1:
+            batch.append((*rows[j], None))
+            j += 1
+        kfs = [(float(times[i]), *map(float, drive.vo_n[i]), None) for i in sel]
+        started = time.perf_counter()
+        est.fold(Entry(seq, kfs, batch), stations, {})
+        out = est.output()
+        if out.status == "resolved":
+            took.append(1000.0 * (time.perf_counter() - started))
+    return float(np.percentile(took, 50)), float(np.percentile(took, 99))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--extra", type=int, nargs="+", default=[0, 1000, 10000])
+    parser.add_argument("--output", default=str(ROOT / "bench" / "results" / "station_count.md"))
+    args = parser.parse_args()
+    drive = simulate.street_grid_drive(600.0, 0)
+    lines = [
+        "# Per-update cost against the tenant's station count\n\n",
+        "Command: `python -m bench.station_count` (10 min street-grid drive, 2 Hz, fold + "
+        "output per 1 s entry once resolved; the grid's 81 stations plus unused ones).\n\n",
+        "| stations in the tenant | p50 ms | p99 ms |\n|---:|---:|---:|\n",
+    ]
+    for extra in args.extra:
+        p50, p99 = run(extra, drive)
+        lines.append(f"| {81 + extra} | {p50:.2f} | {p99:.1f} |\n")
+        print(lines[-1], end="", flush=True)
+    Path(args.output).write_text("".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -91,10 +91,13 @@ def frame_row(f: Any) -> FrameRow:
     return (f.t, f.kind, f.features_json, f.left_image, f.right_image)
 
 
-def stations_of(log: SessionLog) -> tuple[dict[str, tuple[float, float]], dict[str, float]]:
-    """Station world coordinates (m, W) and configured range sigmas (m) of the log's tenant."""
-    xy = {sid: (float(s.x), float(s.y)) for sid, s in sorted(log.stations.items())}
-    sig = {sid: float(s.range_sigma) for sid, s in log.stations.items() if s.range_sigma}
+def stations_of(
+    stations: Mapping[str, Any],
+) -> tuple[dict[str, tuple[float, float]], dict[str, float]]:
+    """Station world coordinates (m, W) and configured range sigmas (m) from station records
+    (``SessionLog.stations``)."""
+    xy = {sid: (float(s.x), float(s.y)) for sid, s in sorted(stations.items())}
+    sig = {sid: float(s.range_sigma) for sid, s in stations.items() if s.range_sigma}
     return xy, sig
 
 
@@ -114,7 +117,7 @@ def online_config(options: Mapping[str, Any], default_sigma: float) -> OnlineCon
 def estimate_log(log: SessionLog, default_sigma: float = 1.0) -> EstimateOutput:
     """Rebuild a session's estimate from its whole log, from scratch. Deterministic."""
     estimator = SessionEstimator(log.options, default_sigma, log.rig)
-    stations, sigmas = stations_of(log)
+    stations, sigmas = stations_of(log.stations)
     entries = entries_of(log)
     for entry in entries:
         estimator.fold(entry, stations, sigmas, lambda seq: [e for e in entries if e.seq <= seq])

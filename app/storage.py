@@ -411,18 +411,54 @@ def _log_rows(table: Any) -> Any:
 
 
 # prebuilt: the worker reads every dirty session's new entries at every pass
-_STATION_TABLE = m.Station.__table__
+_STATION_TABLE = cast(Table, m.Station.__table__)
 _TENANT_STATIONS = select(_STATION_TABLE).where(_STATION_TABLE.c.tenant == bindparam("tenant"))
 _LOG_ROWS = {model: _log_rows(model.__table__) for model in (m.Keyframe, m.Frame, m.Range)}
 
 
-def load_log(
-    db: OrmSession, session_id: str, upto_seq: int | None = None, after_seq: int = 0
-) -> SessionLog:
-    """The log entries ``after_seq < seq <= upto_seq`` (default: all) of a session."""
-    session = db.get(m.Session, session_id)
-    if session is None:
+_LOG_HEAD = select(
+    _SESSIONS.c.tenant,
+    _SESSIONS.c.log_seq,
+    _SESSIONS.c.estimated_seq,
+    _SESSIONS.c.options_json,
+    _SESSIONS.c.rig_json,
+).where(_SESSIONS.c.session_id == bindparam("sid"))
+_STATION_VERSION = select(
+    func.count(), func.max(_STATION_TABLE.c.updated_at), func.sum(_STATION_TABLE.c.updated_at)
+).where(_STATION_TABLE.c.tenant == bindparam("tenant"))
+
+
+def log_head(db: OrmSession, session_id: str) -> Any:
+    """``(tenant, log_seq, estimated_seq, options_json, rig_json)`` of a session, any tenant
+    (the workers' read; one prebuilt query)."""
+    head = db.connection().execute(_LOG_HEAD, {"sid": session_id}).first()
+    if head is None:
         raise not_found(f"session {session_id!r}")
+    return head
+
+
+def station_version(db: OrmSession, tenant: str) -> tuple[Any, ...]:
+    """A value that changes whenever the tenant's station table does (stations are put, never
+    edited otherwise: each put sets ``updated_at``), so readers can cache the map."""
+    return tuple(db.connection().execute(_STATION_VERSION, {"tenant": tenant}).one())
+
+
+def tenant_stations(db: OrmSession, tenant: str) -> dict[str, Any]:
+    """Station id -> record with the stations table's columns, for one tenant."""
+    rows = db.connection().execute(_TENANT_STATIONS, {"tenant": tenant}).mappings()
+    return {r.station_id: SimpleNamespace(**r) for r in rows}
+
+
+def load_log(
+    db: OrmSession,
+    session_id: str,
+    upto_seq: int | None = None,
+    after_seq: int = 0,
+    with_stations: bool = True,
+) -> SessionLog:
+    """The log entries ``after_seq < seq <= upto_seq`` (default: all) of a session, and (unless
+    not ``with_stations``: then ``stations`` is empty) its tenant's stations."""
+    session = log_head(db, session_id)
     seq = session.log_seq if upto_seq is None else min(upto_seq, session.log_seq)
 
     conn = db.connection()
@@ -442,10 +478,7 @@ def load_log(
         keyframes=rows(m.Keyframe),
         frames=rows(m.Frame),
         ranges=rows(m.Range),
-        stations={
-            r.station_id: SimpleNamespace(**r)
-            for r in conn.execute(_TENANT_STATIONS, {"tenant": session.tenant}).mappings()
-        },
+        stations=tenant_stations(db, session.tenant) if with_stations else {},
     )
 
 
@@ -559,7 +592,7 @@ class PoseRow:
     summary_json: str | None
 
 
-_ESTIMATES = m.Estimate.__table__
+_ESTIMATES = cast(Table, m.Estimate.__table__)
 _LATEST_POSE = (
     select(
         _SESSIONS.c.session_id,
@@ -582,6 +615,17 @@ def latest_pose_row(db: OrmSession, tenant: str, vehicle_id: str) -> PoseRow | N
     return PoseRow(*row) if row is not None else None
 
 
+_ESTIMATE_SEQ = select(_ESTIMATES.c.log_seq).where(_ESTIMATES.c.session_id == bindparam("sid"))
+_INSERT_ESTIMATE = insert(_ESTIMATES)
+_ESTIMATE_COLUMNS = ("log_seq", "computed_at", "solve_ms", "status", "summary_json")
+_UPDATE_ESTIMATE = (
+    update(_ESTIMATES)
+    .where(_ESTIMATES.c.session_id == bindparam("sid"))
+    .values({c: bindparam(f"v_{c}") for c in _ESTIMATE_COLUMNS})
+)
+_MARK_ESTIMATED = _ADVANCE.values(estimated_seq=bindparam("est"), dirty_since=bindparam("dirty"))
+
+
 def store_estimate(
     db: OrmSession,
     session_id: str,
@@ -593,17 +637,13 @@ def store_estimate(
     """Store an estimate summary unless a newer one is already stored. Returns whether it was
     stored. ``summary`` is a JSON-able dict or its JSON text (serialise before taking the write
     lock). Its trajectory rows and checkpoint go in with :func:`store_rows` and
-    :func:`store_checkpoint` in the same transaction."""
-    head = db.execute(
-        select(m.Session.log_seq, m.Session.estimated_seq)
-        .where(m.Session.session_id == session_id)
-        .with_for_update()
-    ).first()
+    :func:`store_checkpoint` in the same transaction. Prebuilt Core statements: the worker
+    runs this for every session of a pass under the write lock."""
+    conn = db.connection()
+    head = conn.execute(_HEAD, {"sid": session_id}).first()
     if head is None:
         return False
-    current = db.execute(
-        select(m.Estimate.log_seq).where(m.Estimate.session_id == session_id)
-    ).scalar_one_or_none()
+    current = conn.execute(_ESTIMATE_SEQ, {"sid": session_id}).scalar_one_or_none()
     if current is not None and current > log_seq:
         return False
     now = time.time()
@@ -615,21 +655,13 @@ def store_estimate(
         "summary_json": summary if isinstance(summary, str) else json.dumps(summary),
     }
     if current is None:
-        db.execute(insert(m.Estimate).values(session_id=session_id, **values))
+        conn.execute(_INSERT_ESTIMATE, {"session_id": session_id, **values})
     else:
-        db.execute(
-            update(m.Estimate)
-            .where(m.Estimate.session_id == session_id)
-            .values(**values)
-            .execution_options(synchronize_session=False)
-        )
+        params = {f"v_{c}": v for c, v in values.items()}
+        conn.execute(_UPDATE_ESTIMATE, {"sid": session_id, **params})
     estimated = max(head.estimated_seq, log_seq)
-    db.execute(
-        update(m.Session)
-        .where(m.Session.session_id == session_id)
-        .values(estimated_seq=estimated, dirty_since=None if estimated >= head.log_seq else now)
-        .execution_options(synchronize_session=False)
-    )
+    dirty = None if estimated >= head.log_seq else now
+    conn.execute(_MARK_ESTIMATED, {"sid": session_id, "est": estimated, "dirty": dirty})
     return True
 
 

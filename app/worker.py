@@ -40,6 +40,7 @@ from app.estimation import (
 from app.settings import Settings
 
 log = logging.getLogger("singlelink.worker")
+StationMap = tuple[dict[str, tuple[float, float]], dict[str, float]]
 PASS_SESSIONS = 64  # sessions leased per pass
 STORE_EVERY_S = 0.2  # store the estimates solved so far at least this often within a pass
 
@@ -71,6 +72,8 @@ class Worker:
         # session id -> its estimator, so that a pass folds only the new log entries
         self._cache: OrderedDict[str, SessionEstimator] = OrderedDict()
         self._cache_lock = threading.Lock()
+        # tenant -> (station table version, its map)
+        self._station_maps: dict[str, tuple[tuple[Any, ...], StationMap]] = {}
 
     def owner(self, index: int) -> str:
         return f"{self._prefix}:{index}"
@@ -193,7 +196,8 @@ class Worker:
         with self._cache_lock:
             estimator = self._cache.pop(session_id, None)
         with self.db.read() as s:
-            head = storage.session_by_id(s, session_id)
+            head = storage.log_head(s, session_id)
+            stations, sigmas = self._stations(s, head.tenant)
             if estimator is not None and estimator.applied_seq > head.estimated_seq:
                 estimator = None  # the stored estimate was reset (rebuild) or not stored
             checkpoint = None
@@ -204,15 +208,14 @@ class Worker:
                 after = checkpoint[0]
             else:
                 checkpoint = None
-            session_log = storage.load_log(s, session_id, after_seq=after)
+            session_log = storage.load_log(s, session_id, after_seq=after, with_stations=False)
         started = time.perf_counter()
         if checkpoint is not None:
-            estimator = self._resume(session_log, checkpoint)
+            estimator = self._resume(session_log, checkpoint, stations, sigmas)
             if estimator is None:  # unusable checkpoint: the whole log
                 with self.db.read() as s:
-                    session_log = storage.load_log(s, session_id)
+                    session_log = storage.load_log(s, session_id, with_stations=False)
         try:
-            stations, sigmas = stations_of(session_log)
             if estimator is None:
                 estimator = SessionEstimator(
                     session_log.options, self.settings.default_range_sigma, session_log.rig
@@ -220,7 +223,8 @@ class Worker:
 
             def entries_upto(seq: int) -> list[Entry]:
                 with self.db.read() as s:
-                    return entries_of(storage.load_log(s, session_id, upto_seq=seq))
+                    log = storage.load_log(s, session_id, upto_seq=seq, with_stations=False)
+                    return entries_of(log)
 
             for entry in entries_of(session_log):
                 estimator.fold(entry, stations, sigmas, entries_upto)
@@ -237,12 +241,29 @@ class Worker:
                     self._cache.popitem(last=False)
         return out, session_log
 
+    def _stations(self, s: Any, tenant: str) -> StationMap:
+        """The tenant's station coordinates and sigmas (:func:`stations_of`), read again only
+        when the station table changed: the same objects pass after pass, so an estimator
+        does not re-copy the map (O(stations)) for every session."""
+        version = storage.station_version(s, tenant)
+        with self._cache_lock:
+            cached = self._station_maps.get(tenant)
+        if cached is not None and cached[0] == version:
+            return cached[1]
+        maps = stations_of(storage.tenant_stations(s, tenant))
+        with self._cache_lock:
+            self._station_maps[tenant] = (version, maps)
+        return maps
+
     def _resume(
-        self, session_log: storage.SessionLog, checkpoint: tuple[int, str]
+        self,
+        session_log: storage.SessionLog,
+        checkpoint: tuple[int, str],
+        stations: dict[str, tuple[float, float]],
+        sigmas: dict[str, float],
     ) -> SessionEstimator | None:
         """An estimator from the stored checkpoint, or None (logged) when it cannot be read (a
         checkpoint of another version, or damaged): then the session is refolded from its log."""
-        stations, sigmas = stations_of(session_log)
         try:
             return SessionEstimator.from_checkpoint(
                 session_log.options,

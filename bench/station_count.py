@@ -1,8 +1,10 @@
 """Per-update cost of the service's estimator against the number of stations the tenant has.
 
-The worker hands every log entry the tenant's whole station map (``stations_of``), and the
-estimator copies it (``OnlineSession.set_stations``): O(stations) per entry. This measures that
-cost on the 10 min street-grid drive with the grid's 81 stations plus N unused far-away ones.
+The worker hands every log entry the tenant's station map (``stations_of``); the estimator
+copies it (``OnlineSession.set_stations``, O(stations)) only when it is a new map object, and the
+worker re-reads the map only when the tenant's station table changed. This measures the
+estimator's per-entry cost on the 10 min street-grid drive with the grid's 81 stations plus N
+unused far-away ones.
 
     python -m bench.station_count            # N = 0, 1,000, 10,000
 """

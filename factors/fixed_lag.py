@@ -24,6 +24,7 @@ is at known W coordinates. Units: metres, radians, seconds.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Hashable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -64,6 +65,7 @@ class _Keyframe:
     sigmas: np.ndarray
     odometry: gtsam.NonlinearFactor | None = None
     odometry_from: int = -1
+    motion: np.ndarray | None = None  # body-frame VO motion from ``odometry_from`` (3,)
 
 
 @dataclass
@@ -287,13 +289,13 @@ class FixedLagFusion:
     def _odometry(self, a: _Keyframe, b: _Keyframe) -> np.ndarray:
         """Body-frame VO motion a -> b (3,); makes (or reuses) ``b``'s VO factor from ``a``
         with the client's sigmas, else the VO model's."""
-        motion = relative_motions(np.vstack([a.nav, b.nav]))[0]
-        if b.odometry is None or b.odometry_from != a.kid:
+        if b.odometry is None or b.motion is None or b.odometry_from != a.kid:
+            motion = relative_motions(np.vstack([a.nav, b.nav]))[0]
             model = vo_sigmas(motion, self.config.vo_fraction)
             sig = np.where(np.isfinite(b.sigmas), b.sigmas, model)
-            b.odometry = odometry_factor(pose_key(a.kid), pose_key(b.kid), motion, sig)
-            b.odometry_from = a.kid
-        return motion
+            b.odometry = odometry_factor(pose_key(a.kid), pose_key(b.kid), motion, sig, native=True)
+            b.odometry_from, b.motion = a.kid, motion
+        return b.motion
 
     def _attach(self, rows: list[RangeRow], reassociate: bool = False) -> list[_Range]:
         """Associate the ranges that have a keyframe after them to the window's keyframes
@@ -623,7 +625,7 @@ def _pose_array(p: gtsam.Pose2) -> np.ndarray:
 
 
 def _nan_float(x: float) -> float | None:
-    return None if not np.isfinite(x) else float(x)
+    return float(x) if math.isfinite(x) else None
 
 
 def _from_nan(x: float | None) -> float:
@@ -631,7 +633,7 @@ def _from_nan(x: float | None) -> float:
 
 
 def _nan_list(a: np.ndarray) -> list[float | None]:
-    return [_nan_float(float(v)) for v in a]
+    return [v if math.isfinite(v) else None for v in a.tolist()]
 
 
 def _from_nan_list(a: Sequence[float | None]) -> np.ndarray:

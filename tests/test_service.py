@@ -168,6 +168,26 @@ def test_partial_log_is_ambiguous_with_one_station(client, drive) -> None:
     assert client.get(f"/v1/sessions/{sid}/trajectory").json()["poses"] == []
 
 
+def test_station_put_after_a_pass_is_used_by_the_next(client, drive) -> None:
+    """The worker keeps each tenant's station map between passes; a put must reach it."""
+    client.put("/v1/stations/A", json=dict(zip("xy", drive.stations_w["A"], strict=True)))
+    sid = client.post("/v1/vehicles/car/sessions", json={}).json()["session_id"]
+    t_first_b = min(t for t, s, _ in drive.range_rows if s == "B")
+    batches = list(replay.batches(drive.times, drive.vo_n, _rows(drive)))
+    early = [b for b in batches if b.t_last < t_first_b]
+    for b in early:
+        assert client.post(f"/v1/sessions/{sid}/{b.path}", json=b.body).status_code == 202
+    assert client.app.state.worker.drain() == 1
+    assert client.get("/v1/vehicles/car/pose").json()["status"] == "ambiguous"
+    client.put("/v1/stations/B", json=dict(zip("xy", drive.stations_w["B"], strict=True)))
+    for b in batches[len(early) :]:
+        assert client.post(f"/v1/sessions/{sid}/{b.path}", json=b.body).status_code == 202
+    assert client.app.state.worker.drain() == 1
+    pose = client.get("/v1/vehicles/car/pose").json()
+    assert pose["status"] == "resolved"
+    assert np.hypot(*(np.asarray(pose["pose"][:2]) - drive.truth_w[-1, :2])) < 1.0
+
+
 def test_restart_on_the_same_sqlite_file_and_rebuild(make_client, tmp_path, drive) -> None:
     first = make_client()
     sid, seq = _upload(first, drive)

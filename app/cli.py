@@ -111,17 +111,40 @@ def _cmd_worker(args: argparse.Namespace) -> int:
     return 0
 
 
+RESTARTS_PER_MINUTE = 5  # a shard's process dying faster than this stops the supervisor
+
+
 def _run_worker_processes(count: int, threads: int) -> int:
-    """One worker process per shard (each migrates; migrations are safe to run at once); stop
-    them all on Ctrl-C or SIGTERM, or when one exits."""
+    """One worker process per shard (each migrates; migrations are safe to run at once). A
+    process that dies is restarted (the other shards take its sessions over meanwhile); one
+    that keeps dying, or Ctrl-C / SIGTERM, stops them all."""
     cmd = [sys.executable, "-m", "app.cli", "worker", "--threads", str(threads)]
-    procs = [subprocess.Popen(cmd + ["--shard", f"{i}/{count}"]) for i in range(count)]
+
+    def spawn(i: int) -> subprocess.Popen:
+        return subprocess.Popen(cmd + ["--shard", f"{i}/{count}"])
+
+    procs = [spawn(i) for i in range(count)]
+    deaths: list[list[float]] = [[] for _ in range(count)]
     code = 0
     try:
-        while all(p.poll() is None for p in procs):
+        while True:
             time.sleep(0.5)
-        code = next(p.returncode for p in procs if p.returncode is not None) or 1
-        print("a worker process exited; stopping the others", file=sys.stderr, flush=True)
+            for i, p in enumerate(procs):
+                if p.poll() is None:
+                    continue
+                now = time.monotonic()
+                deaths[i] = [d for d in deaths[i] if now - d < 60.0] + [now]
+                if len(deaths[i]) > RESTARTS_PER_MINUTE:
+                    raise _GiveUp(p.returncode or 1)
+                print(
+                    f"worker shard {i}/{count} exited ({p.returncode}); restarting",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                procs[i] = spawn(i)
+    except _GiveUp as stop:
+        code = stop.code
+        print("a worker process keeps exiting; stopping the others", file=sys.stderr, flush=True)
     except KeyboardInterrupt:
         pass
     for p in procs:
@@ -130,6 +153,12 @@ def _run_worker_processes(count: int, threads: int) -> int:
     for p in procs:
         p.wait(60)
     return code
+
+
+class _GiveUp(Exception):
+    def __init__(self, code: int) -> None:
+        super().__init__(code)
+        self.code = code
 
 
 def _cmd_rebuild(args: argparse.Namespace) -> int:

@@ -9,9 +9,11 @@ from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy import exc as sa_exc
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 PROBLEM_JSON = "application/problem+json"
+RETRY_AFTER_S = 2  # what a 503 asks the client to wait, seconds
 log = logging.getLogger("singlelink.app")
 
 _TITLES = {
@@ -24,6 +26,7 @@ _TITLES = {
     415: "Unsupported media type",
     422: "Unprocessable content",
     500: "Internal server error",
+    503: "Service unavailable",
 }
 _SLUGS = {
     400: "bad-request",
@@ -35,6 +38,7 @@ _SLUGS = {
     415: "unsupported-media-type",
     422: "validation",
     500: "internal",
+    503: "unavailable",
 }
 
 
@@ -107,6 +111,25 @@ def install_handlers(app: FastAPI) -> None:
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         return problem_response(
             request, exc.status_code, str(exc.detail), headers=getattr(exc, "headers", None)
+        )
+
+    @app.exception_handler(sa_exc.IntegrityError)
+    async def _conflict(request: Request, exc: sa_exc.IntegrityError) -> JSONResponse:
+        log.warning("conflicting write on %s: %s", request.url.path, exc.orig)
+        return problem_response(
+            request, 409, "a concurrent request changed the same object; nothing was stored, retry"
+        )
+
+    @app.exception_handler(sa_exc.OperationalError)
+    @app.exception_handler(sa_exc.InterfaceError)
+    @app.exception_handler(sa_exc.TimeoutError)
+    async def _unavailable(request: Request, exc: Exception) -> JSONResponse:
+        log.warning("database unavailable on %s: %s", request.url.path, exc)
+        return problem_response(
+            request,
+            503,
+            "the database is unavailable; nothing was stored, retry",
+            headers={"Retry-After": str(RETRY_AFTER_S)},
         )
 
     @app.exception_handler(Exception)

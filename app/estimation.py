@@ -28,6 +28,7 @@ from app.vo_adapter import FrameRow, VoStream
 from factors import KeyframeRow, OnlineConfig, OnlineSession, RangeInput, TrajectoryRow
 
 CHECKPOINT_FORMAT = 1  # of the service's checkpoint wrapper around OnlineSession's
+MAX_LISTED = 20  # quarantined log entries listed in an estimate (all are counted)
 
 
 @dataclass(frozen=True)
@@ -75,7 +76,7 @@ def entries_of(log: SessionLog) -> list[Entry]:
     """The log's keyframes and ranges grouped into entries by sequence number, in order."""
     by_seq: dict[int, Entry] = {}
     for k in log.keyframes:
-        cov = json.loads(k.covariance_json) if k.covariance_json else None
+        cov = _covariance(k.covariance_json)
         by_seq.setdefault(k.seq, Entry(k.seq)).keyframes.append((k.t, k.x, k.y, k.phi, cov))
     for r in log.ranges:
         by_seq.setdefault(r.seq, Entry(r.seq)).ranges.append(
@@ -84,6 +85,17 @@ def entries_of(log: SessionLog) -> list[Entry]:
     for f in log.frames:
         by_seq.setdefault(f.seq, Entry(f.seq)).frames.append(frame_row(f))
     return [by_seq[s] for s in sorted(by_seq)]
+
+
+def _covariance(text: str | None) -> Any:
+    """A stored keyframe covariance; text that is not JSON (a damaged row) is passed on as is,
+    for the estimator to set the keyframe aside with a reason."""
+    if not text:
+        return None
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
 
 
 def frame_row(f: Any) -> FrameRow:
@@ -116,13 +128,46 @@ def online_config(options: Mapping[str, Any], default_sigma: float) -> OnlineCon
 
 def estimate_log(log: SessionLog, default_sigma: float = 1.0) -> EstimateOutput:
     """Rebuild a session's estimate from its whole log, from scratch. Deterministic."""
-    estimator = SessionEstimator(log.options, default_sigma, log.rig)
     stations, sigmas = stations_of(log.stations)
     entries = entries_of(log)
-    for entry in entries:
-        estimator.fold(entry, stations, sigmas, lambda seq: [e for e in entries if e.seq <= seq])
+
+    def fresh() -> SessionEstimator:
+        return SessionEstimator(log.options, default_sigma, log.rig)
+
+    estimator = fold_entries(
+        fresh(), entries, stations, sigmas, lambda seq: [e for e in entries if e.seq <= seq], fresh
+    )
     estimator.applied_seq = log.log_seq
     return estimator.output()
+
+
+def fold_entries(
+    estimator: SessionEstimator,
+    entries: list[Entry],
+    stations_w: Mapping[str, tuple[float, float]],
+    station_sigmas: Mapping[str, float],
+    entries_upto: Callable[[int], list[Entry]],
+    fresh: Callable[[], SessionEstimator],
+) -> SessionEstimator:
+    """Fold ``entries`` (in ``seq`` order) into ``estimator`` and return it, or the estimator
+    that replaces it: a log entry whose fold raises is quarantined (the session goes on without
+    it, and its estimate says so). A failed fold may have changed the estimator's state, so it
+    is replaced by ``fresh()`` folded with every entry up to that one except the quarantined;
+    the outcome depends only on the log, as every estimate must."""
+    pending = list(entries)
+    while pending:
+        entry = pending.pop(0)
+        if entry.seq in estimator.quarantined:
+            continue
+        try:
+            estimator.fold(entry, stations_w, station_sigmas, entries_upto)
+        except Exception as exc:  # noqa: BLE001 - any failure of one entry is quarantined
+            quarantined = {**estimator.quarantined, entry.seq: f"{type(exc).__name__}: {exc}"}
+            estimator = fresh()
+            estimator.quarantined = quarantined
+            earlier = [e for e in entries_upto(entry.seq) if e.seq not in quarantined]
+            pending = earlier + pending
+    return estimator
 
 
 class SessionEstimator:
@@ -150,6 +195,7 @@ class SessionEstimator:
         self._checkpoint_seen: dict[str, Any] | None = None
         self._pending_checkpoint: tuple[int, dict[str, Any]] | None = None
         self._reset = True  # the first output replaces whatever rows are stored
+        self.quarantined: dict[int, str] = {}  # log entry -> why its fold failed
         self._stations_seen: Mapping[str, tuple[float, float]] | None = None
 
     @classmethod
@@ -174,6 +220,7 @@ class SessionEstimator:
             state["session"], stations_w, station_sigmas
         )
         estimator.applied_seq = int(seq)
+        estimator.quarantined = {int(k): str(v) for k, v in state.get("quarantined", {}).items()}
         estimator._checkpoint_seen = estimator.online.checkpoint()
         estimator._reset = False
         return estimator
@@ -232,7 +279,11 @@ class SessionEstimator:
         state = self.online.checkpoint()
         if state is not None and state is not self._checkpoint_seen and self.rig is None:
             self._checkpoint_seen = state
-            wrapped = {"format": CHECKPOINT_FORMAT, "session": state}
+            wrapped = {
+                "format": CHECKPOINT_FORMAT,
+                "session": state,
+                "quarantined": {str(k): v for k, v in self.quarantined.items()},
+            }
             self._pending_checkpoint = (self.applied_seq, wrapped)
 
     # ------------------------------------------------------------ output
@@ -241,9 +292,10 @@ class SessionEstimator:
         """The estimate after the entries folded so far, and the trajectory rows and checkpoint
         that changed since the last output."""
         if self.online is None:
-            summary = _empty_summary("no log entries yet")
+            why = "no usable log entries yet" if self.quarantined else "no log entries yet"
+            summary = self._with_quarantine(_empty_summary(why))
             return EstimateOutput("no_fix", summary, [], None, reset=self._reset)
-        summary = clean(self.online.summary())
+        summary = self._with_quarantine(clean(self.online.summary()))
         summary["front_end"] = (
             None
             if self.vo is None
@@ -259,6 +311,14 @@ class SessionEstimator:
         )
         self._pending_checkpoint, self._reset = None, False
         return out
+
+    def _with_quarantine(self, summary: dict[str, Any]) -> dict[str, Any]:
+        summary["quarantined_entries"] = [
+            {"log_seq": seq, "reason": why}
+            for seq, why in sorted(self.quarantined.items())[:MAX_LISTED]
+        ]
+        summary["quarantined_count"] = len(self.quarantined)
+        return summary
 
 
 def _empty_summary(message: str) -> dict[str, Any]:

@@ -44,7 +44,7 @@ class Vehicle(Base):
 
 class Session(Base):
     __tablename__ = "sessions"
-    session_id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    session_id: Mapped[str] = mapped_column(String(128), primary_key=True)
     tenant: Mapped[str] = mapped_column(String(64))
     vehicle_id: Mapped[str] = mapped_column(String(128))
     created_at: Mapped[float] = mapped_column(Float)
@@ -56,7 +56,7 @@ class Session(Base):
     last_batch_at: Mapped[float | None] = mapped_column(Float, nullable=True)
     estimated_seq: Mapped[int] = mapped_column(Integer, default=0)
     dirty_since: Mapped[float | None] = mapped_column(Float, nullable=True)
-    lease_owner: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    lease_owner: Mapped[str | None] = mapped_column(String(128), nullable=True)
     lease_until: Mapped[float | None] = mapped_column(Float, nullable=True)
     __table_args__ = (
         Index("ix_sessions_vehicle", "tenant", "vehicle_id", "created_at"),
@@ -174,3 +174,14 @@ class Checkpoint(Base):
     log_seq: Mapped[int] = mapped_column(Integer)
     created_at: Mapped[float] = mapped_column(Float)
     state_json: Mapped[str] = mapped_column(Text)
+
+
+class WorkerBeat(Base):
+    """A running worker process (``owner``: its lease-owner prefix) and its shard, with the time
+    of its last heartbeat. A shard whose worker has not beaten recently is taken over."""
+
+    __tablename__ = "worker_beats"
+    owner: Mapped[str] = mapped_column(String(128), primary_key=True)
+    shard_index: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    shard_count: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    beat_at: Mapped[float] = mapped_column(Float)

@@ -9,14 +9,40 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
+from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag
+
+from factors import bounds as b
 
 ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._:\-]*$"
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+# physical bounds (factors.bounds): a finite but absurd value would swamp an estimate
+Coordinate = Annotated[
+    float, Field(allow_inf_nan=False, ge=-b.MAX_COORDINATE_M, le=b.MAX_COORDINATE_M)
+]
+Heading = Annotated[float, Field(allow_inf_nan=False, ge=-b.MAX_HEADING_RAD, le=b.MAX_HEADING_RAD)]
+Time = Annotated[float, Field(allow_inf_nan=False, ge=-b.MAX_TIME_S, le=b.MAX_TIME_S)]
+RangeM = Annotated[float, Field(allow_inf_nan=False, ge=0.0, le=b.MAX_RANGE_M)]
+SigmaM = Annotated[float, Field(allow_inf_nan=False, ge=b.MIN_SIGMA_M, le=b.MAX_SIGMA_M)]
+Pixel = Annotated[float, Field(allow_inf_nan=False, ge=-1.0e6, le=1.0e6)]
 Identifier = Annotated[str, Field(min_length=1, max_length=128, pattern=ID_PATTERN)]
+
+
+def _check_covariance(value: list[list[float]]) -> list[list[float]]:
+    problem = b.covariance_problem(value)
+    if problem is not None:
+        raise ValueError(problem)
+    return value
+
+
 Matrix3 = Annotated[
-    list[Annotated[list[Finite], Field(min_length=3, max_length=3)]],
+    list[
+        Annotated[
+            list[Annotated[float, Field(ge=-3 * b.MAX_VARIANCE, le=3 * b.MAX_VARIANCE)]],
+            Field(min_length=3, max_length=3),
+        ]
+    ],
     Field(min_length=3, max_length=3),
+    AfterValidator(_check_covariance),
 ]
 Status = Literal["resolved", "ambiguous", "no_fix"]
 
@@ -29,13 +55,16 @@ class _Body(BaseModel):
 
 
 class StationIn(_Body):
-    x: Finite = Field(description="Station x in W, metres.")
-    y: Finite = Field(description="Station y in W, metres.")
+    x: Coordinate = Field(description="Station x in W, metres (|x| <= 1e7).")
+    y: Coordinate = Field(description="Station y in W, metres (|y| <= 1e7).")
     coverage_radius: Finite | None = Field(
-        default=None, gt=0, description="Radius within which the station is heard, metres."
+        default=None,
+        gt=0,
+        le=b.MAX_RANGE_M,
+        description="Radius within which the station is heard, metres (<= 1e6).",
     )
-    range_sigma: Finite | None = Field(
-        default=None, gt=0, description="Standard deviation of its ranges, metres."
+    range_sigma: SigmaM | None = Field(
+        default=None, description="Standard deviation of its ranges, metres (1e-3 to 1e4)."
     )
 
 
@@ -64,18 +93,24 @@ class VehicleList(BaseModel):
 class StereoRigIn(_Body):
     """A rectified stereo rig (pinhole, pixels); the right camera sits at [baseline, 0, 0] in C."""
 
-    fx: Finite = Field(gt=0, description="Focal length along u, pixels.")
-    fy: Finite = Field(gt=0, description="Focal length along v, pixels.")
-    cx: Finite = Field(description="Principal point u, pixels.")
-    cy: Finite = Field(description="Principal point v, pixels.")
-    baseline: Finite = Field(gt=0, description="Stereo baseline, metres.")
-    width: int = Field(gt=0, description="Image width, pixels.")
-    height: int = Field(gt=0, description="Image height, pixels.")
+    fx: Finite = Field(gt=0, le=1e5, description="Focal length along u, pixels.")
+    fy: Finite = Field(gt=0, le=1e5, description="Focal length along v, pixels.")
+    cx: Pixel = Field(description="Principal point u, pixels.")
+    cy: Pixel = Field(description="Principal point v, pixels.")
+    baseline: Finite = Field(gt=0, le=100.0, description="Stereo baseline, metres.")
+    width: int = Field(gt=0, le=16384, description="Image width, pixels.")
+    height: int = Field(gt=0, le=16384, description="Image height, pixels.")
     camera_height: Finite | None = Field(
-        default=None, gt=0, description="Height of the left camera above the ground, metres."
+        default=None,
+        gt=0,
+        le=100.0,
+        description="Height of the left camera above the ground, metres.",
     )
     pitch: Finite | None = Field(
-        default=None, description="Camera pitch, radians (positive: tilted down)."
+        default=None,
+        ge=-1.5708,
+        le=1.5708,
+        description="Camera pitch, radians (positive: tilted down).",
     )
 
 
@@ -106,8 +141,8 @@ class SessionCreate(_Body):
     session_id: Identifier | None = Field(
         default=None, description="Client-chosen id (idempotent create); generated when absent."
     )
-    t_start: Finite | None = Field(default=None, description="Earliest accepted time, s.")
-    t_end: Finite | None = Field(default=None, description="Latest accepted time, s.")
+    t_start: Time | None = Field(default=None, description="Earliest accepted time, s.")
+    t_end: Time | None = Field(default=None, description="Latest accepted time, s.")
     rig: StereoRigIn | None = Field(
         default=None, description="Stereo rig; needed for feature and image keyframes."
     )
@@ -134,14 +169,17 @@ class SessionList(BaseModel):
 
 
 class PoseKeyframe(_Body):
-    t: Finite = Field(description="Keyframe time, s.")
-    x: Finite = Field(description="Position x in N, metres.")
-    y: Finite = Field(description="Position y in N, metres.")
-    phi: Finite = Field(description="Heading in N, radians (counter-clockwise from N's x axis).")
+    t: Time = Field(description="Keyframe time, s (|t| <= 1e10).")
+    x: Coordinate = Field(description="Position x in N, metres (|x| <= 1e7).")
+    y: Coordinate = Field(description="Position y in N, metres (|y| <= 1e7).")
+    phi: Heading = Field(
+        description="Heading in N, radians (counter-clockwise from N's x axis; |phi| <= 1e6)."
+    )
     covariance: Matrix3 | None = Field(
         default=None,
         description="3x3 covariance of the relative motion from the previous keyframe, in that "
-        "keyframe's body frame (x, y in m^2, phi in rad^2). Absent: 1 % of the motion.",
+        "keyframe's body frame (x, y in m^2, phi in rad^2): symmetric, eigenvalues in "
+        "[1e-14, 1e4]. Absent: 1 % of the motion.",
     )
 
 
@@ -152,8 +190,8 @@ class PoseKeyframeBatch(_Body):
 
 
 class FeatureFrame(_Body):
-    t: Finite = Field(description="Frame time, s.")
-    features: list[Annotated[list[Finite], Field(min_length=4, max_length=4)]] = Field(
+    t: Time = Field(description="Frame time, s (|t| <= 1e10).")
+    features: list[Annotated[list[Pixel], Field(min_length=4, max_length=4)]] = Field(
         description="Rows (track_id, u_left, u_right, v) of rectified pixel coordinates."
     )
 
@@ -176,11 +214,12 @@ KeyframeBatch = Annotated[
 
 
 class RangeIn(_Body):
-    t: Finite = Field(description="Measurement time, s.")
+    t: Time = Field(description="Measurement time, s (|t| <= 1e10).")
     station_id: Identifier = Field(description="A station registered with PUT /v1/stations.")
-    range: Finite = Field(ge=0, description="Measured range, metres.")
-    sigma: Finite | None = Field(
-        default=None, gt=0, description="Range standard deviation, m (default: the station's)."
+    range: RangeM = Field(description="Measured range, metres (0 to 1e6).")
+    sigma: SigmaM | None = Field(
+        default=None,
+        description="Range standard deviation, m (1e-3 to 1e4; default: the station's).",
     )
 
 
@@ -215,6 +254,23 @@ class _EstimateMeta(BaseModel):
     age_s: float | None = Field(description="Seconds since computed_at.")
 
 
+class SetAside(BaseModel):
+    keyframes: int = Field(default=0, description="Keyframes not used.")
+    covariances: int = Field(
+        default=0, description="Keyframes used with the VO model's sigmas, not their covariance."
+    )
+    ranges: int = Field(default=0, description="Ranges not used.")
+    stations: dict[str, str] = Field(
+        default_factory=dict, description="Stations not used (their ranges neither), and why."
+    )
+    reasons: list[str] = Field(default_factory=list, description="Why, for the first 20 rows.")
+
+
+class QuarantinedEntry(BaseModel):
+    log_seq: int = Field(description="The log entry (batch) left out.")
+    reason: str = Field(description="The estimator's error on it.")
+
+
 class EstimateSummaryOut(_EstimateMeta):
     status: Status
     message: str | None = Field(description="Why this status, in words.")
@@ -235,6 +291,17 @@ class EstimateSummaryOut(_EstimateMeta):
         "not use: older than its window when they arrived, or to a station added after the "
         "session was resolved. A rebuild with solver=batch uses them.",
     )
+    set_aside: SetAside = Field(
+        default_factory=lambda: SetAside(),
+        description="Rows in the log that are not used because they are outside the physical "
+        "bounds (a row stored before they were checked) or far outside the session's time span.",
+    )
+    quarantined_entries: list[QuarantinedEntry] = Field(
+        default_factory=list,
+        description="Log entries (the first 20) whose estimation failed: the session is "
+        "estimated without them.",
+    )
+    quarantined_count: int = Field(default=0, description="Quarantined log entries, all.")
     solve_ms: float | None = Field(description="Time the last estimate took, milliseconds.")
 
 

@@ -7,7 +7,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 DEFAULT_DEV_KEY = "singlelink-dev-key"
@@ -45,6 +45,10 @@ class Settings(BaseSettings):
         default=5_000, description="Most feature rows in one stereo-feature frame (413)."
     )
     max_image_bytes: int = Field(default=4_000_000, description="Largest single image part (413).")
+    max_image_pixels: int = Field(
+        default=8_388_608,
+        description="Most pixels (width x height, read from the header) of one image (413).",
+    )
     http_threads: int = Field(
         default=100, description="Threads per HTTP process for request handlers."
     )
@@ -59,7 +63,20 @@ class Settings(BaseSettings):
         description="A sharded worker also takes another shard's session waiting this long, s.",
     )
     lease_s: float = Field(
-        default=60.0, description="How long a worker's claim on a session lasts without renewal, s."
+        default=5.0,
+        gt=0,
+        description="How long a worker's claim on a session lasts without renewal, s; a running "
+        "worker renews its claims at every heartbeat, so a killed one's expire within this.",
+    )
+    worker_heartbeat_s: float = Field(
+        default=1.0,
+        gt=0,
+        description="How often a running worker records that it is alive and renews its claims, s.",
+    )
+    worker_dead_after_s: float = Field(
+        default=3.0,
+        gt=0,
+        description="A sharded worker takes over the shard of a worker silent this long, s.",
     )
     estimator_cache: int = Field(
         default=2000, description="Sessions whose estimator state a worker keeps in memory."
@@ -67,6 +84,15 @@ class Settings(BaseSettings):
     default_range_sigma: float = Field(
         default=1.0, description="Range sigma when neither range nor station gives one, metres."
     )
+
+    @model_validator(mode="after")
+    def _heartbeat_within_lease(self) -> Settings:
+        if not 2.0 * self.worker_heartbeat_s < min(self.lease_s, self.worker_dead_after_s):
+            raise ValueError(
+                "worker_heartbeat_s must be under half of lease_s and of worker_dead_after_s "
+                f"(got {self.worker_heartbeat_s}, {self.lease_s}, {self.worker_dead_after_s})"
+            )
+        return self
 
 
 @lru_cache

@@ -35,15 +35,24 @@ def body_digest(payload: Any) -> str:
 # ---------------------------------------------------------------- stations, vehicles, sessions
 
 
+def _insert_new(db: OrmSession, table: Table, keys: Sequence[str]) -> Any:
+    """``INSERT .. ON CONFLICT (keys) DO NOTHING``: racing first-time creates do not fail."""
+    q: Any = (pg_insert if db.get_bind().dialect.name == "postgresql" else sqlite_insert)(table)
+    return q.on_conflict_do_nothing(index_elements=list(keys))
+
+
+_STATION_FIELDS = ("x", "y", "coverage_radius", "range_sigma")
+
+
 def put_station(db: OrmSession, tenant: str, station_id: str, fields: dict[str, Any]) -> m.Station:
-    station = db.get(m.Station, (tenant, station_id))
-    if station is None:
-        station = m.Station(tenant=tenant, station_id=station_id)
-        db.add(station)
-    for name, value in fields.items():
-        setattr(station, name, value)
-    station.updated_at = time.time()
-    db.flush()
+    """Create or replace a station (one upsert: concurrent puts of a new id never collide)."""
+    row = {name: fields.get(name) for name in _STATION_FIELDS}
+    row.update(tenant=tenant, station_id=station_id, updated_at=time.time())
+    table = cast(Table, m.Station.__table__)
+    query = _upsert(db, table, ("tenant", "station_id"), (*_STATION_FIELDS, "updated_at"))
+    db.connection().execute(query, row)
+    station = db.get(m.Station, (tenant, station_id), populate_existing=True)
+    assert station is not None
     return station
 
 
@@ -109,38 +118,31 @@ def create_session(
     if t_start is not None and t_end is not None and t_end < t_start:
         raise invalid("t_end is before t_start", ["body", "t_end"])
     now = time.time()
-    if db.get(m.Vehicle, (tenant, vehicle_id)) is None:
-        db.add(m.Vehicle(tenant=tenant, vehicle_id=vehicle_id, created_at=now))
+    conn = db.connection()
+    vehicles = cast(Table, m.Vehicle.__table__)
+    conn.execute(
+        _insert_new(db, vehicles, ("tenant", "vehicle_id")),
+        {"tenant": tenant, "vehicle_id": vehicle_id, "created_at": now},
+    )
     rig_json = json.dumps(rig, sort_keys=True) if rig is not None else None
     options_json = json.dumps(options, sort_keys=True)
-    if session_id is not None:
-        existing = db.get(m.Session, session_id)
-        if existing is not None:
-            same = (
-                existing.tenant == tenant
-                and existing.vehicle_id == vehicle_id
-                and (existing.t_start, existing.t_end) == (t_start, t_end)
-                and existing.rig_json == rig_json
-                and existing.options_json == options_json
-            )
-            if not same:
-                raise ProblemError(409, f"session {session_id!r} exists with other fields")
-            return existing, False
-    session = m.Session(
-        session_id=session_id or uuid.uuid4().hex,
-        tenant=tenant,
-        vehicle_id=vehicle_id,
-        created_at=now,
-        t_start=t_start,
-        t_end=t_end,
-        rig_json=rig_json,
-        options_json=options_json,
-        log_seq=0,
-        estimated_seq=0,
-    )
-    db.add(session)
-    db.flush()
-    return session, True
+    sid = session_id or uuid.uuid4().hex
+    fields = {
+        "tenant": tenant,
+        "vehicle_id": vehicle_id,
+        "t_start": t_start,
+        "t_end": t_end,
+        "rig_json": rig_json,
+        "options_json": options_json,
+    }
+    row = {"session_id": sid, "created_at": now, "log_seq": 0, "estimated_seq": 0, **fields}
+    insert_new = _insert_new(db, _SESSIONS, ("session_id",)).returning(_SESSIONS.c.session_id)
+    created = conn.execute(insert_new, row).first() is not None  # (rowcount is not portable)
+    session = db.get(m.Session, sid, populate_existing=True)
+    assert session is not None
+    if not created and any(getattr(session, k) != v for k, v in fields.items()):
+        raise ProblemError(409, f"session {sid!r} exists with other fields")
+    return session, created
 
 
 def get_session(db: OrmSession, tenant: str, session_id: str, *, lock: bool = False) -> m.Session:
@@ -282,6 +284,20 @@ def check_times(session: m.Session, times: Sequence[float], field: str) -> None:
             )
 
 
+def check_repeats(kind: str, rows: Sequence[dict[str, Any]], field: str) -> None:
+    """422 when two rows of one batch share a key (time; time and station for ranges) with
+    different values: which one is meant is not knowable. Identical repeats are duplicates."""
+    first: dict[tuple[Any, ...], int] = {}
+    for i, r in enumerate(rows):
+        key = _row_key(kind, r)
+        j = first.setdefault(key, i)
+        if j != i and rows[j] != r:
+            raise invalid(
+                f"{field}[{i}] has the key {key!r} of {field}[{j}] with other values",
+                ["body", field, i],
+            )
+
+
 def validate_batch(
     db: OrmSession,
     tenant: str,
@@ -293,7 +309,10 @@ def validate_batch(
     """The checks that need no write lock (sessions and stations are never deleted, a
     session's time range never changes): 404 unknown session, 422 time or station."""
     session = get_session(db, tenant, session_id)
+    if kind in ("features", "images") and session.rig_json is None:
+        raise invalid(f"{kind} keyframes need a session created with a stereo rig", ["body", field])
     check_times(session, [r["t"] for r in rows], field)
+    check_repeats(kind, rows, field)
     if kind == "ranges":
         wanted = {r["station_id"] for r in rows}
         known = set(
@@ -690,6 +709,53 @@ _RELEASE = (
 )
 
 
+_BEATS = cast(Table, m.WorkerBeat.__table__)
+BEATS_KEPT_S = 86400.0  # heartbeats of processes gone this long are deleted
+_LIVE_SHARDS = select(_BEATS.c.shard_index).where(
+    _BEATS.c.shard_count == bindparam("count"), _BEATS.c.beat_at >= bindparam("since")
+)
+
+
+_RENEW = (
+    update(_SESSIONS)
+    .where(
+        _SESSIONS.c.session_id == bindparam("sid"), _SESSIONS.c.lease_owner == bindparam("owner")
+    )
+    .values(lease_until=bindparam("until"))
+)
+
+
+def beat(
+    db: OrmSession,
+    owner: str,
+    shard: tuple[int, int] | None,
+    now: float,
+    lease_s: float,
+    held: Sequence[tuple[str, str]] = (),
+) -> None:
+    """A worker process's heartbeat: record it, and extend the leases it holds (``held``:
+    ``(session id, lease owner)``) to ``now + lease_s``."""
+    row = {"owner": owner, "beat_at": now}
+    row["shard_index"], row["shard_count"] = shard if shard is not None else (None, None)
+    conn = db.connection()
+    conn.execute(_upsert(db, _BEATS, ("owner",), ("shard_index", "shard_count", "beat_at")), row)
+    conn.execute(_BEATS.delete().where(_BEATS.c.beat_at < now - BEATS_KEPT_S))  # dead processes
+    if held:
+        until = now + lease_s
+        conn.execute(_RENEW, [{"sid": sid, "owner": o, "until": until} for sid, o in held])
+
+
+def end_beats(db: OrmSession, owner: str) -> None:
+    """A worker process stops: drop its heartbeat (its shard is taken over at once)."""
+    db.connection().execute(_BEATS.delete().where(_BEATS.c.owner == owner))
+
+
+def live_shards(db: OrmSession, count: int, now: float, dead_after_s: float) -> set[int]:
+    """Shards of ``count`` whose worker beat within the last ``dead_after_s`` seconds."""
+    params = {"count": count, "since": now - dead_after_s}
+    return {int(i) for (i,) in db.connection().execute(_LIVE_SHARDS, params) if i is not None}
+
+
 def shard_of(session_id: str, shards: int) -> int:
     """The worker shard ``0 .. shards-1`` that owns a session (stable across processes)."""
     return zlib.crc32(session_id.encode()) % shards
@@ -702,26 +768,29 @@ def dirty_sessions(
     limit: int = 8,
     shard: tuple[int, int] | None = None,
     steal_after_s: float = 10.0,
+    dead_after_s: float = 3.0,
 ) -> list[str]:
     """Sessions with log entries newer than their estimate, not leased by another worker,
     oldest waiting first.
 
     With ``shard = (i, n)`` only sessions of shard ``i`` of ``n`` (:func:`shard_of`), so that
     each worker process keeps the estimator state of its own sessions; a session of another
-    shard is taken too once it has waited ``steal_after_s`` seconds (its worker is down or
-    behind), so no session waits forever on a stopped process.
+    shard is taken too when that shard has no worker that beat within ``dead_after_s`` seconds
+    (:func:`beat`; its process died or was never started), or once it has waited
+    ``steal_after_s`` seconds (its worker is behind).
     """
     if shard is None:
         params = {"now": now, "owner": owner, "limit": limit}
         return [sid for sid, _ in db.connection().execute(_DIRTY, params)]
     index, count = shard
+    live = live_shards(db, count, now, dead_after_s) | {index}
     params = {"now": now, "owner": owner, "limit": limit * count * 2}
     rows = db.connection().execute(_DIRTY, params)
-    mine = [
-        sid
-        for sid, since in rows
-        if shard_of(sid, count) == index or (since is not None and now - since > steal_after_s)
-    ]
+    mine = []
+    for sid, since in rows:
+        home = shard_of(sid, count)
+        if home == index or home not in live or (since is not None and now - since > steal_after_s):
+            mine.append(sid)
     return mine[:limit]
 
 

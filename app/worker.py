@@ -35,6 +35,7 @@ from app.estimation import (
     entries_of,
     estimate_log,
     failed_output,
+    fold_entries,
     stations_of,
 )
 from app.settings import Settings
@@ -72,6 +73,7 @@ class Worker:
         # session id -> its estimator, so that a pass folds only the new log entries
         self._cache: OrderedDict[str, SessionEstimator] = OrderedDict()
         self._cache_lock = threading.Lock()
+        self._held: dict[str, str] = {}  # leased session -> the thread's owner id
         # tenant -> (station table version, its map)
         self._station_maps: dict[str, tuple[tuple[Any, ...], StationMap]] = {}
 
@@ -79,12 +81,16 @@ class Worker:
         return f"{self._prefix}:{index}"
 
     def start(self, threads: int) -> None:
+        self.beat()
         for i in range(threads):
             thread = threading.Thread(
                 target=self._loop, args=(self.owner(i),), name=f"singlelink-worker-{i}", daemon=True
             )
             thread.start()
             self._threads.append(thread)
+        beater = threading.Thread(target=self._beat_loop, name="singlelink-heartbeat", daemon=True)
+        beater.start()
+        self._threads.append(beater)
 
     def stop(self, timeout: float = 30.0) -> None:
         self._stop.set()
@@ -92,6 +98,25 @@ class Worker:
         for thread in self._threads:
             thread.join(timeout)
         self._threads.clear()
+        try:
+            with self.db.write(durable=False) as s:
+                storage.end_beats(s, self._prefix)
+        except Exception:  # the database may be gone at shutdown; the beat then goes stale
+            log.warning("could not drop the worker's heartbeat at stop", exc_info=True)
+
+    def beat(self) -> None:
+        """Record that this process is alive and renew the leases its threads hold."""
+        with self._cache_lock:
+            held = sorted(self._held.items())
+        with self.db.write(durable=False) as s:
+            storage.beat(s, self._prefix, self.shard, time.time(), self.settings.lease_s, held)
+
+    def _beat_loop(self) -> None:
+        while not self._stop.wait(self.settings.worker_heartbeat_s):
+            try:
+                self.beat()
+            except Exception:  # keep beating: a missed beat only shortens the leases' margin
+                log.exception("worker heartbeat failed")
 
     def notify(self) -> None:
         """New data arrived: wake a waiting worker."""
@@ -125,6 +150,7 @@ class Worker:
                 limit=PASS_SESSIONS,
                 shard=self.shard,
                 steal_after_s=self.settings.worker_steal_after_s,
+                dead_after_s=self.settings.worker_dead_after_s,
             )
         if not candidates:
             return 0
@@ -134,6 +160,8 @@ class Worker:
                 for sid in candidates
                 if storage.claim_session(s, sid, owner, now, self.settings.lease_s)
             ]
+        with self._cache_lock:
+            self._held.update((sid, owner) for sid in claimed)
         done: list[tuple[str, EstimateOutput, int]] = []
         flushed_at = time.monotonic()
         solved = 0
@@ -178,6 +206,9 @@ class Worker:
                 storage.release_session(s, session_id, owner)
             for session_id in unsolved or []:
                 storage.release_session(s, session_id, owner)
+        with self._cache_lock:
+            for session_id in [d[0] for d in done] + list(unsolved or []):
+                self._held.pop(session_id, None)
         self.solves += len(done)
 
     def drain(self, max_passes: int = 100) -> int:
@@ -216,18 +247,21 @@ class Worker:
                 with self.db.read() as s:
                     session_log = storage.load_log(s, session_id, with_stations=False)
         try:
-            if estimator is None:
-                estimator = SessionEstimator(
-                    session_log.options, self.settings.default_range_sigma, session_log.rig
-                )
 
             def entries_upto(seq: int) -> list[Entry]:
                 with self.db.read() as s:
                     log = storage.load_log(s, session_id, upto_seq=seq, with_stations=False)
                     return entries_of(log)
 
-            for entry in entries_of(session_log):
-                estimator.fold(entry, stations, sigmas, entries_upto)
+            def fresh() -> SessionEstimator:
+                return SessionEstimator(
+                    session_log.options, self.settings.default_range_sigma, session_log.rig
+                )
+
+            entries = entries_of(session_log)
+            estimator = fold_entries(
+                estimator or fresh(), entries, stations, sigmas, entries_upto, fresh
+            )
             estimator.applied_seq = session_log.log_seq
             out = estimator.output()
         except Exception as exc:  # a failing solve must not retry forever on the same log

@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from factors.alignment import FrameTransform
+from factors.bounds import covariance_problem, keyframe_problem, range_problem, station_problem
 from factors.fixed_lag import DEFAULT_LAG_S, FixedLagConfig, FixedLagFusion
 from factors.fusion import odometry_sigmas, relative_motions
 from factors.session import AnchorCache, SessionResult, solve_session
@@ -41,6 +42,8 @@ RESOLVE_GROWTH = 2.0  # unresolved: re-solve when the range count doubles
 STATION_RETRY_GROWTH = 2.0  # ... or an unlocated station's ranges double
 MIN_NEW_RANGES = 8  # ... and grow by at least this many (an anchor needs motion)
 CHECKPOINT_VERSION = 1
+MAX_TIME_JUMP_S = 86400.0  # a keyframe or range further than this from the session's span
+MAX_REASONS = 20  # reasons for set-aside rows kept (the first ones); the counts are complete
 
 # (t, x, y, phi, covariance 3x3 | None): a VO keyframe in N, with the client's motion covariance
 KeyframeRow = tuple[float, float, float, float, Any]
@@ -62,6 +65,9 @@ class OnlineConfig:
         lag_s: seconds of keyframes smoothed jointly once resolved.
         default_sigma: range sigma, metres, when neither the range nor its station gives one.
         vo_fraction: VO sigma as a fraction of the motion when the client gives no covariance.
+        max_time_jump_s: keyframes and ranges more than this many seconds after the newest
+            keyframe (or before the first) are set aside, not used: one absurd time would
+            otherwise make every later keyframe "late".
     """
 
     estimate_bias: bool = True
@@ -71,6 +77,7 @@ class OnlineConfig:
     lag_s: float = DEFAULT_LAG_S
     default_sigma: float = 1.0
     vo_fraction: float = 0.01
+    max_time_jump_s: float = MAX_TIME_JUMP_S
 
     def fixed_lag(self) -> FixedLagConfig:
         return FixedLagConfig(
@@ -115,6 +122,14 @@ class OnlineSession:
         self.set_stations(stations_w, station_sigmas)
         self.n_keyframes = 0
         self.range_counts: dict[str, int] = {}
+        self.span: tuple[float, float] | None = None  # (first, newest) keyframe time used
+        # rows outside the physical bounds (factors.bounds) or the time span: not used
+        self.set_aside: dict[str, Any] = {
+            "keyframes": 0,
+            "covariances": 0,  # keyframes kept with the VO model's sigmas instead of theirs
+            "ranges": 0,
+            "reasons": [],
+        }
         # unresolved phase: everything so far (emptied once resolved)
         self.times = np.empty(0)
         self.poses = np.empty((0, 3))
@@ -137,10 +152,16 @@ class OnlineSession:
     ) -> None:
         """Station coordinates (m, W) and range sigmas (m); a station added later is used from
         the next batch on (once resolved, a range to a station unknown at resolution is not)."""
-        self.stations = {
-            str(k): tuple(map(float, np.asarray(v)[:2])) for k, v in stations_w.items()
-        }
-        self.station_sigmas = dict(station_sigmas or {})
+        sigmas = dict(station_sigmas or {})
+        self.stations, self.bad_stations = {}, {}
+        for k, v in stations_w.items():
+            xy = tuple(map(float, np.asarray(v, dtype=float).reshape(-1)[:2]))
+            why = station_problem(xy, sigmas.get(k))
+            if why is None:
+                self.stations[str(k)] = xy
+            else:  # its ranges are then "to an unknown station": not used
+                self.bad_stations[str(k)] = why
+        self.station_sigmas = {str(k): float(v) for k, v in sigmas.items() if k in self.stations}
 
     @property
     def status(self) -> str:
@@ -153,7 +174,7 @@ class OnlineSession:
     def add(self, keyframes: Sequence[KeyframeRow], ranges: Sequence[RangeInput]) -> None:
         """Add one batch: keyframes ``(t, x, y, phi, cov 3x3 | None)`` (VO in N) and ranges
         ``(t, station_id, range m, sigma m | None)``, any time order."""
-        keyframes = sorted(keyframes, key=lambda k: k[0])
+        keyframes, ranges = self._screen(keyframes, ranges)
         rows = [self._row(r) for r in sorted(ranges, key=_range_key)]
         for r in rows:
             self.range_counts[r[1]] = self.range_counts.get(r[1], 0) + 1
@@ -173,6 +194,50 @@ class OnlineSession:
             self._solve()
             if self.result is not None and self.result.status == "resolved":
                 self._start_fusion()
+
+    def _screen(
+        self, keyframes: Sequence[KeyframeRow], ranges: Sequence[RangeInput]
+    ) -> tuple[list[KeyframeRow], list[RangeInput]]:
+        """The rows within the physical bounds and the session's time span, by time; the others
+        are counted in ``set_aside`` with their reason."""
+        good: list[KeyframeRow] = []
+        for k in sorted(keyframes, key=lambda k: _sort_time(k[0])):
+            why = keyframe_problem(*k[:4]) or self._time_problem(k[0])
+            if why is not None:
+                self._set_aside("keyframes", f"keyframe at t={k[0]!r}: {why}")
+                continue
+            bad_cov = covariance_problem(k[4]) if k[4] is not None else None
+            if bad_cov is not None:  # the pose is fine: keep it with the VO model's sigmas
+                self._set_aside("covariances", f"keyframe at t={k[0]!r}: {bad_cov}; VO model used")
+                k = (k[0], k[1], k[2], k[3], None)
+            good.append(k)
+            first, newest = self.span or (k[0], k[0])
+            self.span = (min(first, k[0]), max(newest, k[0]))
+        fine: list[RangeInput] = []
+        for r in ranges:
+            sigma = r[3] if len(r) > 3 else None
+            why = range_problem(r[0], r[2], sigma) or self._time_problem(r[0])
+            if why is None:
+                fine.append(r)
+            else:
+                self._set_aside("ranges", f"range at t={r[0]!r} to {r[1]!s}: {why}")
+        return good, fine
+
+    def _time_problem(self, t: float) -> str | None:
+        if self.span is None:
+            return None
+        jump = self.config.max_time_jump_s
+        if t > self.span[1] + jump or t < self.span[0] - jump:
+            return (
+                f"more than {jump:g} s outside the session's keyframes "
+                f"[{self.span[0]:g}, {self.span[1]:g}] s"
+            )
+        return None
+
+    def _set_aside(self, kind: str, reason: str) -> None:
+        self.set_aside[kind] += 1
+        if len(self.set_aside["reasons"]) < MAX_REASONS:
+            self.set_aside["reasons"].append(reason)
 
     def _row(self, r: Sequence[Any]) -> tuple[Any, ...]:
         t, sid, rng, sigma = r[0], str(r[1]), r[2], (r[3] if len(r) > 3 else None)
@@ -322,6 +387,13 @@ class OnlineSession:
             "solver": self.config.solver,
             "keyframes": self.n_keyframes,
             "ranges": sum(self.range_counts.values()),
+            "set_aside": {
+                "keyframes": self.set_aside["keyframes"],
+                "covariances": self.set_aside["covariances"],
+                "ranges": self.set_aside["ranges"],
+                "stations": dict(self.bad_stations),
+                "reasons": list(self.set_aside["reasons"]),
+            },
         }
 
     def _anchor_list(self) -> list[dict[str, Any]]:
@@ -442,6 +514,8 @@ class OnlineSession:
             "config": asdict(self.config),
             "n_keyframes": self.n_keyframes,
             "range_counts": dict(self.range_counts),
+            "span": list(self.span) if self.span is not None else None,
+            "set_aside": {**self.set_aside, "reasons": list(self.set_aside["reasons"])},
             "resolved": {
                 "message": res.message,
                 "anchors": [_plain(a) for a in res.anchors],
@@ -470,6 +544,15 @@ class OnlineSession:
         session = cls(stations_w, OnlineConfig(**state["config"]), station_sigmas)
         session.n_keyframes = int(state["n_keyframes"])
         session.range_counts = {str(k): int(v) for k, v in state["range_counts"].items()}
+        if state.get("span") is not None:  # absent in checkpoints of earlier releases
+            session.span = (float(state["span"][0]), float(state["span"][1]))
+        aside = state.get("set_aside") or {}
+        session.set_aside = {
+            "keyframes": int(aside.get("keyframes", 0)),
+            "covariances": int(aside.get("covariances", 0)),
+            "ranges": int(aside.get("ranges", 0)),
+            "reasons": [str(r) for r in aside.get("reasons", [])],
+        }
         res, tf = state["resolved"], state["resolved"]["transform"]
         session.resolved = _Resolved(
             message=res["message"],
@@ -521,7 +604,13 @@ def _sigmas_of(cov: Any) -> np.ndarray:
 
 
 def _range_key(r: Sequence[Any]) -> tuple[float, str]:
-    return (float(r[0]), str(r[1]))
+    return (_sort_time(r[0]), str(r[1]))
+
+
+def _sort_time(t: Any) -> float:
+    """A sort key for times that may be NaN (set aside later): NaN sorts last."""
+    t = float(t)
+    return t if t == t else float("inf")
 
 
 def feed(

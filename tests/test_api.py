@@ -191,9 +191,20 @@ def test_duplicates_are_counted_not_stored(client) -> None:
     )
     assert (r.json()["items"], r.json()["new"], r.json()["duplicates"]) == (4, 2, 2)
     client.put("/v1/stations/A", json={"x": 0, "y": 0})
-    rows = [{"t": 1, "station_id": "A", "range": 5}, {"t": 1, "station_id": "A", "range": 6}]
+    rows = [{"t": 1, "station_id": "A", "range": 5}, {"t": 1, "station_id": "A", "range": 5}]
     r = client.post(f"/v1/sessions/{sid}/ranges", json={"batch_id": "r", "ranges": rows})
-    assert (r.json()["new"], r.json()["duplicates"]) == (1, 1)
+    assert (r.json()["new"], r.json()["duplicates"]) == (1, 1)  # an identical repeat
+    # the same key with other values: which one is meant is unknowable, nothing is stored
+    rows = [{"t": 2, "station_id": "A", "range": 5}, {"t": 2, "station_id": "A", "range": 6}]
+    r = _problem(
+        client.post(f"/v1/sessions/{sid}/ranges", json={"batch_id": "r2", "ranges": rows}), 422
+    )
+    assert r["errors"][0]["loc"] == ["body", "ranges", 1]
+    kfs = _kf([5, 5])
+    kfs[1]["x"] += 1.0
+    bad = {"batch_id": "k2", "keyframes": kfs}
+    _problem(client.post(f"/v1/sessions/{sid}/keyframes", json=bad), 422)
+    assert client.get(f"/v1/sessions/{sid}").json()["log_seq"] == 3
     client.app.state.worker.drain()
     traj = client.get(f"/v1/sessions/{sid}/trajectory", params={"frame": "nav"}).json()
     assert traj["times"] == [0, 1, 2, 3, 4]
@@ -302,12 +313,13 @@ def test_too_large_is_413(make_client) -> None:
 
 
 def test_feature_keyframes_are_stored(client) -> None:
-    sid = _session(client)
     frames = [{"t": 0.0, "features": [[1, 300.0, 290.0, 200.0], [2, 310.0, 300.5, 180.0]]}]
-    r = client.post(
-        f"/v1/sessions/{sid}/keyframes",
-        json={"batch_id": "f1", "kind": "features", "frames": frames},
-    )
+    body = {"batch_id": "f1", "kind": "features", "frames": frames}
+    rigless = _session(client, "car-0")  # no rig, nothing would ever track them: refused
+    _problem(client.post(f"/v1/sessions/{rigless}/keyframes", json=body), 422)
+    assert client.get(f"/v1/sessions/{rigless}").json()["log_seq"] == 0
+    sid = _session(client, rig=RIG)
+    r = client.post(f"/v1/sessions/{sid}/keyframes", json=body)
     assert r.status_code == 202 and r.json()["kind"] == "features" and r.json()["new"] == 1
     # one keyframe per time, whatever its form
     r = client.post(

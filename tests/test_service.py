@@ -224,7 +224,7 @@ def test_worker_threads_catch_up_without_help(make_client, drive) -> None:
     assert ack["status"] == "applied"
 
 
-def test_estimator_failure_is_stored_not_retried_forever(client, monkeypatch) -> None:
+def test_estimator_failure_is_quarantined_not_retried_forever(client, monkeypatch) -> None:
     from app.estimation import SessionEstimator
 
     def boom(*_a, **_k):
@@ -239,7 +239,10 @@ def test_estimator_failure_is_stored_not_retried_forever(client, monkeypatch) ->
     assert pose["status"] == "no_fix" and pose["log_seq"] == 1
     assert client.app.state.worker.drain() == 0
     summary = client.get(f"/v1/sessions/{sid}/estimate").json()
-    assert summary["status"] == "no_fix" and "solver exploded" in summary["message"]
+    assert summary["status"] == "no_fix" and "no usable log entries" in summary["message"]
+    assert summary["quarantined_entries"] == [
+        {"log_seq": 1, "reason": "RuntimeError: solver exploded"}
+    ]
 
 
 def test_cli_openapi_check_and_rebuild(make_client, tmp_path, drive, monkeypatch, capsys) -> None:

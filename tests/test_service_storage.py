@@ -62,7 +62,11 @@ def test_shards_partition_dirty_sessions_and_steal_the_stale(tmp_path) -> None:
         )
     with db.read() as s:
         since = storage.session_by_id(s, ids[0]).dirty_since
-        fresh = since + 1.0
+    fresh = since + 1.0
+    with db.write() as s:  # three live worker processes, one per shard
+        for i in range(3):
+            storage.beat(s, f"p{i}", (i, 3), fresh, 5.0)
+    with db.read() as s:
         got = [storage.dirty_sessions(s, "w", fresh, 64, shard=(i, 3)) for i in range(3)]
         assert sorted(sum(got, [])) == sorted(ids)  # every session in exactly one shard
         for i, part in enumerate(got):
@@ -71,4 +75,33 @@ def test_shards_partition_dirty_sessions_and_steal_the_stale(tmp_path) -> None:
         stale = storage.dirty_sessions(s, "w", since + 60.0, 64, shard=(0, 3), steal_after_s=30.0)
         assert stale == storage.dirty_sessions(s, "w", since + 60.0, 64)
         assert len(storage.dirty_sessions(s, "w", fresh, 2, shard=(1, 3))) == 2  # the limit holds
+    db.dispose()
+
+
+def test_a_silent_shard_is_taken_over_and_held_leases_are_renewed(tmp_path) -> None:
+    db = Database(f"sqlite:///{tmp_path / 'w.db'}")
+    db.migrate()
+    row = [{"t": 1.0, "x": 0.0, "y": 0.0, "phi": 0.0, "covariance_json": None}]
+    ids = []
+    for i in range(8):
+        with db.write() as s:
+            ids.append(storage.create_session(s, "t", "car", f"s{i}", None, None, None, {})[0])
+        sid = ids[-1].session_id
+        db.write_grouped(lambda s, sid=sid: storage.append_batch(s, sid, "poses", "a", "d", row))
+    ids = [x.session_id for x in ids]
+    now = 1.0e9
+    with db.write() as s:
+        storage.beat(s, "p0", (0, 2), now, 5.0)
+        storage.beat(s, "p1", (1, 2), now - 10.0, 5.0)  # shard 1's process stopped beating
+    with db.read() as s:
+        taken = storage.dirty_sessions(s, "p0:0", now, 64, shard=(0, 2), dead_after_s=3.0)
+        assert sorted(taken) == sorted(ids)  # its own shard and the silent one's
+        alive = storage.dirty_sessions(s, "p0:0", now, 64, shard=(0, 2), dead_after_s=30.0)
+        assert alive and all(storage.shard_of(x, 2) == 0 for x in alive)
+    with db.write() as s:
+        assert storage.claim_session(s, ids[0], "p0:0", now, 5.0)
+        storage.beat(s, "p0", (0, 2), now + 4.0, 5.0, [(ids[0], "p0:0")])
+    with db.write() as s:  # renewed to now + 9: still held at now + 8 against another owner
+        assert not storage.claim_session(s, ids[0], "p1:0", now + 8.0, 5.0)
+        assert storage.claim_session(s, ids[0], "p1:0", now + 9.5, 5.0)  # expired: reclaimed
     db.dispose()

@@ -76,6 +76,15 @@ def test_one_solver_per_session_across_processes(postgres_url) -> None:
     db.dispose()
 
 
+def _varchar_length_only(change) -> bool:
+    ops = change if isinstance(change, list) else [change]
+    return all(
+        op[0] == "modify_type"
+        and {type(op[5]).__name__, type(op[6]).__name__} <= {"VARCHAR", "String"}
+        for op in ops
+    )
+
+
 @pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
 def test_migrations_build_the_model_schema(backend, tmp_path, request) -> None:
     from alembic.autogenerate import compare_metadata
@@ -93,6 +102,45 @@ def test_migrations_build_the_model_schema(backend, tmp_path, request) -> None:
     with db.engine.connect() as conn:
         diff = compare_metadata(MigrationContext.configure(conn), Base.metadata)
         tables = set(inspect(conn).get_table_names())
+    if backend == "sqlite":  # SQLite ignores VARCHAR lengths; migration 0003 widens them on PG
+        diff = [d for d in diff if not _varchar_length_only(d)]
     assert diff == []
     assert {"stations", "sessions", "batches", "keyframes", "ranges", "estimates"} <= tables
     db.dispose()
+
+
+def test_racing_first_creates_and_long_ids_on_postgres(make_client, postgres_url) -> None:
+    c = _pg_client(make_client, postgres_url)
+    long_id = "s" * 128  # the API's limit; the first schema's columns held 64
+    with concurrent.futures.ThreadPoolExecutor(16) as pool:
+        creates = list(
+            pool.map(
+                lambda i: (
+                    c.post(f"/v1/vehicles/v{i % 3}/sessions", json={"session_id": "race"})
+                    if i % 2
+                    else c.put(f"/v1/stations/{long_id}", json={"x": float(i), "y": 0.0})
+                ),
+                range(50),
+            )
+        )
+    assert not [r.status_code for r in creates if r.status_code >= 500]
+    sessions = [r for i, r in enumerate(creates) if i % 2]
+    assert all(r.status_code in (200, 201, 409) for r in sessions)
+    assert sum(r.status_code == 201 for r in sessions) == 1
+    assert all(r.status_code == 200 for i, r in enumerate(creates) if i % 2 == 0)
+    assert c.get(f"/v1/stations/{long_id}").status_code == 200
+    r = c.post("/v1/vehicles/car/sessions", json={"session_id": long_id})
+    assert r.status_code == 201 and r.json()["session_id"] == long_id
+
+
+def test_database_gone_is_503_with_retry_after(make_client, postgres_url) -> None:
+    import psycopg
+
+    c = _pg_client(make_client, postgres_url)
+    assert c.put("/v1/stations/A", json={"x": 0.0, "y": 0.0}).status_code == 200
+    base, name = postgres_url.rsplit("/", 1)
+    with psycopg.connect(f"{base}/postgres", autocommit=True) as conn:
+        conn.execute(f'DROP DATABASE "{name}" WITH (FORCE)')
+    r = c.get("/v1/stations/A")
+    assert r.status_code == 503 and r.headers["retry-after"].isdigit()
+    assert r.headers["content-type"].startswith("application/problem+json")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import threading
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, File, Form, UploadFile, status
@@ -17,6 +18,7 @@ from sqlalchemy.orm import Session
 
 from app import storage
 from app.errors import ProblemError, invalid
+from app.image_header import image_format, image_size
 from app.routes.deps import DB, BatchId, Config, SessionId, Tenant, Workers, problems
 from app.schemas import (
     ID_PATTERN,
@@ -26,7 +28,9 @@ from app.schemas import (
     PoseKeyframeBatch,
     RangeBatch,
 )
+from app.settings import Settings
 from app.vo_adapter import decode_image
+from factors import bounds
 
 router = APIRouter(prefix="/v1/sessions", tags=["batches"])
 
@@ -129,27 +133,40 @@ def post_keyframes(
     return _store(db, worker, tenant, session_id, batch.kind, batch.batch_id, digest, rows, field)
 
 
-_MAGIC = {b"\x89PNG\r\n\x1a\n": "png", b"\xff\xd8\xff": "jpeg"}
+# decoding is the memory-heavy step: at most this many at once per process
+_DECODES = threading.BoundedSemaphore(2)
 
 
 def _image_bytes(
-    upload: UploadFile, index: int, side: str, limit: int, size: tuple[int, int]
+    upload: UploadFile, index: int, side: str, config: Settings, size: tuple[int, int]
 ) -> bytes:
-    """The image's bytes, checked: within the limit, PNG/JPEG, decodable, of the rig's size."""
+    """The image's bytes, checked: within the byte limit, PNG/JPEG, of the rig's size and
+    within the pixel limit by its header (before decoding), then decodable."""
+    limit = config.max_image_bytes
     data = upload.file.read(limit + 1)
+    where: list[str | int] = ["body", side, index]
     if len(data) > limit:
         raise ProblemError(413, f"{side}[{index}] is larger than the {limit}-byte image limit")
-    if not any(data.startswith(magic) for magic in _MAGIC):
-        raise invalid(f"{side}[{index}] is not a PNG or JPEG image", ["body", side, index])
-    image = decode_image(data)
-    if image is None:
-        raise invalid(f"{side}[{index}] does not decode", ["body", side, index])
-    if (image.shape[1], image.shape[0]) != size:
-        raise invalid(
-            f"{side}[{index}] is {image.shape[1]}x{image.shape[0]} px; the rig's is "
-            f"{size[0]}x{size[1]}",
-            ["body", side, index],
+    if image_format(data) is None:
+        raise invalid(f"{side}[{index}] is not a PNG or JPEG image", where)
+    declared = image_size(data)
+    if declared is None:
+        raise invalid(f"{side}[{index}] has no readable PNG/JPEG header", where)
+    if declared[0] * declared[1] > config.max_image_pixels:
+        raise ProblemError(
+            413,
+            f"{side}[{index}] is {declared[0]}x{declared[1]} px, more than the "
+            f"{config.max_image_pixels}-pixel image limit",
         )
+    if declared != size:
+        raise invalid(
+            f"{side}[{index}] is {declared[0]}x{declared[1]} px; the rig's is {size[0]}x{size[1]}",
+            where,
+        )
+    with _DECODES:
+        image = decode_image(data)
+    if image is None or (image.shape[1], image.shape[0]) != size:
+        raise invalid(f"{side}[{index}] does not decode to a {size[0]}x{size[1]} image", where)
     return data
 
 
@@ -181,8 +198,10 @@ def post_keyframe_images(
             ["body", "t"],
         )
     for i, ti in enumerate(t):
-        if not math.isfinite(ti):
-            raise invalid(f"t[{i}] is not a finite number", ["body", "t", i])
+        if not (math.isfinite(ti) and abs(ti) <= bounds.MAX_TIME_S):
+            raise invalid(
+                f"t[{i}] must be finite with |t| <= {bounds.MAX_TIME_S:g} s", ["body", "t", i]
+            )
     with db.read() as s:  # 404 before reading megabytes of images
         session = storage.get_session(s, tenant, session_id)
         if session.rig_json is None:
@@ -192,8 +211,8 @@ def post_keyframe_images(
     rows = []
     digest = hashlib.sha256(batch_id.encode())
     for i, ti in enumerate(t):
-        left_bytes = _image_bytes(left[i], i, "left", config.max_image_bytes, size)
-        right_bytes = _image_bytes(right[i], i, "right", config.max_image_bytes, size)
+        left_bytes = _image_bytes(left[i], i, "left", config, size)
+        right_bytes = _image_bytes(right[i], i, "right", config, size)
         for part in (repr(ti).encode(), left_bytes, right_bytes):
             digest.update(hashlib.sha256(part).digest())
         rows.append(

@@ -15,7 +15,14 @@ from app import models as m
 from app import storage
 from app.errors import invalid
 from app.routes.deps import DB, SessionId, Tenant, problems
-from app.schemas import AnchorOut, AnchorsOut, EstimateSummaryOut, TrajectoryOut, TransformOut
+from app.schemas import (
+    AnchorOut,
+    AnchorsOut,
+    EstimateSummaryOut,
+    SetAside,
+    TrajectoryOut,
+    TransformOut,
+)
 
 router = APIRouter(prefix="/v1/sessions", tags=["estimates"])
 
@@ -82,6 +89,9 @@ def get_estimate(session_id: SessionId, db: DB, tenant: Tenant) -> EstimateSumma
         residuals=summary.get("residuals") or {},
         integrity=summary.get("integrity"),
         ignored=summary.get("ignored") or {},
+        set_aside=summary.get("set_aside") or SetAside(),
+        quarantined_entries=summary.get("quarantined_entries") or [],
+        quarantined_count=summary.get("quarantined_count", 0),
         solve_ms=estimate.solve_ms if estimate else None,
     )
 

@@ -43,6 +43,16 @@ def _cmd_openapi(args: argparse.Namespace) -> int:
 def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
+    from app.auth import dev_key_open_to_network, is_loopback
+    from app.settings import get_settings
+
+    if not is_loopback(args.host) and dev_key_open_to_network(get_settings()):
+        print(
+            f"warning: serving on {args.host} with no SINGLELINK_API_KEYS configured: the "
+            "development key is accepted from loopback clients only, every other client gets 401",
+            file=sys.stderr,
+            flush=True,
+        )
     uvicorn.run(
         "app.main:create_app",
         factory=True,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 import anyio.to_thread
 from fastapi import FastAPI
@@ -11,7 +12,9 @@ from fastapi import FastAPI
 from app import __version__
 from app.db import Database
 from app.errors import install_handlers
+from app.gate import RequestGate
 from app.limits import BodySizeLimit
+from app.openapi_doc import problem_only
 from app.routes import batches, estimates, health, sessions, stations, vehicles
 from app.settings import Settings, get_settings, resolve_database_url
 from app.worker import Worker
@@ -60,6 +63,15 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True) 
     app.state.settings = settings
     install_handlers(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(RequestGate, settings=settings)  # outermost: 401/415 before the body
     for module in (stations, vehicles, sessions, batches, estimates, health):
         app.include_router(module.router)
+    fastapi_openapi = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            app.openapi_schema = problem_only(fastapi_openapi())
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
     return app

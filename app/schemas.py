@@ -364,12 +364,22 @@ class PoseOut(_EstimateMeta):
     )
 
 
-class Problem(BaseModel):
-    """RFC 9457 problem details."""
+class FieldError(BaseModel):
+    """One invalid field of a request."""
 
-    type: str
+    loc: list[str | int] = Field(description="Where: 'body', 'path' or 'query', then the path.")
+    msg: str = Field(description="What is wrong, in words.")
+    type: str = Field(description="Machine-readable kind of error.")
+
+
+class Problem(BaseModel):
+    """RFC 9457 problem details (``application/problem+json``)."""
+
+    type: str = Field(description="urn:singlelink:problem:<kind>.")
     title: str
     status: int
     detail: str | None = None
-    instance: str | None = None
-    errors: list[dict] | None = Field(default=None, description="Per-field validation errors.")
+    instance: str | None = Field(default=None, description="The request path.")
+    errors: list[FieldError] | None = Field(
+        default=None, description="Per-field validation errors (422)."
+    )

@@ -80,6 +80,10 @@ class Service:
         worker = [sys.executable, "-m", "app.cli", "worker", "--processes", "2"]
         self.worker = subprocess.Popen(worker, env=self.env, cwd=ROOT, stderr=subprocess.DEVNULL)
         wait_healthy(self.base, [self.api, self.worker])
+        # the drives' N geometry is fixed: seed 0's station placement fits every seed's ranges
+        with httpx.Client(base_url=self.base, headers=KEY, timeout=30.0) as http:
+            for sid, (x, y) in simulate.two_station_drive(0, step_m=0.2).stations_w.items():
+                http.put(f"/v1/stations/{sid}", json={"x": x, "y": y}).raise_for_status()
 
     def start_api(self) -> subprocess.Popen:
         cmd = [sys.executable, "-m", "app.cli", "serve", "--port", str(self.port)]

@@ -11,6 +11,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from sqlalchemy import exc as sa_exc
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 PROBLEM_JSON = "application/problem+json"
 RETRY_AFTER_S = 2  # what a 503 asks the client to wait, seconds
@@ -93,6 +94,16 @@ def _clean_validation_errors(raw: list[Any]) -> list[dict[str, Any]]:
     return cleaned
 
 
+def allowed_methods(request: Request) -> list[str]:
+    """The methods of every route whose path matches the request's."""
+    methods: set[str] = set()
+    for route in request.app.router.routes:
+        match, _ = route.matches(request.scope)
+        if match != Match.NONE:
+            methods |= set(getattr(route, "methods", None) or ())
+    return sorted(methods)
+
+
 def install_handlers(app: FastAPI) -> None:
     """Route every error through problem+json, never a bare 500 for bad input."""
 
@@ -109,9 +120,10 @@ def install_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        return problem_response(
-            request, exc.status_code, str(exc.detail), headers=getattr(exc, "headers", None)
-        )
+        headers = dict(getattr(exc, "headers", None) or {})
+        if exc.status_code == 405:  # every method the path has, not only one route's
+            headers["Allow"] = ", ".join(allowed_methods(request))
+        return problem_response(request, exc.status_code, str(exc.detail), headers=headers)
 
     @app.exception_handler(sa_exc.IntegrityError)
     async def _conflict(request: Request, exc: sa_exc.IntegrityError) -> JSONResponse:
@@ -119,6 +131,11 @@ def install_handlers(app: FastAPI) -> None:
         return problem_response(
             request, 409, "a concurrent request changed the same object; nothing was stored, retry"
         )
+
+    @app.exception_handler(sa_exc.DataError)
+    async def _out_of_range(request: Request, exc: sa_exc.DataError) -> JSONResponse:
+        log.warning("value refused by the database on %s: %s", request.url.path, exc.orig)
+        return problem_response(request, 422, "a value is out of the range the database holds")
 
     @app.exception_handler(sa_exc.OperationalError)
     @app.exception_handler(sa_exc.InterfaceError)

@@ -48,7 +48,7 @@ Status = Literal["resolved", "ambiguous", "no_fix"]
 
 
 class _Body(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # no "1" -> 1.0, no 0 -> false
 
 
 # ---------------------------------------------------------------- stations and vehicles

@@ -207,15 +207,22 @@ def get_trajectory(
     tenant: Tenant,
     frame: Literal["world", "nav"] = Query("world", description="world: W; nav: the session's N."),
     format: Literal["json", "tum"] = Query("json", description="json, or TUM text for evo."),
-    since: float | None = Query(None, description="Only keyframes at t >= since (s, client)."),
-    until: float | None = Query(None, description="Only keyframes at t <= until (s, client)."),
+    since: float | None = Query(
+        None, allow_inf_nan=False, description="Only keyframes at t >= since (s, client)."
+    ),
+    until: float | None = Query(
+        None, allow_inf_nan=False, description="Only keyframes at t <= until (s, client)."
+    ),
     changed_after_seq: int | None = Query(
         None,
         ge=0,
+        le=2**31 - 1,  # the log sequence column is a 32-bit integer
         description="Only rows whose estimate was written after this log entry (a client that "
         "read the trajectory at log_seq S asks for changed_after_seq=S to get what changed).",
     ),
-    cursor: str | None = Query(None, description="next_cursor of the previous page."),
+    cursor: str | None = Query(
+        None, min_length=1, max_length=64, description="next_cursor of the previous page."
+    ),
     limit: int = Query(PAGE_DEFAULT, ge=1, le=PAGE_MAX, description="Rows per JSON page."),
 ) -> Any:
     window = (since, until, changed_after_seq)

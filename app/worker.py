@@ -250,8 +250,8 @@ class Worker:
 
             def entries_upto(seq: int) -> list[Entry]:
                 with self.db.read() as s:
-                    log = storage.load_log(s, session_id, upto_seq=seq, with_stations=False)
-                    return entries_of(log)
+                    upto = storage.load_log(s, session_id, upto_seq=seq, with_stations=False)
+                    return entries_of(upto)
 
             def fresh() -> SessionEstimator:
                 return SessionEstimator(

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -154,9 +155,9 @@ def fold_entries(
     it, and its estimate says so). A failed fold may have changed the estimator's state, so it
     is replaced by ``fresh()`` folded with every entry up to that one except the quarantined;
     the outcome depends only on the log, as every estimate must."""
-    pending = list(entries)
+    pending = deque(entries)
     while pending:
-        entry = pending.pop(0)
+        entry = pending.popleft()
         if entry.seq in estimator.quarantined:
             continue
         try:
@@ -166,7 +167,7 @@ def fold_entries(
             estimator = fresh()
             estimator.quarantined = quarantined
             earlier = [e for e in entries_upto(entry.seq) if e.seq not in quarantined]
-            pending = earlier + pending
+            pending.extendleft(reversed(earlier))
     return estimator
 
 

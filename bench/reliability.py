@@ -14,6 +14,8 @@ Each part runs real processes on loopback (``singlelink serve``, ``singlelink wo
 2. **API kill.** The same load; the HTTP process is killed with SIGKILL half-way and started
    again on the same file; senders retry unacknowledged batches. Afterwards every acknowledged
    batch is looked up (``GET .../batches/{id}``): acknowledged batches lost.
+   **PostgreSQL kill**: the same on a throwaway PostgreSQL cluster whose postmaster is killed
+   with SIGKILL half-way and started again 3 s later.
 3. **Images.** 20 clients post at once a pair of the largest images the limits allow (random
    pixels, PNG, just under ``SINGLELINK_MAX_IMAGE_BYTES``), then 20 post a pair of 30000 x 30000
    PNG bombs: the server process's peak resident memory (``VmHWM``) after each.
@@ -66,7 +68,7 @@ class Ledger:
 class Service:
     """``singlelink serve`` (no in-process workers) and ``singlelink worker --processes 2``."""
 
-    def __init__(self, data_dir: str) -> None:
+    def __init__(self, data_dir: str, database_url: str | None = None) -> None:
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}"
         self.env = {
@@ -76,6 +78,8 @@ class Service:
             "SINGLELINK_WORKER_POLL_S": "0.2",
         }
         self.env.pop("DATABASE_URL", None)
+        if database_url is not None:
+            self.env["SINGLELINK_DATABASE_URL"] = database_url
         self.api = self.start_api()
         worker = [sys.executable, "-m", "app.cli", "worker", "--processes", "2"]
         self.worker = subprocess.Popen(worker, env=self.env, cwd=ROOT, stderr=subprocess.DEVNULL)
@@ -143,8 +147,11 @@ def _poll(base: str, stop: threading.Event, ledger: Ledger) -> None:
                 sessions = sorted({a[0] for a in ledger.acked})
             for sid in sessions:
                 try:
-                    head = http.get(f"/v1/sessions/{sid}").json()
+                    r = http.get(f"/v1/sessions/{sid}")
+                    head = r.json() if r.status_code == 200 else None
                 except (httpx.HTTPError, ValueError):
+                    head = None
+                if head is None:  # the service or its database is down: look again later
                     ledger.errors += 1
                     continue
                 now = time.time()
@@ -238,6 +245,50 @@ def api_kill(vehicles: int, duration: float) -> dict:
     return {"acked": len(ledger.acked), "lost": lost, "down_s": down_s[0] if down_s else None}
 
 
+def postgres_kill(vehicles: int, duration: float, outage_s: float = 3.0) -> dict:
+    """The load on PostgreSQL; half-way the postmaster is killed (SIGKILL) and started again
+    ``outage_s`` later. Acknowledged batches lost, and how the service answered meanwhile."""
+    import psycopg
+
+    from tests.pg_cluster import PgCluster
+
+    cluster = PgCluster()
+    cluster.start()
+    with psycopg.connect(f"{cluster.url}/postgres", autocommit=True) as conn:
+        conn.execute('CREATE DATABASE "reliability"')
+    try:
+        with tempfile.TemporaryDirectory(prefix="singlelink-rel-") as tmp:
+            service = Service(tmp, f"{cluster.url}/reliability")
+
+            def fault() -> None:
+                cluster.kill()
+                time.sleep(outage_s)
+                cluster.start()
+
+            try:
+                ledger = _load(service, vehicles, duration, fault)
+                lost = 0
+                with httpx.Client(base_url=service.base, headers=KEY, timeout=30.0) as http:
+                    for sid, batch, seq, _ in ledger.acked:
+                        r = http.get(f"/v1/sessions/{sid}/batches/{batch}")
+                        lost += r.status_code != 200 or r.json()["log_seq"] != seq
+                alive = service.api.poll() is None and service.worker.poll() is None
+            finally:
+                service.stop()
+    finally:
+        cluster.remove()
+    after = _lags(ledger, True)
+    unseen = len(ledger.acked) - len(ledger.seen)
+    return {
+        "acked": len(ledger.acked),
+        "lost": lost,
+        "alive": alive,
+        "lag_after": _pct(after),
+        "unseen": unseen,
+        "poll_errors": ledger.errors,
+    }
+
+
 def _png(width: int, height: int, rng: np.random.Generator | None) -> bytes:
     """A grey PNG: random pixels (incompressible) or, without ``rng``, only its header and one
     IDAT chunk of a constant image (a bomb: a few kB that decode to width x height bytes)."""
@@ -314,7 +365,7 @@ def _verdict(ok: bool) -> str:
     return "met" if ok else "**missed**"
 
 
-def write(w: dict, a: dict, m: dict, args: argparse.Namespace) -> str:
+def write(w: dict, a: dict, p: dict, m: dict, args: argparse.Namespace) -> str:
     date = datetime.date.today().isoformat()
     lag_ok = w["lag_after"]["p99"] <= LAG_AFTER_KILL_P99_MAX_S
     mem = max(m["big_mb"], m["bomb_mb"])
@@ -332,6 +383,11 @@ def write(w: dict, a: dict, m: dict, args: argparse.Namespace) -> str:
         f"| acknowledged batches lost, API killed (SIGKILL) and restarted | {LOST_MAX} "
         f"| {a['lost']} of {a['acked']} (API down {a['down_s']:.1f} s) "
         f"| {_verdict(a['lost'] <= LOST_MAX)} |",
+        f"| acknowledged batches lost, PostgreSQL killed (SIGKILL), back after 3 s | {LOST_MAX} "
+        f"| {p['lost']} of {p['acked']}; API and workers still running: {p['alive']}; lag p99 "
+        f"of the batches acknowledged after the kill {p['lag_after']['p99']:.2f} s (max "
+        f"{p['lag_after']['max']:.2f} s; {p['unseen']} never seen estimated) "
+        f"| {_verdict(p['lost'] <= LOST_MAX)} |",
         f"| estimate lag p99 after a worker shard is killed (SIGKILL) "
         f"| <= {LAG_AFTER_KILL_P99_MAX_S:g} s | {w['lag_after']['p99']:.2f} s "
         f"(max {w['lag_after']['max']:.2f} s; before the kill p99 {w['lag_before']['p99']:.2f} s) "
@@ -349,8 +405,8 @@ def write(w: dict, a: dict, m: dict, args: argparse.Namespace) -> str:
         f"{w['lag_after']['p50']:.2f} s. The killed shard's sessions are taken over by the "
         "other process once its heartbeat is 3 s old, and the supervisor restarts it.",
         "",
-        "Not measured here: a kill of PostgreSQL (its behaviour, 503 with Retry-After while it "
-        "is gone, is tested in tests/test_storage_postgres.py).",
+        "PostgreSQL kill: the same load on a throwaway PostgreSQL cluster (`tests/pg_cluster.py`)"
+        "; while it is down the API answers 503 with Retry-After and the senders retry.",
         "",
     ]
     return "\n".join(lines)
@@ -367,10 +423,12 @@ def main() -> None:
     w = worker_kill(args.vehicles, args.duration)
     print(w, "\napi kill ...", flush=True)
     a = api_kill(args.vehicles, args.duration)
-    print(a, "\nimages ...", flush=True)
+    print(a, "\npostgresql kill ...", flush=True)
+    p = postgres_kill(args.vehicles, args.duration)
+    print(p, "\nimages ...", flush=True)
     m = images(args.clients)
     print(m, flush=True)
-    text = write(w, a, m, args)
+    text = write(w, a, p, m, args)
     Path(args.output).write_text(text)
     print(text)
 

@@ -50,83 +50,34 @@ def client(make_client: Callable[..., object]) -> object:
 # ---------------------------------------------------------------- a throwaway PostgreSQL server
 
 
-def _pg_bin(name: str) -> str | None:
-    import glob
-    import shutil
-
-    found = shutil.which(name)
-    if found:
-        return found
-    candidates = sorted(glob.glob(f"/usr/lib/postgresql/*/bin/{name}"))
-    return candidates[-1] if candidates else None
-
-
-def _unprivileged_user() -> str | None:
-    """PostgreSQL refuses to run as root: when root, run it as ``postgres`` (or ``nobody``)."""
-    import os
-    import pwd
-
-    if os.geteuid() != 0:
-        return None
-    for user in ("postgres", "nobody"):
-        try:
-            pwd.getpwnam(user)
-            return user
-        except KeyError:
-            continue
-    raise RuntimeError("running as root and no unprivileged user to run PostgreSQL as")
-
-
 @pytest.fixture(scope="session")
-def postgres_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    """A PostgreSQL cluster initdb'd in a temp dir on a free loopback port, for this test run;
-    yields its base URL (``postgresql://postgres@127.0.0.1:PORT``). Skips when the server
-    binaries are missing, unless SINGLELINK_REQUIRE_POSTGRES=1 (CI), when it fails."""
+def postgres_server() -> Iterator[str]:
+    """A PostgreSQL cluster initdb'd in a temp dir on a free loopback port, for this test run
+    (:class:`tests.pg_cluster.PgCluster`); yields its base URL
+    (``postgresql://postgres@127.0.0.1:PORT``). Skips when the server binaries are missing or it
+    cannot start, unless SINGLELINK_REQUIRE_POSTGRES=1 (CI), when it fails."""
     import os
-    import shutil
-    import subprocess
-    import tempfile
 
-    from app.server import free_port
+    from tests.pg_cluster import PgCluster
 
-    initdb, pg_ctl = _pg_bin("initdb"), _pg_bin("pg_ctl")
-    if initdb is None or pg_ctl is None:
-        reason = "PostgreSQL server binaries (initdb, pg_ctl) not found"
+    def unavailable(exc: RuntimeError) -> None:
         if os.environ.get("SINGLELINK_REQUIRE_POSTGRES") == "1":
-            pytest.fail(reason + " and SINGLELINK_REQUIRE_POSTGRES=1")
-        pytest.skip(reason)
-    user = _unprivileged_user()
-    root = Path(tempfile.mkdtemp(prefix="singlelink-pg-"))
-    data, sock = root / "data", root / "sock"
-    sock.mkdir()
-    if user is not None:
-        import pwd
-
-        pw = pwd.getpwnam(user)
-        for p in (root, sock):
-            os.chown(p, pw.pw_uid, pw.pw_gid)
-    prefix = ["runuser", "-u", user, "--"] if user is not None else []
-    port = free_port()
-    log = root / "server.log"
-
-    def run(*cmd: str) -> None:
-        subprocess.run([*prefix, *cmd], check=True, capture_output=True, cwd=root)
+            pytest.fail(f"{exc} and SINGLELINK_REQUIRE_POSTGRES=1")
+        pytest.skip(str(exc))
 
     try:
-        run(initdb, "-D", str(data), "-U", "postgres", "--auth=trust", "-E", "UTF8", "--no-sync")
-        opts = f"-p {port} -k {sock} -c listen_addresses=127.0.0.1 -c fsync=off"
-        run(pg_ctl, "-D", str(data), "-o", opts, "-l", str(log), "-w", "-t", "60", "start")
-    except subprocess.CalledProcessError as exc:
-        detail = (exc.stderr or b"").decode(errors="replace")[-2000:]
-        shutil.rmtree(root, ignore_errors=True)
-        if os.environ.get("SINGLELINK_REQUIRE_POSTGRES") == "1":
-            pytest.fail(f"could not start PostgreSQL: {detail}")
-        pytest.skip(f"could not start PostgreSQL: {detail}")
+        cluster = PgCluster()
+    except RuntimeError as exc:
+        unavailable(exc)
     try:
-        yield f"postgresql://postgres@127.0.0.1:{port}"
+        cluster.start()
+    except RuntimeError as exc:
+        cluster.remove()
+        unavailable(exc)
+    try:
+        yield cluster.url
     finally:
-        subprocess.run([*prefix, pg_ctl, "-D", str(data), "-m", "immediate", "stop"], cwd=root)
-        shutil.rmtree(root, ignore_errors=True)
+        cluster.remove()
 
 
 @pytest.fixture

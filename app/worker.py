@@ -163,13 +163,14 @@ class Worker:
         with self._cache_lock:
             self._held.update((sid, owner) for sid in claimed)
         done: list[tuple[str, EstimateOutput, int]] = []
+        maps: dict[str, StationMap] = {}  # tenant -> its station map, checked once per pass
         flushed_at = time.monotonic()
         solved = 0
         try:
             for i, session_id in enumerate(claimed):
                 if self._stop.is_set():
                     break
-                out, session_log = self._estimate(session_id)
+                out, session_log = self._estimate(session_id, maps)
                 done.append((session_id, out, session_log.log_seq))
                 solved = i + 1
                 if time.monotonic() - flushed_at > STORE_EVERY_S and i + 1 < len(claimed):
@@ -221,14 +222,19 @@ class Worker:
                 break
         return total
 
-    def _estimate(self, session_id: str) -> tuple[EstimateOutput, storage.SessionLog]:
+    def _estimate(
+        self, session_id: str, maps: dict[str, StationMap]
+    ) -> tuple[EstimateOutput, storage.SessionLog]:
         """Fold the session's new log entries into its cached estimator, else into one resumed
-        from the stored checkpoint, else into a fresh one (the whole log)."""
+        from the stored checkpoint, else into a fresh one (the whole log). ``maps``: the pass's
+        station maps by tenant (filled here on a tenant's first session)."""
         with self._cache_lock:
             estimator = self._cache.pop(session_id, None)
         with self.db.read() as s:
             head = storage.log_head(s, session_id)
-            stations, sigmas = self._stations(s, head.tenant)
+            if head.tenant not in maps:
+                maps[head.tenant] = self._stations(s, head.tenant)
+            stations, sigmas = maps[head.tenant]
             if estimator is not None and estimator.applied_seq > head.estimated_seq:
                 estimator = None  # the stored estimate was reset (rebuild) or not stored
             checkpoint = None
@@ -278,7 +284,8 @@ class Worker:
     def _stations(self, s: Any, tenant: str) -> StationMap:
         """The tenant's station coordinates and sigmas (:func:`stations_of`), read again only
         when the station table changed: the same objects pass after pass, so an estimator
-        does not re-copy the map (O(stations)) for every session."""
+        does not re-copy the map (O(stations)) for every session. The check itself aggregates
+        the tenant's station rows (O(stations) in SQL): a pass makes it once per tenant."""
         version = storage.station_version(s, tenant)
         with self._cache_lock:
             cached = self._station_maps.get(tenant)

@@ -219,6 +219,16 @@ def worker_kill(vehicles: int, duration: float) -> dict:
     }
 
 
+def _lost(service: Service, ledger: Ledger) -> int:
+    """Acknowledged batches the service no longer has (or has under another log entry)."""
+    lost = 0
+    with httpx.Client(base_url=service.base, headers=KEY, timeout=30.0) as http:
+        for sid, batch, seq, _ in ledger.acked:
+            r = http.get(f"/v1/sessions/{sid}/batches/{batch}")
+            lost += r.status_code != 200 or r.json()["log_seq"] != seq
+    return lost
+
+
 def api_kill(vehicles: int, duration: float) -> dict:
     with tempfile.TemporaryDirectory(prefix="singlelink-rel-") as tmp:
         service = Service(tmp)
@@ -235,11 +245,7 @@ def api_kill(vehicles: int, duration: float) -> dict:
 
         try:
             ledger = _load(service, vehicles, duration, fault)
-            lost = 0
-            with httpx.Client(base_url=service.base, headers=KEY, timeout=30.0) as http:
-                for sid, batch, seq, _ in ledger.acked:
-                    r = http.get(f"/v1/sessions/{sid}/batches/{batch}")
-                    lost += r.status_code != 200 or r.json()["log_seq"] != seq
+            lost = _lost(service, ledger)
         finally:
             service.stop()
     return {"acked": len(ledger.acked), "lost": lost, "down_s": down_s[0] if down_s else None}
@@ -267,11 +273,7 @@ def postgres_kill(vehicles: int, duration: float, outage_s: float = 3.0) -> dict
 
             try:
                 ledger = _load(service, vehicles, duration, fault)
-                lost = 0
-                with httpx.Client(base_url=service.base, headers=KEY, timeout=30.0) as http:
-                    for sid, batch, seq, _ in ledger.acked:
-                        r = http.get(f"/v1/sessions/{sid}/batches/{batch}")
-                        lost += r.status_code != 200 or r.json()["log_seq"] != seq
+                lost = _lost(service, ledger)
                 alive = service.api.poll() is None and service.worker.poll() is None
             finally:
                 service.stop()

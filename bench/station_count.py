@@ -7,17 +7,24 @@ estimator's per-entry cost on the 10 min street-grid drive with the grid's 81 st
 unused far-away ones.
 
     python -m bench.station_count            # N = 0, 1,000, 10,000
+
+A second table times what the worker does with the station table on SQLite: the check that it
+has not changed (``storage.station_version``, once per tenant per pass) and a full re-read
+(``storage.tenant_stations`` and ``stations_of``, only after a change).
 """
 
 from __future__ import annotations
 
 import argparse
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from app.estimation import Entry, SessionEstimator
+from app import storage
+from app.db import Database
+from app.estimation import Entry, SessionEstimator, stations_of
 from factors import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,6 +52,27 @@ def run(extra: int, drive: simulate.StreetGridDrive) -> tuple[float, float]:
     return float(np.percentile(took, 50)), float(np.percentile(took, 99))
 
 
+def table_costs(count: int, repeats: int = 50) -> tuple[float, float]:
+    """(check, re-read) median ms on a SQLite file holding ``count`` stations of one tenant."""
+    with tempfile.TemporaryDirectory(prefix="singlelink-stations-") as tmp:
+        db = Database(f"sqlite:///{tmp}/s.db")
+        db.migrate()
+        with db.write() as s:
+            for i in range(count):
+                storage.put_station(s, "t", f"s{i}", {"x": float(i), "y": 0.0})
+        check, read = [], []
+        for _ in range(repeats):
+            with db.read() as s:
+                started = time.perf_counter()
+                storage.station_version(s, "t")
+                check.append(time.perf_counter() - started)
+                started = time.perf_counter()
+                stations_of(storage.tenant_stations(s, "t"))
+                read.append(time.perf_counter() - started)
+        db.dispose()
+    return 1000.0 * float(np.median(check)), 1000.0 * float(np.median(read))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--extra", type=int, nargs="+", default=[0, 1000, 10000])
@@ -60,6 +88,15 @@ def main() -> None:
     for extra in args.extra:
         p50, p99 = run(extra, drive)
         lines.append(f"| {81 + extra} | {p50:.2f} | {p99:.1f} |\n")
+        print(lines[-1], end="", flush=True)
+    lines += [
+        "\nThe worker's station-table work on SQLite (median of 50; the check runs once per "
+        "tenant per pass, the re-read only after the table changed):\n\n",
+        "| stations in the tenant | check ms | re-read ms |\n|---:|---:|---:|\n",
+    ]
+    for extra in args.extra:
+        check, read = table_costs(81 + extra)
+        lines.append(f"| {81 + extra} | {check:.3f} | {read:.2f} |\n")
         print(lines[-1], end="", flush=True)
     Path(args.output).write_text("".join(lines))
 

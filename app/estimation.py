@@ -123,6 +123,7 @@ def online_config(options: Mapping[str, Any], default_sigma: float) -> OnlineCon
         robust=bool(options.get("robust", base.robust)),
         solver="batch" if options.get("solver") == "batch" else "incremental",
         lag_s=float(options.get("lag_s") or base.lag_s),
+        node_interval_s=float(options.get("node_interval_s", base.node_interval_s)),
         default_sigma=float(default_sigma),
     )
 

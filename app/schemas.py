@@ -9,8 +9,17 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    model_validator,
+)
 
+from factors import OnlineConfig
 from factors import bounds as b
 
 ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._:\-]*$"
@@ -135,6 +144,21 @@ class SessionOptions(_Body):
         description="incremental solver: seconds of keyframes smoothed jointly; older keyframes "
         "keep their smoothed pose, and data arriving older than the window are not used online.",
     )
+    node_interval_s: float = Field(
+        default=OnlineConfig.node_interval_s,
+        ge=0.0,
+        le=10.0,
+        description="incremental solver: seconds between the smoother's pose variables, less "
+        "than lag_s; the keyframes between two are smoothed through them by their VO motion and "
+        "keep a trajectory row each. 0: every keyframe is a variable (cost per second of drive "
+        "then grows with the keyframe rate).",
+    )
+
+    @model_validator(mode="after")
+    def _interval_inside_lag(self) -> SessionOptions:
+        if self.node_interval_s >= self.lag_s:
+            raise ValueError("node_interval_s must be less than lag_s")
+        return self
 
 
 class SessionCreate(_Body):

@@ -7,6 +7,7 @@ another tenant's object is reported exactly like a missing one.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import time
@@ -528,7 +529,15 @@ _TRAJ_COLUMNS = ("x", "y", "phi", "nav_x", "nav_y", "nav_phi", "covariance_json"
 
 def _upsert(db: OrmSession, table: Table, keys: Sequence[str], columns: Sequence[str]) -> Any:
     """``INSERT .. ON CONFLICT (keys) DO UPDATE`` for SQLite and PostgreSQL."""
-    q: Any = (pg_insert if db.get_bind().dialect.name == "postgresql" else sqlite_insert)(table)
+    return _upsert_statement(db.get_bind().dialect.name, table, tuple(keys), tuple(columns))
+
+
+@functools.cache
+def _upsert_statement(
+    dialect: str, table: Table, keys: tuple[str, ...], columns: tuple[str, ...]
+) -> Any:
+    # built once: making ``excluded`` costs ~1 ms of Python per statement, once per store
+    q: Any = (pg_insert if dialect == "postgresql" else sqlite_insert)(table)
     return q.on_conflict_do_update(
         index_elements=list(keys), set_={c: q.excluded[c] for c in columns}
     )

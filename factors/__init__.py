@@ -3,7 +3,7 @@
 Everything public is importable from here; see the README for a runnable example.
 """
 
-from factors import bounds, simulate
+from factors import bounds, decimation, simulate
 from factors.alignment import Alignment, AmbiguityCircle, FrameTransform, align_frames
 from factors.anchor import AnchorEstimate, estimate_anchor
 from factors.association import RangeAssociation, associate_ranges
@@ -25,6 +25,7 @@ from factors.vectorized import FactorGraph
 __all__ = [
     "AnchorEstimate",
     "bounds",
+    "decimation",
     "Alignment",
     "AmbiguityCircle",
     "FactorGraph",

@@ -18,6 +18,12 @@ which :meth:`FixedLagFusion.from_state` rebuilds an identical smoother: a checkp
 that arrives late but inside the window is inserted and the window rebuilt from its prior
 (bounded); keyframes and ranges older than the window are counted in ``ignored`` and not used.
 
+With ``node_interval_s > 0`` the smoother's pose variables ("nodes") are at most that often:
+the keyframes between two nodes are compounded into one VO factor between them and their ranges
+attached to the node before with a lever arm, and their world poses are placed from the nodes
+on either side (:mod:`factors.decimation`). At 10 Hz keyframes and 0.5 s that is a fifth of
+the variables for the same rows.
+
 Frames: keyframe poses arrive in the session's N (VO), the estimate is in W; a range's station
 is at known W coordinates. Units: metres, radians, seconds.
 """
@@ -26,14 +32,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Hashable, Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import gtsam
 import numpy as np
 from numpy.typing import ArrayLike
 
+from factors.alignment import wrap_angle
 from factors.association import RangeAssociation, RangeRow, associate_ranges, parse_range_rows
+from factors.decimation import blend, carry_covariance, compound_motion, place
 from factors.fusion import (
     bias_key,
     odometry_factor,
@@ -50,14 +58,16 @@ from factors.vectorized import FactorGraph
 DEFAULT_LAG_S = 30.0
 ROW_TOLERANCE_M = 0.01  # drain_rows reports a window pose once it moved this much
 START_PRIOR_SIGMAS = (10.0, 10.0, 1.0)  # weak prior on the first keyframe (m, m, rad)
-_MIN_WINDOW = 2  # keyframes kept in the window whatever the lag
+_MIN_WINDOW = 2  # nodes kept in the window whatever the lag
+_TIME_EPS = 1e-6  # s: keyframes 0.1 s apart are 0.5 s apart after five, not 0.4999999
 
 
 @dataclass
 class _Keyframe:
     """A keyframe in the window: its id (GTSAM key index), time s, VO pose in N and the client's
-    motion sigmas into it (NaN: the VO model's); ``odometry`` caches the VO factor from the
-    keyframe before it (``odometry_from``), which a window rebuild reuses."""
+    motion sigmas into it (NaN: the VO model's). A node (a pose variable) holds the keyframes
+    between the node before it and itself in ``inner``; ``odometry`` caches its VO factor from
+    the node before (``odometry_from``), which a window rebuild reuses."""
 
     kid: int
     t: float
@@ -66,6 +76,7 @@ class _Keyframe:
     odometry: gtsam.NonlinearFactor | None = None
     odometry_from: int = -1
     motion: np.ndarray | None = None  # body-frame VO motion from ``odometry_from`` (3,)
+    inner: list[_Keyframe] = field(default_factory=list)
 
 
 @dataclass
@@ -95,6 +106,8 @@ class FixedLagConfig:
         default_sigma: range sigma, metres, where a row gives none.
         time_tolerance, max_gap: range-to-keyframe association (:func:`associate_ranges`).
         relinearize_threshold: iSAM2's.
+        node_interval_s: seconds between pose variables; keyframes closer than this to the last
+            node are smoothed through the nodes around them (0: every keyframe is a node).
         refresh_s: :meth:`FixedLagFusion.drain_rows` re-reports the window's moved keyframes
             at most this often (seconds of drive time) between rebuilds.
         extra_iterations: further iSAM2 updates after a batch of keyframes spanning more than
@@ -117,12 +130,15 @@ class FixedLagConfig:
     extra_iterations: int = 1
     extra_after_s: float = 5.0
     refresh_s: float = 5.0
+    node_interval_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.lag_s) and self.lag_s > 0.0):
             raise ValueError(f"lag_s must be a positive number of seconds, got {self.lag_s}")
         if self.hop_s is not None and not (np.isfinite(self.hop_s) and self.hop_s > 0.0):
             raise ValueError(f"hop_s must be positive, got {self.hop_s}")
+        if not (np.isfinite(self.node_interval_s) and 0.0 <= self.node_interval_s < self.lag_s):
+            raise ValueError(f"node_interval_s must be in [0, lag_s), got {self.node_interval_s}")
 
     @property
     def hop(self) -> float:
@@ -155,7 +171,8 @@ class FixedLagFusion:
     def __init__(self, stations_w: Mapping[Any, ArrayLike], config: FixedLagConfig) -> None:
         self.stations_w = {k: tuple(map(float, np.asarray(v)[:2])) for k, v in stations_w.items()}
         self.config = config
-        self.window: list[_Keyframe] = []
+        self.window: list[_Keyframe] = []  # the nodes, oldest first
+        self.tail: list[_Keyframe] = []  # keyframes after the newest node, not yet a node
         self.ranges: list[_Range] = []
         self.pending: list[tuple[RangeRow, float]] = []  # newer than the newest keyframe
         self.prior: _Prior | None = None
@@ -203,14 +220,19 @@ class FixedLagFusion:
         sig = np.full((len(t), 3), np.nan) if sigmas is None else np.asarray(sigmas, dtype=float)
         if not (len(t) == len(nav) == len(world) == len(sig)) or len(t) == 0:
             raise ValueError("start() needs as many times, nav poses, world poses and sigmas")
-        self.window = [self._new_keyframe(t[i], nav[i], sig[i]) for i in range(len(t))]
-        first = world[0]
+        for i in np.argsort(t, kind="stable"):
+            if not self.window or t[i] > self._newest_t():
+                self._append(self._new_keyframe(t[i], nav[i], sig[i]))
+            else:
+                self.ignored["keyframes"] += 1  # a repeated time
+        first = world[np.argmin(t)]
         lin = np.concatenate([first, np.zeros(len(self.extra_keys))])
         prior_sig = [*START_PRIOR_SIGMAS]
         prior_sig += [self.config.bias_prior_sigma] if self.config.bias else []
         prior_sig += [self.config.scale_prior_sigma] if self.config.estimate_scale else []
         self.prior = _Prior(self.window[0].kid, lin, np.diag(1.0 / np.array(prior_sig)), 0 * lin)
-        init = {k.kid: world[i] for i, k in enumerate(self.window)}
+        at = {float(ti): i for i, ti in enumerate(t)}
+        init = {k.kid: world[at[k.t]] for k in self.window}
         self._attach(parse_range_rows(ranges))
         self._rebuild(init, np.zeros(len(self.extra_keys)))
         self._slide_if_due()
@@ -219,6 +241,25 @@ class FixedLagFusion:
         kf = _Keyframe(self.next_kid, float(t), np.asarray(nav, float), np.asarray(sigmas, float))
         self.next_kid += 1
         return kf
+
+    def _newest_t(self) -> float:
+        return self.tail[-1].t if self.tail else self.window[-1].t
+
+    def _append(self, kf: _Keyframe) -> None:
+        """An in-order keyframe: a new node once ``node_interval_s`` after the newest node
+        (taking the tail as its inner keyframes), else one more tail keyframe."""
+        if not self.window or kf.t - self.window[-1].t >= self.config.node_interval_s - _TIME_EPS:
+            kf.inner, self.tail = self.tail, []
+            self.window.append(kf)
+        else:
+            self.tail.append(kf)
+
+    def _keyframes(self) -> list[_Keyframe]:
+        """Every keyframe of the window, nodes and the rest, in time order (O(window))."""
+        out: list[_Keyframe] = []
+        for node in self.window:
+            out += [*node.inner, node]
+        return out + self.tail
 
     # ------------------------------------------------------------ adding data
 
@@ -241,61 +282,84 @@ class FixedLagFusion:
         nav = np.asarray(poses_n, dtype=float).reshape(-1, 3)
         sig = np.full((len(t), 3), np.nan) if sigmas is None else np.asarray(sigmas, dtype=float)
         sig = sig.reshape(-1, 3)
-        order = np.argsort(t, kind="stable")
-        newest = self.window[-1].t
+        n_nodes = len(self.window)
         late = False
-        fresh: list[_Keyframe] = []
-        for i in order:
-            if t[i] > (fresh[-1].t if fresh else newest):
-                fresh.append(self._new_keyframe(t[i], nav[i], sig[i]))
-            elif t[i] > self.window[0].t and not any(k.t == t[i] for k in self.window + fresh):
+        for i in np.argsort(t, kind="stable"):
+            if t[i] > self._newest_t():
+                self._append(self._new_keyframe(t[i], nav[i], sig[i]))
+            elif t[i] > self.window[0].t and not any(k.t == t[i] for k in self._keyframes()):
                 self._insert(self._new_keyframe(t[i], nav[i], sig[i]))
                 late = True
             else:
                 self.ignored["keyframes"] += 1
         rows = parse_range_rows(ranges)
         if late:
-            self.window.extend(fresh)
             self._attach(rows, reassociate=True)
             self._rebuild(self._interpolated_values(), self._extra_values())
         else:
-            self._extend(fresh, rows)
+            self._extend(n_nodes, rows)
         self._slide_if_due()
 
     def _insert(self, kf: _Keyframe) -> None:
-        at = next(i for i, k in enumerate(self.window) if k.t > kf.t)
-        self.window.insert(at, kf)
+        """A late keyframe after the first node: a node where it is ``node_interval_s`` from
+        the nodes on either side, else an inner keyframe of the node after it (or the tail)."""
+        gap = self.config.node_interval_s - _TIME_EPS
+        j = next((i for i, k in enumerate(self.window) if k.t > kf.t), len(self.window))
+        after = self.window[j] if j < len(self.window) else None
+        behind = after.inner if after is not None else self.tail
+        if kf.t - self.window[j - 1].t >= gap and (after is None or after.t - kf.t >= gap):
+            kf.inner = [k for k in behind if k.t < kf.t]
+            behind[:] = [k for k in behind if k.t > kf.t]
+            self.window.insert(j, kf)
+        else:
+            behind.append(kf)
+            behind.sort(key=lambda k: k.t)
+        if after is not None:
+            after.odometry = None  # its chain changed
 
-    def _extend(self, fresh: list[_Keyframe], rows: list[RangeRow]) -> None:
-        """Append in-order keyframes and new ranges to iSAM2 (the O(1) path)."""
+    def _extend(self, n_nodes: int, rows: list[RangeRow]) -> None:
+        """Add the nodes after the first ``n_nodes`` and new ranges to iSAM2 (the O(1) path)."""
         graph = FactorGraph()
         values = gtsam.Values()
-        prev = self.window[-1]
+        prev = self.window[n_nodes - 1]
         prev_t = prev.t
         last = self.smoother.isam.calculateEstimatePose2(pose_key(prev.kid))
+        fresh = self.window[n_nodes:]
         for kf in fresh:
             motion = self._odometry(prev, kf)
             last = last.compose(gtsam.Pose2(*motion))
             values.insert(pose_key(kf.kid), last)
             graph.add(kf.odometry)
             prev = kf
-        self.window.extend(fresh)
         graph.push_back(self._range_graph(self._attach(rows)))
         if graph.size() or values.size():
-            long_batch = bool(fresh) and fresh[-1].t - prev_t > self.config.extra_after_s
+            long_batch = self._newest_t() - prev_t > self.config.extra_after_s
             extra = self.config.extra_iterations if long_batch else 0
             self.smoother.update(graph, values, extra)
 
     def _odometry(self, a: _Keyframe, b: _Keyframe) -> np.ndarray:
-        """Body-frame VO motion a -> b (3,); makes (or reuses) ``b``'s VO factor from ``a``
-        with the client's sigmas, else the VO model's."""
+        """Body-frame VO motion from node a to node b (3,); makes (or reuses) ``b``'s VO factor
+        from ``a`` with the client's sigmas, else the VO model's, compounded over ``b``'s
+        inner keyframes."""
         if b.odometry is None or b.motion is None or b.odometry_from != a.kid:
-            motion = relative_motions(np.vstack([a.nav, b.nav]))[0]
-            model = vo_sigmas(motion, self.config.vo_fraction)
-            sig = np.where(np.isfinite(b.sigmas), b.sigmas, model)
-            b.odometry = odometry_factor(pose_key(a.kid), pose_key(b.kid), motion, sig, native=True)
+            chain = [a, *b.inner, b]
+            steps, sig = self._steps(chain)
+            ka, kb = pose_key(a.kid), pose_key(b.kid)
+            if len(steps) == 1:
+                motion = steps[0]
+                b.odometry = odometry_factor(ka, kb, motion, sig[0], native=True)
+            else:
+                motion, cov = compound_motion(steps, sig)
+                b.odometry = odometry_factor(ka, kb, motion, None, native=True, covariance=cov)
             b.odometry_from, b.motion = a.kid, motion
         return b.motion
+
+    def _steps(self, chain: Sequence[_Keyframe]) -> tuple[np.ndarray, np.ndarray]:
+        """VO motions (n, 3) between consecutive keyframes of ``chain`` and their sigmas
+        (n, 3): the client's, else the VO model's."""
+        steps = relative_motions(np.array([k.nav for k in chain]))
+        own = np.array([k.sigmas for k in chain[1:]])
+        return steps, np.where(np.isfinite(own), own, vo_sigmas(steps, self.config.vo_fraction))
 
     def _attach(self, rows: list[RangeRow], reassociate: bool = False) -> list[_Range]:
         """Associate the ranges that have a keyframe after them to the window's keyframes
@@ -309,7 +373,7 @@ class FixedLagFusion:
         if reassociate:
             waiting += [(x.row, x.sigma) for x in self.ranges]
             self.ranges = []
-        t_max = self.window[-1].t + cfg.time_tolerance
+        t_max = self._newest_t() + cfg.time_tolerance
         t_min = self.window[0].t - cfg.time_tolerance
         self.pending = [(r, s) for r, s in waiting if r.t > t_max]
         ready = [(r, s) for r, s in waiting if t_min <= r.t <= t_max]
@@ -321,21 +385,40 @@ class FixedLagFusion:
         first = len(self.window) - 1
         while first > 0 and self.window[first].t > t_lo:
             first -= 1
-        span = self.window[first:]
-        times = np.array([k.t for k in span])
+        span, owner = self._span(first)
         navs = np.array([k.nav for k in span])
         assoc = associate_ranges(
-            times, navs, [r for r, _ in ready], tolerance=cfg.time_tolerance, max_gap=cfg.max_gap
+            np.array([k.t for k in span]),
+            navs,
+            [r for r, _ in ready],
+            tolerance=cfg.time_tolerance,
+            max_gap=cfg.max_gap,
         )
         self.ignored["ranges"] += len(assoc.rejected)
+        own = np.array([owner[int(k)] for k in assoc.keyframe], dtype=int)
+        offsets = _lever_arms(navs[assoc.keyframe], navs[own], assoc.offset_body)
         new = [
-            _Range(row, ready[int(i)][1], span[int(k)].kid, np.asarray(off, float))
-            for row, i, k, off in zip(
-                assoc.rows, assoc.row_index, assoc.keyframe, assoc.offset_body, strict=True
-            )
+            _Range(row, ready[int(i)][1], span[int(k)].kid, off)
+            for row, i, k, off in zip(assoc.rows, assoc.row_index, own, offsets, strict=True)
         ]
         self.ranges.extend(new)
         return new
+
+    def _span(self, first: int) -> tuple[list[_Keyframe], list[int]]:
+        """The keyframes from node ``first`` on, in time order, and for each the index (in that
+        list) of the node its ranges attach to: itself, or the node before it."""
+        span: list[_Keyframe] = [self.window[first]]
+        owner = [0]
+        last = 0
+        for node in self.window[first + 1 :]:
+            span += node.inner
+            owner += [last] * len(node.inner)
+            span.append(node)
+            last = len(span) - 1
+            owner.append(last)
+        span += self.tail
+        owner += [last] * len(self.tail)
+        return span, owner
 
     def _range_graph(self, ranges: Sequence[_Range]) -> gtsam.NonlinearFactorGraph:
         """The range factors of ``ranges`` (made once per range, then reused)."""
@@ -424,9 +507,11 @@ class FixedLagFusion:
         extra = self._extra_values(estimate)
         old, kept = self.window[:n_old], self.window[n_old:]
         self.prior = self._marginal(old, kept[0], estimate)
-        for k in old:
-            self._final.append((k.t, poses[k.kid]))
+        leaving = _entries([*old, kept[0]], [])[:-1]  # old nodes and every keyframe before kept[0]
+        for (k, _, _), pose in zip(leaving, _placed(leaving, poses), strict=True):
+            self._final.append((k.t, pose))
             self._reported.pop(k.kid, None)
+        kept[0].inner = []
         old_ids = {k.kid for k in old}
         self.ranges = [x for x in self.ranges if x.kid not in old_ids]
         self.window = kept
@@ -486,11 +571,16 @@ class FixedLagFusion:
     # ------------------------------------------------------------ reading
 
     def current(self) -> tuple[float, np.ndarray, np.ndarray]:
-        """The newest keyframe: ``(t s, pose (3,) in W, covariance (3, 3) in W axes)``."""
-        kf = self.window[-1]
-        pose = _pose_array(self.smoother.isam.calculateEstimatePose2(pose_key(kf.kid)))
-        tangent = self.smoother.marginal_covariance(pose_key(kf.kid))
-        return kf.t, pose, tangent_to_world(pose[None], tangent[None])[0]
+        """The newest keyframe: ``(t s, pose (3,) in W, covariance (3, 3) in W axes)``; after
+        the newest node, carried from it by the VO and its covariance."""
+        node = self.window[-1]
+        pose = _pose_array(self.smoother.isam.calculateEstimatePose2(pose_key(node.kid)))
+        tangent = self.smoother.marginal_covariance(pose_key(node.kid))
+        if self.tail:
+            motion, cov = compound_motion(*self._steps([node, *self.tail]))
+            pose = place(pose, node.nav, self.tail[-1].nav)[0]
+            tangent = carry_covariance(tangent, motion, cov)
+        return self._newest_t(), pose, tangent_to_world(pose[None], tangent[None])[0]
 
     def bias(self) -> float:
         """The shared range bias, metres (0.0 when not estimated)."""
@@ -518,22 +608,19 @@ class FixedLagFusion:
         if refresh is None:
             due = newest - self._refreshed_t >= self.config.refresh_s
             refresh = due or self.rebuilds != self._refreshed_rebuilds
-        fresh = []  # new keyframes are at the end (a late one makes a rebuild: a refresh)
-        for k in reversed(self.window):
-            if k.kid in self._reported:
-                break
-            fresh.append(k)
-        fresh.reverse()
-        chosen = self.window if refresh else fresh
+        chosen = _entries(self.window, self.tail) if refresh else self._unreported()
         if not chosen:
             return sorted(out, key=lambda r: r[0])
-        kids = np.array([k.kid for k in chosen])
-        times = np.array([k.t for k in chosen])
-        poses = self._window_array(kids) if refresh else self._poses_of(kids)
+        kids = np.array([e[0].kid for e in chosen])
+        times = np.array([e[0].t for e in chosen])
+        nodes = {int(e[1].kid) for e in chosen} | {int(e[2].kid) for e in chosen if e[2]}
+        ids = np.array(sorted(nodes))
+        at = self._window_array(ids) if refresh else self._poses_of(ids)
+        poses = _placed(chosen, dict(zip(ids.tolist(), at, strict=True)))
         held = np.array([self._reported.get(int(k), (np.nan,) * 3) for k in kids], dtype=float)
         moved = ~(
             (np.hypot(*(poses[:, :2] - held[:, :2]).T) <= tol)
-            & (np.abs(_wrap(poses[:, 2] - held[:, 2])) <= tol / 10.0)
+            & (np.abs(wrap_angle(poses[:, 2] - held[:, 2])) <= tol / 10.0)
         )
         for i in np.flatnonzero(moved):
             self._reported[int(kids[i])] = poses[i]
@@ -541,6 +628,24 @@ class FixedLagFusion:
         if refresh:
             self._refreshed_t, self._refreshed_rebuilds = newest, self.rebuilds
         return sorted(out, key=lambda r: r[0])
+
+    def _unreported(self) -> list[_Entry]:
+        """The entries of the keyframes after the newest reported one (new keyframes are at the
+        end; a late one makes a rebuild, which refreshes every row)."""
+        out: list[_Entry] = []
+        last = self.window[-1]
+        for k in reversed(self.tail):
+            if k.kid in self._reported:
+                return out[::-1]
+            out.append((k, last, None))
+        for i in range(len(self.window) - 1, -1, -1):
+            node = self.window[i]
+            prev = self.window[i - 1] if i else None
+            for k, a, b in [(node, node, None)] + [_inner(k, prev, node) for k in node.inner[::-1]]:
+                if k.kid in self._reported:
+                    return out[::-1]
+                out.append((k, a, b))
+        return out[::-1]
 
     def _poses_of(self, kids: np.ndarray) -> np.ndarray:
         """(n, 3) current world poses of a few keyframes (``calculateEstimatePose2`` each)."""
@@ -555,9 +660,12 @@ class FixedLagFusion:
         return array[[index[int(k)] for k in kids]]
 
     def window_poses(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(times (W,), world poses (W, 3))`` of the window's keyframes (O(window))."""
+        """``(times (W,), world poses (W, 3))`` of the window's keyframes, nodes and those
+        between them, in time order (O(window))."""
+        entries = _entries(self.window, self.tail)
         kids = np.array([k.kid for k in self.window])
-        return np.array([k.t for k in self.window]), self._window_array(kids)
+        nodes = dict(zip(kids.tolist(), self._window_array(kids), strict=True))
+        return np.array([e[0].t for e in entries]), _placed(entries, nodes)
 
     # ------------------------------------------------------------ checkpoints
 
@@ -574,7 +682,8 @@ class FixedLagFusion:
             "next_kid": self.next_kid,
             "ignored": dict(self.ignored),
             "prior": {"kid": p.kid, "lin": p.lin.tolist(), "r": p.r.tolist(), "d": p.d.tolist()},
-            "window": [[k.kid, k.t, k.nav.tolist(), _nan_list(k.sigmas)] for k in self.window],
+            "window": [[*_kf_state(k), [_kf_state(i) for i in k.inner]] for k in self.window],
+            "tail": [_kf_state(k) for k in self.tail],
             "ranges": [
                 [x.row.t, x.row.station_id, x.row.range_m, _nan_float(x.row.sigma), x.sigma]
                 + [x.kid, x.offset.tolist()]
@@ -598,10 +707,8 @@ class FixedLagFusion:
         fl.ignored = {k: int(v) for k, v in state["ignored"].items()}
         p = state["prior"]
         fl.prior = _Prior(int(p["kid"]), np.array(p["lin"]), np.array(p["r"]), np.array(p["d"]))
-        fl.window = [
-            _Keyframe(int(kid), float(t), np.array(nav, float), _from_nan_list(sig))
-            for kid, t, nav, sig in state["window"]
-        ]
+        fl.window = [_kf_of(row) for row in state["window"]]
+        fl.tail = [_kf_of(row) for row in state.get("tail", [])]  # absent before node_interval_s
         fl.ranges = [
             _Range(RangeRow(t, sid, rng, _from_nan(own)), float(s), int(kid), np.array(off))
             for t, sid, rng, own, s, kid, off in state["ranges"]
@@ -616,8 +723,67 @@ class FixedLagFusion:
         return fl
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
+def _lever_arms(at: np.ndarray, owner: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """(n, 2) body-frame positions in the owner keyframes (N poses ``owner`` (n, 3)) of points
+    at ``offset`` (n, 2) in the body frames of keyframes ``at`` (n, 3)."""
+    c, s = np.cos(at[:, 2]), np.sin(at[:, 2])
+    px = at[:, 0] + c * offset[:, 0] - s * offset[:, 1] - owner[:, 0]
+    py = at[:, 1] + s * offset[:, 0] + c * offset[:, 1] - owner[:, 1]
+    c, s = np.cos(owner[:, 2]), np.sin(owner[:, 2])
+    return np.column_stack([c * px + s * py, -s * px + c * py])
+
+
+_Entry = tuple[_Keyframe, _Keyframe, "_Keyframe | None"]
+"""A keyframe, the node it is placed from and the node after it (None: itself, or the tail)."""
+
+
+def _inner(k: _Keyframe, before: _Keyframe | None, node: _Keyframe) -> _Entry:
+    return (k, before, node) if before is not None else (k, node, None)
+
+
+def _entries(nodes: Sequence[_Keyframe], tail: Sequence[_Keyframe]) -> list[_Entry]:
+    """Every keyframe of ``nodes`` (their inner keyframes included) and ``tail``, in time
+    order, with the nodes they are placed from."""
+    out: list[_Entry] = []
+    prev: _Keyframe | None = None
+    for node in nodes:
+        out += [_inner(k, prev, node) for k in node.inner]
+        out.append((node, node, None))
+        prev = node
+    return out + [(k, nodes[-1], None) for k in tail]
+
+
+def _placed(entries: Sequence[_Entry], nodes: Mapping[int, np.ndarray]) -> np.ndarray:
+    """World poses (n, 3) of ``entries`` from their nodes' world poses ``nodes`` (kid -> (3,)):
+    a node its own, another keyframe placed by VO from the node before and after it, blended
+    by time (:mod:`factors.decimation`)."""
+    out = np.array([nodes[a.kid] for _, a, _ in entries], dtype=float).reshape(-1, 3)
+    moved = [i for i, (k, a, _) in enumerate(entries) if k is not a]
+    if not moved:
+        return out
+    kf = np.array([entries[i][0].nav for i in moved])
+    a_nav = np.array([entries[i][1].nav for i in moved])
+    fwd = place(out[moved], a_nav, kf)
+    b = [entries[i][2] or entries[i][1] for i in moved]
+    bwd = place(np.array([nodes[x.kid] for x in b]), np.array([x.nav for x in b]), kf)
+    t_a = np.array([entries[i][1].t for i in moved])
+    t_b = np.array([x.t for x in b])
+    t_k = np.array([entries[i][0].t for i in moved])
+    weight = np.where(t_b > t_a, (t_k - t_a) / np.where(t_b > t_a, t_b - t_a, 1.0), 0.0)
+    out[moved] = blend(fwd, bwd, weight)
+    return out
+
+
+def _kf_state(k: _Keyframe) -> list[Any]:
+    return [k.kid, k.t, k.nav.tolist(), _nan_list(k.sigmas)]
+
+
+def _kf_of(row: Sequence[Any]) -> _Keyframe:
+    """A keyframe from :func:`_kf_state` (a node: with its inner keyframes as a 5th item)."""
+    kid, t, nav, sig = row[:4]
+    kf = _Keyframe(int(kid), float(t), np.array(nav, float), _from_nan_list(sig))
+    kf.inner = [_kf_of(i) for i in row[4]] if len(row) > 4 else []
+    return kf
 
 
 def _pose_array(p: gtsam.Pose2) -> np.ndarray:

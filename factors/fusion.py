@@ -156,17 +156,26 @@ def range_factors(
 
 
 def odometry_factor(
-    key_i: int, key_j: int, motion: ArrayLike, sigmas: ArrayLike, native: bool = False
+    key_i: int,
+    key_j: int,
+    motion: ArrayLike,
+    sigmas: ArrayLike | None,
+    native: bool = False,
+    covariance: ArrayLike | None = None,
 ) -> gtsam.NoiseModelFactor:
     """One VO term of Eq. 17: body-frame ``motion`` (3,) from pose ``key_i`` to ``key_j`` with
-    ``sigmas`` (3,) (m, m, rad).
+    ``sigmas`` (3,) (m, m, rad), or a full ``covariance`` (3, 3) in the tangent at ``key_j``
+    (a compounded chain, :func:`factors.decimation.compound_motion`) instead.
 
     ``native=True`` gives GTSAM's ``BetweenFactorPose2``, whose error and Jacobians equal
     :class:`PlanarOdometryFactor`'s (tests/test_factor_jacobians.py): for iSAM2, which
     relinearises factors one at a time from C++, where a Python factor's callback costs ~10 us
     per call against <1 us. :func:`factors.optimize`'s vectorised path needs the Python one."""
     measured = gtsam.Pose2(*np.asarray(motion, dtype=float))
-    noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=float))
+    if covariance is not None:
+        noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(covariance, dtype=float))
+    else:
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=float))
     if native:
         return gtsam.BetweenFactorPose2(key_i, key_j, measured, noise)
     return PlanarOdometryFactor(key_i, key_j, measured, noise)

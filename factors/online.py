@@ -43,6 +43,7 @@ STATION_RETRY_GROWTH = 2.0  # ... or an unlocated station's ranges double
 MIN_NEW_RANGES = 8  # ... and grow by at least this many (an anchor needs motion)
 CHECKPOINT_VERSION = 1
 MAX_TIME_JUMP_S = 86400.0  # a keyframe or range further than this from the session's span
+DEFAULT_NODE_INTERVAL_S = 0.5  # a pose variable every 0.5 s: 1/5 of them at 10 Hz keyframes
 MAX_REASONS = 20  # reasons for set-aside rows kept (the first ones); the counts are complete
 
 # (t, x, y, phi, covariance 3x3 | None): a VO keyframe in N, with the client's motion covariance
@@ -65,6 +66,10 @@ class OnlineConfig:
         lag_s: seconds of keyframes smoothed jointly once resolved.
         default_sigma: range sigma, metres, when neither the range nor its station gives one.
         vo_fraction: VO sigma as a fraction of the motion when the client gives no covariance.
+        node_interval_s: once resolved, seconds between the smoother's pose variables; the
+            keyframes between them are smoothed through them (:mod:`factors.decimation`), so
+            the cost per second of drive does not grow with the keyframe rate. 0: every
+            keyframe is a variable.
         max_time_jump_s: keyframes and ranges more than this many seconds after the newest
             keyframe (or before the first) are set aside, not used: one absurd time would
             otherwise make every later keyframe "late".
@@ -78,6 +83,7 @@ class OnlineConfig:
     default_sigma: float = 1.0
     vo_fraction: float = 0.01
     max_time_jump_s: float = MAX_TIME_JUMP_S
+    node_interval_s: float = DEFAULT_NODE_INTERVAL_S
 
     def fixed_lag(self) -> FixedLagConfig:
         return FixedLagConfig(
@@ -89,6 +95,7 @@ class OnlineConfig:
             default_sigma=self.default_sigma,
             time_tolerance=TIME_TOLERANCE_S,
             max_gap=MAX_GAP_S,
+            node_interval_s=self.node_interval_s,
         )
 
 

@@ -134,7 +134,10 @@ def test_sessions_and_vehicles(client) -> None:
         "robust": False,
         "solver": "incremental",
         "lag_s": 30.0,
+        "node_interval_s": 0.5,
     }
+    bad = {"session_id": "drive-3", "options": {"lag_s": 1.0, "node_interval_s": 1.0}}
+    _problem(client.post("/v1/vehicles/car-1/sessions", json=bad), 422)
     assert client.get("/v1/vehicles/car-1").json()["sessions"] == 2
     assert [v["vehicle_id"] for v in client.get("/v1/vehicles").json()["vehicles"]] == ["car-1"]
     _problem(client.get("/v1/vehicles/car-9"), 404)

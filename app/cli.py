@@ -173,12 +173,19 @@ class _GiveUp(Exception):
 
 def _cmd_rebuild(args: argparse.Namespace) -> int:
     from app import storage
+    from app.errors import ProblemError
     from app.worker import solve_session_once
 
     settings, db = _database()
-    out = solve_session_once(db, args.session_id, settings.default_range_sigma)
+    try:
+        with db.read() as s:
+            key = storage.get_session(s, args.tenant, args.session_id).session_id
+    except ProblemError as e:
+        print(f"singlelink rebuild: {e.detail} (tenant {args.tenant!r})", file=sys.stderr)
+        return 2
+    out = solve_session_once(db, key, settings.default_range_sigma)
     with db.read() as s:
-        stored = storage.get_estimate(s, args.session_id)
+        stored = storage.get_estimate(s, key)
     print(json.dumps(out.summary, indent=2))
     if stored is not None:
         same = json.loads(stored.summary_json) == out.summary
@@ -215,7 +222,10 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("migrate", help="bring the database schema to the newest migration")
     p.set_defaults(func=_cmd_migrate)
     p = sub.add_parser("rebuild", help="re-estimate a session from its log and compare")
-    p.add_argument("session_id")
+    p.add_argument("session_id", help="the session's id, as the API gives it")
+    p.add_argument(
+        "--tenant", default="default", help="the tenant owning it (default: %(default)s)"
+    )
     p.set_defaults(func=_cmd_rebuild)
     p = sub.add_parser("demo", help="serve on SQLite and replay a simulated two-station drive")
     p.add_argument("--seed", type=int, default=7)

@@ -44,7 +44,9 @@ class Vehicle(Base):
 
 class Session(Base):
     __tablename__ = "sessions"
-    session_id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    # internal key: "<tenant>/<client id>" (sessions from before migration 0004: the client id)
+    session_id: Mapped[str] = mapped_column(String(200), primary_key=True)
+    client_id: Mapped[str] = mapped_column(String(128), server_default="")  # the API's id
     tenant: Mapped[str] = mapped_column(String(64))
     vehicle_id: Mapped[str] = mapped_column(String(128))
     created_at: Mapped[float] = mapped_column(Float)
@@ -61,6 +63,7 @@ class Session(Base):
     __table_args__ = (
         Index("ix_sessions_vehicle", "tenant", "vehicle_id", "created_at"),
         Index("ix_sessions_dirty", "estimated_seq", "log_seq"),
+        Index("ux_sessions_tenant_client", "tenant", "client_id", unique=True),
     )
 
 

@@ -127,7 +127,7 @@ def create_session(
     )
     rig_json = json.dumps(rig, sort_keys=True) if rig is not None else None
     options_json = json.dumps(options, sort_keys=True)
-    sid = session_id or uuid.uuid4().hex
+    client = session_id or uuid.uuid4().hex
     fields = {
         "tenant": tenant,
         "vehicle_id": vehicle_id,
@@ -136,18 +136,39 @@ def create_session(
         "rig_json": rig_json,
         "options_json": options_json,
     }
-    row = {"session_id": sid, "created_at": now, "log_seq": 0, "estimated_seq": 0, **fields}
-    insert_new = _insert_new(db, _SESSIONS, ("session_id",)).returning(_SESSIONS.c.session_id)
+    row = {"session_id": session_key(tenant, client), "client_id": client, **fields}
+    row |= {"created_at": now, "log_seq": 0, "estimated_seq": 0}
+    insert_new = _insert_new(db, _SESSIONS, ("tenant", "client_id"))
+    insert_new = insert_new.returning(_SESSIONS.c.session_id)
     created = conn.execute(insert_new, row).first() is not None  # (rowcount is not portable)
-    session = db.get(m.Session, sid, populate_existing=True)
-    assert session is not None
-    if not created and any(getattr(session, k) != v for k, v in fields.items()):
-        raise ProblemError(409, f"session {sid!r} exists with other fields")
+    session = get_session(db, tenant, client, populate=True)
+    if not created and not _same_fields(session, fields, options):
+        raise ProblemError(409, f"session {client!r} exists with other fields")
     return session, created
 
 
-def get_session(db: OrmSession, tenant: str, session_id: str, *, lock: bool = False) -> m.Session:
-    q = select(m.Session).where(m.Session.session_id == session_id, m.Session.tenant == tenant)
+def _same_fields(session: m.Session, fields: dict[str, Any], options: dict[str, Any]) -> bool:
+    """A repeated create's fields equal the stored ones; an option that the stored session
+    lacks (made by a release without that option) is not compared."""
+    if any(getattr(session, k) != v for k, v in fields.items() if k != "options_json"):
+        return False
+    return {**options, **json.loads(session.options_json or "{}")} == options
+
+
+def session_key(tenant: str, client_id: str) -> str:
+    """The internal key of a new session: ``<tenant>/<client id>`` (client ids have no "/"),
+    so that tenants never share, or learn of, each other's ids. Sessions created before
+    migration 0004 keep their client id as their key; the API finds both by client id."""
+    return f"{tenant}/{client_id}"
+
+
+def get_session(
+    db: OrmSession, tenant: str, session_id: str, *, lock: bool = False, populate: bool = False
+) -> m.Session:
+    """The tenant's session with client id ``session_id`` (404 if none)."""
+    q = select(m.Session).where(m.Session.tenant == tenant, m.Session.client_id == session_id)
+    if populate:
+        q = q.execution_options(populate_existing=True)
     if lock:
         q = q.with_for_update()
     session = db.scalars(q).first()
@@ -168,7 +189,7 @@ def list_sessions(db: OrmSession, tenant: str, vehicle_id: str) -> list[m.Sessio
     q = (
         select(m.Session)
         .where(m.Session.tenant == tenant, m.Session.vehicle_id == vehicle_id)
-        .order_by(m.Session.created_at, m.Session.session_id)
+        .order_by(m.Session.created_at, m.Session.client_id)
     )
     return list(db.scalars(q))
 
@@ -177,7 +198,7 @@ def latest_session(db: OrmSession, tenant: str, vehicle_id: str) -> m.Session | 
     q = (
         select(m.Session)
         .where(m.Session.tenant == tenant, m.Session.vehicle_id == vehicle_id)
-        .order_by(m.Session.created_at.desc(), m.Session.session_id.desc())
+        .order_by(m.Session.created_at.desc(), m.Session.client_id.desc())
         .limit(1)
     )
     return db.scalars(q).first()
@@ -306,9 +327,10 @@ def validate_batch(
     kind: str,
     rows: Sequence[dict[str, Any]],
     field: str,
-) -> None:
+) -> str:
     """The checks that need no write lock (sessions and stations are never deleted, a
-    session's time range never changes): 404 unknown session, 422 time or station."""
+    session's time range never changes): 404 unknown session, 422 time or station. Returns
+    the session's internal key (for :func:`append_batch`)."""
     session = get_session(db, tenant, session_id)
     if kind in ("features", "images") and session.rig_json is None:
         raise invalid(f"{kind} keyframes need a session created with a stereo rig", ["body", field])
@@ -329,6 +351,7 @@ def validate_batch(
                     f"{field}[{i}].station_id {r['station_id']!r} is not a known station",
                     ["body", field, i, "station_id"],
                 )
+    return session.session_id
 
 
 _BATCH_COLUMNS = (
@@ -391,7 +414,7 @@ def get_batch(db: OrmSession, tenant: str, session_id: str, batch_id: str) -> Ba
     session = get_session(db, tenant, session_id)
     found = db.execute(
         select(*_BATCH_COLUMNS).where(
-            m.Batch.session_id == session_id, m.Batch.batch_id == batch_id
+            m.Batch.session_id == session.session_id, m.Batch.batch_id == batch_id
         )
     ).first()
     if found is None:
@@ -613,7 +636,7 @@ def trajectory_page(
 class PoseRow:
     """What GET /pose needs, read in one query."""
 
-    session_id: str
+    session_id: str  # the client's id
     latest_log_seq: int
     log_seq: int | None
     computed_at: float | None
@@ -623,7 +646,7 @@ class PoseRow:
 _ESTIMATES = cast(Table, m.Estimate.__table__)
 _LATEST_POSE = (
     select(
-        _SESSIONS.c.session_id,
+        _SESSIONS.c.client_id,
         _SESSIONS.c.log_seq,
         _ESTIMATES.c.log_seq,
         _ESTIMATES.c.computed_at,
@@ -631,7 +654,7 @@ _LATEST_POSE = (
     )
     .select_from(_SESSIONS.outerjoin(_ESTIMATES, _ESTIMATES.c.session_id == _SESSIONS.c.session_id))
     .where(_SESSIONS.c.tenant == bindparam("tenant"), _SESSIONS.c.vehicle_id == bindparam("vid"))
-    .order_by(_SESSIONS.c.created_at.desc(), _SESSIONS.c.session_id.desc())
+    .order_by(_SESSIONS.c.created_at.desc(), _SESSIONS.c.client_id.desc())
     .limit(1)
 )
 

@@ -378,6 +378,7 @@ def bench(
         wait_healthy(base, procs)
         time.sleep(1.0)  # let uvicorn's worker processes come up
         states, seeded_in = asyncio.run(prepare(base, n, seed_s))
+        print(f"{n} vehicles ready (seeded in {seeded_in:.0f} s)", file=sys.stderr, flush=True)
         load_before = os.getloadavg()[0]
         cpu0 = [_tree_cpu(p.pid) for p in procs]
         wall0, client0 = time.monotonic(), time.process_time()

@@ -93,7 +93,7 @@ def test_rows_stored_before_the_bounds_are_set_aside(client, drive) -> None:
     for i, (kind, rows) in enumerate(poison):
         db.write_grouped(
             lambda s, kind=kind, rows=rows, i=i: storage.append_batch(
-                s, sid, kind, f"p{i}", "d", rows
+                s, storage.session_key("default", sid), kind, f"p{i}", "d", rows
             )
         )
     client.app.state.worker.drain()

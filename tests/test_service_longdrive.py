@@ -68,7 +68,7 @@ def test_restarted_worker_resumes_from_its_checkpoint_exactly(make_client, grid,
     err = np.hypot(*(np.asarray(ta["poses"])[:, :2] - grid.truth_w[:, :2]).T)
     assert np.sqrt(np.mean(err**2)) < 0.5
     with live.app.state.db.read() as s:
-        checkpoint = storage.get_checkpoint(s, sid)
+        checkpoint = storage.get_checkpoint(s, storage.session_key("default", sid))
     assert checkpoint is not None and checkpoint[0] <= a["log_seq"]
 
 
@@ -111,8 +111,8 @@ def test_rebuild_starts_over_from_the_log(client, grid) -> None:
     before = client.get(f"/v1/sessions/{sid}/trajectory").json()
     assert client.post(f"/v1/sessions/{sid}/rebuild").status_code == 202
     with client.app.state.db.read() as s:
-        assert storage.get_checkpoint(s, sid) is None
-        assert storage.trajectory_page(s, sid) == []
+        assert storage.get_checkpoint(s, storage.session_key("default", sid)) is None
+        assert storage.trajectory_page(s, storage.session_key("default", sid)) == []
     client.app.state.worker.drain()
     after = client.get(f"/v1/sessions/{sid}/trajectory").json()
     assert after["times"] == before["times"]
@@ -128,8 +128,8 @@ def test_unusable_checkpoint_falls_back_to_the_whole_log(make_client, grid) -> N
     _drive(other, sid, batches[:180])
     other.app.state.worker._cache.clear()
     with other.app.state.db.write() as s:  # a checkpoint this version cannot read
-        assert storage.get_checkpoint(s, sid) is not None
-        storage.store_checkpoint(s, sid, 1, '{"format": 99}')
+        assert storage.get_checkpoint(s, storage.session_key("default", sid)) is not None
+        storage.store_checkpoint(s, storage.session_key("default", sid), 1, '{"format": 99}')
     _post(other, sid, batches[180:200])
     assert other.app.state.worker.drain() == 1
     a = live.get("/v1/vehicles/car/pose").json()

@@ -68,10 +68,10 @@ def _store(
     field: str,
 ) -> BatchAck:
     with db.read() as s:
-        storage.validate_batch(s, tenant, session_id, kind, rows, field)
+        key = storage.validate_batch(s, tenant, session_id, kind, rows, field)
 
     def job(s: Session) -> storage.BatchResult:
-        return storage.append_batch(s, session_id, kind, batch_id, digest, rows)
+        return storage.append_batch(s, key, kind, batch_id, digest, rows)
 
     result = db.write_grouped(job)  # returns once committed: only then acknowledged
     if not result.replayed:

@@ -50,9 +50,9 @@ def _meta(
     session: m.Session, estimate: m.Estimate | None, now: float
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     if estimate is None:
-        return estimate_meta(session.session_id, session.log_seq, None, None, None, now)
+        return estimate_meta(session.client_id, session.log_seq, None, None, None, now)
     return estimate_meta(
-        session.session_id,
+        session.client_id,
         session.log_seq,
         estimate.log_seq,
         estimate.computed_at,
@@ -64,7 +64,7 @@ def _meta(
 def _load(db: DB, tenant: str, session_id: str) -> tuple[m.Session, m.Estimate | None]:
     with db.read() as s:
         session = storage.get_session(s, tenant, session_id)
-        return session, storage.get_estimate(s, session_id)
+        return session, storage.get_estimate(s, session.session_id)
 
 
 @router.get(
@@ -229,15 +229,16 @@ def get_trajectory(
     after = _parse_cursor(cursor)
     with db.read() as s:
         session = storage.get_session(s, tenant, session_id)
-        estimate = storage.get_estimate(s, session_id)
+        estimate = storage.get_estimate(s, session.session_id)
     meta, summary = _meta(session, estimate, time.time())
+    key = session.session_id
     if format == "tum":
         return StreamingResponse(
-            _tum_stream(db, session_id, frame, window),
+            _tum_stream(db, key, frame, window),
             media_type="text/plain",
             headers={"X-Log-Seq": str(meta["log_seq"])},
         )
-    rows = _rows(db, session_id, frame, window, after, limit + 1)
+    rows = _rows(db, key, frame, window, after, limit + 1)
     page, more = rows[:limit], len(rows) > limit
     covariances: list[Any] = [
         json.loads(r.covariance_json) if r.covariance_json else None for r in page

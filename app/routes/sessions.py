@@ -17,7 +17,7 @@ router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
 
 def session_out(s: m.Session) -> SessionOut:
     return SessionOut(
-        session_id=s.session_id,
+        session_id=s.client_id,
         vehicle_id=s.vehicle_id,
         created_at=s.created_at,
         t_start=s.t_start,
@@ -47,10 +47,10 @@ def get_session(session_id: SessionId, db: DB, tenant: Tenant) -> SessionOut:
 def rebuild_session(session_id: SessionId, db: DB, tenant: Tenant, worker: Workers) -> SessionOut:
     with db.write() as s:
         session = storage.get_session(s, tenant, session_id, lock=True)
-        storage.delete_derived(s, session_id)
+        storage.delete_derived(s, session.session_id)
         s.execute(
             update(m.Session)
-            .where(m.Session.session_id == session_id)
+            .where(m.Session.session_id == session.session_id)
             .values(estimated_seq=0, dirty_since=session.last_batch_at)
             .execution_options(synchronize_session=False)
         )

@@ -575,8 +575,24 @@ def store_rows(
     if reset:
         conn.execute(_TRAJ.delete().where(_TRAJ.c.session_id == session_id))
     if rows:
-        values = [{**r, "session_id": session_id, "log_seq": log_seq} for r in rows]
-        conn.execute(_upsert(db, _TRAJ, ("session_id", "t"), _TRAJ_COLUMNS), values)
+        fields = _TRAJ_COLUMNS[:-1]
+        values = [(session_id, r["t"], *(r[c] for c in fields), log_seq) for r in rows]
+        conn.exec_driver_sql(_rows_upsert_sql(conn.dialect.paramstyle), values)
+
+
+@functools.cache
+def _rows_upsert_sql(paramstyle: str) -> str:
+    # the driver's own executemany with tuples: the worker writes tens of rows per session and
+    # pass under the write lock, and SQLAlchemy's per-row parameter processing cost more than
+    # SQLite's insert
+    columns = ("session_id", "t", *_TRAJ_COLUMNS)
+    mark = "?" if paramstyle == "qmark" else "%s"
+    marks = ", ".join([mark] * len(columns))
+    updates = ", ".join(f"{c} = excluded.{c}" for c in _TRAJ_COLUMNS)
+    return (
+        f"INSERT INTO {_TRAJ.name} ({', '.join(columns)}) VALUES ({marks}) "
+        f"ON CONFLICT (session_id, t) DO UPDATE SET {updates}"
+    )
 
 
 def store_checkpoint(db: OrmSession, session_id: str, log_seq: int, state_json: str) -> None:

@@ -44,10 +44,21 @@ def compound_motion(motions: ArrayLike, sigmas: ArrayLike) -> tuple[np.ndarray, 
     """
     m = np.asarray(motions, dtype=float).reshape(-1, 3)
     q = np.asarray(sigmas, dtype=float).reshape(-1, 3) ** 2
-    cov = np.diag(q[0])
-    for step, var in zip(m[1:], q[1:], strict=True):
-        cov = carry_covariance(cov, step, np.diag(var))
-    return compose_motions(np.zeros(3), m)[-1], cov
+    poses = compose_motions(np.zeros(3), m)  # (n + 1, 3): the chain in the first pose's frame
+    ends, last = poses[1:], poses[-1]
+    # step k's noise, in the tangent at its end, carried to the chain's end: Ad(T_k^-1) with
+    # T_k the motion from step k's end to the chain's end (carry_covariance, all at once)
+    c, s = np.cos(ends[:, 2]), np.sin(ends[:, 2])
+    dx, dy = last[0] - ends[:, 0], last[1] - ends[:, 1]
+    x, y = c * dx + s * dy, -s * dx + c * dy
+    phi = last[2] - ends[:, 2]
+    ca, sa = np.cos(phi), np.sin(phi)
+    ad = np.zeros((len(m), 3, 3))
+    ad[:, 0, 0], ad[:, 0, 1], ad[:, 0, 2] = ca, sa, sa * x - ca * y
+    ad[:, 1, 0], ad[:, 1, 1], ad[:, 1, 2] = -sa, ca, ca * x + sa * y
+    ad[:, 2, 2] = 1.0
+    cov = np.einsum("kij,kj,klj->il", ad, q, ad)
+    return last, 0.5 * (cov + cov.T)
 
 
 def place(pose_w: ArrayLike, nav_ref: ArrayLike, nav: ArrayLike) -> np.ndarray:

@@ -682,8 +682,8 @@ class FixedLagFusion:
             "next_kid": self.next_kid,
             "ignored": dict(self.ignored),
             "prior": {"kid": p.kid, "lin": p.lin.tolist(), "r": p.r.tolist(), "d": p.d.tolist()},
-            "window": [[*_kf_state(k), [_kf_state(i) for i in k.inner]] for k in self.window],
-            "tail": [_kf_state(k) for k in self.tail],
+            "keyframes": _keyframes_state(self._keyframes()),
+            "nodes": [k.kid for k in self.window],
             "ranges": [
                 [x.row.t, x.row.station_id, x.row.range_m, _nan_float(x.row.sigma), x.sigma]
                 + [x.kid, x.offset.tolist()]
@@ -707,8 +707,10 @@ class FixedLagFusion:
         fl.ignored = {k: int(v) for k, v in state["ignored"].items()}
         p = state["prior"]
         fl.prior = _Prior(int(p["kid"]), np.array(p["lin"]), np.array(p["r"]), np.array(p["d"]))
-        fl.window = [_kf_of(row) for row in state["window"]]
-        fl.tail = [_kf_of(row) for row in state.get("tail", [])]  # absent before node_interval_s
+        if "keyframes" in state:
+            fl.window, fl.tail = _nodes_of(_keyframes_of(state["keyframes"]), state["nodes"])
+        else:  # a checkpoint of a release before node_interval_s: every keyframe a node
+            fl.window = [_kf_of(row) for row in state["window"]]
         fl.ranges = [
             _Range(RangeRow(t, sid, rng, _from_nan(own)), float(s), int(kid), np.array(off))
             for t, sid, rng, own, s, kid, off in state["ranges"]
@@ -774,16 +776,47 @@ def _placed(entries: Sequence[_Entry], nodes: Mapping[int, np.ndarray]) -> np.nd
     return out
 
 
-def _kf_state(k: _Keyframe) -> list[Any]:
-    return [k.kid, k.t, k.nav.tolist(), _nan_list(k.sigmas)]
+def _keyframes_state(kfs: Sequence[_Keyframe]) -> dict[str, list[Any]]:
+    """Keyframes as JSON-able columns (one ``tolist`` per column, not per keyframe: a 10 Hz
+    window holds hundreds)."""
+    sig = np.array([k.sigmas for k in kfs], dtype=float).reshape(-1, 3)
+    return {
+        "kid": [k.kid for k in kfs],
+        "t": [k.t for k in kfs],
+        "nav": np.array([k.nav for k in kfs], dtype=float).reshape(-1, 3).tolist(),
+        "sigmas": [[v if math.isfinite(v) else None for v in row] for row in sig.tolist()],
+    }
+
+
+def _keyframes_of(cols: Mapping[str, Any]) -> list[_Keyframe]:
+    sig = np.array(cols["sigmas"], dtype=float).reshape(-1, 3)  # None -> NaN
+    nav = np.array(cols["nav"], dtype=float).reshape(-1, 3)
+    return [
+        _Keyframe(int(kid), float(t), nav[i], sig[i])
+        for i, (kid, t) in enumerate(zip(cols["kid"], cols["t"], strict=True))
+    ]
+
+
+def _nodes_of(
+    kfs: list[_Keyframe], node_kids: Sequence[int]
+) -> tuple[list[_Keyframe], list[_Keyframe]]:
+    """``(nodes with their inner keyframes, tail)`` from keyframes in time order."""
+    nodes: list[_Keyframe] = []
+    pending: list[_Keyframe] = []
+    wanted = set(node_kids)
+    for k in kfs:
+        if k.kid in wanted:
+            k.inner, pending = pending, []
+            nodes.append(k)
+        else:
+            pending.append(k)
+    return nodes, pending
 
 
 def _kf_of(row: Sequence[Any]) -> _Keyframe:
-    """A keyframe from :func:`_kf_state` (a node: with its inner keyframes as a 5th item)."""
+    """A node from a checkpoint of a release before ``node_interval_s``."""
     kid, t, nav, sig = row[:4]
-    kf = _Keyframe(int(kid), float(t), np.array(nav, float), _from_nan_list(sig))
-    kf.inner = [_kf_of(i) for i in row[4]] if len(row) > 4 else []
-    return kf
+    return _Keyframe(int(kid), float(t), np.array(nav, float), _from_nan_list(sig))
 
 
 def _pose_array(p: gtsam.Pose2) -> np.ndarray:
@@ -796,10 +829,6 @@ def _nan_float(x: float) -> float | None:
 
 def _from_nan(x: float | None) -> float:
     return float("nan") if x is None else float(x)
-
-
-def _nan_list(a: np.ndarray) -> list[float | None]:
-    return [v if math.isfinite(v) else None for v in a.tolist()]
 
 
 def _from_nan_list(a: Sequence[float | None]) -> np.ndarray:

@@ -122,13 +122,36 @@ def test_resume_with_inner_keyframes_is_exact(fast) -> None:
             checkpoints.append((i, state))
     at, state = checkpoints[-1]
     assert at < len(batches) - 1
-    assert any(len(k[4]) for k in state["fusion"]["window"])  # inner keyframes in the state
+    fusion = state["fusion"]
+    assert len(fusion["keyframes"]["kid"]) > 4 * len(fusion["nodes"])  # inner keyframes held
     resumed = OnlineSession.from_checkpoint(json.loads(json.dumps(state)), fast.stations_w)
     for kfs, rng in batches[at + 1 :]:
         resumed.add(kfs, rng)
     a, b = live.summary(), resumed.summary()
     np.testing.assert_allclose(b["current"]["pose"], a["current"]["pose"], rtol=0, atol=1e-9)
     assert b["keyframes"] == a["keyframes"] and b["ranges"] == a["ranges"]
+
+
+def test_checkpoint_of_the_release_before_resumes(fast) -> None:
+    """A checkpoint written before node_interval_s (a node per keyframe, listed in "window")
+    resumes to the same estimates as this release's format."""
+    batches = list(_batches(fast))[:200]
+    live = OnlineSession(fast.stations_w, _config(0.0))
+    for kfs, rng in batches:
+        live.add(kfs, rng)
+    state = json.loads(json.dumps(live.checkpoint()))
+    fusion = state["fusion"]
+    cols = fusion.pop("keyframes")
+    assert fusion.pop("nodes") == cols["kid"]
+    fusion["window"] = [list(row) for row in zip(*cols.values(), strict=True)]
+    old = OnlineSession.from_checkpoint(state, fast.stations_w)
+    new = OnlineSession.from_checkpoint(live.checkpoint(), fast.stations_w)
+    for kfs, rng in batches[-5:]:
+        old.add(kfs, rng)
+        new.add(kfs, rng)
+    np.testing.assert_array_equal(
+        old.summary()["current"]["pose"], new.summary()["current"]["pose"]
+    )
 
 
 def test_late_keyframes_between_variables_are_used(fast) -> None:

@@ -105,7 +105,9 @@ class FixedLagConfig:
         vo_fraction: VO sigma as a fraction of the motion where the client gives none.
         default_sigma: range sigma, metres, where a row gives none.
         time_tolerance, max_gap: range-to-keyframe association (:func:`associate_ranges`).
-        relinearize_threshold: iSAM2's.
+        relinearize_threshold, relinearize_skip: iSAM2's (relinearise variables that moved
+            more than the threshold, checked every ``relinearize_skip`` updates; 10, GTSAM's
+            default: the same ATE as every update on the 10 Hz grid drive, 11 % less time).
         node_interval_s: seconds between pose variables; keyframes closer than this to the last
             node are smoothed through the nodes around them (0: every keyframe is a node).
         refresh_s: :meth:`FixedLagFusion.drain_rows` re-reports the window's moved keyframes
@@ -127,6 +129,7 @@ class FixedLagConfig:
     time_tolerance: float = 0.02
     max_gap: float = 2.0
     relinearize_threshold: float = 0.1
+    relinearize_skip: int = 10
     extra_iterations: int = 1
     extra_after_s: float = 5.0
     refresh_s: float = 5.0
@@ -137,6 +140,8 @@ class FixedLagConfig:
             raise ValueError(f"lag_s must be a positive number of seconds, got {self.lag_s}")
         if self.hop_s is not None and not (np.isfinite(self.hop_s) and self.hop_s > 0.0):
             raise ValueError(f"hop_s must be positive, got {self.hop_s}")
+        if self.relinearize_skip < 1:
+            raise ValueError(f"relinearize_skip must be >= 1, got {self.relinearize_skip}")
         if not (np.isfinite(self.node_interval_s) and 0.0 <= self.node_interval_s < self.lag_s):
             raise ValueError(f"node_interval_s must be in [0, lag_s), got {self.node_interval_s}")
 
@@ -192,7 +197,7 @@ class FixedLagFusion:
     def _params(self) -> gtsam.ISAM2Params:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(self.config.relinearize_threshold)
-        params.relinearizeSkip = 1
+        params.relinearizeSkip = self.config.relinearize_skip
         return params
 
     @property

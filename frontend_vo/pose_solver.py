@@ -49,6 +49,8 @@ class PoseEstimate:
     ``delta``: (3,) current body pose in the reference body frame (x, y m; theta rad).
     ``cov``: (3, 3) covariance of ``delta`` in the Pose2 tangent (x, y, theta).
     ``inliers``: boolean mask over the input points; ``rms``: inlier RMS reprojection error, px.
+    ``full``/``full_cov``: with the 6-DOF solver (:mod:`frontend_vo.motion6`), the motion
+    ``(x, y, yaw, z, pitch, roll)`` and its (6, 6) covariance; ``None`` from the planar one.
     """
 
     delta: np.ndarray
@@ -56,6 +58,8 @@ class PoseEstimate:
     inliers: np.ndarray
     rms: float
     residual_scale: float
+    full: np.ndarray | None = None
+    full_cov: np.ndarray | None = None
 
     @property
     def n_inliers(self) -> int:

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from .rig import StereoRig
+from .rig import StereoRig, planar_to_pose3
 
 __all__ = [
     "Quad",
@@ -295,16 +295,21 @@ class Renderer:
             np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32)
         )
 
-    def render(self, xi: np.ndarray, right: bool = False) -> np.ndarray:
-        """Radiance image of the left (or right) camera for body pose ``xi`` in N."""
-        return self.render_with_depth(xi, right)[0]
+    def render(
+        self, xi: np.ndarray, right: bool = False, attitude: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Radiance image of the left (or right) camera for body pose ``xi`` in N, with the
+        body raised, pitched and rolled by ``attitude`` = (dz m, pitch rad, roll rad)."""
+        return self.render_with_depth(xi, right, attitude)[0]
 
     def render_with_depth(
-        self, xi: np.ndarray, right: bool = False
+        self, xi: np.ndarray, right: bool = False, attitude: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """Radiance image and per-pixel depth (m, inf where nothing is hit) of one camera."""
         rig = self.rig
         T_nc = rig.camera_pose_in_n(xi)
+        if attitude is not None:
+            T_nc = planar_to_pose3(xi) @ attitude_pose(attitude) @ rig.T_BC
         if right:
             T_nc = T_nc @ np.array(
                 [[1, 0, 0, rig.baseline], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], float
@@ -428,6 +433,9 @@ class SequenceSpec:
     additive Gaussian sensor noise in grey levels (0..255); ``exposure_jitter`` the half-range of
     the random gain applied independently to each camera and frame (0.3 = +-30 %);
     ``blur_fraction`` the share of frames blurred by a linear motion blur of ``blur_length`` px.
+    ``motion_rms`` is the frame-to-frame RMS change of the body's height (m), pitch and roll
+    (rad) from suspension, bumps and braking (:func:`body_attitudes`); zeros give the exactly
+    planar motion.
     """
 
     step: float = 1.0
@@ -438,11 +446,13 @@ class SequenceSpec:
     blur_length: int = 21
     seed: int = 0
     max_frames: int | None = None
+    motion_rms: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass
 class RenderedFrame:
-    """One stereo frame: 8-bit grey images, time (s) and the true body pose (x, y, phi) in N."""
+    """One stereo frame: 8-bit grey images, time (s), the true body pose (x, y, phi) in N and
+    the body's attitude (dz m, pitch rad, roll rad) about it."""
 
     index: int
     t: float
@@ -450,6 +460,29 @@ class RenderedFrame:
     right: np.ndarray
     pose: np.ndarray
     blurred: bool = False
+    attitude: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+def attitude_pose(attitude: np.ndarray) -> np.ndarray:
+    """4x4 pose of the sprung body in the ground-level body frame: raised by ``dz`` and
+    rotated by ``Ry(pitch) Rx(roll)`` (pitch positive nose down, as the mount's)."""
+    dz, pitch, roll = (float(v) for v in attitude)
+    cp, sp, cr, sr = math.cos(pitch), math.sin(pitch), math.cos(roll), math.sin(roll)
+    T = np.eye(4)
+    T[:3, :3] = np.array([[cp, sp * sr, sp * cr], [0.0, cr, -sr], [-sp, cp * sr, cp * cr]])
+    T[2, 3] = dz
+    return T
+
+
+def body_attitudes(n: int, rms: tuple[float, float, float], rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) attitudes (dz m, pitch rad, roll rad): a mean-reverting random walk per axis
+    (``a_k = 0.8 a_(k-1) + w_k``) whose frame-to-frame change has about ``rms`` RMS, the
+    suspension's response to road bumps and braking."""
+    out = np.zeros((n, 3))
+    w = rng.normal(0.0, 1.0, (n, 3)) * np.asarray(rms, dtype=float) / math.sqrt(1.11)
+    for k in range(1, n):
+        out[k] = 0.8 * out[k - 1] + w[k]
+    return out
 
 
 def render_sequence(
@@ -470,6 +503,7 @@ def render_sequence(
     if spec.max_frames is not None:
         n = min(n, spec.max_frames)
     phi_u = np.unwrap(poses[:, 2])
+    attitudes = body_attitudes(n, spec.motion_rms, np.random.default_rng(spec.seed + 7919))
     for k in range(n):
         sk = k * spec.step
         xi = np.array([np.interp(sk, s, poses[:, 0]), np.interp(sk, s, poses[:, 1]), 0.0])
@@ -477,7 +511,7 @@ def render_sequence(
         blurred = bool(rng.random() < spec.blur_fraction)
         imgs = []
         for right in (False, True):
-            rad = ren.render(xi, right=right)
+            rad = ren.render(xi, right=right, attitude=attitudes[k])
             gain = 1.0 + (
                 rng.uniform(-spec.exposure_jitter, spec.exposure_jitter)
                 if spec.exposure_jitter
@@ -496,4 +530,4 @@ def render_sequence(
             if spec.noise_sigma > 0:
                 im = im + rng.normal(0.0, spec.noise_sigma, im.shape).astype(np.float32)
             imgs.append(np.clip(np.round(im), 0, 255).astype(np.uint8))
-        yield RenderedFrame(k, k * spec.dt, imgs[0], imgs[1], xi, blurred)
+        yield RenderedFrame(k, k * spec.dt, imgs[0], imgs[1], xi, blurred, attitudes[k].copy())

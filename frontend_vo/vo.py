@@ -27,11 +27,13 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import Literal
 
 import numpy as np
 
 from . import se2
 from .features import as_grey_u8, detect_features, image_is_blank, image_sharpness, normalise
+from .motion6 import estimate_motion_6dof
 from .pose_solver import SolverConfig, estimate_planar_motion, project_planar
 from .rig import StereoRig
 from .stereo_match import StereoMatchConfig, match_stereo, refine_disparity
@@ -128,6 +130,10 @@ class VOConfig:
     #: covariance treats KLT errors as independent across frames; this factor was calibrated on
     #: the rendered benchmark sequences so that the normalised error is about 1 (bench/vo.py).
     covariance_scale: float = 10.0
+    #: "6dof": the camera's full motion, its ground-plane part to the fusion (height, pitch and
+    #: roll estimated, :mod:`frontend_vo.motion6`); "planar": a level 3-DOF camera (exact on
+    #: flat worlds, and then refined by the planar two-view and window adjustments).
+    motion: Literal["6dof", "planar"] = "planar"
     use_window: bool = True
     window: WindowConfig = field(default_factory=WindowConfig)
     klt: KltConfig = field(default_factory=KltConfig)
@@ -460,15 +466,20 @@ class StereoVO:
         n_tracks = len(ref_idx)
         if n_tracks < cfg.min_inliers:
             return self._fail(t, f"too few tracked features ({n_tracks})", timings)
-        est = estimate_planar_motion(
-            self.rig,
-            ref.X_c[ref_idx],
-            obs,
-            prior=pred,
-            obs_ref=ref.obs[ref_idx],
-            config=cfg.solver,
-            rng=self._rng,
-        )
+        if cfg.motion == "6dof":
+            est = estimate_motion_6dof(
+                self.rig, ref.X_c[ref_idx], obs, prior=pred, config=cfg.solver, rng=self._rng
+            )
+        else:
+            est = estimate_planar_motion(
+                self.rig,
+                ref.X_c[ref_idx],
+                obs,
+                prior=pred,
+                obs_ref=ref.obs[ref_idx],
+                config=cfg.solver,
+                rng=self._rng,
+            )
         timings["pose"] = time.perf_counter() - tic
         if est is None or est.n_inliers < cfg.min_inliers:
             n = 0 if est is None else est.n_inliers
@@ -508,20 +519,11 @@ class StereoVO:
             kf = Keyframe(t, pose, delta, cov, self.session, n_in, self.frame_index)
             self._add_keyframe(kf)
             kf_id = len(self.keyframes) - 1
-            tic = time.perf_counter()
-            self._window.add(kf_id, pose, ids, kobs)
-            if cfg.use_window:
-                refined = self._window.optimise()
-                self._apply_refined(refined)
-                pose = self.keyframes[kf_id].pose_n.copy()
-            timings["window"] = time.perf_counter() - tic
-            T_cn = np.linalg.inv(self.rig.camera_pose_in_n(pose))
             X_c = self.rig.triangulate(kobs[:, 0], kobs[:, 1], kobs[:, 2])
-            lm = self._window.landmarks
-            for j, i in enumerate(ids):
-                xn = lm.get(int(i))
-                if xn is not None:
-                    X_c[j] = T_cn[:3, :3] @ xn + T_cn[:3, 3]
+            if cfg.motion == "planar":  # the window adjusts level cameras
+                tic = time.perf_counter()
+                pose = self._window_step(kf_id, pose, ids, kobs, X_c)
+                timings["window"] = time.perf_counter() - tic
             keep = self._valid_depth(kobs) & (X_c[:, 2] > cfg.min_depth * 0.5)
             self._ref = _Ref(kf, ids[keep], kobs[keep], X_c[keep])
             self._ref.start_tracking(None, None)
@@ -533,6 +535,23 @@ class StereoVO:
         return TrackResult(
             status, t, self.session, pose.copy(), n_tracks, n_in, kf, timings=timings
         )
+
+    def _window_step(
+        self, kf_id: int, pose: np.ndarray, ids: np.ndarray, kobs: np.ndarray, X_c: np.ndarray
+    ) -> np.ndarray:
+        """Add keyframe ``kf_id`` to the sliding window, refine it (``use_window``) and put the
+        window's landmarks into ``X_c`` (in place). Returns the keyframe's pose."""
+        self._window.add(kf_id, pose, ids, kobs)
+        if self.config.use_window:
+            self._apply_refined(self._window.optimise())
+            pose = self.keyframes[kf_id].pose_n.copy()
+        T_cn = np.linalg.inv(self.rig.camera_pose_in_n(pose))
+        lm = self._window.landmarks
+        for j, i in enumerate(ids):
+            xn = lm.get(int(i))
+            if xn is not None:
+                X_c[j] = T_cn[:3, :3] @ xn + T_cn[:3, 3]
+        return pose
 
     def _apply_refined(self, refined: dict[int, np.ndarray]) -> None:
         for kf_id in sorted(refined):

@@ -1,0 +1,221 @@
+"""Full 6-DOF stereo motion, projected onto the ground plane for the planar fusion.
+
+A real car pitches and rolls from frame to frame (tenths of a degree RMS, up to a degree: several
+pixels of image shift at KITTI's focal length), which a level 3-DOF model reads as outliers. This
+solver estimates the current body pose in the reference body frame with all six degrees of
+freedom, parametrised as ``q = (x, y, yaw, z, pitch, roll)`` (m, m, rad, m, rad, rad) with
+``R = Rz(yaw) Ry(pitch) Rx(roll)`` and translation ``(x, y, z)``. The planar motion the fusion
+takes is ``(x, y, yaw)``, the first three, and its covariance the 3x3 block of the 6x6 one:
+height, pitch and roll are estimated as nuisance and marginalised, never assumed zero.
+
+Hypotheses come from minimal 3-point samples of 3-D/3-D correspondences (the reference keyframe's
+points against the current frame's stereo triangulation, Kabsch/Umeyama without scale) plus the
+motion prior; each is scored by stereo reprojection error (MSAC). The winner is refined by
+iteratively reweighted Gauss-Newton on the stereo reprojection error of all points with the
+robust kernel of :mod:`frontend_vo.pose_solver`; the covariance is ``s^2 (J^T W J)^-1`` with
+``s`` the robust residual scale.
+
+Frames: points ``X_ref_c`` in the reference left-camera frame C; the body frame B of the rig
+(x forward, z up); observations ``[u_L, u_R, v]`` in pixels.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .bundle import robust_weight
+from .pose_solver import PoseEstimate, SolverConfig
+from .rig import StereoRig
+
+__all__ = ["estimate_motion_6dof", "rotation_zyx", "zyx_angles", "project_6dof"]
+
+_EPS = np.array([1e-4, 1e-4, 1e-5, 1e-4, 1e-5, 1e-5])  # numerical Jacobian steps of q
+
+
+def rotation_zyx(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.ndarray:
+    """Rotations (..., 3, 3) ``Rz(yaw) Ry(pitch) Rx(roll)`` (body axes: x forward, z up)."""
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cr, sr = np.cos(roll), np.sin(roll)
+    r = np.empty(np.shape(yaw) + (3, 3))
+    r[..., 0, 0], r[..., 0, 1], r[..., 0, 2] = (
+        cy * cp,
+        cy * sp * sr - sy * cr,
+        cy * sp * cr + sy * sr,
+    )
+    r[..., 1, 0], r[..., 1, 1], r[..., 1, 2] = (
+        sy * cp,
+        sy * sp * sr + cy * cr,
+        sy * sp * cr - cy * sr,
+    )
+    r[..., 2, 0], r[..., 2, 1], r[..., 2, 2] = -sp, cp * sr, cp * cr
+    return r
+
+
+def zyx_angles(r: np.ndarray) -> np.ndarray:
+    """``(..., 3)`` (yaw, pitch, roll) of rotations (..., 3, 3), inverse of :func:`rotation_zyx`
+    for |pitch| < 90 deg."""
+    yaw = np.arctan2(r[..., 1, 0], r[..., 0, 0])
+    pitch = np.arcsin(np.clip(-r[..., 2, 0], -1.0, 1.0))
+    roll = np.arctan2(r[..., 2, 1], r[..., 2, 2])
+    return np.stack([yaw, pitch, roll], axis=-1)
+
+
+def _project(rig: StereoRig, xb: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(h, n, 3) stereo projections of body points ``xb`` (n, 3) of the reference frame from
+    current poses ``q`` (h, 6)."""
+    r = rotation_zyx(q[:, 2], q[:, 4], q[:, 5])  # (h, 3, 3) current body in reference body
+    t = q[:, [0, 1, 3]]
+    yb = np.einsum("hji,hnj->hni", r, xb[None] - t[:, None])  # R^T (X - t)
+    xc = (yb - np.asarray(rig.mount_xyz)) @ rig.R_CB.T
+    z = xc[..., 2]
+    zs = np.where(z > 1e-3, z, np.nan)
+    u_l = rig.fx * xc[..., 0] / zs + rig.cx
+    u_r = rig.fx * (xc[..., 0] - rig.baseline) / zs + rig.cx
+    v = rig.fy * xc[..., 1] / zs + rig.cy
+    return np.stack([u_l, u_r, v], axis=-1)
+
+
+def project_6dof(rig: StereoRig, X_ref_c: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(n, 3) ``[u_L, u_R, v]`` of points in the reference camera frame seen from the current
+    body pose ``q`` (6,) = (x, y, yaw, z, pitch, roll) in the reference body frame."""
+    xb = _body_from_cam(rig, np.asarray(X_ref_c, float))
+    return _project(rig, xb, np.asarray(q, float)[None])[0]
+
+
+def _body_from_cam(rig: StereoRig, x_c: np.ndarray) -> np.ndarray:
+    t = rig.T_BC
+    return x_c @ t[:3, :3].T + t[:3, 3]
+
+
+def _kabsch(xb: np.ndarray, yb: np.ndarray, samples: np.ndarray) -> np.ndarray:
+    """Hypotheses (m, 6) from 3-point samples (m, 3) of ``X = R Y + t`` (rigid, no scale)."""
+    x, y = xb[samples], yb[samples]  # (m, 3, 3): sample, point, axis
+    xm, ym = x.mean(axis=1, keepdims=True), y.mean(axis=1, keepdims=True)
+    h = np.einsum("mpi,mpj->mij", y - ym, x - xm)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(
+        np.linalg.det(np.einsum("mij,mjk->mik", vt.transpose(0, 2, 1), u.transpose(0, 2, 1)))
+    )
+    fix = np.ones((len(samples), 3))
+    fix[:, 2] = d
+    r = np.einsum("mji,mj,mkj->mik", vt, fix, u)  # V diag(1, 1, d) U^T
+    t = xm[:, 0] - np.einsum("mij,mj->mi", r, ym[:, 0])
+    ang = zyx_angles(r)
+    return np.column_stack([t[:, 0], t[:, 1], ang[:, 0], t[:, 2], ang[:, 1], ang[:, 2]])
+
+
+def estimate_motion_6dof(
+    rig: StereoRig,
+    X_ref_c: np.ndarray,
+    obs: np.ndarray,
+    prior: np.ndarray | None = None,
+    config: SolverConfig | None = None,
+    rng: np.random.Generator | None = None,
+) -> PoseEstimate | None:
+    """The current body pose in the reference body frame, 6-DOF, and its ground-plane part.
+
+    Args:
+        X_ref_c: (n, 3) points in the reference left-camera frame, metres.
+        obs: (n, 3) ``[u_L, u_R, v]`` of those points in the current frame, pixels.
+        prior: optional (3,) planar ``(x, y, yaw)`` or (6,) full motion guess.
+
+    Returns:
+        a :class:`PoseEstimate` whose ``delta``/``cov`` are the planar ``(x, y, yaw)`` and its
+        marginal covariance, and ``full``/``full_cov`` the 6-vector ``q`` and its covariance;
+        ``None`` if fewer than ``config.min_inliers`` points support a motion.
+    """
+    cfg = config or SolverConfig()
+    rng = rng or np.random.default_rng(0)
+    obs = np.asarray(obs, float)
+    if len(obs) < max(cfg.min_inliers, 3):
+        return None
+    xb = _body_from_cam(rig, np.asarray(X_ref_c, float))
+    good = (obs[:, 0] - obs[:, 1]) > 0.1
+    yb = _body_from_cam(rig, rig.triangulate(obs[:, 0], obs[:, 1], obs[:, 2]))
+    hyps = [np.zeros(6)]
+    if prior is not None:
+        p = np.asarray(prior, float)
+        hyps.append(p if len(p) == 6 else np.array([p[0], p[1], p[2], 0.0, 0.0, 0.0]))
+    cand = np.flatnonzero(good)
+    if len(cand) >= 3:
+        samples = np.stack([rng.choice(cand, cfg.ransac_iterations) for _ in range(3)], axis=1)
+        distinct = (samples[:, 0] != samples[:, 1]) & (samples[:, 1] != samples[:, 2])
+        distinct &= samples[:, 0] != samples[:, 2]
+        with np.errstate(invalid="ignore"):
+            h = _kabsch(xb, yb, samples[distinct])
+        hyps.extend(h[np.isfinite(h).all(axis=1)])
+    best = _best_hypothesis(rig, xb, obs, np.array(hyps), cfg.inlier_threshold**2)
+    refined = _refine(rig, xb, obs, best, cfg)
+    if refined is None:
+        return None
+    q, cov6, scale = refined
+    e = np.sqrt(np.sum((_project(rig, xb, q[None])[0] - obs) ** 2, axis=1))
+    inl = np.isfinite(e) & (e < max(cfg.inlier_threshold, 3.0 * scale * math.sqrt(3.0)))
+    if inl.sum() < cfg.min_inliers:
+        return None
+    rms = float(np.sqrt(np.mean(e[inl] ** 2) / 3.0))
+    return PoseEstimate(
+        delta=q[:3].copy(),
+        cov=cov6[:3, :3].copy(),
+        inliers=inl,
+        rms=rms,
+        residual_scale=scale,
+        full=q,
+        full_cov=cov6,
+    )
+
+
+def _best_hypothesis(
+    rig: StereoRig, xb: np.ndarray, obs: np.ndarray, hyps: np.ndarray, thr2: float
+) -> np.ndarray:
+    """The MSAC winner among hypotheses (h, 6)."""
+    best, best_cost = hyps[0], np.inf
+    for chunk in np.array_split(hyps, max(1, len(hyps) // 64)):
+        e2 = np.sum((_project(rig, xb, chunk) - obs[None]) ** 2, axis=-1)
+        cost = np.minimum(np.where(np.isfinite(e2), e2, thr2), thr2).sum(axis=1)
+        k = int(np.argmin(cost))
+        if cost[k] < best_cost:
+            best, best_cost = chunk[k].copy(), float(cost[k])
+    return best
+
+
+def _refine(
+    rig: StereoRig, xb: np.ndarray, obs: np.ndarray, q0: np.ndarray, cfg: SolverConfig
+) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """IRLS Gauss-Newton from ``q0`` on the points within 3x the inlier threshold of it."""
+    q = q0.astype(float).copy()
+    e0 = np.sqrt(np.sum((_project(rig, xb, q[None])[0] - obs) ** 2, axis=1))
+    mask = np.isfinite(e0) & (e0 < 3.0 * cfg.inlier_threshold)
+    if mask.sum() < max(cfg.min_inliers, 6):
+        return None
+    xs, os_ = xb[mask], obs[mask]
+    scale, a = 0.5, np.eye(6)
+    for _ in range(cfg.gn_iterations + 2):
+        steps = np.vstack([q, q + np.diag(_EPS), q - np.diag(_EPS)])
+        p = _project(rig, xs, steps) - os_[None]  # (13, m, 3)
+        r = p[0].ravel()
+        if not np.all(np.isfinite(p)):
+            return None
+        jac = ((p[1:7] - p[7:13]).reshape(6, -1) / (2.0 * _EPS[:, None])).T
+        e = np.sqrt(np.sum(p[0] ** 2, axis=1))
+        scale = max(1.4826 * float(np.median(e)) / math.sqrt(3.0), 0.05)
+        w = np.repeat(
+            robust_weight(e / max(scale, 0.3), cfg.kernel, cfg.kernel_width * math.sqrt(3.0)), 3
+        )
+        a = jac.T @ (jac * w[:, None])
+        try:
+            step = -np.linalg.solve(a, jac.T @ (w * r))
+        except np.linalg.LinAlgError:
+            return None
+        q += step
+        if np.abs(step).max() < 1e-9:
+            break
+    try:
+        cov = np.linalg.inv(a) * scale**2
+    except np.linalg.LinAlgError:
+        return None
+    q[[2, 4, 5]] = np.arctan2(np.sin(q[[2, 4, 5]]), np.cos(q[[2, 4, 5]]))
+    return q, 0.5 * (cov + cov.T), scale

@@ -29,7 +29,7 @@ from .bundle import robust_weight
 from .pose_solver import PoseEstimate, SolverConfig
 from .rig import StereoRig
 
-__all__ = ["estimate_motion_6dof", "rotation_zyx", "zyx_angles", "project_6dof"]
+__all__ = ["estimate_motion_6dof", "project_6dof", "rotation_zyx", "two_view_refine", "zyx_angles"]
 
 _EPS = np.array([1e-4, 1e-4, 1e-5, 1e-4, 1e-5, 1e-5])  # numerical Jacobian steps of q
 
@@ -112,6 +112,7 @@ def estimate_motion_6dof(
     X_ref_c: np.ndarray,
     obs: np.ndarray,
     prior: np.ndarray | None = None,
+    obs_ref: np.ndarray | None = None,
     config: SolverConfig | None = None,
     rng: np.random.Generator | None = None,
 ) -> PoseEstimate | None:
@@ -121,6 +122,8 @@ def estimate_motion_6dof(
         X_ref_c: (n, 3) points in the reference left-camera frame, metres.
         obs: (n, 3) ``[u_L, u_R, v]`` of those points in the current frame, pixels.
         prior: optional (3,) planar ``(x, y, yaw)`` or (6,) full motion guess.
+        obs_ref: optional (n, 3) observations of the points in the reference frame: then the
+            answer is the two-view maximum likelihood (:func:`two_view_refine`) on the inliers.
 
     Returns:
         a :class:`PoseEstimate` whose ``delta``/``cov`` are the planar ``(x, y, yaw)`` and its
@@ -156,6 +159,13 @@ def estimate_motion_6dof(
     inl = np.isfinite(e) & (e < max(cfg.inlier_threshold, 3.0 * scale * math.sqrt(3.0)))
     if inl.sum() < cfg.min_inliers:
         return None
+    if obs_ref is not None:
+        sel = np.flatnonzero(inl)
+        ml = two_view_refine(
+            rig, q, np.asarray(X_ref_c, float)[sel], np.asarray(obs_ref, float)[sel], obs[sel], cfg
+        )
+        if ml is not None and np.all(np.isfinite(ml[1])):
+            q, cov6, scale = ml
     rms = float(np.sqrt(np.mean(e[inl] ** 2) / 3.0))
     return PoseEstimate(
         delta=q[:3].copy(),
@@ -166,6 +176,96 @@ def estimate_motion_6dof(
         full=q,
         full_cov=cov6,
     )
+
+
+def _camera_points(rig: StereoRig, pb: np.ndarray, q: np.ndarray | None) -> tuple:
+    """Points (m, 3) of the reference body frame in the camera of body pose ``q`` (None: the
+    reference) and d(camera point)/d(body point) (3, 3)."""
+    if q is None:
+        r = np.eye(3)
+        yb = pb
+    else:
+        r = rotation_zyx(q[2], q[4], q[5])
+        yb = (pb - q[[0, 1, 3]]) @ r
+    xc = (yb - np.asarray(rig.mount_xyz)) @ rig.R_CB.T
+    return xc, rig.R_CB @ r.T
+
+
+def _stereo_jacobian(rig: StereoRig, xc: np.ndarray) -> np.ndarray:
+    """(m, 3, 3) d[u_L, u_R, v]/d(camera point) of the rectified stereo projection."""
+    x, y, z = xc[:, 0], xc[:, 1], xc[:, 2]
+    j = np.zeros((len(xc), 3, 3))
+    j[:, 0, 0] = j[:, 1, 0] = rig.fx / z
+    j[:, 0, 2] = -rig.fx * x / z**2
+    j[:, 1, 2] = -rig.fx * (x - rig.baseline) / z**2
+    j[:, 2, 1] = rig.fy / z
+    j[:, 2, 2] = -rig.fy * y / z**2
+    return j
+
+
+def two_view_refine(
+    rig: StereoRig,
+    q: np.ndarray,
+    X_ref_c: np.ndarray,
+    obs_ref: np.ndarray,
+    obs: np.ndarray,
+    config: SolverConfig | None = None,
+) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """Two-view maximum likelihood: the motion ``q`` (6,) and the points re-estimated from
+    both frames' stereo observations (robust Gauss-Newton, points eliminated by the Schur
+    complement), which removes the bias of a motion fitted to fixed noisy points.
+
+    Returns ``(q, covariance (6, 6) with the points marginalised, robust scale px)`` or None.
+    """
+    cfg = config or SolverConfig()
+    q = np.asarray(q, float).copy()
+    pb = _body_from_cam(rig, np.asarray(X_ref_c, float)).copy()
+    m = len(pb)
+    width = cfg.kernel_width * math.sqrt(3.0)
+    s_mat, scale = np.eye(6), 0.5
+    for _ in range(cfg.ba_iterations):
+        r0 = rig.project(_camera_points(rig, pb, None)[0]) - obs_ref  # (m, 3)
+        xc1, d1 = _camera_points(rig, pb, q)
+        r1 = rig.project(xc1) - obs
+        if not (np.all(np.isfinite(r0)) and np.all(np.isfinite(r1))):
+            return None
+        xc0, d0 = _camera_points(rig, pb, None)
+        jp0 = _stereo_jacobian(rig, xc0) @ d0  # (m, 3, 3) d r0 / d point
+        jp1 = _stereo_jacobian(rig, xc1) @ d1
+        steps = np.vstack([q + np.diag(_EPS), q - np.diag(_EPS)])
+        pr = _project(rig, pb, steps)  # (12, m, 3)
+        jq = ((pr[:6] - pr[6:]) / (2.0 * _EPS[:, None, None])).transpose(1, 2, 0)  # (m, 3, 6)
+        e = np.sqrt(np.concatenate([np.sum(r0**2, axis=1), np.sum(r1**2, axis=1)]))
+        scale = max(1.4826 * float(np.median(e)) / math.sqrt(3.0), 0.05)
+        w = robust_weight(e / max(scale, 0.3), cfg.kernel, width)
+        w0, w1 = w[:m, None, None], w[m:, None, None]
+        hjj = np.einsum("mki,mkj->mij", jp0 * w0, jp0) + np.einsum("mki,mkj->mij", jp1 * w1, jp1)
+        hqj = np.einsum("mki,mkj->mij", jq * w1, jp1)  # (m, 6, 3)
+        hqq = np.einsum("mki,mkj->ij", jq * w1, jq)
+        bj = np.einsum("mki,mk->mi", jp0 * w0, r0) + np.einsum("mki,mk->mi", jp1 * w1, r1)
+        bq = np.einsum("mki,mk->i", jq * w1, r1)
+        try:
+            hinv = np.linalg.inv(hjj)
+        except np.linalg.LinAlgError:
+            return None
+        t = np.einsum("mij,mjk->mik", hqj, hinv)  # (m, 6, 3)
+        s_mat = hqq - np.einsum("mij,mkj->ik", t, hqj)
+        g = bq - np.einsum("mij,mj->i", t, bj)
+        try:
+            dq = -np.linalg.solve(s_mat, g)
+        except np.linalg.LinAlgError:
+            return None
+        dp = -np.einsum("mij,mj->mi", hinv, bj + np.einsum("mji,j->mi", hqj, dq))
+        q += dq
+        pb += dp
+        if np.abs(dq).max() < 1e-9:
+            break
+    try:
+        cov = np.linalg.inv(s_mat) * scale**2
+    except np.linalg.LinAlgError:
+        return None
+    q[[2, 4, 5]] = np.arctan2(np.sin(q[[2, 4, 5]]), np.cos(q[[2, 4, 5]]))
+    return q, 0.5 * (cov + cov.T), scale
 
 
 def _best_hypothesis(

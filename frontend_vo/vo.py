@@ -468,7 +468,13 @@ class StereoVO:
             return self._fail(t, f"too few tracked features ({n_tracks})", timings)
         if cfg.motion == "6dof":
             est = estimate_motion_6dof(
-                self.rig, ref.X_c[ref_idx], obs, prior=pred, config=cfg.solver, rng=self._rng
+                self.rig,
+                ref.X_c[ref_idx],
+                obs,
+                prior=pred,
+                obs_ref=ref.obs[ref_idx],
+                config=cfg.solver,
+                rng=self._rng,
             )
         else:
             est = estimate_planar_motion(

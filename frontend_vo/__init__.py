@@ -12,12 +12,17 @@ Public API::
     result = vo.track_features(rows, t)        # rows (n, 4): track_id, u_left, u_right, v (px)
     vo.keyframes                               # list[Keyframe]
 
-See :mod:`frontend_vo.rig` for the frames and the calibration file format.
+See :mod:`frontend_vo.rig` for the frames and the calibration file format, and
+:mod:`frontend_vo.calibration` for KITTI, ROS ``camera_info`` and OpenCV calibrations.
+``VOConfig(motion="6dof")`` estimates the camera's full motion (a car that pitches and rolls)
+and gives its ground-plane part (:mod:`frontend_vo.motion6`).
 """
 
 from . import se2
 from .bundle import BundleResult, planar_bundle_adjust
+from .calibration import rig_from_kitti, rig_from_opencv, rig_from_ros_camera_info
 from .evaluate import DriftMetrics, drift_metrics
+from .motion6 import estimate_motion_6dof, project_6dof
 from .pose_solver import PoseEstimate, SolverConfig, estimate_planar_motion, project_planar
 from .rig import StereoRig, kitti_like_rig, planar_to_pose3, wvga_rig
 from .stereo_match import StereoMatchConfig, match_stereo, refine_disparity
@@ -39,13 +44,18 @@ __all__ = [
     "VOConfig",
     "WindowConfig",
     "drift_metrics",
+    "estimate_motion_6dof",
     "estimate_planar_motion",
     "kitti_like_rig",
     "match_stereo",
     "planar_bundle_adjust",
     "planar_to_pose3",
+    "project_6dof",
     "project_planar",
     "refine_disparity",
+    "rig_from_kitti",
+    "rig_from_opencv",
+    "rig_from_ros_camera_info",
     "se2",
     "wvga_rig",
 ]

@@ -107,7 +107,9 @@ class FixedLagConfig:
         time_tolerance, max_gap: range-to-keyframe association (:func:`associate_ranges`).
         relinearize_threshold, relinearize_skip: iSAM2's (relinearise variables that moved
             more than the threshold, checked every ``relinearize_skip`` updates; 10, GTSAM's
-            default: the same ATE as every update on the 10 Hz grid drive, 11 % less time).
+            default, gave the same ATE on the 10 Hz grid drive in 11 % less time in-process,
+            but no measurable gain in the fleet benchmark, so every update stays the default
+            the long-drive figures were measured with).
         node_interval_s: seconds between pose variables; keyframes closer than this to the last
             node are smoothed through the nodes around them (0: every keyframe is a node).
         refresh_s: :meth:`FixedLagFusion.drain_rows` re-reports the window's moved keyframes
@@ -129,7 +131,7 @@ class FixedLagConfig:
     time_tolerance: float = 0.02
     max_gap: float = 2.0
     relinearize_threshold: float = 0.1
-    relinearize_skip: int = 10
+    relinearize_skip: int = 1
     extra_iterations: int = 1
     extra_after_s: float = 5.0
     refresh_s: float = 5.0

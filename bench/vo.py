@@ -142,12 +142,19 @@ def relative_nees(vo: StereoVO, gt_by_t: dict[float, np.ndarray]) -> float:
     return float(np.mean(vals)) if vals else float("nan")
 
 
-#: Variants run beside ours on the same frames: no sliding window, and the longer 6-keyframe
-#: window ours used before the window was shortened to 3 (see the note in the results).
+#: Variants run beside ours on the same frames: no sliding window, the longer 6-keyframe
+#: window ours used before the window was shortened to 3 (see the note in the results), and the
+#: 6-DOF motion (frontend_vo.motion6) for cars that pitch and roll.
 VARIANTS = {
     "no-window": VOConfig(use_window=False),
     "6-kf window": VOConfig(window=WindowConfig(size=6)),
+    "6dof": VOConfig(motion="6dof"),
 }
+DEG = math.pi / 180.0
+#: Frame-to-frame RMS change of (height m, pitch rad, roll rad) of a car measured on a city
+#: street (0.17 / 0.20 deg RMS), and twice that.
+CAR_MOTION = {"car pitch/roll": (0.005, 0.17 * DEG, 0.20 * DEG)}
+CAR_MOTION["2x car pitch/roll"] = tuple(2.0 * v for v in CAR_MOTION["car pitch/roll"])
 
 
 def run_sequence(
@@ -188,7 +195,7 @@ def run_sequence(
     for name in VARIANTS:
         if name in others:
             m = drift_metrics(*_stitch(others[name], gt_by_t))
-            ours.notes.append(f"{_fmt(m.t_rel)} / {_fmt(m.ate)}")
+            ours.notes.append(f"{_fmt(m.t_rel)} / {_fmt(m.ate)} / {others[name].session + 1}")
         else:
             ours.notes.append("-")
     bl = RunResult("baseline", np.array(base_est), np.array(gt_all), n, base_s, base.timings)
@@ -204,7 +211,7 @@ def accuracy_table(rows: list[tuple[str, str, RunResult, RunResult]]) -> list[st
         "| rig | sequence | length m | ours t_rel % | base t_rel % | ours r_rel deg/100m "
         "| base r_rel deg/100m | ours end % | base end % | ours ATE m | base ATE m "
         "| ATE vs base | sessions | skipped/lost frames "
-        + "".join(f"| {name} t_rel % / ATE m " for name in VARIANTS)
+        + "".join(f"| {name} t_rel % / ATE m / sessions " for name in VARIANTS)
         + "| NEES/3 |",
         "|---" * (15 + len(VARIANTS)) + "|",
     ]
@@ -330,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
         step=1.0, dt=0.1, noise_sigma=4.0, exposure_jitter=0.3, blur_fraction=0.05,
         seed=7, max_frames=max_frames,
     )  # fmt: skip
-    acc, hard_rows, speed = [], [], []
+    acc, hard_rows, moving, speed = [], [], [], []
     render_total = 0.0
     t_start = time.perf_counter()
     for rname in args.rigs.split(","):
@@ -350,6 +357,16 @@ def main(argv: list[str] | None = None) -> int:
             render_total += rs
             hard_rows.append((rname, pname + " (hard)", o, b))
             print(accuracy_table([hard_rows[-1]])[-1], flush=True)
+        for mname, rms in CAR_MOTION.items():
+            spec = SequenceSpec(
+                step=1.0, dt=0.1, noise_sigma=1.0, max_frames=max_frames, motion_rms=rms
+            )
+            o, b, rs = run_sequence(
+                rig, paths["curved"], spec, variants={"6dof": VARIANTS["6dof"]}
+            )  # fmt: skip
+            render_total += rs
+            moving.append((rname, f"curved ({mname})", o, b))
+            print(accuracy_table([moving[-1]])[-1], flush=True)
     lines = [
         "# Stereo visual odometry benchmark (`frontend_vo`)",
         "",
@@ -373,6 +390,15 @@ def main(argv: list[str] | None = None) -> int:
         "(150-190 m) without façades over a nearly uniform road.",
         "",
         *accuracy_table(hard_rows),
+        "",
+        "## A body that pitches, rolls and bounces",
+        "",
+        "The curved sequence with the body's height, pitch and roll changing from frame to "
+        "frame by a car's measured RMS (0.5 cm, 0.17 deg, 0.20 deg; `SequenceSpec.motion_rms`, "
+        "a mean-reverting random walk) and twice that. Ours is the default level (3-DOF) "
+        'solver; the `6dof` column is `VOConfig(motion="6dof")` on the same frames.',
+        "",
+        *accuracy_table(moving),
         "",
         "## Stereo matching on the Middlebury motorcycle pair (`skimage.data.stereo_motorcycle`)",
         "",

@@ -142,13 +142,13 @@ def relative_nees(vo: StereoVO, gt_by_t: dict[float, np.ndarray]) -> float:
     return float(np.mean(vals)) if vals else float("nan")
 
 
-#: Variants run beside ours on the same frames: no sliding window, the longer 6-keyframe
-#: window ours used before the window was shortened to 3 (see the note in the results), and the
-#: 6-DOF motion (frontend_vo.motion6) for cars that pitch and roll.
+#: Variants run beside ours (the default, 6-DOF motion) on the same frames: the level 3-DOF
+#: solver with its 3-keyframe sliding window (the default before), without the window, and with
+#: the longer 6-keyframe window it used before (see the note in the results).
 VARIANTS = {
-    "no-window": VOConfig(use_window=False),
-    "6-kf window": VOConfig(window=WindowConfig(size=6)),
-    "6dof": VOConfig(motion="6dof"),
+    "planar": VOConfig(motion="planar"),
+    "planar no-window": VOConfig(motion="planar", use_window=False),
+    "planar 6-kf window": VOConfig(motion="planar", window=WindowConfig(size=6)),
 }
 DEG = math.pi / 180.0
 #: Frame-to-frame RMS change of (height m, pitch rad, roll rad) of a car measured on a city
@@ -352,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
         for pname in () if args.no_hard else ("curved", "loop"):
             o, b, rs = run_sequence(
                 rig, paths[pname], hard, low_texture=(150.0, 190.0), seed=3,
-                variants={"no-window": VARIANTS["no-window"]},
+                variants={"planar": VARIANTS["planar"]},
             )  # fmt: skip
             render_total += rs
             hard_rows.append((rname, pname + " (hard)", o, b))
@@ -362,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
                 step=1.0, dt=0.1, noise_sigma=1.0, max_frames=max_frames, motion_rms=rms
             )
             o, b, rs = run_sequence(
-                rig, paths["curved"], spec, variants={"6dof": VARIANTS["6dof"]}
+                rig, paths["curved"], spec, variants={"planar": VARIANTS["planar"]}
             )  # fmt: skip
             render_total += rs
             moving.append((rname, f"curved ({mname})", o, b))
@@ -375,8 +375,9 @@ def main(argv: list[str] | None = None) -> int:
         "Metrics: `t_rel` and `r_rel` are KITTI-style mean errors over all sub-segments of "
         "100, 200 and 300 m (translation in % of the segment, heading in deg per 100 m); "
         "`end` is the final position error over the distance travelled; ATE is the position "
-        "RMSE after a rigid SE(2) alignment. Ours is evaluated at its keyframes (after the "
-        "sliding-window refinement), the baseline at every frame. A session restart (lost "
+        "RMSE after a rigid SE(2) alignment. Ours (6-DOF motion, `frontend_vo.motion6`) and the "
+        "level solver are evaluated at their keyframes, the baseline at every frame. A session "
+        "restart (lost "
         "track) is anchored at the ground truth of its first keyframe.",
         "",
         "## Drift on rendered sequences (clean: sensor noise 1 grey level)",
@@ -395,8 +396,9 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "The curved sequence with the body's height, pitch and roll changing from frame to "
         "frame by a car's measured RMS (0.5 cm, 0.17 deg, 0.20 deg; `SequenceSpec.motion_rms`, "
-        "a mean-reverting random walk) and twice that. Ours is the default level (3-DOF) "
-        'solver; the `6dof` column is `VOConfig(motion="6dof")` on the same frames.',
+        "a mean-reverting random walk) and twice that. Ours is the default 6-DOF motion; the "
+        '`planar` column is the level 3-DOF solver (`VOConfig(motion="planar")`) on the same '
+        "frames.",
         "",
         *accuracy_table(moving),
         "",
@@ -425,8 +427,8 @@ def main(argv: list[str] | None = None) -> int:
         "so observations of one track several keyframes apart are not independent "
         "measurements of one fixed point, as the bundle adjustment assumes. The window "
         "length matters less than the kernel: no variant is best on every sequence "
-        "(`no-window` and `6-kf window` columns: the same front end without the window and "
-        "with the previous 6-keyframe window; hard conditions: no-window only); 3 keyframes "
+        "(`planar no-window` and `planar 6-kf window` columns: the level front end without the "
+        "window and with the previous 6-keyframe window); 3 keyframes "
         "gave the largest worst-case margin over the baseline and the cheapest window.",
         "",
         "The speed figures were taken on a machine shared with other jobs; both methods ran "

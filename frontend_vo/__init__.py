@@ -14,8 +14,9 @@ Public API::
 
 See :mod:`frontend_vo.rig` for the frames and the calibration file format, and
 :mod:`frontend_vo.calibration` for KITTI, ROS ``camera_info`` and OpenCV calibrations.
-``VOConfig(motion="6dof")`` estimates the camera's full motion (a car that pitches and rolls)
-and gives its ground-plane part (:mod:`frontend_vo.motion6`).
+The front end estimates the camera's full motion (a car pitches and rolls) and gives its
+ground-plane part (:mod:`frontend_vo.motion6`); ``VOConfig(motion="planar")`` is the level
+3-DOF solver.
 """
 
 from . import se2

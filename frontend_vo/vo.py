@@ -130,10 +130,11 @@ class VOConfig:
     #: covariance treats KLT errors as independent across frames; this factor was calibrated on
     #: the rendered benchmark sequences so that the normalised error is about 1 (bench/vo.py).
     covariance_scale: float = 10.0
-    #: "6dof": the camera's full motion, its ground-plane part to the fusion (height, pitch and
-    #: roll estimated, :mod:`frontend_vo.motion6`); "planar": a level 3-DOF camera (exact on
-    #: flat worlds, and then refined by the planar two-view and window adjustments).
-    motion: Literal["6dof", "planar"] = "planar"
+    #: "6dof" (default): the camera's full motion, its ground-plane part to the fusion (height,
+    #: pitch and roll estimated, :mod:`frontend_vo.motion6`): a car pitches and rolls, which the
+    #: level model reads as outliers and loses track; "planar": a level 3-DOF camera (exact on
+    #: flat worlds only; refined by the planar two-view and sliding-window adjustments).
+    motion: Literal["6dof", "planar"] = "6dof"
     use_window: bool = True
     window: WindowConfig = field(default_factory=WindowConfig)
     klt: KltConfig = field(default_factory=KltConfig)

@@ -26,7 +26,7 @@ import math
 import numpy as np
 
 from .bundle import robust_weight
-from .pose_solver import PoseEstimate, SolverConfig
+from .pose_solver import PoseEstimate, SolverConfig, body_from_camera, msac_best
 from .rig import StereoRig
 
 __all__ = ["estimate_motion_6dof", "project_6dof", "rotation_zyx", "two_view_refine", "zyx_angles"]
@@ -81,13 +81,8 @@ def _project(rig: StereoRig, xb: np.ndarray, q: np.ndarray) -> np.ndarray:
 def project_6dof(rig: StereoRig, X_ref_c: np.ndarray, q: np.ndarray) -> np.ndarray:
     """(n, 3) ``[u_L, u_R, v]`` of points in the reference camera frame seen from the current
     body pose ``q`` (6,) = (x, y, yaw, z, pitch, roll) in the reference body frame."""
-    xb = _body_from_cam(rig, np.asarray(X_ref_c, float))
+    xb = body_from_camera(rig, np.asarray(X_ref_c, float))
     return _project(rig, xb, np.asarray(q, float)[None])[0]
-
-
-def _body_from_cam(rig: StereoRig, x_c: np.ndarray) -> np.ndarray:
-    t = rig.T_BC
-    return x_c @ t[:3, :3].T + t[:3, 3]
 
 
 def _kabsch(xb: np.ndarray, yb: np.ndarray, samples: np.ndarray) -> np.ndarray:
@@ -135,9 +130,9 @@ def estimate_motion_6dof(
     obs = np.asarray(obs, float)
     if len(obs) < max(cfg.min_inliers, 3):
         return None
-    xb = _body_from_cam(rig, np.asarray(X_ref_c, float))
+    xb = body_from_camera(rig, np.asarray(X_ref_c, float))
     good = (obs[:, 0] - obs[:, 1]) > 0.1
-    yb = _body_from_cam(rig, rig.triangulate(obs[:, 0], obs[:, 1], obs[:, 2]))
+    yb = body_from_camera(rig, rig.triangulate(obs[:, 0], obs[:, 1], obs[:, 2]))
     hyps = [np.zeros(6)]
     if prior is not None:
         p = np.asarray(prior, float)
@@ -150,7 +145,9 @@ def estimate_motion_6dof(
         with np.errstate(invalid="ignore"):
             h = _kabsch(xb, yb, samples[distinct])
         hyps.extend(h[np.isfinite(h).all(axis=1)])
-    best = _best_hypothesis(rig, xb, obs, np.array(hyps), cfg.inlier_threshold**2)
+    best = msac_best(
+        lambda chunk: _project(rig, xb, chunk), np.array(hyps), obs, cfg.inlier_threshold**2
+    )
     refined = _refine(rig, xb, obs, best, cfg)
     if refined is None:
         return None
@@ -219,7 +216,7 @@ def two_view_refine(
     """
     cfg = config or SolverConfig()
     q = np.asarray(q, float).copy()
-    pb = _body_from_cam(rig, np.asarray(X_ref_c, float)).copy()
+    pb = body_from_camera(rig, np.asarray(X_ref_c, float)).copy()
     m = len(pb)
     width = cfg.kernel_width * math.sqrt(3.0)
     s_mat, scale = np.eye(6), 0.5
@@ -260,26 +257,7 @@ def two_view_refine(
         pb += dp
         if np.abs(dq).max() < 1e-9:
             break
-    try:
-        cov = np.linalg.inv(s_mat) * scale**2
-    except np.linalg.LinAlgError:
-        return None
-    q[[2, 4, 5]] = np.arctan2(np.sin(q[[2, 4, 5]]), np.cos(q[[2, 4, 5]]))
-    return q, 0.5 * (cov + cov.T), scale
-
-
-def _best_hypothesis(
-    rig: StereoRig, xb: np.ndarray, obs: np.ndarray, hyps: np.ndarray, thr2: float
-) -> np.ndarray:
-    """The MSAC winner among hypotheses (h, 6)."""
-    best, best_cost = hyps[0], np.inf
-    for chunk in np.array_split(hyps, max(1, len(hyps) // 64)):
-        e2 = np.sum((_project(rig, xb, chunk) - obs[None]) ** 2, axis=-1)
-        cost = np.minimum(np.where(np.isfinite(e2), e2, thr2), thr2).sum(axis=1)
-        k = int(np.argmin(cost))
-        if cost[k] < best_cost:
-            best, best_cost = chunk[k].copy(), float(cost[k])
-    return best
+    return _solution(q, s_mat, scale)
 
 
 def _refine(
@@ -313,8 +291,16 @@ def _refine(
         q += step
         if np.abs(step).max() < 1e-9:
             break
+    return _solution(q, a, scale)
+
+
+def _solution(
+    q: np.ndarray, information: np.ndarray, scale: float
+) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """``(q with its angles wrapped, covariance scale^2 information^-1, scale)``, or None when
+    the information is singular."""
     try:
-        cov = np.linalg.inv(a) * scale**2
+        cov = np.linalg.inv(information) * scale**2
     except np.linalg.LinAlgError:
         return None
     q[[2, 4, 5]] = np.arctan2(np.sin(q[[2, 4, 5]]), np.cos(q[[2, 4, 5]]))

@@ -16,6 +16,7 @@ robust residual scale, in the (x, y, theta) tangent of gtsam.Pose2 (body frame o
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,14 +67,15 @@ class PoseEstimate:
         return int(self.inliers.sum())
 
 
-def _body_from_cam(rig: StereoRig, X_c: np.ndarray) -> np.ndarray:
+def body_from_camera(rig: StereoRig, X_c: np.ndarray) -> np.ndarray:
+    """Points (n, 3) in the left-camera frame C -> the body frame B (m)."""
     T = rig.T_BC
     return X_c @ T[:3, :3].T + T[:3, 3]
 
 
 def project_planar(rig: StereoRig, X_ref_c: np.ndarray, delta: np.ndarray) -> np.ndarray:
     """pi(X, delta) of Eq. 5: points in the reference camera frame -> (n, 3) ``[u_L, u_R, v]``."""
-    Xb = _body_from_cam(rig, X_ref_c)
+    Xb = body_from_camera(rig, X_ref_c)
     return _project_body(rig, Xb, delta)
 
 
@@ -129,12 +131,12 @@ def estimate_planar_motion(
     n = len(obs)
     if n < max(cfg.min_inliers, 2):
         return None
-    Xb = _body_from_cam(rig, X_ref_c)
+    Xb = body_from_camera(rig, X_ref_c)
     # Current-frame triangulation for the 2-point hypotheses (3-D/3-D in the ground plane).
     disp = obs[:, 0] - obs[:, 1]
     good = disp > 0.1
     Yc = rig.triangulate(obs[:, 0], obs[:, 1], obs[:, 2])
-    Yb = _body_from_cam(rig, np.where(good[:, None], Yc, np.nan))
+    Yb = body_from_camera(rig, np.where(good[:, None], Yc, np.nan))
     hyps = [np.zeros(3)] if prior is None else [np.asarray(prior, float), np.zeros(3)]
     cand = np.nonzero(good)[0]
     if len(cand) >= 2:
@@ -153,18 +155,9 @@ def estimate_planar_motion(
         h = np.stack([tx, ty, np.arctan2(np.sin(th), np.cos(th))], axis=1)
         h = h[np.isfinite(h).all(axis=1)]
         hyps.extend(list(h))
-    H = np.array(hyps)
-    thr2 = cfg.inlier_threshold**2
-    best, best_cost = None, np.inf
-    for chunk in np.array_split(H, max(1, len(H) // 64)):
-        P = _project_many(rig, Xb, chunk)
-        e2 = np.sum((P - obs[None]) ** 2, axis=-1)
-        e2 = np.where(np.isfinite(e2), e2, thr2)
-        cost = np.minimum(e2, thr2).sum(axis=1)
-        k = int(np.argmin(cost))
-        if cost[k] < best_cost:
-            best, best_cost = chunk[k].copy(), float(cost[k])
-    assert best is not None
+    best = msac_best(
+        lambda chunk: _project_many(rig, Xb, chunk), np.array(hyps), obs, cfg.inlier_threshold**2
+    )
     delta, cov, w_in, scale = _refine(rig, Xb, obs, best, cfg)
     if delta is None:
         return None
@@ -192,6 +185,22 @@ def estimate_planar_motion(
             e[sel] = e_cur
     rms = float(np.sqrt(np.mean(e[inl] ** 2) / 3.0))
     return PoseEstimate(delta=delta, cov=cov, inliers=inl, rms=rms, residual_scale=scale)
+
+
+def msac_best(
+    project: Callable[[np.ndarray], np.ndarray], hyps: np.ndarray, obs: np.ndarray, thr2: float
+) -> np.ndarray:
+    """The hypothesis (row of ``hyps``) of least MSAC cost: the sum over points of the squared
+    stereo reprojection error capped at ``thr2`` px^2; ``project(chunk)`` gives the (h, n, 3)
+    projections of a chunk of hypotheses (scored 64 at a time to bound memory)."""
+    best, best_cost = hyps[0], np.inf
+    for chunk in np.array_split(hyps, max(1, len(hyps) // 64)):
+        e2 = np.sum((project(chunk) - obs[None]) ** 2, axis=-1)
+        cost = np.minimum(np.where(np.isfinite(e2), e2, thr2), thr2).sum(axis=1)
+        k = int(np.argmin(cost))
+        if cost[k] < best_cost:
+            best, best_cost = chunk[k].copy(), float(cost[k])
+    return best
 
 
 def _residuals(rig: StereoRig, Xb: np.ndarray, obs: np.ndarray, delta: np.ndarray) -> np.ndarray:

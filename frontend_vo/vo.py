@@ -467,26 +467,16 @@ class StereoVO:
         n_tracks = len(ref_idx)
         if n_tracks < cfg.min_inliers:
             return self._fail(t, f"too few tracked features ({n_tracks})", timings)
-        if cfg.motion == "6dof":
-            est = estimate_motion_6dof(
-                self.rig,
-                ref.X_c[ref_idx],
-                obs,
-                prior=pred,
-                obs_ref=ref.obs[ref_idx],
-                config=cfg.solver,
-                rng=self._rng,
-            )
-        else:
-            est = estimate_planar_motion(
-                self.rig,
-                ref.X_c[ref_idx],
-                obs,
-                prior=pred,
-                obs_ref=ref.obs[ref_idx],
-                config=cfg.solver,
-                rng=self._rng,
-            )
+        solve = estimate_motion_6dof if cfg.motion == "6dof" else estimate_planar_motion
+        est = solve(
+            self.rig,
+            ref.X_c[ref_idx],
+            obs,
+            prior=pred,
+            obs_ref=ref.obs[ref_idx],
+            config=cfg.solver,
+            rng=self._rng,
+        )
         timings["pose"] = time.perf_counter() - tic
         if est is None or est.n_inliers < cfg.min_inliers:
             n = 0 if est is None else est.n_inliers

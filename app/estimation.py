@@ -16,13 +16,10 @@ frame older than one already tracked re-tracks every frame in time order.
 from __future__ import annotations
 
 import json
-import math
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
-
-import numpy as np
 
 from app.storage import SessionLog
 from app.vo_adapter import FrameRow, VoStream
@@ -54,23 +51,6 @@ class Entry:
     keyframes: list[KeyframeRow] = field(default_factory=list)
     ranges: list[RangeInput] = field(default_factory=list)
     frames: list[FrameRow] = field(default_factory=list)  # stereo features / image pairs
-
-
-def clean(value: Any) -> Any:
-    """JSON-safe copy: arrays to lists, non-finite floats to None."""
-    if isinstance(value, dict):
-        return {str(k): clean(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [clean(v) for v in value]
-    if isinstance(value, np.ndarray):
-        if value.dtype.kind in "biu" or (value.dtype.kind == "f" and np.isfinite(value).all()):
-            return value.tolist()
-        return clean(value.tolist())
-    if isinstance(value, float | np.floating):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
 
 
 def entries_of(log: SessionLog) -> list[Entry]:
@@ -297,7 +277,7 @@ class SessionEstimator:
             why = "no usable log entries yet" if self.quarantined else "no log entries yet"
             summary = self._with_quarantine(_empty_summary(why))
             return EstimateOutput("no_fix", summary, [], None, reset=self._reset)
-        summary = self._with_quarantine(clean(self.online.summary()))
+        summary = self._with_quarantine(self.online.summary())
         summary["front_end"] = (
             None
             if self.vo is None

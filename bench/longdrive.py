@@ -49,11 +49,12 @@ import numpy as np
 
 from app import models, replay, storage
 from app.db import Database
-from app.estimation import Entry, SessionEstimator, clean
+from app.estimation import Entry, SessionEstimator
 from app.server import free_port
 from app.worker import _texts
 from bench.service import Connection, _start, _tree_cpu, wait_healthy
 from factors import simulate, solve_session
+from factors.jsonsafe import jsonable
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -895,7 +896,7 @@ def write(results: dict, args: argparse.Namespace) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
     js = out.with_suffix(".json")
-    js.write_text(json.dumps(clean(results), indent=1) + "\n")
+    js.write_text(json.dumps(jsonable(results), indent=1) + "\n")
     print("\n".join(lines))
     print(f"wrote {out} and {js}")
 

@@ -34,6 +34,7 @@ from factors.alignment import FrameTransform
 from factors.bounds import covariance_problem, keyframe_problem, range_problem, station_problem
 from factors.fixed_lag import DEFAULT_LAG_S, FixedLagConfig, FixedLagFusion
 from factors.fusion import odometry_sigmas, relative_motions
+from factors.jsonsafe import jsonable
 from factors.session import AnchorCache, SessionResult, solve_session
 
 TIME_TOLERANCE_S = 0.02  # a range this close to a keyframe is attached to it
@@ -153,6 +154,7 @@ class OnlineSession:
         self._rows_out: dict[float, TrajectoryRow] = {}
         self._checkpoint: dict[str, Any] | None = None
         self._rebuilds_seen = 0
+        self._anchors: dict[str, dict[str, Any]] | None = None  # see _resolved_anchors
 
     def set_stations(
         self, stations_w: Mapping[str, ArrayLike], station_sigmas: Mapping[str, float] | None
@@ -185,6 +187,7 @@ class OnlineSession:
         rows = [self._row(r) for r in sorted(ranges, key=_range_key)]
         for r in rows:
             self.range_counts[r[1]] = self.range_counts.get(r[1], 0) + 1
+        self._count_anchors(rows)
         self.n_keyframes += len(keyframes)
         if self.fusion is not None:
             self._add_resolved(keyframes, rows)
@@ -332,7 +335,7 @@ class OnlineSession:
         assert r is not None and r.transform is not None and r.alignment is not None
         self.resolved = _Resolved(
             message=r.message,
-            anchors=self._anchor_list(),
+            anchors=jsonable(self._anchor_list()),
             transform=r.transform,
             stations=[str(s) for s in r.alignment.stations],
             rejected=len(r.rejected),
@@ -379,13 +382,42 @@ class OnlineSession:
         return out
 
     def summary(self) -> dict[str, Any]:
-        """Status, message, anchors, transform, current pose, bias, scale and counts
-        (plain Python values and numpy arrays; O(stations), not O(drive))."""
+        """Status, message, anchors, transform, current pose, bias, scale and counts, JSON-safe
+        (:func:`factors.jsonsafe.jsonable`; O(stations heard), not O(drive))."""
         if self._needs_solve:
             self._solve()
         if self.fusion is not None:
-            return self._resolved_summary()
-        return self._unresolved_summary()
+            out = jsonable(self._resolved_summary())
+            out["anchors"] = [dict(a) for a in self._resolved_anchors().values()]
+            return out
+        return jsonable(self._unresolved_summary())
+
+    def _resolved_anchors(self) -> dict[str, dict[str, Any]]:
+        """Once resolved, the summary's anchor entries (JSON-safe), kept between calls and
+        updated by :meth:`add` (only the range counts change): the resolution's anchors, then
+        every other station heard, by id."""
+        if self._anchors is None:
+            assert self.resolved is not None
+            counts = self.range_counts
+            anchors = {
+                a["station_id"]: {**a, "ranges": counts.get(a["station_id"], 0)}
+                for a in self.resolved.anchors
+            }
+            for s in sorted(counts):
+                if s not in anchors:
+                    anchors[s] = {"station_id": s, "status": "not_solved"}
+                    anchors[s] |= {"position_n": None, "covariance_n": None, "ranges": counts[s]}
+            self._anchors = anchors
+        return self._anchors
+
+    def _count_anchors(self, rows: list[tuple[Any, ...]]) -> None:
+        if self._anchors is None:
+            return
+        for sid in {r[1] for r in rows}:
+            if sid not in self._anchors:  # a station first heard now: rebuilt in id order
+                self._anchors = None
+                return
+            self._anchors[sid]["ranges"] = self.range_counts[sid]
 
     def _base(self, status: str, message: str) -> dict[str, Any]:
         return {
@@ -476,17 +508,8 @@ class OnlineSession:
                 " older than the window or to stations unknown at resolution"
             )
         out = self._base("resolved", message)
-        counts = self.range_counts
-        anchors = [{**a, "ranges": counts.get(a["station_id"], 0)} for a in res.anchors]
-        seen = {a["station_id"] for a in anchors}
-        anchors += [
-            {"station_id": s, "status": "not_solved", "position_n": None, "covariance_n": None}
-            | {"ranges": counts[s]}
-            for s in sorted(counts)
-            if s not in seen
-        ]
         out.update(
-            anchors=anchors,
+            anchors=[],  # :meth:`summary` adds the kept entries
             transform=_transform_dict("resolved", res.transform, res.stations),
             current={
                 "t": t,
@@ -525,7 +548,7 @@ class OnlineSession:
             "set_aside": {**self.set_aside, "reasons": list(self.set_aside["reasons"])},
             "resolved": {
                 "message": res.message,
-                "anchors": [_plain(a) for a in res.anchors],
+                "anchors": res.anchors,
                 "transform": res.transform.to_dict(),
                 "stations": res.stations,
                 "rejected": res.rejected,
@@ -563,7 +586,7 @@ class OnlineSession:
         res, tf = state["resolved"], state["resolved"]["transform"]
         session.resolved = _Resolved(
             message=res["message"],
-            anchors=[dict(a) for a in res["anchors"]],
+            anchors=jsonable([dict(a) for a in res["anchors"]]),
             transform=FrameTransform(
                 float(tf["theta"]), np.array(tf["translation"]), np.array(tf["covariance"])
             ),
@@ -586,15 +609,6 @@ def _transform_dict(status: str, tf: FrameTransform | None, stations: list[str])
         "covariance": tf.covariance if tf is not None else None,
         "stations": stations if tf is not None else [],
     }
-
-
-def _plain(value: Any) -> Any:
-    """Arrays to lists (for a JSON-able checkpoint)."""
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    return value
 
 
 def _xy(value: ArrayLike) -> tuple[float, float]:

@@ -125,6 +125,29 @@ def test_resume_from_checkpoint_is_exact(grid) -> None:
     assert len(rows) >= len(resumed.fusion.window) - 1
 
 
+def test_kept_anchor_entries_follow_every_range_and_new_station(grid) -> None:
+    """Once resolved the summary's anchor entries are kept and updated in place: after every
+    batch they equal the entries rebuilt from the counts (new stations in id order), and the
+    summary is standard JSON (no NaN) that a copy cannot change."""
+    session = OnlineSession(grid.stations_w, OnlineConfig(lag_s=20.0, default_sigma=0.3))
+    new_station_batches = 0
+    for kfs, rng in _batches(grid):
+        heard = set(session.range_counts)
+        session.add(kfs, rng)
+        if session.fusion is None:
+            continue
+        new_station_batches += bool({r[1] for r in rng} - heard)
+        summary = session.summary()
+        session._anchors = None  # what a session without the kept entries gives
+        assert summary["anchors"] == session.summary()["anchors"]
+        assert sum(a["ranges"] for a in summary["anchors"]) == summary["ranges"]
+    assert new_station_batches >= 3  # the drive hears stations after it is resolved
+    summary = session.summary()
+    json.dumps(summary, allow_nan=False)
+    summary["anchors"][0]["ranges"] = -1
+    assert session.summary()["anchors"][0]["ranges"] >= 0
+
+
 def test_checkpoint_of_another_version_is_refused(grid) -> None:
     with pytest.raises(ValueError, match="version"):
         OnlineSession.from_checkpoint({"version": 99}, grid.stations_w)

@@ -54,6 +54,7 @@ from app.server import free_port
 from app.worker import _texts
 from bench.service import Connection, _start, _tree_cpu, wait_healthy
 from factors import simulate, solve_session
+from factors.incremental import IncrementalSmoother
 from factors.jsonsafe import jsonable
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -229,6 +230,35 @@ def resume_and_time(
     return np.array(ms)
 
 
+def relinearised_per_update(
+    entries: list[Entry], checkpoint: tuple[int, str], drive: simulate.StreetGridDrive, last: int
+) -> float:
+    """Mean number of variables iSAM2 relinearised per update over the last ``last`` entries
+    after ``checkpoint`` (an untimed replay): how much work the route's data asks for."""
+    seq, text = checkpoint
+    estimator = SessionEstimator.from_checkpoint(
+        {}, SIGMA, seq, json.loads(text), drive.stations_w, {}
+    )
+    counts: list[int] = []
+    original = IncrementalSmoother.update
+
+    def counting(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+        result = original(self, *args, **kwargs)
+        counts.append(result.getVariablesRelinearized())
+        return result
+
+    todo = entries[seq:]
+    IncrementalSmoother.update = counting  # type: ignore[method-assign]
+    try:
+        for i, entry in enumerate(todo):
+            if i == len(todo) - last:
+                counts.clear()
+            estimator.fold(entry, drive.stations_w, {})
+    finally:
+        IncrementalSmoother.update = original  # type: ignore[method-assign]
+    return float(sum(counts)) / max(1, min(last, len(todo)))
+
+
 def interleaved(ref: tuple, entries: list[Entry], drive: simulate.StreetGridDrive, run: dict):
     """The reference drive's updates after resolution and this drive's last 10 min, each
     replayed from a checkpoint, alternately ``ROUNDS`` times: the host's speed drifts by tens
@@ -244,7 +274,12 @@ def interleaved(ref: tuple, entries: list[Entry], drive: simulate.StreetGridDriv
             stats_ms(resume_and_time(entries, run["window_checkpoint"], drive)[-int(WINDOW_S) :])
         )
     med = lambda rs, k: float(np.median([r[k] for r in rs]))  # noqa: E731
+    n_ref = len(ref_entries) - ref_checkpoint[0]
     return {
+        "relinearised": relinearised_per_update(
+            entries, run["window_checkpoint"], drive, int(WINDOW_S)
+        ),
+        "ref_relinearised": relinearised_per_update(ref_entries, ref_checkpoint, ref_drive, n_ref),
         "rounds": ROUNDS,
         "ref_p50": med(a, "p50"),
         "ref_p99": med(a, "p99"),
@@ -682,8 +717,9 @@ def write(results: dict, args: argparse.Namespace) -> None:
             "above) mix that drift into the growth; alternating the two within seconds does not.",
             "",
             "| drive | last 10 min p50 / p99 ms | reference p50 / p99 ms, same rounds "
-            "| growth p50, p99 | target | p50 over the rounds: drive; reference |",
-            "|---|---|---|---|---|---|",
+            "| growth p50, p99 | target | p50 over the rounds: drive; reference "
+            "| variables relinearised per update: drive; reference |",
+            "|---|---|---|---|---|---|---|",
         ]
         for p in timed:
             r = p["interleaved"]
@@ -695,7 +731,9 @@ def write(results: dict, args: argparse.Namespace) -> None:
                 f"| {label(p['duration_s'])} | {r['p50']:.2f} / {r['p99']:.1f} "
                 f"| {r['ref_p50']:.2f} / {r['ref_p99']:.1f} | {_x(g50)}, {_x(g99)} "
                 f"| {verdict(ok)} | {r['p50_range'][0]:.2f}-{r['p50_range'][1]:.2f}; "
-                f"{r['ref_p50_range'][0]:.2f}-{r['ref_p50_range'][1]:.2f} |"
+                f"{r['ref_p50_range'][0]:.2f}-{r['ref_p50_range'][1]:.2f} "
+                f"| {r.get('relinearised', float('nan')):.1f}; "
+                f"{r.get('ref_relinearised', float('nan')):.1f} |"
             )
     lines += [
         "",
@@ -933,6 +971,15 @@ def analysis(results: dict, args: argparse.Namespace) -> list[str]:
                 f"{top['last_10min']['p50']:.2f} ms in its pass, "
                 f"{r['p50_range'][0]:.2f}-{r['p50_range'][1]:.2f} ms re-timed."
             )
+            if "relinearised" in r:
+                notes.append(
+                    f"Route: iSAM2 relinearised {r['relinearised']:.1f} variables per update in "
+                    f"the {label(top['duration_s'])} drive's last 10 min and "
+                    f"{r['ref_relinearised']:.1f} in the {label(ref['duration_s'])} drive's "
+                    "updates after resolution: the relinearisations follow the data (how far "
+                    "the range corrections move the window's poses after each dead zone), "
+                    "not the drive's length; the per-update time follows them."
+                )
     with_gc = [p for p in parts if p["full_gc_n"]]
     if with_gc:
         notes.append(

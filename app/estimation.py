@@ -285,6 +285,8 @@ class SessionEstimator:
                 "keyframes": self.vo.emitted - self.vo.lost_keyframes,
                 "rejected_frames": self.vo.rejected_frames,
                 "keyframes_after_lost_track": self.vo.lost_keyframes,
+                "bridged_losses": self.vo.bridged,
+                "linked_sessions": self.vo.linked,
             }
         )
         rows = self.online.drain_rows()

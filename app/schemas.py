@@ -295,6 +295,26 @@ class QuarantinedEntry(BaseModel):
     reason: str = Field(description="The estimator's error on it.")
 
 
+class FrontEndOut(BaseModel):
+    """The built-in stereo front end of a session fed frames (features or images)."""
+
+    keyframes: int = Field(description="Keyframes it made that are in the session's N.")
+    rejected_frames: int = Field(description="Frames it could not read (malformed rows).")
+    keyframes_after_lost_track: int = Field(
+        description="Keyframes of VO sessions after a loss too long to link: not used."
+    )
+    bridged_losses: int = Field(
+        default=0,
+        description="Short losses bridged by a constant-velocity motion with an inflated "
+        "covariance (the session went on).",
+    )
+    linked_sessions: int = Field(
+        default=0,
+        description="Longer losses after which the front end's new VO session was put into N "
+        "through the predicted motion over the gap (with its covariance).",
+    )
+
+
 class EstimateSummaryOut(_EstimateMeta):
     status: Status
     message: str | None = Field(description="Why this status, in words.")
@@ -326,6 +346,9 @@ class EstimateSummaryOut(_EstimateMeta):
         "estimated without them.",
     )
     quarantined_count: int = Field(default=0, description="Quarantined log entries, all.")
+    front_end: FrontEndOut | None = Field(
+        default=None, description="The stereo front end's counts; null for pose keyframes."
+    )
     solve_ms: float | None = Field(description="Time the last estimate took, milliseconds.")
 
 

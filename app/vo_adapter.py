@@ -1,11 +1,17 @@
 """The one place the service calls the stereo front end (``frontend_vo``): stored frames in,
 keyframes ``(t, x, y, phi, motion covariance)`` in the session's N frame out.
 
-Frames are tracked in time order. Only the front end's first VO session is used: when the
-track is lost the front end starts a new navigation frame, which is a new service session;
-later keyframes are counted in ``lost_keyframes`` and not used (the client should start a new
-session). Keyframe poses are taken when the keyframe is made (later window refinements of
-earlier keyframes are not fed back).
+Frames are tracked in time order. The service session's navigation frame N is the front end's
+first VO session. A short loss is bridged by the front end itself (the session goes on, the
+keyframe after the gap has the constant-velocity motion and its inflated covariance). After a
+longer loss the front end starts a new VO session; when its first keyframe carries a
+:class:`frontend_vo.SessionLink` (a loss up to ``VOConfig.link_s``), the new session's
+keyframes are put into N through the link's predicted motion, whose covariance enters the
+fusion as that keyframe's motion covariance, so the fusion goes on in one N and its ranges pull
+the trajectory after the gap into place. Keyframes of a session without a link (to N) are
+counted in ``lost_keyframes`` and not used (the client should start a new session). Keyframe
+poses are taken when the keyframe is made (later window refinements of earlier keyframes are
+not fed back).
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from frontend_vo import StereoRig, StereoVO
+from frontend_vo import Keyframe, StereoRig, StereoVO, se2
 
 FrameRow = tuple[float, str, str | None, bytes | None, bytes | None]  # t, kind, features, L, R
 
@@ -53,6 +59,10 @@ class VoStream:
         self.emitted = 0
         self.lost_keyframes = 0
         self.rejected_frames = 0
+        self.bridged = 0  # short losses the front end bridged
+        self.linked = 0  # VO sessions put into N through a SessionLink
+        self._origin: dict[int, np.ndarray] = {0: np.zeros(3)}  # VO session -> its origin in N
+        self._last_kf: dict[int, np.ndarray] = {}  # VO session -> its last keyframe's pose in N
 
     def feed(self, frames: Iterable[FrameRow]) -> list[tuple[float, float, float, float, Any]]:
         """Track ``frames`` (sorted by time, all newer than the last fed) and return the new
@@ -71,14 +81,26 @@ class VoStream:
                     self.vo.track(a, b, t)
             except ValueError:  # malformed frame: the front end keeps its state
                 self.rejected_frames += 1
-        out = []
-        for kf in self.vo.keyframes[self.emitted :]:
-            if kf.session != 0:
-                self.lost_keyframes += 1
-                continue
-            first = kf.is_session_start
-            cov = None if first else np.asarray(kf.relative_cov, dtype=float).tolist()
-            x, y, phi = (float(v) for v in kf.pose_n)
-            out.append((float(kf.t), x, y, phi, cov))
+        out = [row for kf in self.vo.keyframes[self.emitted :] if (row := self._in_n(kf))]
         self.emitted = len(self.vo.keyframes)
         return out
+
+    def _in_n(self, kf: Keyframe) -> tuple[float, float, float, float, Any] | None:
+        """The keyframe as a row in N (pose, covariance of the motion into it), or None when
+        its VO session has no link to N."""
+        cov: Any = None if kf.is_session_start else np.asarray(kf.relative_cov, float).tolist()
+        link = kf.link
+        if kf.session not in self._origin and link is not None and kf.is_session_start:
+            before = self._last_kf.get(link.from_session)
+            if before is not None:
+                self._origin[kf.session] = se2.compose(before, link.motion)
+                cov = np.asarray(link.covariance, float).tolist()
+                self.linked += 1
+        origin = self._origin.get(kf.session)
+        if origin is None:
+            self.lost_keyframes += 1
+            return None
+        self.bridged += kf.bridged
+        pose = se2.compose(origin, kf.pose_n)
+        self._last_kf[kf.session] = pose
+        return (float(kf.t), float(pose[0]), float(pose[1]), float(pose[2]), cov)

@@ -62,6 +62,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SIGMA = 0.3  # range sigma of the drives and of the estimator, metres
 WINDOW_S = 600.0  # the 10 min windows the per-update figures are taken over
 MEMORY_CYCLE = 30  # updates over which a memory reading takes the largest (two hops)
+TENANT = "default"  # the tenant of a server without keys
 ROUNDS = 3  # alternated re-timings of the reference and each drive's last 10 min
 LATE_AT = 0.8  # the late entry's second, as a fraction of the drive
 LATE_BY = 10  # ... arrives this many entries late
@@ -466,9 +467,10 @@ def log_read_ms(db: Database, session: str, log_seq: int, reps: int = 20) -> flo
     (``storage.load_log(after_seq=log_seq - 2)``, what a pass does for a cached session)."""
     took = []
     with db.read() as s:
+        key = storage.get_session(s, TENANT, session).session_id  # the client id's key
         for _ in range(reps):
             started = time.perf_counter()
-            storage.load_log(s, session, after_seq=max(0, log_seq - 2))
+            storage.load_log(s, key, after_seq=max(0, log_seq - 2))
             took.append(1000.0 * (time.perf_counter() - started))
     return float(np.median(took))
 

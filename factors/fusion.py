@@ -12,7 +12,7 @@ to iSAM2 through :class:`factors.IncrementalSmoother`.
 
 from __future__ import annotations
 
-from collections.abc import Hashable, Mapping, Sequence
+from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -317,6 +317,48 @@ def _residuals(
     return res, res / sigmas, odo
 
 
+DENSE_MARGINALS_MAX = 3000  # variables' total dimension up to which the dense fallback runs
+
+
+def marginal_covariances(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
+) -> Callable[[int], np.ndarray] | None:
+    """key -> marginal covariance (in the variable's tangent) at ``values``.
+
+    ``gtsam.Marginals`` (sparse Cholesky) refuses systems that are well posed but badly
+    conditioned, e.g. VO steps known to a millimetre beside a motion bridged over a loss with
+    metres of uncertainty (condition ~1e12). Then the information matrix is inverted densely
+    by its eigen-decomposition, when its dimension is at most ``DENSE_MARGINALS_MAX``; ``None``
+    when neither works (a direction the data do not determine: not observable).
+    """
+    try:
+        return gtsam.Marginals(graph, values).marginalCovariance
+    except RuntimeError:
+        return dense_marginal_covariances(graph, values)
+
+
+def dense_marginal_covariances(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
+) -> Callable[[int], np.ndarray] | None:
+    """:func:`marginal_covariances` by a dense eigen-decomposition of the information matrix
+    (``None`` above ``DENSE_MARGINALS_MAX`` or for a singular one)."""
+    size = {int(k): int(d) for k, d in values.dims().items()}
+    keys = list(size)
+    if sum(size.values()) > DENSE_MARGINALS_MAX:
+        return None
+    ordering = gtsam.Ordering()
+    for k in keys:
+        ordering.push_back(k)
+    a, _ = graph.linearize(values).jacobian(ordering)
+    w, v = np.linalg.eigh(a.T @ a)
+    if w[0] <= w[-1] * 1e-15:
+        return None
+    cov = (v / w) @ v.T
+    ends = np.cumsum([size[k] for k in keys])
+    start = {k: int(e) - size[k] for k, e in zip(keys, ends, strict=True)}
+    return lambda k: cov[start[k] : start[k] + size[k], start[k] : start[k] + size[k]].copy()
+
+
 def fuse(
     initial_poses_w: ArrayLike,
     motions: ArrayLike,
@@ -381,16 +423,13 @@ def fuse(
     covs = None
     bias_sig = {sid: float("nan") for sid in slots}
     scale_sig = float("nan")
-    if covariances:
-        marg = gtsam.Marginals(graph, result.values)
-        tangent = np.array([marg.marginalCovariance(pose_key(k)) for k in range(k_count)])
+    marginal = marginal_covariances(graph, result.values) if covariances else None
+    if marginal is not None:
+        tangent = np.array([marginal(pose_key(k)) for k in range(k_count)])
         covs = tangent_to_world(poses, tangent)
-        bias_sig = {
-            sid: float(np.sqrt(marg.marginalCovariance(bias_key(s))[0, 0]))
-            for sid, s in slots.items()
-        }
+        bias_sig = {sid: float(np.sqrt(marginal(bias_key(s))[0, 0])) for sid, s in slots.items()}
         if estimate_scale:
-            scale_sig = float(np.sqrt(marg.marginalCovariance(scale_key())[0, 0]))
+            scale_sig = float(np.sqrt(marginal(scale_key())[0, 0]))
     res, res_n, odo_n = _residuals(
         poses, association, stations_w, sig, slots, biases, mot, msig, scale
     )

@@ -27,18 +27,26 @@ from .motion6 import estimate_motion_6dof, project_6dof
 from .pose_solver import PoseEstimate, SolverConfig, estimate_planar_motion, project_planar
 from .rig import StereoRig, kitti_like_rig, planar_to_pose3, wvga_rig
 from .stereo_match import StereoMatchConfig, match_stereo, refine_disparity
-from .vo import Keyframe, StereoVO, TrackResult, TrackStatus, VOConfig
+from .stereo_tracks import (
+    StereoTracks,
+    load_gtsam_stereo_tracks,
+    planar_body_poses,
+    stereo_bundle_adjustment,
+)
+from .vo import Keyframe, SessionLink, StereoVO, TrackResult, TrackStatus, VOConfig
 from .window import SlidingWindow, WindowConfig
 
 __all__ = [
     "BundleResult",
     "DriftMetrics",
     "Keyframe",
+    "SessionLink",
     "PoseEstimate",
     "SlidingWindow",
     "SolverConfig",
     "StereoMatchConfig",
     "StereoRig",
+    "StereoTracks",
     "StereoVO",
     "TrackResult",
     "TrackStatus",
@@ -47,6 +55,9 @@ __all__ = [
     "drift_metrics",
     "estimate_motion_6dof",
     "estimate_planar_motion",
+    "load_gtsam_stereo_tracks",
+    "planar_body_poses",
+    "stereo_bundle_adjustment",
     "kitti_like_rig",
     "match_stereo",
     "planar_bundle_adjust",

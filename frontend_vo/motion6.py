@@ -29,7 +29,14 @@ from .bundle import robust_weight
 from .pose_solver import PoseEstimate, SolverConfig, body_from_camera, msac_best
 from .rig import StereoRig
 
-__all__ = ["estimate_motion_6dof", "project_6dof", "rotation_zyx", "two_view_refine", "zyx_angles"]
+__all__ = [
+    "estimate_motion_6dof",
+    "points_in_reference",
+    "project_6dof",
+    "rotation_zyx",
+    "two_view_refine",
+    "zyx_angles",
+]
 
 _EPS = np.array([1e-4, 1e-4, 1e-5, 1e-4, 1e-5, 1e-5])  # numerical Jacobian steps of q
 
@@ -85,6 +92,15 @@ def project_6dof(rig: StereoRig, X_ref_c: np.ndarray, q: np.ndarray) -> np.ndarr
     return _project(rig, xb, np.asarray(q, float)[None])[0]
 
 
+def points_in_reference(rig: StereoRig, q: np.ndarray, X_c: np.ndarray) -> np.ndarray:
+    """(n, 3) points given in the left camera of body pose ``q`` (6,) (in the reference body
+    frame) expressed in the reference left-camera frame, metres."""
+    q = np.asarray(q, float)
+    r = rotation_zyx(q[2], q[4], q[5])
+    xb = body_from_camera(rig, np.asarray(X_c, float)) @ r.T + q[[0, 1, 3]]
+    return (xb - np.asarray(rig.mount_xyz)) @ rig.R_CB.T
+
+
 def _kabsch(xb: np.ndarray, yb: np.ndarray, samples: np.ndarray) -> np.ndarray:
     """Hypotheses (m, 6) from 3-point samples (m, 3) of ``X = R Y + t`` (rigid, no scale)."""
     x, y = xb[samples], yb[samples]  # (m, 3, 3): sample, point, axis
@@ -117,8 +133,9 @@ def estimate_motion_6dof(
         X_ref_c: (n, 3) points in the reference left-camera frame, metres.
         obs: (n, 3) ``[u_L, u_R, v]`` of those points in the current frame, pixels.
         prior: optional (3,) planar ``(x, y, yaw)`` or (6,) full motion guess.
-        obs_ref: optional (n, 3) observations of the points in the reference frame: then the
-            answer is the two-view maximum likelihood (:func:`two_view_refine`) on the inliers.
+        obs_ref: optional (n, 3) observations of the points in the reference frame (NaN rows:
+            not seen there): then the answer is the two-view maximum likelihood
+            (:func:`two_view_refine`) on the inliers seen in both frames.
 
     Returns:
         a :class:`PoseEstimate` whose ``delta``/``cov`` are the planar ``(x, y, yaw)`` and its
@@ -156,8 +173,9 @@ def estimate_motion_6dof(
     inl = np.isfinite(e) & (e < max(cfg.inlier_threshold, 3.0 * scale * math.sqrt(3.0)))
     if inl.sum() < cfg.min_inliers:
         return None
-    if obs_ref is not None:
-        sel = np.flatnonzero(inl)
+    seen_ref = inl if obs_ref is None else inl & np.isfinite(obs_ref).all(axis=1)
+    if obs_ref is not None and seen_ref.sum() >= cfg.min_inliers:
+        sel = np.flatnonzero(seen_ref)
         ml = two_view_refine(
             rig, q, np.asarray(X_ref_c, float)[sel], np.asarray(obs_ref, float)[sel], obs[sel], cfg
         )

@@ -119,7 +119,8 @@ def estimate_planar_motion(
 
     ``X_ref_c``: (n, 3) points in the reference left-camera frame (m). ``obs``: (n, 3)
     ``[u_L, u_R, v]`` in the current frame (px). ``prior``: optional (3,) motion guess.
-    ``obs_ref``: optional (n, 3) observations of the points in the reference frame; if given,
+    ``obs_ref``: optional (n, 3) observations of the points in the reference frame (NaN rows:
+    points not seen there, e.g. tracks that began after it); if given,
     the final estimate is the two-view maximum-likelihood motion (points re-estimated from both
     frames, :func:`frontend_vo.bundle.planar_bundle_adjust`), which removes the bias of Eq. 5
     with fixed noisy points, and the covariance has the points marginalised.
@@ -166,8 +167,9 @@ def estimate_planar_motion(
     inl = np.isfinite(e) & (e < max(cfg.inlier_threshold, 3.0 * scale * math.sqrt(3.0)))
     if inl.sum() < cfg.min_inliers:
         return None
-    if obs_ref is not None:
-        sel = np.nonzero(inl)[0]
+    seen_ref = inl if obs_ref is None else inl & np.isfinite(obs_ref).all(axis=1)
+    if obs_ref is not None and seen_ref.sum() >= cfg.min_inliers:
+        sel = np.nonzero(seen_ref)[0]
         m = len(sel)
         kidx = np.repeat([0, 1], m)
         jidx = np.tile(np.arange(m), 2)

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-__all__ = ["compose", "inverse", "between", "wrap", "scale_motion"]
+__all__ = ["adjoint", "compose", "compose_covariance", "inverse", "between", "wrap", "scale_motion"]
 
 
 def wrap(a: float) -> float:
@@ -34,3 +34,17 @@ def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def scale_motion(d: np.ndarray, f: float) -> np.ndarray:
     """First-order scaling of a small relative motion by ``f`` (constant-velocity prediction)."""
     return np.array([d[0] * f, d[1] * f, wrap(d[2] * f)])
+
+
+def adjoint(a: np.ndarray) -> np.ndarray:
+    """(3, 3) adjoint of pose a in the (x, y, phi) tangent (``gtsam.Pose2.AdjointMap``)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return np.array([[c, -s, a[1]], [s, c, -a[0]], [0.0, 0.0, 1.0]])
+
+
+def compose_covariance(cov_a: np.ndarray, b: np.ndarray, cov_b: np.ndarray) -> np.ndarray:
+    """(3, 3) first-order covariance of ``a * b`` in its body tangent, for independent a
+    (covariance ``cov_a`` in a's tangent) and b (``cov_b``): ``Ad(b^-1) cov_a Ad(b^-1)^T +
+    cov_b``."""
+    ad = adjoint(inverse(b))
+    return ad @ np.asarray(cov_a, float) @ ad.T + np.asarray(cov_b, float)

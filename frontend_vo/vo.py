@@ -33,14 +33,14 @@ import numpy as np
 
 from . import se2
 from .features import as_grey_u8, detect_features, image_is_blank, image_sharpness, normalise
-from .motion6 import estimate_motion_6dof
+from .motion6 import estimate_motion_6dof, points_in_reference
 from .pose_solver import SolverConfig, estimate_planar_motion, project_planar
 from .rig import StereoRig
 from .stereo_match import StereoMatchConfig, match_stereo, refine_disparity
 from .tracking import KltConfig, klt_track
 from .window import SlidingWindow, WindowConfig
 
-__all__ = ["StereoVO", "VOConfig", "Keyframe", "TrackResult", "TrackStatus"]
+__all__ = ["StereoVO", "VOConfig", "Keyframe", "SessionLink", "TrackResult", "TrackStatus"]
 
 
 class TrackStatus(StrEnum):
@@ -50,6 +50,9 @@ class TrackStatus(StrEnum):
     TRACKING = "tracking"  #: pose estimated, not a keyframe
     KEYFRAME = "keyframe"  #: pose estimated and a new keyframe made
     SKIPPED = "skipped"  #: frame rejected (blur, too few inliers); session continues
+    #: a short loss bridged: a keyframe at the constant-velocity prediction with an inflated
+    #: covariance (``Keyframe.bridged``), tracking starts again from it; session continues
+    BRIDGED = "bridged"
     LOST = "lost"  #: no session: track lost or could not initialise; see ``reason``
 
 
@@ -63,6 +66,10 @@ class Keyframe:
     covariance of ``relative`` in the Pose2 tangent (x, y, theta); zeros for a first keyframe.
     ``session``: 0-based session number (a new N after each lost track). ``n_tracks``: features
     tracked from the previous keyframe (inliers). ``frame_index``: index of the input frame.
+    ``bridged``: the motion into it is a constant-velocity prediction over a short loss, not a
+    measurement (its covariance says how little is known). ``link``: on a session's first
+    keyframe after a loss too long to bridge but shorter than ``VOConfig.link_s``, the
+    predicted motion from the previous session's last keyframe (:class:`SessionLink`).
     """
 
     t: float
@@ -72,10 +79,26 @@ class Keyframe:
     session: int
     n_tracks: int
     frame_index: int
+    bridged: bool = False
+    link: SessionLink | None = None
 
     @property
     def is_session_start(self) -> bool:
-        return self.n_tracks == 0 and not np.any(self.relative)
+        return self.n_tracks == 0 and not np.any(self.relative) and not self.bridged
+
+
+@dataclass(frozen=True)
+class SessionLink:
+    """How a new session's first keyframe relates to the previous session, predicted over the
+    loss: ``motion`` (3,) body-frame motion (x m, y m, phi rad) from the previous session's
+    last keyframe (``from_t`` s) to this one, ``covariance`` (3, 3) in the Pose2 tangent (the
+    motion since that keyframe's tracked estimate plus the gap's prediction uncertainty,
+    ``VOConfig.gap_velocity_sigma``/``gap_accel_sigma``)."""
+
+    from_session: int
+    from_t: float
+    motion: np.ndarray
+    covariance: np.ndarray
 
 
 @dataclass
@@ -118,6 +141,18 @@ class VOConfig:
     kf_max_translation: float = 5.0
     kf_max_rotation: float = math.radians(10.0)
     max_skipped: int = 2
+    #: A loss shorter than this (s, from the last tracked frame) is bridged: after
+    #: ``max_skipped`` failed frames the first frame with enough stereo features becomes a
+    #: keyframe at the constant-velocity prediction (``TrackStatus.BRIDGED``) and the session
+    #: (its N) goes on. 0 turns bridging off.
+    bridge_s: float = 0.5
+    #: A longer loss, up to this (s), still starts a new session, whose first keyframe carries
+    #: a :class:`SessionLink` to the old one (the service continues the same N through it).
+    link_s: float = 3.0
+    #: 1-sigma of the constant-velocity prediction over a gap of ``dt`` s:
+    #: ``velocity sigma * dt + accel sigma * dt^2 / 2`` per axis (x, y m; phi rad).
+    gap_velocity_sigma: tuple[float, float, float] = (0.3, 0.3, math.radians(2.0))
+    gap_accel_sigma: tuple[float, float, float] = (2.0, 2.0, math.radians(10.0))
     #: A motion whose 1-sigma (after ``covariance_scale``) exceeds these is not accepted: the
     #: frame is skipped, and a run of them ends the session (weak geometry, low texture).
     max_position_sigma: float = 0.1
@@ -140,6 +175,18 @@ class VOConfig:
     klt: KltConfig = field(default_factory=KltConfig)
     stereo: StereoMatchConfig = field(default_factory=StereoMatchConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
+
+
+@dataclass(frozen=True)
+class _LostState:
+    """The motion state when a session was lost: its last keyframe and last tracked pose."""
+
+    session: int
+    kf_t: float
+    kf_pose: np.ndarray
+    last_pose: np.ndarray
+    last_t: float
+    last_cov: np.ndarray
 
 
 @dataclass
@@ -203,6 +250,8 @@ class StereoVO:
         self._vel = np.zeros(3)  # body-frame motion per second
         self._vel_t: float | None = None
         self._skipped = 0
+        self._last_cov = np.zeros((3, 3))  # of the last tracked pose, from the reference keyframe
+        self._lost: _LostState | None = None  # the motion state at the last real loss
         self._kf_by_id: dict[int, int] = {}
         self._last_inliers: np.ndarray | None = None
         self._sharpness: list[float] = []
@@ -325,7 +374,27 @@ class StereoVO:
             keep = self._valid_depth(obs)
             return ids[keep], obs[keep]
 
-        return self._step(ia, obs[ib], t, self._predict(t), new_ref, timings)
+        res = self._step(ia, obs[ib], t, self._predict(t), new_ref, timings)
+        if res.status is TrackStatus.TRACKING and self._ref is ref:
+            self._adopt_new_tracks(ids, obs)
+        return res
+
+    def _adopt_new_tracks(self, ids: np.ndarray, obs: np.ndarray) -> None:
+        """Tracks that began after the reference keyframe: triangulated in this frame and put
+        into the reference camera frame through this frame's estimated motion, so that the next
+        frames use them (real tracks are short: a median of 2-3 frames). They have no
+        reference observation (NaN), so the two-view refinement leaves them out."""
+        ref, est = self._ref, self._last_est
+        assert ref is not None and est is not None
+        fresh = ~np.isin(ids, ref.ids) & self._valid_depth(obs)
+        if not fresh.any():
+            return
+        q = est.full if est.full is not None else np.array([*est.delta, 0.0, 0.0, 0.0])
+        o = obs[fresh]
+        X_ref = points_in_reference(self.rig, q, self.rig.triangulate(o[:, 0], o[:, 1], o[:, 2]))
+        ref.ids = np.concatenate([ref.ids, ids[fresh]])
+        ref.obs = np.vstack([ref.obs, np.full((len(o), 3), np.nan)])
+        ref.X_c = np.vstack([ref.X_c, X_ref])
 
     @property
     def poses(self) -> np.ndarray:
@@ -377,19 +446,104 @@ class StereoVO:
         guess = se2.compose(self._last_pose, se2.scale_motion(self._vel, t - self._last_t))
         return se2.between(self._ref.kf.pose_n, guess)
 
-    def _fail(self, t: float, reason: str, timings: dict[str, float]) -> TrackResult:
+    def _fail(
+        self,
+        t: float,
+        reason: str,
+        timings: dict[str, float],
+        new_ref: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
+    ) -> TrackResult:
+        """A frame that could not be tracked: skipped, bridged (``new_ref`` gives its stereo
+        features) or, past ``bridge_s``, the end of the session."""
         if self._ref is None:
             return TrackResult(TrackStatus.LOST, t, self.session, reason=reason, timings=timings)
         self._skipped += 1
-        if self._skipped > self.config.max_skipped:
-            n = self._skipped
-            self.reset()
+        cfg = self.config
+        if self._skipped <= cfg.max_skipped:
+            return TrackResult(TrackStatus.SKIPPED, t, self.session, reason=reason, timings=timings)
+        assert self._last_t is not None
+        gap = t - self._last_t
+        if gap <= cfg.bridge_s and self._vel_t is not None:
+            if new_ref is not None:
+                bridged = self._bridge(t, new_ref, timings)
+                if bridged is not None:
+                    return bridged
             return TrackResult(
-                TrackStatus.LOST, t, self.session,
-                reason=f"track lost after {n} failed frames: {reason}",
+                TrackStatus.SKIPPED, t, self.session,
+                reason=f"{reason}; {gap:.2f} s since the last tracked frame, to be bridged",
                 timings=timings,
             )  # fmt: skip
-        return TrackResult(TrackStatus.SKIPPED, t, self.session, reason=reason, timings=timings)
+        n = self._skipped
+        self._remember_loss()
+        self.reset()
+        return TrackResult(
+            TrackStatus.LOST, t, self.session,
+            reason=f"track lost after {n} failed frames ({gap:.2f} s): {reason}",
+            timings=timings,
+        )  # fmt: skip
+
+    def _gap_prediction(
+        self, kf_pose: np.ndarray, last_pose: np.ndarray, last_cov: np.ndarray, dt: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Constant velocity over ``dt`` s from the last tracked pose: the predicted pose in N,
+        the motion from keyframe ``kf_pose`` to it and that motion's covariance."""
+        cfg = self.config
+        m = se2.scale_motion(self._vel, dt)
+        sig = np.asarray(cfg.gap_velocity_sigma) * dt
+        sig = sig + 0.5 * np.asarray(cfg.gap_accel_sigma) * dt**2
+        pose = se2.compose(last_pose, m)
+        cov = se2.compose_covariance(last_cov, m, np.diag(sig**2))
+        return pose, se2.between(kf_pose, pose), cov
+
+    def _bridge(
+        self,
+        t: float,
+        new_ref: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
+        timings: dict[str, float],
+    ) -> TrackResult | None:
+        """A keyframe at the constant-velocity prediction, tracking restarted from this frame's
+        stereo features; None when the frame has too few to start from."""
+        ref = self._ref
+        assert ref is not None and self._last_t is not None and self._last_pose is not None
+        ids, obs = new_ref(np.empty(0, np.int64), np.empty((0, 3)))
+        keep = self._valid_depth(obs)
+        ids, obs = ids[keep], obs[keep]
+        if len(ids) < self.config.min_init_points:
+            return None
+        gap = t - self._last_t
+        pose, delta, cov = self._gap_prediction(ref.kf.pose_n, self._last_pose, self._last_cov, gap)
+        kf = Keyframe(t, pose, delta, cov, self.session, 0, self.frame_index, bridged=True)
+        self._add_keyframe(kf)
+        self._window.reset()
+        self._window.add(len(self.keyframes) - 1, pose, ids, obs)
+        self._ref = _Ref(kf, ids, obs, self.rig.triangulate(obs[:, 0], obs[:, 1], obs[:, 2]))
+        self._ref.start_tracking(None, None)
+        self._last_pose, self._last_t, self._last_cov = pose, t, np.zeros((3, 3))
+        self._skipped = 0
+        return TrackResult(
+            TrackStatus.BRIDGED, t, self.session, pose.copy(), 0, 0, kf,
+            reason=f"bridged a {gap:.2f} s loss by constant velocity",
+            timings=timings,
+        )  # fmt: skip
+
+    def _remember_loss(self) -> None:
+        ref = self._ref
+        if ref is None or self._last_pose is None or self._last_t is None or self._vel_t is None:
+            return
+        self._lost = _LostState(
+            self.session, ref.kf.t, ref.kf.pose_n.copy(), self._last_pose.copy(), self._last_t,
+            self._last_cov.copy(),
+        )  # fmt: skip
+
+    def _link(self, t: float) -> SessionLink | None:
+        """The link of a session starting at ``t`` to the one lost before, if recent enough."""
+        lost, self._lost = self._lost, None
+        if lost is None or t - lost.last_t > self.config.link_s:
+            return None
+        _, motion, cov = self._gap_prediction(
+            lost.kf_pose, lost.last_pose, lost.last_cov, t - lost.last_t
+        )
+        return SessionLink(lost.session, lost.kf_t, motion, cov)
 
     def _init_images(self, Ln, Rn, pl, pr, t, timings) -> TrackResult:
         tic = time.perf_counter()
@@ -415,9 +569,12 @@ class StereoVO:
                 f"{self.config.min_init_points})",
                 timings=timings,
             )  # fmt: skip
+        link = self._link(t)
         self.session += 1
         pose = np.zeros(3)
-        kf = Keyframe(t, pose, np.zeros(3), np.zeros((3, 3)), self.session, 0, self.frame_index)
+        kf = Keyframe(
+            t, pose, np.zeros(3), np.zeros((3, 3)), self.session, 0, self.frame_index, link=link
+        )
         self._add_keyframe(kf)
         self._window.reset()
         self._window.add(len(self.keyframes) - 1, pose, ids, obs)
@@ -425,6 +582,7 @@ class StereoVO:
         self._ref = _Ref(kf, ids, obs, X_c)
         self._ref.start_tracking(pl, pr)
         self._last_pose = pose.copy()
+        self._last_cov = np.zeros((3, 3))
         # The body-frame velocity is frame-invariant: keep a recent one (from before a lost
         # track) as the seed for the next KLT prediction; it never enters a pose estimate.
         if self._vel_t is None or t - self._vel_t > 1.0:
@@ -466,7 +624,7 @@ class StereoVO:
         tic = time.perf_counter()
         n_tracks = len(ref_idx)
         if n_tracks < cfg.min_inliers:
-            return self._fail(t, f"too few tracked features ({n_tracks})", timings)
+            return self._fail(t, f"too few tracked features ({n_tracks})", timings, new_ref)
         solve = estimate_motion_6dof if cfg.motion == "6dof" else estimate_planar_motion
         est = solve(
             self.rig,
@@ -480,7 +638,7 @@ class StereoVO:
         timings["pose"] = time.perf_counter() - tic
         if est is None or est.n_inliers < cfg.min_inliers:
             n = 0 if est is None else est.n_inliers
-            return self._fail(t, f"too few inliers for a pose ({n})", timings)
+            return self._fail(t, f"too few inliers for a pose ({n})", timings, new_ref)
         sig = np.sqrt(np.maximum(np.diag(est.cov) * cfg.covariance_scale, 0.0))
         if (
             not np.all(np.isfinite(sig))
@@ -492,6 +650,7 @@ class StereoVO:
                 f"pose too uncertain (1-sigma {math.hypot(sig[0], sig[1]):.3f} m, "
                 f"{math.degrees(sig[2]):.3f} deg; {est.n_inliers} inliers)",
                 timings,
+                new_ref,
             )
         self._last_inliers = est.inliers
         self._last_est = est
@@ -507,6 +666,7 @@ class StereoVO:
         )
         kf = None
         status = TrackStatus.TRACKING
+        self._last_cov = est.cov * cfg.covariance_scale
         if need_kf:
             tic = time.perf_counter()
             inl = ref_idx[est.inliers]
@@ -524,6 +684,7 @@ class StereoVO:
             keep = self._valid_depth(kobs) & (X_c[:, 2] > cfg.min_depth * 0.5)
             self._ref = _Ref(kf, ids[keep], kobs[keep], X_c[keep])
             self._ref.start_tracking(None, None)
+            self._last_cov = np.zeros((3, 3))
             status = TrackStatus.KEYFRAME
         if prev_pose is not None and prev_t is not None and t > prev_t:
             self._vel = se2.scale_motion(se2.between(prev_pose, pose), 1.0 / (t - prev_t))

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import gtsam
 import numpy as np
+import pytest
 
 from factors import simulate, solve_session
 from factors.association import associate_ranges
@@ -10,8 +12,12 @@ from factors.fusion import (
     IncrementalFusion,
     compose_motions,
     dead_reckoning_covariances,
+    dense_marginal_covariances,
     fuse,
+    marginal_covariances,
+    odometry_factors,
     odometry_sigmas,
+    pose_key,
     relative_motions,
 )
 
@@ -106,3 +112,41 @@ def test_incremental_with_scale_matches_batch() -> None:
     inc.add(coarse[half:], motions[half - 1 :], msig[half - 1 :], assoc.select(~first), sig[~first])
     assert abs(inc.scale() - batch.scale) < 1e-3
     assert np.hypot(*(inc.poses()[:, :2] - batch.poses[:, :2]).T).max() < 0.01
+
+
+def test_dense_marginals_equal_gtsam_where_both_work_and_run_where_cholesky_refuses() -> None:
+    """The dense inverse equals ``gtsam.Marginals``; ``marginal_covariances`` falls back to it
+    on an ill-conditioned chain (steps known to 1e-6 beside one of 5 m) that GTSAM's Cholesky
+    rejects, and says None for a variable no factor determines."""
+
+    def chain(sigmas: np.ndarray, prior: bool = True):
+        steps = np.tile([1.0, 0.0, 0.1], (len(sigmas), 1))
+        graph = odometry_factors(steps, sigmas)
+        if prior:
+            noise = gtsam.noiseModel.Isotropic.Sigma(3, 0.1)
+            graph.add(gtsam.PriorFactorPose2(pose_key(0), gtsam.Pose2(), noise))
+        values = gtsam.Values()
+        pose = gtsam.Pose2()
+        for k in range(len(sigmas) + 1):
+            values.insert(pose_key(k), pose)
+            if k < len(sigmas):
+                pose = pose.compose(gtsam.Pose2(*steps[k]))
+        return graph, values
+
+    graph, values = chain(np.full((6, 3), 0.05))
+    sparse = gtsam.Marginals(graph, values)
+    dense = dense_marginal_covariances(graph, values)
+    assert dense is not None
+    for k in range(7):
+        np.testing.assert_allclose(
+            dense(pose_key(k)), sparse.marginalCovariance(pose_key(k)), rtol=1e-8, atol=1e-14
+        )
+    sig = np.full((6, 3), 1e-6)
+    sig[3] = [5.0, 5.0, 0.5]
+    graph, values = chain(sig)
+    with pytest.raises(RuntimeError):
+        gtsam.Marginals(graph, values)
+    ill = marginal_covariances(graph, values)
+    assert ill is not None
+    assert np.sqrt(ill(pose_key(6))[0, 0]) > 1.0 > np.sqrt(ill(pose_key(2))[0, 0])
+    assert marginal_covariances(*chain(np.full((6, 3), 0.05), prior=False)) is None

@@ -152,3 +152,48 @@ def test_image_keyframes_through_the_api(client) -> None:
         for t, p in zip(nav["times"], nav["poses"], strict=True)
     ]
     assert max(err) < 0.2  # metres over an 8 m drive
+
+
+def test_a_three_frame_loss_stays_one_navigation_frame(client, feature_drive) -> None:
+    """Three frames without features, and none of the old tracks after them: the front end
+    loses track (1.5 s at 2 Hz is longer than it bridges) and links the new VO session to the
+    old one; the service keeps one N, every keyframe after the gap has a world pose, and the
+    motion across the gap carries its inflated covariance."""
+    drive, frames = feature_drive
+    gap = range(30, 33)
+    fed = [
+        np.empty((0, 4)) if k in gap else f + np.array([1e5, 0, 0, 0]) * (k > gap[-1])
+        for k, f in enumerate(frames)
+    ]
+    replay.put_stations(client, drive.stations_w)
+    body = {"rig": _rig_json(RIG), "options": {"solver": "batch"}}
+    sid = client.post("/v1/vehicles/gap/sessions", json=body).json()["session_id"]
+    batch = {
+        "batch_id": "f",
+        "kind": "features",
+        "frames": [
+            {"t": float(t), "features": f.tolist()} for t, f in zip(drive.times, fed, strict=True)
+        ],
+    }
+    assert client.post(f"/v1/sessions/{sid}/keyframes", json=batch).status_code == 202
+    rows = [(t, s, r, g) for (t, s, r), g in zip(drive.range_rows, drive.range_sigmas, strict=True)]
+    ranges = {"batch_id": "r", "ranges": replay.range_rows(rows)}
+    assert client.post(f"/v1/sessions/{sid}/ranges", json=ranges).status_code == 202
+    client.app.state.worker.drain()
+    est = client.get(f"/v1/sessions/{sid}/estimate").json()
+    assert est["status"] == "resolved", est["message"]
+    assert est["front_end"]["linked_sessions"] == 1
+    assert est["front_end"]["keyframes_after_lost_track"] == 0
+    world = client.get(f"/v1/sessions/{sid}/trajectory").json()
+    times = np.array(world["times"])
+    assert times[-1] >= drive.times[-5]  # keyframes up to the end of the drive are in N
+    truth = {float(t): p for t, p in zip(drive.times, drive.truth_w, strict=True)}
+    err = np.array(
+        [
+            np.hypot(*(np.asarray(p[:2]) - truth[t][:2]))
+            for t, p in zip(times, world["poses"], strict=True)
+        ]
+    )
+    after = times > drive.times[gap[-1]]
+    assert after.sum() >= 10
+    assert np.sqrt(np.mean(err[after] ** 2)) < 0.5  # the ranges after the gap place it

@@ -5,7 +5,7 @@ import pytest
 
 pytest.importorskip("skimage")
 
-from frontend_vo import StereoVO, TrackStatus, drift_metrics, se2, wvga_rig  # noqa: E402
+from frontend_vo import StereoVO, TrackStatus, VOConfig, drift_metrics, se2, wvga_rig  # noqa: E402
 from frontend_vo.render import (  # noqa: E402
     SequenceSpec,
     build_street_scene,
@@ -47,8 +47,25 @@ def test_rendered_sequence_drift(frames):
     assert m.ate < 0.3
 
 
-def test_lost_track_restarts_new_session(frames):
+def test_a_short_loss_is_bridged_in_the_same_session(frames):
+    """Four blank frames (0.4 s): skipped, then tracking goes on (re-tracked or bridged by
+    constant velocity) in the same session and N."""
     vo = StereoVO(RIG)
+    blank = np.zeros_like(frames[0].left)
+    statuses = []
+    for i, f in enumerate(frames[:40]):
+        res = vo.track(blank, blank, f.t) if 15 <= i < 19 else vo.track(f.left, f.right, f.t)
+        statuses.append(res.status)
+    assert statuses[15:19] == [TrackStatus.SKIPPED] * 4
+    assert statuses[19] in (TrackStatus.TRACKING, TrackStatus.KEYFRAME, TrackStatus.BRIDGED)
+    assert TrackStatus.LOST not in statuses and vo.session == 0
+    assert not any(15 <= kf.frame_index < 19 for kf in vo.keyframes)
+    est, gt = _stitched(vo, frames[:40])
+    assert drift_metrics(est, gt, (10.0,)).ate < 0.3
+
+
+def test_lost_track_restarts_new_session(frames):
+    vo = StereoVO(RIG, VOConfig(bridge_s=0.0))  # no bridging: the loss ends the session
     blank = np.zeros_like(frames[0].left)
     statuses = []
     for i, f in enumerate(frames[:40]):

@@ -92,6 +92,7 @@ def get_estimate(session_id: SessionId, db: DB, tenant: Tenant) -> EstimateSumma
         set_aside=summary.get("set_aside") or SetAside(),
         quarantined_entries=summary.get("quarantined_entries") or [],
         quarantined_count=summary.get("quarantined_count", 0),
+        front_end=summary.get("front_end"),
         solve_ms=estimate.solve_ms if estimate else None,
     )
 

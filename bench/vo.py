@@ -97,6 +97,37 @@ class OpenCVBaseline:
         return np.array([T_nb[0, 3], T_nb[1, 3], math.atan2(T_nb[1, 0], T_nb[0, 0])])
 
 
+class OpenCVFeatureBaseline:
+    """The same afternoon's work on given feature tracks: triangulate the previous frame's
+    stereo rows, match track ids into the current frame, ``cv2.solvePnPRansac``, chain."""
+
+    def __init__(self, rig: StereoRig) -> None:
+        self.rig = rig
+        self.prev: np.ndarray | None = None
+        self.T_nc = rig.camera_pose_in_n(np.zeros(3))
+        self.T_bc_inv = np.linalg.inv(rig.T_BC)
+
+    def track(self, rows: np.ndarray) -> np.ndarray:
+        if self.prev is not None:
+            _, ia, ib = np.intersect1d(self.prev[:, 0], rows[:, 0], return_indices=True)
+            if len(ia) >= 6:
+                p = self.prev[ia]
+                X = self.rig.triangulate(p[:, 1], p[:, 2], p[:, 3]).astype(np.float64)
+                uv = rows[ib][:, [1, 3]].astype(np.float64)
+                found, rvec, tvec, _ = cv2.solvePnPRansac(
+                    X, uv, self.rig.K, None, iterationsCount=100, reprojectionError=2.0,
+                    confidence=0.99, flags=cv2.SOLVEPNP_ITERATIVE,
+                )  # fmt: skip
+                if found:
+                    R, _ = cv2.Rodrigues(rvec)
+                    T_cur_prev = np.eye(4)
+                    T_cur_prev[:3, :3], T_cur_prev[:3, 3] = R, tvec.ravel()
+                    self.T_nc = self.T_nc @ np.linalg.inv(T_cur_prev)
+        self.prev = rows[(rows[:, 1] - rows[:, 2]) > 0.5]
+        T_nb = self.T_nc @ self.T_bc_inv
+        return np.array([T_nb[0, 3], T_nb[1, 3], math.atan2(T_nb[1, 0], T_nb[0, 0])])
+
+
 # ----------------------------------------------------------------------------- runs
 @dataclass
 class RunResult:
@@ -288,6 +319,92 @@ def speed_table(rows: list[tuple[str, RunResult, RunResult]]) -> list[str]:
             f"| {rig} | {o.frames / o.seconds:.1f} | {b.frames / b.seconds:.1f} | {so} | {sb} |"
         )
     return out
+
+
+REAL_SEQUENCES = {  # GTSAM's wheel data: calibration, measurements, poses
+    "00": ("VO_calibration00.txt", "VO_stereo_factors00.txt", "VO_camera_poses00.txt"),
+    "00s": ("VO_calibration00s.txt", "VO_stereo_factors00s.txt", "VO_camera_poses00s.txt"),
+    "large": ("VO_calibration.txt", "VO_stereo_factors_large.txt", "VO_camera_poses_large.txt"),
+}
+REAL_SEGMENTS = (50.0, 100.0)  # m: the sequences are 23-115 m long
+
+
+def _keyframes_against(vo: StereoVO, tracks, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    at = {round(float(t), 6): i for i, t in enumerate(tracks.times)}
+    return _stitch(vo, {kf.t: ref[at[round(kf.t, 6)]] for kf in vo.keyframes})
+
+
+def real_tracks() -> tuple[list[str], list[str]]:
+    """Table and target lines for the real stereo feature tracks in GTSAM's wheel, against
+    GTSAM's full stereo bundle adjustment of the same measurements (computed here)."""
+    import gtsam
+
+    from frontend_vo.stereo_tracks import (
+        load_gtsam_stereo_tracks,
+        planar_body_poses,
+        stereo_bundle_adjustment,
+    )
+
+    data = Path(gtsam.__file__).parent / "Data"
+    rows, worst_t, worst_r, lost_total, sessions_max = [], [], [], 0, 1
+    for name, files in REAL_SEQUENCES.items():
+        tracks = load_gtsam_stereo_tracks(*(data / f for f in files))
+        t0 = time.perf_counter()
+        ba = stereo_bundle_adjustment(tracks)
+        ba_s = time.perf_counter() - t0
+        ref = planar_body_poses(tracks.rig, np.array([ba[int(f)] for f in tracks.frames]))
+        runs = {}
+        for label, cfg in (("ours", None), ("planar", VARIANTS["planar"])):
+            vo = StereoVO(tracks.rig, cfg)
+            t0 = time.perf_counter()
+            res = [vo.track_features(r, t) for t, r in zip(tracks.times, tracks.rows, strict=True)]
+            secs = time.perf_counter() - t0
+            lost = sum(r.status is TrackStatus.LOST for r in res)
+            skipped = sum(r.status is TrackStatus.SKIPPED for r in res)
+            m = drift_metrics(*_keyframes_against(vo, tracks, ref), REAL_SEGMENTS)
+            runs[label] = (m, vo.session + 1, skipped, lost, len(res) / secs)
+        base = OpenCVFeatureBaseline(tracks.rig)
+        t0 = time.perf_counter()
+        best = np.array([base.track(r) for r in tracks.rows])
+        base_fps = len(tracks.rows) / (time.perf_counter() - t0)
+        mb = drift_metrics(best, ref, REAL_SEGMENTS)
+        mo, so, sko, lo, fo = runs["ours"]
+        mp, sp, _, lp, _ = runs["planar"]
+        lost_total += lo
+        sessions_max = max(sessions_max, so)
+        worst_t.append(mo.t_rel)
+        worst_r.append(mo.r_rel)
+        hz = 1.0 / float(np.median(np.diff(tracks.times)))
+        rows.append(
+            f"| {name} | {len(tracks.frames)} ({hz:.0f} Hz) | {tracks.n_observations} "
+            f"| {mo.length:.0f} | {ba_s:.1f} | {so} / {sko} / {lo} | {_fmt(mo.t_rel)} "
+            f"| {_fmt(mo.r_rel, 3)} | {_fmt(mo.end_pct)} | {_fmt(mo.ate, 3)} | {fo:.0f} "
+            f"| {sp} / {lp} | {_fmt(mp.t_rel)} / {_fmt(mp.ate, 3)} | {_fmt(mb.t_rel)} "
+            f"| {_fmt(mb.r_rel, 3)} | {_fmt(mb.ate, 3)} | {base_fps:.0f} |"
+        )
+    table = [
+        "| sequence | frames | observations | length m | BA s | ours sessions / skipped / "
+        "lost | ours t_rel % | ours r_rel deg/100m | ours end % | ours ATE m | ours frames/s "
+        "| planar sessions / lost | planar t_rel % / ATE m | baseline t_rel % "
+        "| baseline r_rel deg/100m | baseline ATE m | baseline frames/s |",
+        "|---" * 17 + "|",
+        *rows,
+    ]
+
+    def worst(v: list[float]) -> float:
+        v = [x for x in v if math.isfinite(x)]
+        return max(v) if v else float("nan")
+
+    wt, wr = worst(worst_t), worst(worst_r)
+    targets = [
+        f"- real tracks, zero lost: {'met' if lost_total == 0 and sessions_max == 1 else 'MISSED'}"
+        f" ({lost_total} frames lost, at most {sessions_max} session(s) per sequence).",
+        f"- real tracks against the bundle adjustment, drift <= 0.5 % and <= 0.2 deg/100 m: "
+        f"{'met' if wt <= 0.5 and wr <= 0.2 else 'MISSED'} (worst t_rel {wt:.2f} %, "
+        f"r_rel {wr:.3f} deg/100 m over {', '.join(f'{x:g}' for x in REAL_SEGMENTS)} m "
+        "segments).",
+    ]
+    return table, targets
 
 
 def middlebury() -> list[str]:

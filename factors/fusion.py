@@ -12,7 +12,7 @@ to iSAM2 through :class:`factors.IncrementalSmoother`.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Hashable, Mapping, Sequence
+from collections.abc import Hashable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -21,8 +21,10 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from factors.association import RangeAssociation
+from factors.covariance import solution_covariance
 from factors.incremental import IncrementalSmoother
 from factors.noise import vo_sigmas
+from factors.noise_calibration import VarianceComponent, huber_consistency, variance_components
 from factors.optimize import optimize
 from factors.planar_odometry import PlanarOdometryFactor
 from factors.single_range import SingleRangeFactor
@@ -234,6 +236,8 @@ class FusionResult:
         chi2: sum of squares of all whitened residuals without robust weighting; ``dof`` its
             redundancy (measurements minus unknowns).
         iterations, converged, error: from the optimiser (robust objective).
+        components: ``odometry`` and ``ranges`` variance factors at the solution (``fuse(...,
+            components=True)``), else ``None``.
     """
 
     poses: np.ndarray
@@ -250,6 +254,7 @@ class FusionResult:
     iterations: int
     converged: bool
     error: float
+    components: dict[str, VarianceComponent] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -317,48 +322,6 @@ def _residuals(
     return res, res / sigmas, odo
 
 
-DENSE_MARGINALS_MAX = 3000  # variables' total dimension up to which the dense fallback runs
-
-
-def marginal_covariances(
-    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
-) -> Callable[[int], np.ndarray] | None:
-    """key -> marginal covariance (in the variable's tangent) at ``values``.
-
-    ``gtsam.Marginals`` (sparse Cholesky) refuses systems that are well posed but badly
-    conditioned, e.g. VO steps known to a millimetre beside a motion bridged over a loss with
-    metres of uncertainty (condition ~1e12). Then the information matrix is inverted densely
-    by its eigen-decomposition, when its dimension is at most ``DENSE_MARGINALS_MAX``; ``None``
-    when neither works (a direction the data do not determine: not observable).
-    """
-    try:
-        return gtsam.Marginals(graph, values).marginalCovariance
-    except RuntimeError:
-        return dense_marginal_covariances(graph, values)
-
-
-def dense_marginal_covariances(
-    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
-) -> Callable[[int], np.ndarray] | None:
-    """:func:`marginal_covariances` by a dense eigen-decomposition of the information matrix
-    (``None`` above ``DENSE_MARGINALS_MAX`` or for a singular one)."""
-    size = {int(k): int(d) for k, d in values.dims().items()}
-    keys = list(size)
-    if sum(size.values()) > DENSE_MARGINALS_MAX:
-        return None
-    ordering = gtsam.Ordering()
-    for k in keys:
-        ordering.push_back(k)
-    a, _ = graph.linearize(values).jacobian(ordering)
-    w, v = np.linalg.eigh(a.T @ a)
-    if w[0] <= w[-1] * 1e-15:
-        return None
-    cov = (v / w) @ v.T
-    ends = np.cumsum([size[k] for k in keys])
-    start = {k: int(e) - size[k] for k, e in zip(keys, ends, strict=True)}
-    return lambda k: cov[start[k] : start[k] + size[k], start[k] : start[k] + size[k]].copy()
-
-
 def fuse(
     initial_poses_w: ArrayLike,
     motions: ArrayLike,
@@ -374,6 +337,7 @@ def fuse(
     initial_bias: float = 0.0,
     estimate_scale: bool = False,
     scale_prior_sigma: float = 0.1,
+    components: bool = False,
 ) -> FusionResult:
     """Solve Eq. 17 in batch (Levenberg-Marquardt).
 
@@ -392,6 +356,8 @@ def fuse(
         estimate_scale: estimate a range scale error ``k`` shared by the radio (a range reads
             ``(1 + k) d + b``); observable when the ranges span a spread of distances.
         scale_prior_sigma: zero-mean prior on ``k`` (dimensionless, 0.1 = 10 %).
+        components: also estimate the variance factors of the VO and range groups at the
+            solution (:func:`factors.noise_calibration.variance_components`).
     """
     init = np.asarray(initial_poses_w, dtype=float)
     mot = np.asarray(motions, dtype=float).reshape(-1, 3)
@@ -423,13 +389,22 @@ def fuse(
     covs = None
     bias_sig = {sid: float("nan") for sid in slots}
     scale_sig = float("nan")
-    marginal = marginal_covariances(graph, result.values) if covariances else None
-    if marginal is not None:
-        tangent = np.array([marginal(pose_key(k)) for k in range(k_count)])
+    found = None
+    if components:
+        n_odo = len(mot)
+        groups = {
+            "odometry": range(n_odo),
+            "ranges": range(n_odo, n_odo + len(association.rows)),
+        }
+        consistency = {"ranges": huber_consistency(HUBER_K) if robust else 1.0}
+        found = variance_components(graph, result.values, groups, consistency)
+    joint = solution_covariance(graph, result.values) if covariances else None
+    if joint is not None:
+        tangent = np.array([joint([pose_key(k)]) for k in range(k_count)])
         covs = tangent_to_world(poses, tangent)
-        bias_sig = {sid: float(np.sqrt(marginal(bias_key(s))[0, 0])) for sid, s in slots.items()}
+        bias_sig = {sid: float(np.sqrt(joint([bias_key(s)])[0, 0])) for sid, s in slots.items()}
         if estimate_scale:
-            scale_sig = float(np.sqrt(marginal(scale_key())[0, 0]))
+            scale_sig = float(np.sqrt(joint([scale_key()])[0, 0]))
     res, res_n, odo_n = _residuals(
         poses, association, stations_w, sig, slots, biases, mot, msig, scale
     )
@@ -453,6 +428,7 @@ def fuse(
         iterations=result.iterations,
         converged=result.converged,
         error=result.error,
+        components=found,
     )
 
 

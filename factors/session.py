@@ -33,9 +33,12 @@ from factors.fusion import (
     relative_motions,
 )
 from factors.integrity import IntegrityReport, check_integrity
+from factors.noise_calibration import Calibration, NoiseEstimate
 
 SessionStatus = Literal["resolved", "ambiguous", "no_fix"]
 Initialization = Literal["auto", "coarse", "chained"]
+CALIBRATION_ITERATIONS = 5  # solves at most, to settle the noise levels
+CALIBRATION_TOLERANCE = 0.05  # variance factors this close to 1 have settled
 CHAIN_AFTER_S = 60.0  # auto initialisation: drives longer than this also start from a chain
 
 DEFAULT_SIGMA_RANGE = 0.5  # metres, when neither the call nor the rows give one
@@ -96,6 +99,8 @@ class SessionResult:
         integrity: the residual tests and protection levels, or ``None`` unless resolved.
         ambiguity: the circle of possible positions when one station was heard.
         rejected: ``(range row index, reason)`` for ranges not used.
+        noise: the range and VO noise levels estimated from the residuals
+            (:class:`factors.noise_calibration.NoiseEstimate`), or ``None`` when not calibrated.
     """
 
     status: SessionStatus
@@ -114,6 +119,7 @@ class SessionResult:
     ambiguity: AmbiguityCircle | None = None
     alignment: Alignment | None = None
     rejected: tuple[tuple[int, str], ...] = ()
+    noise: NoiseEstimate | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-serialisable form (lists, floats, str; NaN stays NaN → use a JSON encoder
@@ -134,6 +140,7 @@ class SessionResult:
             "integrity": self.integrity.to_dict() if self.integrity else None,
             "ambiguity": self.ambiguity.to_dict() if self.ambiguity else None,
             "rejected": [[int(i), str(r)] for i, r in self.rejected],
+            "noise": self.noise.to_dict() if self.noise else None,
         }
 
 
@@ -269,6 +276,7 @@ def solve_session(
     anchor_cache: AnchorCache | None = None,
     initialization: Initialization = "auto",
     initial_poses_w: ArrayLike | None = None,
+    calibrate_noise: bool = True,
 ) -> SessionResult:
     """Solve a whole drive: world trajectory from VO in N and single-link ranges (Eq. 7–17).
 
@@ -306,6 +314,10 @@ def solve_session(
             ``coarse``.
         initial_poses_w: (K, 3) world poses to start from instead (e.g. the truth, for a
             reference), overriding ``initialization``.
+        calibrate_noise: estimate the range and VO noise levels from the residuals (iterated
+            variance-component estimation, :mod:`factors.noise_calibration`) and report the
+            solution at those levels (``SessionResult.noise``); ``sigma_range`` and the VO
+            sigmas are then starting values whose ratio to each other does not matter.
 
     Returns:
         :class:`SessionResult`.
@@ -382,6 +394,9 @@ def solve_session(
     )
     fits = (fuse(start, *fuse_args, **fuse_kwargs) for start in starts)
     fusion = min(fits, key=lambda f: f.error)  # the lower robust cost
+    noise = None
+    if calibrate_noise:
+        fusion, noise = _calibrated(fusion, fuse_args, fuse_kwargs)
     transform = alignment.transform
     integrity = check_integrity(
         fusion.range_normalised,
@@ -412,7 +427,36 @@ def solve_session(
         integrity=integrity,
         alignment=alignment,
         rejected=rejected,
+        noise=noise,
     )
+
+
+def _calibrated(
+    fusion: FusionResult, fuse_args: tuple[Any, ...], fuse_kwargs: Mapping[str, Any]
+) -> tuple[FusionResult, NoiseEstimate | None]:
+    """Iterated VCE (:mod:`factors.noise_calibration`): solve again from the last solution with
+    the range and VO sigmas scaled by the factors found, until they settle."""
+    motions, motion_sigmas, association, stations_w, sigmas = fuse_args
+    calibration = Calibration()
+    fit, comps = fusion, None
+    for _ in range(CALIBRATION_ITERATIONS):
+        rs, vs = np.sqrt(calibration.range_factor), np.sqrt(calibration.vo_factor)
+        fit = fuse(
+            fit.poses, motions, motion_sigmas * vs, association, stations_w, sigmas * rs,
+            **{**fuse_kwargs, "components": True, "initial_bias": _first_bias(fit)},
+        )  # fmt: skip
+        if fit.components is None:  # the covariance is not available: nothing to estimate
+            return fit, None
+        comps = fit.components
+        if calibration.update(comps, CALIBRATION_TOLERANCE):
+            used = sigmas * rs
+            return fit, calibration.estimate(comps, used, converged=True)
+    assert comps is not None
+    return fit, calibration.estimate(comps, sigmas * np.sqrt(calibration.range_factor), False)
+
+
+def _first_bias(fit: FusionResult) -> float:
+    return float(next(iter(fit.bias.values()), 0.0))
 
 
 def _initial_trajectories(

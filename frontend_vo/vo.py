@@ -40,6 +40,10 @@ from .stereo_match import StereoMatchConfig, match_stereo, refine_disparity
 from .tracking import KltConfig, klt_track
 from .window import SlidingWindow, WindowConfig
 
+#: A bridge needs this many frames tracked since the previous one: bridges never chain into a
+#: prediction over a long stretch without texture (that is a real loss, and honest as one).
+MIN_TRACKED_BEFORE_BRIDGE = 3
+
 __all__ = ["StereoVO", "VOConfig", "Keyframe", "SessionLink", "TrackResult", "TrackStatus"]
 
 
@@ -257,6 +261,7 @@ class StereoVO:
         self._vel_t: float | None = None
         self._skipped = 0
         self._last_cov = np.zeros((3, 3))  # of the last tracked pose, from the reference keyframe
+        self._tracked_since_bridge = MIN_TRACKED_BEFORE_BRIDGE  # frames tracked since a bridge
         self._lost: _LostState | None = None  # the motion state at the last real loss
         self._kf_by_id: dict[int, int] = {}
         self._last_inliers: np.ndarray | None = None
@@ -472,7 +477,8 @@ class StereoVO:
             return TrackResult(TrackStatus.SKIPPED, t, self.session, reason=reason, timings=timings)
         assert self._last_t is not None
         gap = t - self._last_t
-        if gap <= cfg.bridge_s and self._vel_t is not None:
+        bridgeable = self._tracked_since_bridge >= MIN_TRACKED_BEFORE_BRIDGE
+        if gap <= cfg.bridge_s and self._vel_t is not None and bridgeable:
             if new_ref is not None:
                 bridged = self._bridge(t, new_ref, timings)
                 if bridged is not None:
@@ -529,6 +535,7 @@ class StereoVO:
         self._ref.start_tracking(None, None)
         self._last_pose, self._last_t, self._last_cov = pose, t, np.zeros((3, 3))
         self._skipped = 0
+        self._tracked_since_bridge = 0
         return TrackResult(
             TrackStatus.BRIDGED, t, self.session, pose.copy(), 0, 0, kf,
             reason=f"bridged a {gap:.2f} s loss by constant velocity",
@@ -663,6 +670,7 @@ class StereoVO:
             )
         self._last_inliers = est.inliers
         self._last_est = est
+        self._tracked_since_bridge += 1
         delta = est.delta
         pose = se2.compose(ref.kf.pose_n, delta)
         prev_pose, prev_t = self._last_pose, self._last_t

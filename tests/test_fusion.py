@@ -8,13 +8,12 @@ import pytest
 
 from factors import simulate, solve_session
 from factors.association import associate_ranges
+from factors.covariance import dense_covariance, solution_covariance
 from factors.fusion import (
     IncrementalFusion,
     compose_motions,
     dead_reckoning_covariances,
-    dense_marginal_covariances,
     fuse,
-    marginal_covariances,
     odometry_factors,
     odometry_sigmas,
     pose_key,
@@ -115,7 +114,7 @@ def test_incremental_with_scale_matches_batch() -> None:
 
 
 def test_dense_marginals_equal_gtsam_where_both_work_and_run_where_cholesky_refuses() -> None:
-    """The dense inverse equals ``gtsam.Marginals``; ``marginal_covariances`` falls back to it
+    """The dense inverse equals ``gtsam.Marginals``; ``solution_covariance`` falls back to it
     on an ill-conditioned chain (steps known to 1e-6 beside one of 5 m) that GTSAM's Cholesky
     rejects, and says None for a variable no factor determines."""
 
@@ -135,18 +134,20 @@ def test_dense_marginals_equal_gtsam_where_both_work_and_run_where_cholesky_refu
 
     graph, values = chain(np.full((6, 3), 0.05))
     sparse = gtsam.Marginals(graph, values)
-    dense = dense_marginal_covariances(graph, values)
-    assert dense is not None
+    dense, both = dense_covariance(graph, values), solution_covariance(graph, values)
+    assert dense is not None and both is not None
     for k in range(7):
         np.testing.assert_allclose(
-            dense(pose_key(k)), sparse.marginalCovariance(pose_key(k)), rtol=1e-8, atol=1e-14
+            dense([pose_key(k)]), sparse.marginalCovariance(pose_key(k)), rtol=1e-8, atol=1e-14
         )
+    pair = [pose_key(2), pose_key(5)]
+    np.testing.assert_allclose(dense(pair), both(pair), rtol=1e-8, atol=1e-14)
     sig = np.full((6, 3), 1e-6)
     sig[3] = [5.0, 5.0, 0.5]
     graph, values = chain(sig)
     with pytest.raises(RuntimeError):
         gtsam.Marginals(graph, values)
-    ill = marginal_covariances(graph, values)
+    ill = solution_covariance(graph, values)
     assert ill is not None
-    assert np.sqrt(ill(pose_key(6))[0, 0]) > 1.0 > np.sqrt(ill(pose_key(2))[0, 0])
-    assert marginal_covariances(*chain(np.full((6, 3), 0.05), prior=False)) is None
+    assert np.sqrt(ill([pose_key(6)])[0, 0]) > 1.0 > np.sqrt(ill([pose_key(2)])[0, 0])
+    assert solution_covariance(*chain(np.full((6, 3), 0.05), prior=False)) is None

@@ -1,0 +1,206 @@
+"""Noise levels estimated from the residuals: variance components of the ranges and of the VO.
+
+The range sigma of a radio and how far the VO's own covariances can be trusted are what a user
+does not know. Both are variance components of Eq. 17's least squares, estimated by Förstner's
+iterated variance-component estimation (VCE): for a group ``g`` of factors (the ranges, the VO
+motions) with whitened residuals ``e_i`` at the solution,
+
+    f_g = sum_g |e_i|^2 / r_g,    r_g = sum_g (dim_i - tr(J_i Sigma J_i^T)),
+
+where ``J_i`` is factor ``i``'s whitened Jacobian, ``Sigma`` the joint marginal covariance of
+its variables and ``r_g`` the group's redundancy (its share of the degrees of freedom; the
+``tr`` term is the factor's leverage). Each group's variances are multiplied by ``f_g`` and the
+problem solved again, until the factors settle near 1. With a robust kernel the residuals and
+Jacobians are the reweighted ones (GTSAM's linearisation), which makes the range sigma a
+robust (Huber) scale estimate of a heavy-tailed radio. A group whose redundancy is below
+``MIN_REDUNDANCY`` cannot tell its noise from the other group's: its variances stay as given
+("not_observable"). The 1-sigma of a factor is ``f sqrt(2 / r_g)`` (a chi-square variance).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from scipy import sparse
+from scipy.sparse.linalg import splu
+
+MIN_REDUNDANCY = 10.0  # a group's redundancy below which its noise level is not estimated
+FACTOR_BOUNDS = (0.01, 100.0)  # a variance factor is kept within these (per solve and in total)
+_CHUNK = 256  # Jacobian rows solved at once for the leverages
+
+
+@dataclass(frozen=True)
+class VarianceComponent:
+    """One group's estimated variance factor: ``factor`` multiplies the variances the solve
+    used (``sqrt(factor)`` its sigmas), ``sigma`` the factor's 1-sigma, ``redundancy`` the
+    group's degrees of freedom, ``omega`` its sum of squared whitened residuals, ``status``
+    ``calibrated`` or ``not_observable``."""
+
+    factor: float
+    sigma: float
+    redundancy: float
+    omega: float
+    status: str
+
+
+def variance_components(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    groups: Mapping[str, Sequence[int]],
+    consistency: Mapping[str, float] | None = None,
+) -> dict[str, VarianceComponent] | None:
+    """The VCE factor of each group of factor indices of ``graph`` at ``values`` (module
+    docstring); None when the information matrix is singular.
+
+    The leverages come from one sparse LU of the information matrix ``A^T A`` of GTSAM's
+    whitened (and robustly reweighted) linearisation and solves against each group's Jacobian
+    rows, in chunks: O(rows) solves, no dense inverse. ``consistency``: a group's expected
+    ``E[w(z) z^2]`` at unit Gaussian noise (a robust kernel's down-weighting; 1 without one),
+    by which its residuals are divided so that Gaussian noise gives a factor of 1.
+    """
+    lin = graph.linearize(values)
+    i, j, x = lin.sparseJacobian_()
+    rows, cols = i.astype(np.int64) - 1, j.astype(np.int64) - 1
+    n_col = int(sum(values.dims().values()))
+    dims = np.array([graph.at(k).dim() for k in range(graph.size())], dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(dims)])
+    rhs = cols == n_col  # the augmented column: b
+    a = sparse.csr_matrix((x[~rhs], (rows[~rhs], cols[~rhs])), shape=(int(starts[-1]), n_col))
+    b = np.zeros(int(starts[-1]))
+    b[rows[rhs]] = x[rhs]
+    solve = _spd_solver(sparse.csc_matrix(a.T @ a))
+    if solve is None:  # singular: a direction no factor determines
+        return None
+    rows_of = {
+        name: np.concatenate([np.arange(starts[k], starts[k + 1]) for k in idx] + [_NO_ROWS])
+        for name, idx in groups.items()
+    }
+    # the leverages sum to the number of unknowns: the largest group's is what the rest leave
+    largest = max(rows_of, key=lambda g: len(rows_of[g]))
+    grouped = np.concatenate([*rows_of.values(), _NO_ROWS])
+    rest = np.setdiff1d(np.arange(int(starts[-1])), grouped)
+    lev = {g: _leverage(a[r], solve) for g, r in rows_of.items() if g != largest}
+    lev[largest] = n_col - sum(lev.values()) - _leverage(a[rest], solve)
+    out = {}
+    for name, sel in rows_of.items():
+        c = (consistency or {}).get(name, 1.0)
+        out[name] = _component(float(b[sel] @ b[sel]) / c, len(sel) - lev[name])
+    return out
+
+
+_NO_ROWS = np.zeros(0, dtype=np.int64)
+
+
+def _spd_solver(n: sparse.csc_matrix):
+    """A solver for the symmetric positive definite ``n``: sparse LU without pivoting, the
+    dense columns (the bias and scale, tied to every range) eliminated last so that the chain
+    of poses keeps its band; None when ``n`` is singular."""
+    size = n.shape[0]
+    dense = np.flatnonzero(np.diff(n.indptr) > max(64, size // 50))
+    perm = np.concatenate([np.setdiff1d(np.arange(size), dense), dense])
+    try:
+        lu = splu(
+            n[perm][:, perm].tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0,
+            options={"SymmetricMode": True},
+        )  # fmt: skip
+    except RuntimeError:
+        return None
+    inverse = np.argsort(perm)
+
+    def solve(rhs: np.ndarray) -> np.ndarray:
+        return lu.solve(rhs[perm])[inverse]
+
+    return solve
+
+
+def _leverage(rows: sparse.csr_matrix, solve) -> float:
+    """``tr(A_g N^-1 A_g^T)`` for Jacobian rows ``A_g``, in chunks of rows."""
+    total = 0.0
+    for lo in range(0, rows.shape[0], _CHUNK):
+        block = rows[lo : lo + _CHUNK]
+        total += float(np.sum(block.toarray() * solve(block.T.toarray()).T))
+    return total
+
+
+def huber_consistency(k: float) -> float:
+    """``E[w(z) z^2]`` for unit Gaussian ``z`` under a Huber kernel of threshold ``k`` (GTSAM's
+    reweighting ``w = min(1, k / |z|)``): ``2 Phi(k) - 1``."""
+    return float(math.erf(k / math.sqrt(2.0)))
+
+
+def _component(omega: float, redundancy: float) -> VarianceComponent:
+    if redundancy < MIN_REDUNDANCY:
+        return VarianceComponent(1.0, float("nan"), redundancy, omega, "not_observable")
+    f = float(np.clip(omega / redundancy, *FACTOR_BOUNDS))
+    return VarianceComponent(
+        f, f * float(np.sqrt(2.0 / redundancy)), redundancy, omega, "calibrated"
+    )
+
+
+@dataclass(frozen=True)
+class NoiseEstimate:
+    """The noise levels a solve found (iterated VCE, module docstring).
+
+    ``range_sigma_scale`` multiplies every range sigma the caller gave (or the default), and
+    ``vo_sigma_scale`` every VO motion sigma; ``*_scale_sigma`` are their 1-sigma. ``range_sigma``
+    is the resulting median range sigma, metres. ``*_status``: ``calibrated``, or
+    ``not_observable`` (too little redundancy: the given level is kept). ``iterations``: solves
+    until the factors settled (within ``tolerance`` of 1) or the limit.
+    """
+
+    range_sigma_scale: float
+    range_sigma_scale_sigma: float
+    vo_sigma_scale: float
+    vo_sigma_scale_sigma: float
+    range_sigma: float
+    range_status: str
+    vo_status: str
+    range_redundancy: float
+    vo_redundancy: float
+    iterations: int
+    converged: bool
+
+    def to_dict(self) -> dict[str, float | int | str | bool]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+class Calibration:
+    """The running product of the variance factors over the iterations of a solve."""
+
+    def __init__(self) -> None:
+        self.range_factor = 1.0
+        self.vo_factor = 1.0
+        self.iterations = 0
+
+    def update(self, comps: dict[str, VarianceComponent], tolerance: float) -> bool:
+        """Fold one solve's factors in; True when both settled within ``tolerance`` of 1."""
+        self.iterations += 1
+        r, v = comps["ranges"], comps["odometry"]
+        self.range_factor = float(np.clip(self.range_factor * r.factor, *FACTOR_BOUNDS))
+        self.vo_factor = float(np.clip(self.vo_factor * v.factor, *FACTOR_BOUNDS))
+        return abs(r.factor - 1.0) <= tolerance and abs(v.factor - 1.0) <= tolerance
+
+    def estimate(
+        self, comps: dict[str, VarianceComponent], range_sigmas: np.ndarray, converged: bool
+    ) -> NoiseEstimate:
+        """The result after the last solve, whose sigmas were ``range_sigmas`` (M,) m and whose
+        components are ``comps``."""
+        r, v = comps["ranges"], comps["odometry"]
+        rs, vs = np.sqrt(self.range_factor), np.sqrt(self.vo_factor)
+        return NoiseEstimate(
+            range_sigma_scale=float(rs),
+            range_sigma_scale_sigma=float(rs * r.sigma / (2.0 * r.factor)),
+            vo_sigma_scale=float(vs),
+            vo_sigma_scale_sigma=float(vs * v.sigma / (2.0 * v.factor)),
+            range_sigma=float(np.median(range_sigmas)) if len(range_sigmas) else float("nan"),
+            range_status=r.status,
+            vo_status=v.status,
+            range_redundancy=r.redundancy,
+            vo_redundancy=v.redundancy,
+            iterations=self.iterations,
+            converged=converged,
+        )

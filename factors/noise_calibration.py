@@ -14,7 +14,10 @@ problem solved again, until the factors settle near 1. With a robust kernel the 
 Jacobians are the reweighted ones (GTSAM's linearisation), which makes the range sigma a
 robust (Huber) scale estimate of a heavy-tailed radio. A group whose redundancy is below
 ``MIN_REDUNDANCY`` cannot tell its noise from the other group's: its variances stay as given
-("not_observable"). The 1-sigma of a factor is ``f sqrt(2 / r_g)`` (a chi-square variance).
+("not_observable"). The given level counts as ``PRIOR_DOF`` degrees of freedom of evidence:
+the total factor is ``F = (F sum |e_i|^2 / r_g)^(r_g / (r_g + PRIOR_DOF))`` at convergence (a
+log-normal prior on ``F``), so that a few residuals, or a fault among few, cannot move it far. The
+1-sigma of a factor is ``f sqrt(2 / r_g)`` (a chi-square variance).
 """
 
 from __future__ import annotations
@@ -29,6 +32,9 @@ from scipy import sparse
 from scipy.sparse.linalg import splu
 
 MIN_REDUNDANCY = 10.0  # a group's redundancy below which its noise level is not estimated
+#: The given noise level counts as this many degrees of freedom of evidence: a short drive
+#: keeps close to what it was given, a long one follows its residuals.
+PRIOR_DOF = 30.0
 FACTOR_BOUNDS = (0.01, 100.0)  # a variance factor is kept within these (per solve and in total)
 _CHUNK = 256  # Jacobian rows solved at once for the leverages
 
@@ -168,6 +174,18 @@ class NoiseEstimate:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
+def _posterior(total: float, c: VarianceComponent) -> float:
+    """The total variance factor after one solve at ``total``: the residuals' estimate
+    ``total sum |e_i|^2 / r_g`` (worth ``r_g`` degrees of freedom) and the given level 1 (worth
+    ``PRIOR_DOF``) averaged in log by their weights (a log-normal prior: a level too high and
+    one too low by the same ratio are pulled back alike)."""
+    if c.status != "calibrated":
+        return total
+    data = max(total * c.omega / c.redundancy, FACTOR_BOUNDS[0])
+    w = c.redundancy / (c.redundancy + PRIOR_DOF)
+    return float(np.clip(data**w, *FACTOR_BOUNDS))
+
+
 class Calibration:
     """The running product of the variance factors over the iterations of a solve."""
 
@@ -177,12 +195,15 @@ class Calibration:
         self.iterations = 0
 
     def update(self, comps: dict[str, VarianceComponent], tolerance: float) -> bool:
-        """Fold one solve's factors in; True when both settled within ``tolerance`` of 1."""
+        """Fold one solve's components in (with the prior on the total factors); True when both
+        settled within ``tolerance``."""
         self.iterations += 1
-        r, v = comps["ranges"], comps["odometry"]
-        self.range_factor = float(np.clip(self.range_factor * r.factor, *FACTOR_BOUNDS))
-        self.vo_factor = float(np.clip(self.vo_factor * v.factor, *FACTOR_BOUNDS))
-        return abs(r.factor - 1.0) <= tolerance and abs(v.factor - 1.0) <= tolerance
+        new_r = _posterior(self.range_factor, comps["ranges"])
+        new_v = _posterior(self.vo_factor, comps["odometry"])
+        settled = abs(new_r / self.range_factor - 1.0) <= tolerance
+        settled &= abs(new_v / self.vo_factor - 1.0) <= tolerance
+        self.range_factor, self.vo_factor = new_r, new_v
+        return bool(settled)
 
     def estimate(
         self, comps: dict[str, VarianceComponent], range_sigmas: np.ndarray, converged: bool

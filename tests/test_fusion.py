@@ -42,7 +42,12 @@ def test_dead_reckoning_covariance_matches_monte_carlo() -> None:
 def test_incremental_matches_batch_within_1_cm() -> None:
     drive = simulate.two_station_drive(7)
     session = solve_session(
-        drive.times, drive.vo_n, drive.range_rows, drive.stations_w, sigma_fraction=0.005
+        drive.times,
+        drive.vo_n,
+        drive.range_rows,
+        drive.stations_w,
+        sigma_fraction=0.005,
+        calibrate_noise=False,  # the same graph as the hand-built one below
     )
     assert session.transform is not None
     assoc = associate_ranges(drive.times, drive.vo_n, drive.range_rows)

@@ -49,15 +49,20 @@ def test_moved_station_is_flagged() -> None:
 
 
 def test_vo_jump_inside_a_contact_window_is_flagged() -> None:
+    """At the noise the user states, the VO motion that jumped is named. With the noise
+    calibrated from these 45 ranges (the default) the jump inflates the range sigma 3x and is
+    no longer localised to one motion, but the session is still flagged."""
     drive = simulate.two_station_drive(400)
     k = int(drive.range_keyframes[10])  # inside station A's window
     vo = drive.vo_n.copy()
     vo[k + 1 :, 1] += 1.5  # VO loses 1.5 m sideways in one step
-    result = solve_session(
-        drive.times, vo, drive.range_rows, drive.stations_w, sigma_range=0.0, sigma_fraction=0.005
-    )
-    assert result.integrity is not None and not result.integrity.consistent
-    assert k in result.integrity.vo_flagged
+    args = (drive.times, vo, drive.range_rows, drive.stations_w)
+    stated = solve_session(*args, sigma_range=0.0, sigma_fraction=0.005, calibrate_noise=False)
+    assert stated.integrity is not None and not stated.integrity.consistent
+    assert k in stated.integrity.vo_flagged
+    calibrated = solve_session(*args, sigma_range=0.0, sigma_fraction=0.005)
+    assert calibrated.integrity is not None and not calibrated.integrity.consistent
+    assert calibrated.noise is not None and calibrated.noise.range_sigma_scale > 2.0
 
 
 def test_protection_level_formula() -> None:

@@ -6,8 +6,8 @@ import json
 
 import numpy as np
 
-from app.estimation import clean
 from factors import simulate, solve_session
+from factors.jsonsafe import jsonable as clean
 from factors.session import AnchorCache
 
 

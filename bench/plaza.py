@@ -22,6 +22,7 @@ known from the beacon coordinates.
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 import time
@@ -101,28 +102,39 @@ def reference(
     ), init
 
 
-def ours(data: PlazaData, radius: float, scale: bool = True):
-    """``solve_session`` on the single-link ranges: with the range scale error estimated, or
-    (``scale=False``) the additive bias alone."""
+#: What each run passes to ``solve_session`` besides the data: the figures tuned against GT
+#: (the range sigma fitted to it, the scale on, no calibration: the previous release's
+#: table), what a user has (the odometry's own sigmas, nothing about the radio), and nothing.
+VARIANTS = {
+    "tuned": {"sigma_range": SIGMA_RANGE, "estimate_scale": True, "calibrate_noise": False},
+    "user": {},
+    "defaults": {},
+}
+
+
+def ours(data: PlazaData, radius: float, variant: str):
+    """``solve_session`` on the single-link ranges with the ``variant``'s arguments."""
     mask = single_link_mask(data, radius)
-    sig = np.tile(ODO_SIGMAS, (len(data.motions), 1))
+    kwargs = dict(VARIANTS[variant])
+    if variant != "defaults":
+        kwargs["odometry_sigmas_n"] = np.tile(ODO_SIGMAS, (len(data.motions), 1))
     t0 = time.perf_counter()
     res = solve_session(
         data.times,
         data.dead_reckoning(),
         data.range_rows(mask),
         data.beacons,
-        sigma_range=SIGMA_RANGE if scale else SIGMA_RANGE_BIAS,
-        odometry_sigmas_n=sig,
-        estimate_bias=True,
-        estimate_scale=scale,
-        robust=True,
         covariances=False,
+        **kwargs,
     )
     return res, int(mask.sum()), time.perf_counter() - t0
 
 
 def main() -> None:
+    argparse.ArgumentParser(
+        description="Single-link positioning on the real Plaza1/Plaza2 drives: writes "
+        "bench/results/plaza.md and the trajectory plots (a few minutes)."
+    ).parse_args()
     import matplotlib
 
     matplotlib.use("Agg")
@@ -140,35 +152,39 @@ def main() -> None:
         ate_dr = ate(dr_known, data.gt_xy)
         fig, axes = plt.subplots(1, len(RADII), figsize=(6 * len(RADII), 6))
         for ax, radius in zip(axes, RADII, strict=True):
-            res, n_used, secs = ours(data, radius)
-            plain, _, _ = ours(data, radius, scale=False)
-            ate_ours, ate_plain = (
-                ate(r.world_poses, data.gt_xy) if r.status == "resolved" else np.nan
-                for r in (res, plain)
-            )
-            anchored = sum(a.status == "ok" for a in res.anchors.values())
+            runs = {v: ours(data, radius, v) for v in VARIANTS}
+            res, n_used, secs = runs["user"]
+            ates = {
+                v: ate(r.world_poses, data.gt_xy) if r.status == "resolved" else np.nan
+                for v, (r, _, _) in runs.items()
+            }
+            ate_ours = ates["user"]
+            noise = res.noise
             rows.append(
-                (
-                    name,
-                    radius,
-                    n_used,
-                    len(data.ranges),
-                    res.status,
-                    anchored,
-                    ate_ours,
-                    ate_plain,
-                    ate_dr,
-                    ate_ref,
-                    ate_cal,
-                    ate_ours / ate_ref,
-                    ate_ours / ate_cal,
-                    100.0 * res.scale,
-                    100.0 * model.scale,
-                    res.bias.get("shared", np.nan),
-                    model.offset,
-                    res.integrity.consistent if res.integrity else None,
-                    secs,
-                )
+                {
+                    "data": name,
+                    "radius": radius,
+                    "used": n_used,
+                    "ranges": len(data.ranges),
+                    "status": res.status,
+                    "anchored": sum(a.status == "ok" for a in res.anchors.values()),
+                    "ate": ates,
+                    "dr": ate_dr,
+                    "ref": ate_ref,
+                    "cal": ate_cal,
+                    "scale": 100.0 * res.scale,
+                    "scale_gt": 100.0 * model.scale,
+                    "bias": res.bias.get("shared", np.nan),
+                    "offset_gt": model.offset,
+                    "sigma": noise.range_sigma if noise else np.nan,
+                    "sigma_gt": model.sigma,
+                    "vo_scale": noise.vo_sigma_scale if noise else np.nan,
+                    "defaults_sigma": runs["defaults"][0].noise.range_sigma
+                    if runs["defaults"][0].noise
+                    else np.nan,
+                    "consistent": res.integrity.consistent if res.integrity else None,
+                    "secs": secs,
+                }
             )
             print(rows[-1], flush=True)
             ax.plot(*data.gt_xy.T, "k-", lw=1.0, label="ground truth")
@@ -199,37 +215,58 @@ def write_table(rows: list) -> None:
         "ATE = sqrt(mean over all poses of ||p_est - p_gt||^2), metres, in the world frame",
         "with **no alignment** (the beacon coordinates define W; nothing is fitted to GT).",
         "",
-        "- **ours**: `factors.solve_session` on the single-link ranges only (design.md §6),",
-        "  DR as VO, start pose unknown, one shared range bias and one shared range scale error",
-        f"  estimated (`estimate_scale=True`), range sigma {SIGMA_RANGE} m, Huber kernel, anchors",
-        "  located with the poses held fixed over each station's ranges (fixed-pose mode),",
-        "  then refined by the Eq. 17 smoother whose DR poses are variables.",
-        f"- **ours, bias only**: the same without the scale, range sigma {SIGMA_RANGE_BIAS} m.",
+        "`factors.solve_session` on the single-link ranges only, DR as VO, start pose unknown,",
+        "one shared range bias, Huber kernel, anchors located with the poses held fixed over",
+        "each station's ranges, then the Eq. 17 smoother whose DR poses are variables. What it",
+        "is given:",
+        "",
+        f"- **tuned**: range sigma {SIGMA_RANGE} m (fitted against GT), the range scale estimated",
+        "  (`estimate_scale=True`), the odometry sigmas below, no noise calibration",
+        "  (`calibrate_noise=False`): the previous release's figures.",
+        "- **user**: the odometry sigmas below and nothing about the radio; everything else the",
+        "  library's defaults: the range scale estimated when the data show it",
+        '  (`estimate_scale="auto"`), the range and VO noise levels calibrated from the',
+        "  residuals (`calibrate_noise=True`, `factors.noise_calibration`).",
+        "- **defaults**: no sigmas at all (the VO model of 1 % of the distance).",
         "- **DR**: dead reckoning from the true start position with the heading of the reference's",
         "  search (never the GT heading).",
         "- **reference**: GTSAM `LevenbergMarquardtOptimizer`, C++ `RangeFactor2D` to all four",
         "  beacons (all ranges), `BetweenFactorPose2` DR, Huber, range bias removed (GT median),",
-        f"  range sigma {SIGMA_RANGE_BIAS} m, known start position (the issue's reference).",
+        f"  range sigma {SIGMA_RANGE_BIAS} m, known start position.",
         "- **reference, calibrated**: the same on ranges with the GT-fitted offset and scale",
         f"  removed (`factors.plaza.range_error_model`), range sigma {SIGMA_RANGE} m.",
         f"- odometry sigmas per step {ODO_SIGMAS.tolist()} (m, m, rad).",
         "",
-        "| data | R m | ranges used | status | stations anchored | ATE ours m "
-        "| ATE ours, bias only m | ATE DR m | ATE ref m | ATE ref calibrated m | ours / ref "
-        "| ours / ref calibrated | scale est. % | scale GT % | bias est. m | offset GT m "
-        "| integrity ok | s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "Found by the user run, beside the GT fit (`range_error_model`: range - distance =",
+        "offset + scale x distance, robust residual std): scale, bias (offset), range sigma; the",
+        "VO sigma scale is the factor the calibration put on the given odometry sigmas.",
+        "",
+        "| data | R m | ranges used | status | stations anchored | ATE tuned m | ATE user m "
+        "| ATE defaults m | user / tuned | ATE DR m | ATE ref m | ATE ref calibrated m "
+        "| user / ref | scale % (GT) | bias m (GT offset) | range sigma m (GT; defaults run) "
+        "| VO sigma scale | integrity ok | s |",
+        "|---" * 19 + "|",
     ]
     for r in rows:
+        a = r["ate"]
         lines.append(
-            f"| {r[0]} | {r[1]:.0f} | {r[2]} / {r[3]} | {r[4]} | {r[5]} | {r[6]:.2f} | {r[7]:.2f} "
-            f"| {r[8]:.2f} | {r[9]:.2f} | {r[10]:.2f} | {r[11]:.2f} | {r[12]:.2f} | {r[13]:.2f} "
-            f"| {r[14]:.2f} | {r[15]:.2f} | {r[16]:.2f} | {r[17]} | {r[18]:.1f} |"
+            f"| {r['data']} | {r['radius']:.0f} | {r['used']} / {r['ranges']} | {r['status']} "
+            f"| {r['anchored']} | {a['tuned']:.2f} | {a['user']:.2f} | {a['defaults']:.2f} "
+            f"| {a['user'] / a['tuned']:.2f} | {r['dr']:.2f} | {r['ref']:.2f} | {r['cal']:.2f} "
+            f"| {a['user'] / r['ref']:.2f} | {r['scale']:.2f} ({r['scale_gt']:.2f}) "
+            f"| {r['bias']:.2f} ({r['offset_gt']:.2f}) | {r['sigma']:.2f} ({r['sigma_gt']:.2f}; "
+            f"{r['defaults_sigma']:.2f}) | {r['vo_scale']:.2f} | {r['consistent']} "
+            f"| {r['secs']:.1f} |"
         )
+    worst = max(r["ate"]["user"] / r["ate"]["tuned"] for r in rows)
+    p1 = next((r for r in rows if r["data"] == "Plaza1" and r["radius"] == 30.0), None)
     lines += [
         "",
-        "Targets: single-link ATE <= 1.0 m on Plaza1 at R = 30 m, and <= 1.5x the all-beacon",
-        "reference everywhere.",
+        "Targets: single-link ATE <= 1.0 m on Plaza1 at R = 30 m"
+        + (f" ({p1['ate']['user']:.2f} m with the user's arguments)" if p1 else "")
+        + ", <= 1.5x the all-beacon reference everywhere, and with what a user has within 1.15x "
+        f"of the tuned figures at every radius: {'met' if worst <= 1.15 else 'MISSED'} (worst "
+        f"{worst:.2f}x).",
         "",
         "The range error of both data sets is mostly a scale error, not an offset: fitted",
         "against GT, range - distance = offset + scale x distance with the values in the table",

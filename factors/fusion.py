@@ -398,13 +398,15 @@ def fuse(
         }
         consistency = {"ranges": huber_consistency(HUBER_K) if robust else 1.0}
         found = variance_components(graph, result.values, groups, consistency)
-    joint = solution_covariance(graph, result.values) if covariances else None
-    if joint is not None:
+    # the scale's sigma is always wanted: it says whether the data show a scale error at all
+    want = covariances or estimate_scale
+    joint = solution_covariance(graph, result.values) if want else None
+    if joint is not None and covariances:
         tangent = np.array([joint([pose_key(k)]) for k in range(k_count)])
         covs = tangent_to_world(poses, tangent)
         bias_sig = {sid: float(np.sqrt(joint([bias_key(s)])[0, 0])) for sid, s in slots.items()}
-        if estimate_scale:
-            scale_sig = float(np.sqrt(joint([scale_key()])[0, 0]))
+    if joint is not None and estimate_scale:
+        scale_sig = float(np.sqrt(joint([scale_key()])[0, 0]))
     res, res_n, odo_n = _residuals(
         poses, association, stations_w, sig, slots, biases, mot, msig, scale
     )

@@ -74,6 +74,10 @@ class OnlineConfig:
         max_time_jump_s: keyframes and ranges more than this many seconds after the newest
             keyframe (or before the first) are set aside, not used: one absurd time would
             otherwise make every later keyframe "late".
+        calibrate_noise: calibrate the range and VO noise levels in the whole-data solves
+            (:func:`factors.solve_session`'s ``calibrate_noise``). Off by default here: the
+            fixed-lag smoother that takes over once resolved does not use calibrated levels
+            yet, and the unresolved phase re-solves its data at each doubling.
     """
 
     estimate_bias: bool = True
@@ -85,6 +89,7 @@ class OnlineConfig:
     vo_fraction: float = 0.01
     max_time_jump_s: float = MAX_TIME_JUMP_S
     node_interval_s: float = DEFAULT_NODE_INTERVAL_S
+    calibrate_noise: bool = False
 
     def fixed_lag(self) -> FixedLagConfig:
         return FixedLagConfig(
@@ -306,6 +311,7 @@ class OnlineSession:
             sigma_range=self.config.default_sigma,
             estimate_bias=self.config.estimate_bias,
             estimate_scale=self.config.estimate_scale,
+            calibrate_noise=self.config.calibrate_noise,
             robust=self.config.robust,
             odometry_sigmas_n=self.motion_sigmas(),
             covariances=self.config.solver == "batch",

@@ -37,6 +37,7 @@ from factors.noise_calibration import Calibration, NoiseEstimate
 
 SessionStatus = Literal["resolved", "ambiguous", "no_fix"]
 Initialization = Literal["auto", "coarse", "chained"]
+SCALE_SIGNIFICANCE = 3.0  # estimate_scale="auto": a scale error is kept beyond this many sigmas
 CALIBRATION_ITERATIONS = 5  # solves at most, to settle the noise levels
 CALIBRATION_TOLERANCE = 0.05  # variance factors this close to 1 have settled
 CHAIN_AFTER_S = 60.0  # auto initialisation: drives longer than this also start from a chain
@@ -265,7 +266,7 @@ def solve_session(
     odometry_sigmas_n: ArrayLike | None = None,
     bias: BiasMode | None = None,
     bias_prior_sigma: float = 10.0,
-    estimate_scale: bool = False,
+    estimate_scale: bool | Literal["auto"] = "auto",
     scale_prior_sigma: float = 0.1,
     covariances: bool = True,
     joint_anchors: bool = False,
@@ -295,8 +296,12 @@ def solve_session(
         bias: ``shared``, ``per_station`` or ``none``; overrides ``estimate_bias``.
         bias_prior_sigma: zero-mean prior on each bias, metres (bounds a weakly observed bias).
         estimate_scale: estimate a range scale error shared by the radio in the fusion (a range
-            reads ``(1 + k) d + b``; the Plaza radios read 6.6 % long). The anchor search does
-            not model it; the fusion, with the stations' world coordinates, does.
+            reads ``(1 + k) d + b``; the Plaza radios read 6.9 % long). The anchor search does
+            not model it; the fusion, with the stations' world coordinates, does. ``auto``
+            (default): estimated, and kept only when the data show it (``|k|`` at least
+            ``SCALE_SIGNIFICANCE`` times its sigma); otherwise solved again without it, which
+            costs nothing where the radio has no scale error (an unneeded scale variable
+            raised Fig. 10's position RMSE 10 %).
         scale_prior_sigma: zero-mean prior on ``k`` (dimensionless).
         covariances: compute per-pose marginal covariances (and protection levels).
         joint_anchors: locate stations with the VO poses as variables (issue 3's joint mode),
@@ -386,7 +391,7 @@ def solve_session(
         "bias_prior_sigma": bias_prior_sigma,
         "robust": robust,
         "covariances": covariances,
-        "estimate_scale": estimate_scale,
+        "estimate_scale": bool(estimate_scale),
         "scale_prior_sigma": scale_prior_sigma,
     }
     starts = _initial_trajectories(
@@ -394,6 +399,14 @@ def solve_session(
     )
     fits = (fuse(start, *fuse_args, **fuse_kwargs) for start in starts)
     fusion = min(fits, key=lambda f: f.error)  # the lower robust cost
+    if (
+        estimate_scale == "auto"
+        and not abs(fusion.scale) >= SCALE_SIGNIFICANCE * fusion.scale_sigma
+    ):
+        fuse_kwargs["estimate_scale"] = False  # the data show no scale error (or cannot)
+        fusion = fuse(
+            fusion.poses, *fuse_args, **{**fuse_kwargs, "initial_bias": _first_bias(fusion)}
+        )
     noise = None
     if calibrate_noise:
         fusion, noise = _calibrated(fusion, fuse_args, fuse_kwargs)
@@ -480,7 +493,13 @@ def _initial_trajectories(
     long_drive = times[-1] - times[0] > CHAIN_AFTER_S
     out = [] if initialization == "chained" else [coarse]
     if initialization == "chained" or (initialization == "auto" and long_drive):
-        out.append(chained_trajectory(times, poses_n, coarse[0], *fuse_args, **fuse_kwargs))
+        try:
+            out.append(chained_trajectory(times, poses_n, coarse[0], *fuse_args, **fuse_kwargs))
+        except RuntimeError:
+            # iSAM2 refuses a window it finds indeterminate (VO sigmas far too tight for the
+            # data); the chain is only a second start point: go on from the coarse one
+            if not out:
+                out.append(coarse)
     return out
 
 

@@ -1,0 +1,88 @@
+"""Noise levels and the range scale estimated from the data: the variance components' exact
+leverages, recovery of a range sigma given 4x too high or too low, the prior that holds a short
+drive near what it was given, and the range scale kept only when the data show one."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from factors import simulate, solve_session
+from factors.fusion import odometry_factors, pose_key
+from factors.noise_calibration import huber_consistency, variance_components
+
+
+@pytest.fixture(scope="module")
+def grid():
+    """10 min of street-grid driving, range sigma 0.5 m (seeded)."""
+    return simulate.street_grid_drive(600.0, 5, sigma=0.5)
+
+
+def _chain(n: int = 12):
+    rng = np.random.default_rng(0)
+    steps = np.tile([1.0, 0.0, 0.05], (n, 1)) + rng.normal(0, 0.02, (n, 3))
+    graph = odometry_factors(steps, np.full((n, 3), 0.05))
+    noise = gtsam.noiseModel.Isotropic.Sigma(3, 0.3)
+    for k in range(0, n + 1, 3):  # pose fixes on every third pose
+        fix = gtsam.Pose2(*rng.normal([k, 0.0, 0.05 * k], 0.3))
+        graph.add(gtsam.PriorFactorPose2(pose_key(k), fix, noise))
+    values = gtsam.Values()
+    pose = gtsam.Pose2()
+    for k in range(n + 1):
+        values.insert(pose_key(k), pose)
+        pose = pose.compose(gtsam.Pose2(1.0, 0.0, 0.05))
+    return graph, gtsam.LevenbergMarquardtOptimizer(graph, values).optimize(), n
+
+
+def test_leverages_are_the_dense_trace_and_redundancies_add_up() -> None:
+    graph, values, n = _chain()
+    fixes = list(range(n, graph.size()))
+    comps = variance_components(graph, values, {"odometry": range(n), "fixes": fixes})
+    assert comps is not None
+    a, b = graph.linearize(values).jacobian()
+    info_inv = np.linalg.inv(a.T @ a)
+    rows = 3 * n
+    lev_fixes = np.trace(a[rows:] @ info_inv @ a[rows:].T)
+    assert comps["fixes"].redundancy == pytest.approx(len(fixes) * 3 - lev_fixes, rel=1e-9)
+    total = comps["odometry"].redundancy + comps["fixes"].redundancy
+    assert total == pytest.approx(a.shape[0] - a.shape[1], rel=1e-9)  # rows - unknowns
+    assert comps["fixes"].omega == pytest.approx(float(b[rows:] @ b[rows:]), rel=1e-9)
+
+
+def test_huber_consistency() -> None:
+    z = np.random.default_rng(1).normal(size=2_000_000)
+    w = np.minimum(1.0, 1.345 / np.abs(z))
+    assert huber_consistency(1.345) == pytest.approx(float(np.mean(w * z**2)), abs=2e-3)
+
+
+@pytest.mark.parametrize("given", [0.125, 2.0])
+def test_range_sigma_given_4x_off_is_recovered(grid, given: float) -> None:
+    res = solve_session(grid.times, grid.vo_n, grid.range_rows, grid.stations_w, sigma_range=given)
+    assert res.status == "resolved" and res.noise is not None
+    assert res.noise.range_status == "calibrated" and res.noise.converged
+    assert res.noise.range_sigma == pytest.approx(0.5, rel=0.15)  # truth 0.5 m
+    assert res.noise.range_sigma_scale_sigma < 0.1 * res.noise.range_sigma_scale
+    stated = solve_session(
+        grid.times, grid.vo_n, grid.range_rows, grid.stations_w, sigma_range=given,
+        calibrate_noise=False,
+    )  # fmt: skip
+    assert stated.noise is None
+
+
+def test_a_short_drive_stays_near_the_level_it_was_given() -> None:
+    """45 ranges against a prior worth 30: a level given 2x too high moves part of the way."""
+    d = simulate.two_station_drive(3)
+    res = solve_session(d.times, d.vo_n, d.range_rows, d.stations_w, sigma_range=0.0,
+                        sigma_fraction=0.01)  # fmt: skip  # twice the simulated 0.5 %
+    assert res.noise is not None
+    assert 0.5 < res.noise.range_sigma_scale < 1.0
+
+
+def test_scale_is_kept_only_where_the_data_show_one() -> None:
+    scaled = simulate.street_grid_drive(600.0, 6, sigma=0.3, scale=0.05)
+    res = solve_session(scaled.times, scaled.vo_n, scaled.range_rows, scaled.stations_w)
+    assert res.scale == pytest.approx(0.05, abs=0.01) and np.isfinite(res.scale_sigma)
+    plain = simulate.two_station_drive(4)
+    res = solve_session(plain.times, plain.vo_n, plain.range_rows, plain.stations_w)
+    assert res.scale == 0.0 and np.isnan(res.scale_sigma)  # solved again without it

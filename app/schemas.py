@@ -409,6 +409,18 @@ class PoseOut(_EstimateMeta):
     ambiguity: Ambiguity | None = Field(
         description="With one station: the circle of possible positions, else null."
     )
+    coverage: Literal["range", "dead_reckoning"] | None = Field(
+        default=None,
+        description="range: the pose is within 2 s of a range to a known station; "
+        "dead_reckoning: it is carried by the VO since since_range_s (its covariance grows "
+        "with that motion); null without a pose.",
+    )
+    last_range_t: float | None = Field(
+        default=None, description="Time of the newest range to a known station, s."
+    )
+    since_range_s: float | None = Field(
+        default=None, description="Seconds from that range to the pose's time t."
+    )
 
 
 class FieldError(BaseModel):

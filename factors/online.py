@@ -23,6 +23,7 @@ With ``solver="batch"`` every estimate is instead :func:`factors.solve_session` 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
@@ -45,6 +46,7 @@ MIN_NEW_RANGES = 8  # ... and grow by at least this many (an anchor needs motion
 CHECKPOINT_VERSION = 1
 MAX_TIME_JUMP_S = 86400.0  # a keyframe or range further than this from the session's span
 DEFAULT_NODE_INTERVAL_S = 0.5  # a pose variable every 0.5 s: 1/5 of them at 10 Hz keyframes
+RANGE_RECENT_S = 2.0  # a pose this close after a range is "range"-covered, else dead-reckoned
 MAX_REASONS = 20  # reasons for set-aside rows kept (the first ones); the counts are complete
 
 # (t, x, y, phi, covariance 3x3 | None): a VO keyframe in N, with the client's motion covariance
@@ -160,6 +162,7 @@ class OnlineSession:
         self._checkpoint: dict[str, Any] | None = None
         self._rebuilds_seen = 0
         self._anchors: dict[str, dict[str, Any]] | None = None  # see _resolved_anchors
+        self.last_range_t: float | None = None  # the newest range to a known station, s
 
     def set_stations(
         self, stations_w: Mapping[str, ArrayLike], station_sigmas: Mapping[str, float] | None
@@ -192,6 +195,8 @@ class OnlineSession:
         rows = [self._row(r) for r in sorted(ranges, key=_range_key)]
         for r in rows:
             self.range_counts[r[1]] = self.range_counts.get(r[1], 0) + 1
+            if r[1] in self.stations:
+                self.last_range_t = max(self.last_range_t or -math.inf, float(r[0]))
         self._count_anchors(rows)
         self.n_keyframes += len(keyframes)
         if self.fusion is not None:
@@ -395,8 +400,25 @@ class OnlineSession:
         if self.fusion is not None:
             out = jsonable(self._resolved_summary())
             out["anchors"] = [dict(a) for a in self._resolved_anchors().values()]
-            return out
-        return jsonable(self._unresolved_summary())
+        else:
+            out = jsonable(self._unresolved_summary())
+        out["current"].update(self._coverage(out["current"]["t"]))
+        return out
+
+    def _coverage(self, t: float | None) -> dict[str, Any]:
+        """Whether the pose at ``t`` is held by a recent range or dead-reckoned, and since when:
+        ``last_range_t`` (s), ``since_range_s`` (s, >= 0) and ``coverage`` (``range`` within
+        ``RANGE_RECENT_S`` of a range, else ``dead_reckoning``; None without a pose)."""
+        last = self.last_range_t
+        if t is None:
+            return {"last_range_t": last, "since_range_s": None, "coverage": None}
+        since = None if last is None else max(0.0, float(t) - last)
+        recent = since is not None and since <= RANGE_RECENT_S
+        return {
+            "last_range_t": last,
+            "since_range_s": since,
+            "coverage": "range" if recent else "dead_reckoning",
+        }
 
     def _resolved_anchors(self) -> dict[str, dict[str, Any]]:
         """Once resolved, the summary's anchor entries (JSON-safe), kept between calls and
@@ -550,6 +572,7 @@ class OnlineSession:
             "config": asdict(self.config),
             "n_keyframes": self.n_keyframes,
             "range_counts": dict(self.range_counts),
+            "last_range_t": self.last_range_t,
             "span": list(self.span) if self.span is not None else None,
             "set_aside": {**self.set_aside, "reasons": list(self.set_aside["reasons"])},
             "resolved": {
@@ -580,6 +603,8 @@ class OnlineSession:
         session = cls(stations_w, OnlineConfig(**state["config"]), station_sigmas)
         session.n_keyframes = int(state["n_keyframes"])
         session.range_counts = {str(k): int(v) for k, v in state["range_counts"].items()}
+        last = state.get("last_range_t")  # absent in checkpoints of earlier releases
+        session.last_range_t = None if last is None else float(last)
         if state.get("span") is not None:  # absent in checkpoints of earlier releases
             session.span = (float(state["span"][0]), float(state["span"][1]))
         aside = state.get("set_aside") or {}

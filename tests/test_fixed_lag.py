@@ -148,6 +148,26 @@ def test_kept_anchor_entries_follow_every_range_and_new_station(grid) -> None:
     assert session.summary()["anchors"][0]["ranges"] >= 0
 
 
+def test_the_current_pose_says_how_long_it_has_been_dead_reckoned(grid) -> None:
+    """``current.since_range_s`` is the time from the newest range to the newest keyframe,
+    exactly, through a checkpoint too; ``coverage`` turns to dead_reckoning after 2 s."""
+    batches = list(_batches(grid))
+    session = OnlineSession(grid.stations_w, OnlineConfig(lag_s=20.0, default_sigma=0.3))
+    cut = len(batches) - 10
+    for i, (kfs, rng) in enumerate(batches):
+        session.add(kfs, rng if i < cut else [])  # the last 10 s without ranges
+    last_range = max(r[0] for r in grid.range_rows if r[0] < cut)
+    current = session.summary()["current"]
+    assert current["t"] == pytest.approx(grid.times[-1])
+    assert current["last_range_t"] == pytest.approx(last_range)
+    assert current["since_range_s"] == pytest.approx(grid.times[-1] - last_range)
+    assert current["coverage"] == "dead_reckoning" and current["since_range_s"] > 2.0
+    resumed = OnlineSession.from_checkpoint(
+        json.loads(json.dumps(session.checkpoint())), grid.stations_w
+    )
+    assert resumed.last_range_t == pytest.approx(last_range)
+
+
 def test_checkpoint_of_another_version_is_refused(grid) -> None:
     with pytest.raises(ValueError, match="version"):
         OnlineSession.from_checkpoint({"version": 99}, grid.stations_w)

@@ -47,7 +47,8 @@ def test_incremental_matches_batch_within_1_cm() -> None:
         drive.range_rows,
         drive.stations_w,
         sigma_fraction=0.005,
-        calibrate_noise=False,  # the same graph as the hand-built one below
+        estimate_scale=False,  # the same graph as the hand-built one below
+        calibrate_noise=False,
     )
     assert session.transform is not None
     assoc = associate_ranges(drive.times, drive.vo_n, drive.range_rows)
@@ -83,17 +84,23 @@ def _world_rmse(result, drive) -> float:
 def test_range_scale_error_recovered_within_three_sigma() -> None:
     # radios reading 5 % long; a scale-blind solution absorbs it into the bias and the poses
     with_scale, without = [], []
+    kept = 0
     for seed in range(10):
         drive = simulate.two_station_drive(seed, scale=0.05, sigma=0.1, sigma_fraction=0.0)
         args = (drive.times, drive.vo_n, drive.range_rows, drive.stations_w)
         fitted = solve_session(*args, sigma_range=0.1, estimate_scale=True)
-        plain = solve_session(*args, sigma_range=0.1)
-        assert fitted.status == plain.status == "resolved"
+        plain = solve_session(*args, sigma_range=0.1, estimate_scale=False)
+        auto = solve_session(*args, sigma_range=0.1)  # the default keeps a scale this clear
+        assert fitted.status == plain.status == auto.status == "resolved"
         assert abs(fitted.scale - 0.05) < 3.0 * fitted.scale_sigma
         assert plain.scale == 0.0 and np.isnan(plain.scale_sigma)
+        # "auto" keeps the scale where it is significant (beyond 3 sigma), else drops it
+        assert auto.scale == 0.0 or auto.scale == pytest.approx(fitted.scale, abs=0.005)
+        kept += auto.scale != 0.0
         with_scale.append(_world_rmse(fitted, drive))
         without.append(_world_rmse(plain, drive))
     assert np.mean(with_scale) < 0.6 * np.mean(without)
+    assert kept >= 5
 
 
 def test_incremental_with_scale_matches_batch() -> None:

@@ -10,6 +10,7 @@ import pytest
 
 from app import replay
 from factors import simulate, solve_session
+from tests.conftest import AS_SERVED
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +59,7 @@ def test_batch_solver_equals_solve_session(client, drive) -> None:
     world = client.get(f"/v1/sessions/{sid}/trajectory").json()
     assert world["log_seq"] == seq and world["status"] == "resolved"
     rows = _rows(drive)
-    direct = solve_session(drive.times, drive.vo_n, rows, drive.stations_w, sigma_range=1.0)
+    direct = solve_session(drive.times, drive.vo_n, rows, drive.stations_w, **AS_SERVED)
     np.testing.assert_allclose(world["poses"], direct.world_poses, rtol=0, atol=1e-9)
     np.testing.assert_allclose(world["covariances"], direct.world_covariances, atol=1e-12)
     tf = client.get(f"/v1/sessions/{sid}/transform").json()
@@ -73,7 +74,7 @@ def test_batch_solver_equals_solve_session(client, drive) -> None:
 
 def test_incremental_solver_tracks_the_batch_solution(client, drive) -> None:
     rows = _rows(drive)
-    direct = solve_session(drive.times, drive.vo_n, rows, drive.stations_w, sigma_range=1.0)
+    direct = solve_session(drive.times, drive.vo_n, rows, drive.stations_w, **AS_SERVED)
     sid, seq = _upload(client, drive)
     # fold the log as it arrives: one worker pass per uploaded batch
     assert client.app.state.worker.drain() == 1

@@ -31,6 +31,7 @@ def plaza():
         estimate_scale=True,
         odometry_sigmas_n=np.tile(ODO_SIGMAS, (len(data.motions), 1)),
         covariances=False,
+        calibrate_noise=False,  # as the service's sessions solve
     )
     assert direct.status == "resolved"
     return data, poses, rows, stations, direct

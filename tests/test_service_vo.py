@@ -10,6 +10,7 @@ import pytest
 from app import replay
 from factors import simulate, solve_session
 from frontend_vo import StereoVO, kitti_like_rig, wvga_rig
+from tests.conftest import AS_SERVED
 
 RIG = kitti_like_rig()
 
@@ -93,9 +94,7 @@ def test_feature_keyframes_through_the_api(client, feature_drive) -> None:
     times = np.array([kf.t for kf in kfs])
     poses = np.array([kf.pose_n for kf in kfs])
     sig = np.array([np.sqrt(np.diag(kf.relative_cov)) for kf in kfs[1:]])
-    direct = solve_session(
-        times, poses, rows, drive.stations_w, sigma_range=1.0, odometry_sigmas_n=sig
-    )
+    direct = solve_session(times, poses, rows, drive.stations_w, odometry_sigmas_n=sig, **AS_SERVED)
     world = client.get(f"/v1/sessions/{sid}/trajectory").json()
     np.testing.assert_allclose(world["times"], times)
     np.testing.assert_allclose(world["poses"], direct.world_poses, atol=1e-9)

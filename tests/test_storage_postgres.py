@@ -12,6 +12,7 @@ from app import replay, storage
 from app.db import Database
 from app.settings import Settings, resolve_database_url
 from factors import simulate, solve_session
+from tests.conftest import AS_SERVED
 
 
 def _pg_client(make_client, url: str):
@@ -32,7 +33,7 @@ def test_drive_through_the_api_on_postgres(make_client, postgres_url) -> None:
     assert c.post(f"/v1/sessions/{sid}/keyframes", json=changed).status_code == 409
     assert c.app.state.worker.drain() == 1
     world = c.get(f"/v1/sessions/{sid}/trajectory").json()
-    direct = solve_session(drive.times, drive.vo_n, rows, drive.stations_w, sigma_range=1.0)
+    direct = solve_session(drive.times, drive.vo_n, rows, drive.stations_w, **AS_SERVED)
     np.testing.assert_allclose(world["poses"], direct.world_poses, atol=1e-9)
     assert world["log_seq"] == seq
     c.__exit__(None, None, None)

@@ -126,4 +126,7 @@ def _vehicle_pose(vehicle_id: str, db: DB, tenant: str) -> PoseOut:
         covariance=current.get("covariance"),
         pose_n=current.get("pose_n"),
         ambiguity=Ambiguity(**ambiguity) if ambiguity else None,
+        coverage=current.get("coverage"),
+        last_range_t=current.get("last_range_t"),
+        since_range_s=current.get("since_range_s"),
     )

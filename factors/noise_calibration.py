@@ -37,6 +37,8 @@ MIN_REDUNDANCY = 10.0  # a group's redundancy below which its noise level is not
 PRIOR_DOF = 30.0
 FACTOR_BOUNDS = (0.01, 100.0)  # a variance factor is kept within these (per solve and in total)
 _CHUNK = 256  # Jacobian rows solved at once for the leverages
+EXACT_ROWS = 2048  # a group's leverage is exact up to this many rows, estimated beyond
+PROBES = 64  # random probes of the leverage estimate
 
 
 @dataclass(frozen=True)
@@ -124,12 +126,21 @@ def _spd_solver(n: sparse.csc_matrix):
 
 
 def _leverage(rows: sparse.csr_matrix, solve) -> float:
-    """``tr(A_g N^-1 A_g^T)`` for Jacobian rows ``A_g``, in chunks of rows."""
-    total = 0.0
-    for lo in range(0, rows.shape[0], _CHUNK):
-        block = rows[lo : lo + _CHUNK]
-        total += float(np.sum(block.toarray() * solve(block.T.toarray()).T))
-    return total
+    """``tr(A_g N^-1 A_g^T)`` for Jacobian rows ``A_g``: exactly (one solve per row, in
+    chunks) up to ``EXACT_ROWS`` rows, else by Hutchinson's estimator with ``PROBES`` fixed
+    random sign vectors, ``mean(z^T A_g N^-1 A_g^T z)``, so that the cost stays linear in the
+    drive (each solve is O(unknowns)); its relative error is ~sqrt(2 / (PROBES rows)), well
+    below 1 % for the thousands of rows it is used on."""
+    m = rows.shape[0]
+    if m <= EXACT_ROWS:
+        total = 0.0
+        for lo in range(0, m, _CHUNK):
+            block = rows[lo : lo + _CHUNK]
+            total += float(np.sum(block.toarray() * solve(block.T.toarray()).T))
+        return total
+    z = np.random.default_rng(0).choice([-1.0, 1.0], size=(m, PROBES))
+    v = np.asarray(rows.T @ z)
+    return float(np.mean(np.sum(v * solve(v), axis=0)))
 
 
 def huber_consistency(k: float) -> float:

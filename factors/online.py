@@ -23,7 +23,6 @@ With ``solver="batch"`` every estimate is instead :func:`factors.solve_session` 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
@@ -195,8 +194,8 @@ class OnlineSession:
         rows = [self._row(r) for r in sorted(ranges, key=_range_key)]
         for r in rows:
             self.range_counts[r[1]] = self.range_counts.get(r[1], 0) + 1
-            if r[1] in self.stations:
-                self.last_range_t = max(self.last_range_t or -math.inf, float(r[0]))
+            if r[1] in self.stations and (self.last_range_t is None or r[0] > self.last_range_t):
+                self.last_range_t = float(r[0])
         self._count_anchors(rows)
         self.n_keyframes += len(keyframes)
         if self.fusion is not None:

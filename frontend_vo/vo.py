@@ -13,8 +13,12 @@ Pipeline per frame (paper Eq. 1-5):
    (:mod:`frontend_vo.stereo_match`), and the recent keyframes and their shared points are
    refined jointly (:mod:`frontend_vo.window`, GTSAM stereo factors);
 5. a frame that cannot be tracked is skipped (no motion is invented); after
-   ``max_skipped`` consecutive failures the track is reported lost and the next good frame starts
-   a new session (a new navigation frame N).
+   ``max_skipped`` consecutive failures a loss shorter than ``bridge_s`` is bridged (a keyframe
+   at the constant-velocity prediction with an inflated covariance, the session goes on), a
+   longer one is reported lost and the next good frame starts a new session (a new navigation
+   frame N), linked to the old one by the predicted motion when the loss was shorter than
+   ``link_s``. On the features path, tracks that begin after the reference keyframe are
+   triangulated where they appear and used from the next frame on.
 
 Poses are planar body poses ``(x, y, phi)`` in the session's N (metres, radians,
 counter-clockwise; ``gtsam.Pose2``); see :mod:`frontend_vo.rig` for the frames.

@@ -421,6 +421,12 @@ class PoseOut(_EstimateMeta):
     since_range_s: float | None = Field(
         default=None, description="Seconds from that range to the pose's time t."
     )
+    protection_level: float | None = Field(
+        default=None,
+        description="Fault-free horizontal protection level of the pose at integrity risk "
+        "1e-7, metres, from its covariance (which grows with the motion since the last range "
+        "and carries the bias uncertainty); it does not bound an undetected fault.",
+    )
 
 
 class FieldError(BaseModel):

@@ -34,6 +34,7 @@ from factors.alignment import FrameTransform
 from factors.bounds import covariance_problem, keyframe_problem, range_problem, station_problem
 from factors.fixed_lag import DEFAULT_LAG_S, FixedLagConfig, FixedLagFusion
 from factors.fusion import odometry_sigmas, relative_motions
+from factors.integrity import protection_levels
 from factors.jsonsafe import jsonable
 from factors.session import AnchorCache, SessionResult, solve_session
 
@@ -401,7 +402,13 @@ class OnlineSession:
             out["anchors"] = [dict(a) for a in self._resolved_anchors().values()]
         else:
             out = jsonable(self._unresolved_summary())
-        out["current"].update(self._coverage(out["current"]["t"]))
+        current = out["current"]
+        current.update(self._coverage(current["t"]))
+        cov = current.get("covariance")
+        ok = cov is not None and np.all(np.isfinite(np.asarray(cov, dtype=float)))
+        current["protection_level"] = (
+            float(protection_levels(np.asarray(cov, dtype=float)[None])[0]) if ok else None
+        )
         return out
 
     def _coverage(self, t: float | None) -> dict[str, Any]:

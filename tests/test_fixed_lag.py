@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+from scipy import stats
 
 from factors import (
     FixedLagConfig,
@@ -162,6 +163,13 @@ def test_the_current_pose_says_how_long_it_has_been_dead_reckoned(grid) -> None:
     assert current["last_range_t"] == pytest.approx(last_range)
     assert current["since_range_s"] == pytest.approx(grid.times[-1] - last_range)
     assert current["coverage"] == "dead_reckoning" and current["since_range_s"] > 2.0
+    # the protection level is the covariance's (and grows over the dead-reckoned stretch)
+    lam = np.linalg.eigvalsh(np.asarray(current["covariance"])[:2, :2]).max()
+    assert current["protection_level"] == pytest.approx(np.sqrt(stats.chi2.ppf(1 - 1e-7, 2) * lam))
+    covered = OnlineSession(grid.stations_w, OnlineConfig(lag_s=20.0, default_sigma=0.3))
+    for kfs, rng in batches:
+        covered.add(kfs, rng)
+    assert covered.summary()["current"]["protection_level"] < current["protection_level"]
     resumed = OnlineSession.from_checkpoint(
         json.loads(json.dumps(session.checkpoint())), grid.stations_w
     )

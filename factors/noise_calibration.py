@@ -217,12 +217,17 @@ class Calibration:
         return bool(settled)
 
     def estimate(
-        self, comps: dict[str, VarianceComponent], range_sigmas: np.ndarray, converged: bool
+        self,
+        comps: dict[str, VarianceComponent],
+        range_sigmas: np.ndarray,
+        scales: tuple[float, float],
+        converged: bool,
     ) -> NoiseEstimate:
-        """The result after the last solve, whose sigmas were ``range_sigmas`` (M,) m and whose
-        components are ``comps``."""
+        """The result of the last solve, made with range sigmas ``range_sigmas`` (M,) m, i.e.
+        the given ones times ``scales[0]``, and VO sigmas times ``scales[1]``; ``comps`` are
+        its components."""
         r, v = comps["ranges"], comps["odometry"]
-        rs, vs = np.sqrt(self.range_factor), np.sqrt(self.vo_factor)
+        rs, vs = scales
         return NoiseEstimate(
             range_sigma_scale=float(rs),
             range_sigma_scale_sigma=float(rs * r.sigma / (2.0 * r.factor)),

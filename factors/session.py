@@ -461,11 +461,11 @@ def _calibrated(
         if fit.components is None:  # the covariance is not available: nothing to estimate
             return fit, None
         comps = fit.components
-        if calibration.update(comps, CALIBRATION_TOLERANCE):
-            used = sigmas * rs
-            return fit, calibration.estimate(comps, used, converged=True)
-    assert comps is not None
-    return fit, calibration.estimate(comps, sigmas * np.sqrt(calibration.range_factor), False)
+        settled = calibration.update(comps, CALIBRATION_TOLERANCE)
+        if settled or calibration.iterations == CALIBRATION_ITERATIONS:
+            # the levels reported are those this solution was computed at
+            return fit, calibration.estimate(comps, sigmas * rs, (rs, vs), settled)
+    raise AssertionError("unreachable: the loop returns on its last iteration")
 
 
 def _first_bias(fit: FusionResult) -> float:

@@ -172,11 +172,7 @@ def stereo_bundle_adjustment(
     for tid, (f, xyz) in tracks.landmarks.items():
         cam = t0_inv @ init[f]
         values.insert(L(tid), cam[:3, :3] @ xyz + cam[:3, 3])
-    graph.add(
-        gtsam.NonlinearEqualityPose3(X(f0), gtsam.Pose3())
-        if hasattr(gtsam, "NonlinearEqualityPose3")
-        else gtsam.PriorFactorPose3(X(f0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6))
-    )
+    graph.add(gtsam.NonlinearEqualityPose3(X(f0), gtsam.Pose3()))  # the gauge
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(100)
     result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()

@@ -45,6 +45,21 @@ cv2.setNumThreads(1)
 
 
 # ----------------------------------------------------------------------------- baseline
+def pnp_chain(T_nc: np.ndarray, X_prev: np.ndarray, uv: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """The camera pose in N after one ``cv2.solvePnPRansac`` step from the previous frame's
+    points ``X_prev`` (m, its camera frame) to their pixels ``uv`` now; unchanged on failure."""
+    found, rvec, tvec, _ = cv2.solvePnPRansac(
+        X_prev, uv, K, None, iterationsCount=100, reprojectionError=2.0,
+        confidence=0.99, flags=cv2.SOLVEPNP_ITERATIVE,
+    )  # fmt: skip
+    if not found:
+        return T_nc
+    R, _ = cv2.Rodrigues(rvec)
+    T_cur_prev = np.eye(4)
+    T_cur_prev[:3, :3], T_cur_prev[:3, 3] = R, tvec.ravel()
+    return T_nc @ np.linalg.inv(T_cur_prev)
+
+
 class OpenCVBaseline:
     """What a user writes in an afternoon: GFTT corners, KLT left->right for stereo, KLT to the
     next frame, ``cv2.solvePnPRansac``, chained frame to frame (6-DoF, then projected to the
@@ -71,15 +86,7 @@ class OpenCVBaseline:
             t1 = time.perf_counter()
             self._t("klt_temporal", t1 - t0)
             if ok.sum() >= 6:
-                found, rvec, tvec, _ = cv2.solvePnPRansac(
-                    X0[ok], p1[ok], self.K, None, iterationsCount=100, reprojectionError=2.0,
-                    confidence=0.99, flags=cv2.SOLVEPNP_ITERATIVE,
-                )  # fmt: skip
-                if found:
-                    R, _ = cv2.Rodrigues(rvec)
-                    T_cur_prev = np.eye(4)
-                    T_cur_prev[:3, :3], T_cur_prev[:3, 3] = R, tvec.ravel()
-                    self.T_nc = self.T_nc @ np.linalg.inv(T_cur_prev)
+                self.T_nc = pnp_chain(self.T_nc, X0[ok], p1[ok], self.K)
             self._t("pnp", time.perf_counter() - t1)
         t1 = time.perf_counter()
         pts = cv2.goodFeaturesToTrack(left, 800, 0.01, 8)
@@ -114,15 +121,7 @@ class OpenCVFeatureBaseline:
                 p = self.prev[ia]
                 X = self.rig.triangulate(p[:, 1], p[:, 2], p[:, 3]).astype(np.float64)
                 uv = rows[ib][:, [1, 3]].astype(np.float64)
-                found, rvec, tvec, _ = cv2.solvePnPRansac(
-                    X, uv, self.rig.K, None, iterationsCount=100, reprojectionError=2.0,
-                    confidence=0.99, flags=cv2.SOLVEPNP_ITERATIVE,
-                )  # fmt: skip
-                if found:
-                    R, _ = cv2.Rodrigues(rvec)
-                    T_cur_prev = np.eye(4)
-                    T_cur_prev[:3, :3], T_cur_prev[:3, 3] = R, tvec.ravel()
-                    self.T_nc = self.T_nc @ np.linalg.inv(T_cur_prev)
+                self.T_nc = pnp_chain(self.T_nc, X, uv, self.rig.K)
         self.prev = rows[(rows[:, 1] - rows[:, 2]) > 0.5]
         T_nb = self.T_nc @ self.T_bc_inv
         return np.array([T_nb[0, 3], T_nb[1, 3], math.atan2(T_nb[1, 0], T_nb[0, 0])])

@@ -26,7 +26,13 @@ import math
 import numpy as np
 
 from .bundle import robust_weight
-from .pose_solver import PoseEstimate, SolverConfig, body_from_camera, msac_best
+from .pose_solver import (
+    PoseEstimate,
+    SolverConfig,
+    body_from_camera,
+    msac_best,
+    seen_in_reference,
+)
 from .rig import StereoRig
 
 __all__ = [
@@ -173,9 +179,8 @@ def estimate_motion_6dof(
     inl = np.isfinite(e) & (e < max(cfg.inlier_threshold, 3.0 * scale * math.sqrt(3.0)))
     if inl.sum() < cfg.min_inliers:
         return None
-    seen_ref = inl if obs_ref is None else inl & np.isfinite(obs_ref).all(axis=1)
-    if obs_ref is not None and seen_ref.sum() >= cfg.min_inliers:
-        sel = np.flatnonzero(seen_ref)
+    sel = seen_in_reference(inl, obs_ref, cfg.min_inliers)
+    if obs_ref is not None and sel is not None:
         ml = two_view_refine(
             rig, q, np.asarray(X_ref_c, float)[sel], np.asarray(obs_ref, float)[sel], obs[sel], cfg
         )

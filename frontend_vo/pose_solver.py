@@ -67,6 +67,18 @@ class PoseEstimate:
         return int(self.inliers.sum())
 
 
+def seen_in_reference(
+    inliers: np.ndarray, obs_ref: np.ndarray | None, min_inliers: int
+) -> np.ndarray | None:
+    """Indices of the inliers that have a reference observation (``obs_ref`` rows without NaN:
+    points not seen there, e.g. tracks that began after it, have none), for the two-view
+    refinement; None without ``obs_ref`` or when fewer than ``min_inliers`` remain."""
+    if obs_ref is None:
+        return None
+    sel = np.flatnonzero(inliers & np.isfinite(obs_ref).all(axis=1))
+    return sel if len(sel) >= min_inliers else None
+
+
 def body_from_camera(rig: StereoRig, X_c: np.ndarray) -> np.ndarray:
     """Points (n, 3) in the left-camera frame C -> the body frame B (m)."""
     T = rig.T_BC
@@ -167,9 +179,8 @@ def estimate_planar_motion(
     inl = np.isfinite(e) & (e < max(cfg.inlier_threshold, 3.0 * scale * math.sqrt(3.0)))
     if inl.sum() < cfg.min_inliers:
         return None
-    seen_ref = inl if obs_ref is None else inl & np.isfinite(obs_ref).all(axis=1)
-    if obs_ref is not None and seen_ref.sum() >= cfg.min_inliers:
-        sel = np.nonzero(seen_ref)[0]
+    sel = seen_in_reference(inl, obs_ref, cfg.min_inliers)
+    if obs_ref is not None and sel is not None:
         m = len(sel)
         kidx = np.repeat([0, 1], m)
         jidx = np.tile(np.arange(m), 2)

@@ -1,0 +1,81 @@
+"""What noise calibration costs a whole-drive solve, by drive length.
+
+``factors.solve_session`` on street-grid drives (``factors.simulate.street_grid_drive``, seed 0,
+2 Hz keyframes, range sigma 0.3 m given as 1.0 m) with ``calibrate_noise`` on and off, run
+alternately (the host's speed drifts), ``covariances=False``, coarse start. Reports wall time,
+the ratio on / off, the solves calibration took, the range sigma found and ATE. Writes
+``bench/results/calibration_cost.md``.
+
+    python -m bench.calibration_cost [--durations 600,1800,3600,7200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from factors import simulate, solve_session
+
+RESULTS = Path(__file__).resolve().parent / "results" / "calibration_cost.md"
+
+
+def _solve(drive: simulate.StreetGridDrive, calibrate: bool) -> tuple[float, object]:
+    t0 = time.perf_counter()
+    res = solve_session(
+        drive.times, drive.vo_n, drive.range_rows, drive.stations_w, sigma_range=1.0,
+        covariances=False, initialization="coarse", calibrate_noise=calibrate,
+    )  # fmt: skip
+    return time.perf_counter() - t0, res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--durations", default="600,1800,3600,7200", help="drive lengths, s")
+    args = ap.parse_args()
+    lines = [
+        "# Noise calibration: cost of a whole-drive solve by drive length",
+        "",
+        "Produced by `python -m bench.calibration_cost`. " + __doc__.split("\n\n")[1].strip(),
+        "",
+        "| drive | keyframes / ranges | off s | on s | on / off | on / off per keyframe vs "
+        "the shortest | solves | range sigma found m (true 0.3) | ATE m on / off |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    base = None
+    for dur in (float(d) for d in args.durations.split(",")):
+        drive = simulate.street_grid_drive(dur, 0, sigma=0.3)
+        t_off, off = _solve(drive, False)
+        t_on, on = _solve(drive, True)
+        t_off = min(t_off, _solve(drive, False)[0])  # alternated, the faster of two
+        t_on = min(t_on, _solve(drive, True)[0])
+        per_kf = t_on / len(drive.times)
+        base = base or per_kf
+        ate = [
+            float(np.sqrt(np.mean(np.sum((r.world_poses[:, :2] - drive.truth_w[:, :2]) ** 2, 1))))
+            for r in (on, off)
+        ]
+        n = on.noise
+        lines.append(
+            f"| {dur / 60:g} min | {len(drive.times)} / {len(drive.range_rows)} | {t_off:.1f} "
+            f"| {t_on:.1f} | {t_on / t_off:.2f} | {per_kf / base:.2f} | "
+            f"{n.iterations if n else 'n/a'} | {n.range_sigma if n else float('nan'):.3f} "
+            f"| {ate[0]:.3f} / {ate[1]:.3f} |"
+        )
+        print(lines[-1], flush=True)
+    lines += [
+        "",
+        "The calibration's own work per solve is one sparse factorisation and solves for the "
+        "leverages (exact up to 2,048 Jacobian rows per group, a 64-probe Hutchinson estimate "
+        "beyond), O(drive); the column 'per keyframe vs the shortest' says whether the whole "
+        "calibrated solve stays linear in the drive (1.0 = linear).",
+        "",
+    ]
+    RESULTS.write_text("\n".join(lines))
+    print(f"wrote {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()

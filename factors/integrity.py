@@ -30,6 +30,7 @@ from __future__ import annotations
 
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -50,8 +51,14 @@ def protection_levels(
     top-left 2×2 block is the position covariance in W axes."""
     c = np.asarray(covariances, dtype=float)[:, :2, :2]
     lam = np.linalg.eigvalsh(0.5 * (c + c.transpose(0, 2, 1)))[:, -1]
-    k2 = stats.chi2.ppf(1.0 - integrity_risk, 2)
-    return np.sqrt(k2 * np.maximum(lam, 0.0))
+    return np.sqrt(_chi2_2(integrity_risk) * np.maximum(lam, 0.0))
+
+
+@lru_cache(maxsize=8)
+def _chi2_2(integrity_risk: float) -> float:
+    """The chi-square (2 dof) quantile at ``1 - integrity_risk`` (50 us in scipy: once per risk,
+    not per pose read)."""
+    return float(stats.chi2.ppf(1.0 - integrity_risk, 2))
 
 
 @dataclass(frozen=True)

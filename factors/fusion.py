@@ -13,7 +13,7 @@ to iSAM2 through :class:`factors.IncrementalSmoother`.
 from __future__ import annotations
 
 from collections.abc import Hashable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import gtsam
@@ -23,6 +23,7 @@ from numpy.typing import ArrayLike
 from factors.association import RangeAssociation
 from factors.covariance import solution_covariance
 from factors.incremental import IncrementalSmoother
+from factors.linear_system import WhitenedSystem, whitened_system
 from factors.noise import vo_sigmas
 from factors.noise_calibration import VarianceComponent, huber_consistency, variance_components
 from factors.optimize import optimize
@@ -238,6 +239,9 @@ class FusionResult:
         iterations, converged, error: from the optimiser (robust objective).
         components: ``odometry`` and ``ranges`` variance factors at the solution (``fuse(...,
             components=True)``), else ``None``.
+        system: the whitened linearisation at the solution (``linearize=True`` or
+            ``components=True``), for the fault tests of :mod:`factors.fault_detection`.
+        range_sigmas, motion_sigmas: the (M,) and (K-1, 3) sigmas the solution was made with.
     """
 
     poses: np.ndarray
@@ -255,6 +259,9 @@ class FusionResult:
     converged: bool
     error: float
     components: dict[str, VarianceComponent] | None = None
+    system: WhitenedSystem | None = field(default=None, repr=False)
+    range_sigmas: np.ndarray | None = field(default=None, repr=False)
+    motion_sigmas: np.ndarray | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -338,6 +345,7 @@ def fuse(
     estimate_scale: bool = False,
     scale_prior_sigma: float = 0.1,
     components: bool = False,
+    linearize: bool = False,
 ) -> FusionResult:
     """Solve Eq. 17 in batch (Levenberg-Marquardt).
 
@@ -358,6 +366,8 @@ def fuse(
         scale_prior_sigma: zero-mean prior on ``k`` (dimensionless, 0.1 = 10 %).
         components: also estimate the variance factors of the VO and range groups at the
             solution (:func:`factors.noise_calibration.variance_components`).
+        linearize: keep the whitened linearisation at the solution (``FusionResult.system``,
+            implied by ``components``).
     """
     init = np.asarray(initial_poses_w, dtype=float)
     mot = np.asarray(motions, dtype=float).reshape(-1, 3)
@@ -390,14 +400,15 @@ def fuse(
     bias_sig = {sid: float("nan") for sid in slots}
     scale_sig = float("nan")
     found = None
-    if components:
+    system = whitened_system(graph, result.values) if components or linearize else None
+    if components and system is not None:
         n_odo = len(mot)
         groups = {
             "odometry": range(n_odo),
             "ranges": range(n_odo, n_odo + len(association.rows)),
         }
         consistency = {"ranges": huber_consistency(HUBER_K) if robust else 1.0}
-        found = variance_components(graph, result.values, groups, consistency)
+        found = variance_components(system, None, groups, consistency)
     # the scale's sigma is always wanted: it says whether the data show a scale error at all
     want = covariances or estimate_scale
     joint = solution_covariance(graph, result.values) if want else None
@@ -431,6 +442,9 @@ def fuse(
         converged=result.converged,
         error=result.error,
         components=found,
+        system=system,
+        range_sigmas=sig,
+        motion_sigmas=msig,
     )
 
 

@@ -1,34 +1,41 @@
-"""Integrity of a fused single-link solution: residual tests and protection levels.
+"""Integrity of a fused single-link solution: fault tests, alarms and protection levels.
 
-What the checks mean (all at a false-alarm probability ``p_fa`` per test, residuals whitened by
-the *assumed* sigmas, so they are only as good as those sigmas):
+The fault-free model is the calibrated one: range and VO noise levels estimated from the same
+residuals (:mod:`factors.noise_calibration`), ranges heavy-tailed (Huber-reweighted, so that
+NLOS outliers are expected and down-weighted). What is tested, each family at a false-alarm
+probability ``p_fa`` split over its tests (Bonferroni):
 
-- **range outliers**: a range whose normalised residual exceeds the Bonferroni bound
-  ``z(1 - p_fa / 2M)`` over all M ranges. Isolated outliers are expected (NLOS, multipath); the
-  robust kernel already down-weights them, so they only count against a station in bulk.
-- **station test**: per station, (a) the share of its ranges that are outliers exceeds
-  ``max_outlier_fraction``, (b) the chi-square of its inlier residuals exceeds the
-  ``chi2(1 - p_fa, n)`` quantile, or (c) their mean, scaled by ``sqrt(n)``, exceeds
-  ``z(1 - p_fa/2)``
-  (a systematic offset: a moved station, or a station mistaken for another, i.e. a wrong id).
-- **alignment test**: the anchors in N, moved by ``T_NW``, must land on the stations' world
-  coordinates: chi-square with ``2 n - 3`` degrees of freedom (with two stations this is the
-  test that the anchors are as far apart as the stations). The anchor covariances do not hold the
-  VO drift between contact windows, so the test is loose only in that sense.
-- **VO test**: a body-frame VO motion whose whitened residual exceeds the Bonferroni bound over
-  all ``3 (K - 1)`` components: a VO failure (jump) that the ranges contradict.
-- **global test**: chi-square of all inlier residuals against ``chi2(1 - p_fa, dof)``.
+- **named faults** (:mod:`factors.fault_detection`): GLR tests of a station off its world
+  coordinates (2 dof), a station's ranges biased over its window or half of it (NLOS, 1 dof),
+  the VO scale off over a stretch of the drive (1 dof), with the trajectory, bias and scale
+  re-estimated under each hypothesis;
+- **range outliers**: a range whose normalised residual exceeds ``z(1 - p_fa / 2M)`` over all
+  M ranges. Isolated outliers are expected; a station with more than ``max_outlier_fraction``
+  of its ranges outliers is flagged (a burst of NLOS the kernel cannot absorb);
+- **VO jumps**: a body-frame VO motion whose whitened residual exceeds the Bonferroni bound over
+  all ``3 (K - 1)`` components (a VO failure that the ranges contradict);
+- **global test**: chi-square of all inlier residuals against ``chi2(1 - p_fa, dof)``, raised
+  only when the noise levels were given, not calibrated (calibration fits them to this very
+  chi-square).
 
-``consistent`` is True when no test fires. The protection level of a pose is the radius of the
-circle that holds its position with probability ``1 - integrity_risk`` under the fault-free
-Gaussian model: ``PL = sqrt(chi2_2(1 - integrity_risk) * lambda_max(Sigma_xy))``. It is a
-*fault-free* bound: it is meaningful only when ``consistent`` is True (the tests are the fault
-monitor), and it does not bound the effect of an undetected fault.
+The anchors-versus-stations chi-square of the frame alignment is reported but raises no alarm:
+the anchors are located with the poses held at the VO and without the range scale error, so on
+real radios (the Plaza radios read 6.9 % long) it exceeds its threshold on every drive; the
+station-position GLR test is the same question asked of the full model.
+
+``consistent`` is True when no test fires; ``alarms`` (K,) marks the poses a fired test
+concerns (a station's contact window, a stretch of VO, every pose for a station position or the
+global test). The protection level of a pose is the radius of the circle that holds its position
+with probability ``1 - integrity_risk`` under the fault-free model:
+``PL = sqrt(chi2_2(1 - integrity_risk) * lambda_max(Sigma_xy))``, ``Sigma_xy`` the pose's
+marginal covariance, which includes the range bias and scale uncertainty and, after the last
+range, grows with the VO covariance of the motion since. It is a fault-free bound: meaningful
+where ``alarms`` is False; it does not bound the effect of an undetected fault.
 """
 
 from __future__ import annotations
 
-from collections.abc import Hashable, Sequence
+from collections.abc import Hashable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any
@@ -38,6 +45,7 @@ from numpy.typing import ArrayLike
 from scipy import stats
 
 from factors.alignment import Alignment
+from factors.fault_detection import FaultTest
 
 DEFAULT_FALSE_ALARM = 1e-3
 DEFAULT_INTEGRITY_RISK = 1e-7
@@ -63,14 +71,13 @@ def _chi2_2(integrity_risk: float) -> float:
 
 @dataclass(frozen=True)
 class StationTest:
-    """The residual tests of one station's ranges (see the module docstring)."""
+    """The outlier test of one station's ranges: ``outliers`` of its ``n`` ranges beyond the
+    Bonferroni bound; ``flagged`` when more than ``max_outlier_fraction`` of them."""
 
     station_id: Hashable
     n: int
     outliers: int
-    chi2: float
-    chi2_threshold: float
-    mean_normalised: float
+    keyframes: tuple[int, int]
     flagged: bool
     reason: str = ""
 
@@ -79,9 +86,7 @@ class StationTest:
             "station_id": str(self.station_id),
             "n": self.n,
             "outliers": self.outliers,
-            "chi2": float(self.chi2),
-            "chi2_threshold": float(self.chi2_threshold),
-            "mean_normalised": float(self.mean_normalised),
+            "keyframes": list(self.keyframes),
             "flagged": self.flagged,
             "reason": self.reason,
         }
@@ -95,10 +100,13 @@ class IntegrityReport:
         consistent: no test fired.
         flags: one sentence per test that fired.
         chi2, dof, chi2_threshold: the global test over inlier residuals.
-        stations: per-station tests.
+        stations: per-station outlier tests.
+        faults: the GLR test of each named fault hypothesis (:mod:`factors.fault_detection`).
         outlier_rows: indices (into the association) of range outliers.
         vo_flagged: indices ``k`` of flagged VO motions ``k -> k+1``.
         protection_levels: (K,) metres (fault-free, see module docstring).
+        alarms: (K,) True where a fired test concerns the pose.
+        alignment_chi2, alignment_threshold: the anchors-versus-stations test (reported only).
     """
 
     consistent: bool
@@ -114,7 +122,13 @@ class IntegrityReport:
     integrity_risk: float
     alignment_chi2: float = 0.0
     alignment_threshold: float = float("inf")
-    extra: dict[str, float] = field(default_factory=dict)
+    faults: tuple[FaultTest, ...] = ()
+    alarms: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+
+    @property
+    def detected(self) -> tuple[FaultTest, ...]:
+        """The fault tests that fired."""
+        return tuple(f for f in self.faults if f.detected)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -124,9 +138,11 @@ class IntegrityReport:
             "dof": int(self.dof),
             "chi2_threshold": float(self.chi2_threshold),
             "stations": {str(k): v.to_dict() for k, v in self.stations.items()},
+            "faults": [f.to_dict() for f in self.faults],
             "outlier_rows": [int(i) for i in self.outlier_rows],
             "vo_flagged": [int(i) for i in self.vo_flagged],
             "protection_levels": [float(v) for v in self.protection_levels],
+            "alarms": [bool(v) for v in self.alarms],
             "false_alarm": self.false_alarm,
             "integrity_risk": self.integrity_risk,
             "alignment_chi2": float(self.alignment_chi2),
@@ -138,6 +154,45 @@ def _bonferroni_z(p_fa: float, count: int) -> float:
     return float(stats.norm.isf(p_fa / (2.0 * max(count, 1))))
 
 
+def _station_tests(
+    r: np.ndarray,
+    ids: Sequence[Hashable],
+    keyframes: np.ndarray,
+    outlier: np.ndarray,
+    max_fraction: float,
+) -> dict[Hashable, StationTest]:
+    """The outlier share of each station's ranges (module docstring)."""
+    out: dict[Hashable, StationTest] = {}
+    for sid in dict.fromkeys(ids):
+        m = np.array([s == sid for s in ids], dtype=bool)
+        n, n_out = int(m.sum()), int((m & outlier).sum())
+        span = (int(keyframes[m].min()), int(keyframes[m].max())) if len(keyframes) else (0, 0)
+        flagged = n_out > max_fraction * n
+        reason = f"{n_out} of {n} ranges are outliers" if flagged else ""
+        out[sid] = StationTest(sid, n, n_out, span, flagged, reason)
+    return out
+
+
+def _alarms(
+    count: int,
+    stations: Mapping[Hashable, StationTest],
+    faults: Sequence[FaultTest],
+    vo_flagged: np.ndarray,
+    global_alarm: bool,
+) -> np.ndarray:
+    """(count,) poses concerned by a fired test (module docstring)."""
+    alarms = np.zeros(count, dtype=bool)
+    if global_alarm or any(f.detected and f.kind == "station_position" for f in faults):
+        alarms[:] = True
+    for a, b in [st.keyframes for st in stations.values() if st.flagged] + [
+        f.keyframes for f in faults if f.detected
+    ]:
+        alarms[a : b + 1] = True
+    for k in vo_flagged:
+        alarms[k : k + 2] = True
+    return alarms
+
+
 def check_integrity(
     range_normalised: ArrayLike,
     station_ids: Sequence[Hashable],
@@ -146,6 +201,9 @@ def check_integrity(
     *,
     dof: int,
     alignment: Alignment | None = None,
+    faults: Sequence[FaultTest] = (),
+    range_keyframes: ArrayLike | None = None,
+    global_test: bool = True,
     false_alarm: float = DEFAULT_FALSE_ALARM,
     integrity_risk: float = DEFAULT_INTEGRITY_RISK,
     max_outlier_fraction: float = MAX_OUTLIER_FRACTION,
@@ -158,41 +216,28 @@ def check_integrity(
         odometry_normalised: (K-1, 3) whitened VO residuals.
         covariances: (K, 3, 3) pose covariances in W axes, or ``None`` (no protection levels).
         dof: redundancy of the fused problem (measurements minus unknowns).
-        alignment: the frame alignment, for the anchor-consistency test.
-        false_alarm: false-alarm probability of each test.
+        alignment: the frame alignment (its anchors-versus-stations test is reported).
+        faults: the GLR tests of :func:`factors.fault_detection.fusion_fault_tests`.
+        range_keyframes: (M,) the keyframe of each range (for the alarms' spans).
+        global_test: raise the global chi-square test's alarm. Off when the noise levels were
+            calibrated from these residuals: the calibration makes the chi-square match its
+            degrees of freedom (up to the prior on the levels), so the test says nothing.
+        false_alarm: false-alarm probability of each family of tests.
         integrity_risk: the probability a protection level may be exceeded, fault-free.
     """
     r = np.asarray(range_normalised, dtype=float).reshape(-1)
     odo = np.asarray(odometry_normalised, dtype=float).reshape(-1, 3)
     ids = list(station_ids)
-    flags: list[str] = []
-    z_out = _bonferroni_z(false_alarm, len(r))
-    outlier = np.abs(r) > z_out
-    stations: dict[Hashable, StationTest] = {}
-    z_mean = float(stats.norm.isf(false_alarm / 2.0))
-    for sid in dict.fromkeys(ids):
-        m = np.array([s == sid for s in ids])
-        inl = r[m & ~outlier]
-        n, n_out = int(m.sum()), int((m & outlier).sum())
-        chi2 = float(inl @ inl)
-        thr = float(stats.chi2.isf(false_alarm, max(len(inl), 1)))
-        mean = float(inl.mean() * np.sqrt(len(inl))) if len(inl) else 0.0
-        reasons = []
-        if n_out > max_outlier_fraction * n:
-            reasons.append(f"{n_out} of {n} ranges are outliers")
-        if chi2 > thr:
-            reasons.append(f"residual chi2 {chi2:.1f} > {thr:.1f}")
-        if abs(mean) > z_mean:
-            reasons.append(f"systematic residual (sqrt(n) x mean = {mean:.1f} sigma)")
-        stations[sid] = StationTest(
-            sid, n, n_out, chi2, thr, mean, bool(reasons), "; ".join(reasons)
-        )
-        if reasons:
-            flags.append(
-                f"station {sid!r}: {'; '.join(reasons)} (wrong id, moved station or bad ranging?)"
-            )
-    z_vo = _bonferroni_z(false_alarm, odo.size)
-    vo_flagged = np.flatnonzero(np.any(np.abs(odo) > z_vo, axis=1))
+    kf = np.zeros(len(r), dtype=int) if range_keyframes is None else np.asarray(range_keyframes)
+    outlier = np.abs(r) > _bonferroni_z(false_alarm, len(r))
+    stations = _station_tests(r, ids, kf, outlier, max_outlier_fraction)
+    flags = [
+        f"station {st.station_id!r}: {st.reason} (a burst of NLOS or bad ranging?)"
+        for st in stations.values()
+        if st.flagged
+    ]
+    flags += [f.describe() for f in faults if f.detected]
+    vo_flagged = np.flatnonzero(np.any(np.abs(odo) > _bonferroni_z(false_alarm, odo.size), axis=1))
     if vo_flagged.size:
         flags.append(
             f"VO motion(s) {vo_flagged[:5].tolist()} inconsistent with the ranges (VO failure?)"
@@ -201,17 +246,12 @@ def check_integrity(
     chi2_all = float(inl @ inl + np.sum(odo**2))
     dof_in = max(dof - int(outlier.sum()), 1)
     thr_all = float(stats.chi2.isf(false_alarm, dof_in))
-    if chi2_all > thr_all:
+    global_alarm = global_test and chi2_all > thr_all
+    if global_alarm:
         flags.append(f"global residual chi2 {chi2_all:.1f} > {thr_all:.1f} (dof {dof_in})")
     a_chi2, a_thr = 0.0, float("inf")
     if alignment is not None and alignment.status == "resolved" and alignment.dof >= 1:
-        a_chi2 = alignment.chi2
-        a_thr = float(stats.chi2.isf(false_alarm, alignment.dof))
-        if a_chi2 > a_thr:
-            flags.append(
-                f"anchors do not fit the stations' world coordinates "
-                f"(chi2 {a_chi2:.1f} > {a_thr:.1f}, dof {alignment.dof})"
-            )
+        a_chi2, a_thr = alignment.chi2, float(stats.chi2.isf(false_alarm, alignment.dof))
     pls = (
         protection_levels(covariances, integrity_risk)
         if covariances is not None
@@ -231,4 +271,6 @@ def check_integrity(
         integrity_risk=integrity_risk,
         alignment_chi2=a_chi2,
         alignment_threshold=a_thr,
+        faults=tuple(faults),
+        alarms=_alarms(len(odo) + 1, stations, faults, vo_flagged, global_alarm),
     )

@@ -29,7 +29,8 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 from scipy import sparse
-from scipy.sparse.linalg import splu
+
+from factors.linear_system import WhitenedSystem, whitened_system
 
 MIN_REDUNDANCY = 10.0  # a group's redundancy below which its noise level is not estimated
 #: The given noise level counts as this many degrees of freedom of evidence: a short drive
@@ -56,13 +57,14 @@ class VarianceComponent:
 
 
 def variance_components(
-    graph: gtsam.NonlinearFactorGraph,
-    values: gtsam.Values,
+    graph: gtsam.NonlinearFactorGraph | WhitenedSystem,
+    values: gtsam.Values | None,
     groups: Mapping[str, Sequence[int]],
     consistency: Mapping[str, float] | None = None,
 ) -> dict[str, VarianceComponent] | None:
     """The VCE factor of each group of factor indices of ``graph`` at ``values`` (module
-    docstring); None when the information matrix is singular.
+    docstring), or of an already linearised :class:`WhitenedSystem` (``values`` None); None
+    when the information matrix is singular.
 
     The leverages come from one sparse LU of the information matrix ``A^T A`` of GTSAM's
     whitened (and robustly reweighted) linearisation and solves against each group's Jacobian
@@ -70,29 +72,22 @@ def variance_components(
     ``E[w(z) z^2]`` at unit Gaussian noise (a robust kernel's down-weighting; 1 without one),
     by which its residuals are divided so that Gaussian noise gives a factor of 1.
     """
-    lin = graph.linearize(values)
-    i, j, x = lin.sparseJacobian_()
-    rows, cols = i.astype(np.int64) - 1, j.astype(np.int64) - 1
-    n_col = int(sum(values.dims().values()))
-    dims = np.array([graph.at(k).dim() for k in range(graph.size())], dtype=np.int64)
-    starts = np.concatenate([[0], np.cumsum(dims)])
-    rhs = cols == n_col  # the augmented column: b
-    a = sparse.csr_matrix((x[~rhs], (rows[~rhs], cols[~rhs])), shape=(int(starts[-1]), n_col))
-    b = np.zeros(int(starts[-1]))
-    b[rows[rhs]] = x[rhs]
-    solve = _spd_solver(sparse.csc_matrix(a.T @ a))
-    if solve is None:  # singular: a direction no factor determines
+    if isinstance(graph, WhitenedSystem):
+        system: WhitenedSystem | None = graph
+    else:
+        if values is None:
+            raise ValueError("values are needed to linearise a graph")
+        system = whitened_system(graph, values)
+    if system is None:  # singular: a direction no factor determines
         return None
-    rows_of = {
-        name: np.concatenate([np.arange(starts[k], starts[k + 1]) for k in idx] + [_NO_ROWS])
-        for name, idx in groups.items()
-    }
+    a, b = system.a, system.b
+    rows_of = {name: system.rows(idx) for name, idx in groups.items()}
     # the leverages sum to the number of unknowns: the largest group's is what the rest leave
     largest = max(rows_of, key=lambda g: len(rows_of[g]))
     grouped = np.concatenate([*rows_of.values(), _NO_ROWS])
-    rest = np.setdiff1d(np.arange(int(starts[-1])), grouped)
-    lev = {g: _leverage(a[r], solve) for g, r in rows_of.items() if g != largest}
-    lev[largest] = n_col - sum(lev.values()) - _leverage(a[rest], solve)
+    rest = np.setdiff1d(np.arange(len(b)), grouped)
+    lev = {g: _leverage(a[r], system.solve) for g, r in rows_of.items() if g != largest}
+    lev[largest] = system.unknowns - sum(lev.values()) - _leverage(a[rest], system.solve)
     out = {}
     for name, sel in rows_of.items():
         c = (consistency or {}).get(name, 1.0)
@@ -101,28 +96,6 @@ def variance_components(
 
 
 _NO_ROWS = np.zeros(0, dtype=np.int64)
-
-
-def _spd_solver(n: sparse.csc_matrix):
-    """A solver for the symmetric positive definite ``n``: sparse LU without pivoting, the
-    dense columns (the bias and scale, tied to every range) eliminated last so that the chain
-    of poses keeps its band; None when ``n`` is singular."""
-    size = n.shape[0]
-    dense = np.flatnonzero(np.diff(n.indptr) > max(64, size // 50))
-    perm = np.concatenate([np.setdiff1d(np.arange(size), dense), dense])
-    try:
-        lu = splu(
-            n[perm][:, perm].tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0,
-            options={"SymmetricMode": True},
-        )  # fmt: skip
-    except RuntimeError:
-        return None
-    inverse = np.argsort(perm)
-
-    def solve(rhs: np.ndarray) -> np.ndarray:
-        return lu.solve(rhs[perm])[inverse]
-
-    return solve
 
 
 def _leverage(rows: sparse.csr_matrix, solve) -> float:

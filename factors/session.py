@@ -23,8 +23,10 @@ from numpy.typing import ArrayLike
 from factors.alignment import Alignment, AmbiguityCircle, FrameTransform, align_frames
 from factors.anchor import estimate_anchor
 from factors.association import RangeAssociation, associate_ranges, validate_keyframes
+from factors.fault_detection import fusion_fault_tests
 from factors.fixed_lag import FixedLagConfig, FixedLagFusion
 from factors.fusion import (
+    HUBER_K,
     BiasMode,
     FusionResult,
     dead_reckoning_covariances,
@@ -393,6 +395,7 @@ def solve_session(
         "covariances": covariances,
         "estimate_scale": bool(estimate_scale),
         "scale_prior_sigma": scale_prior_sigma,
+        "linearize": True,  # for the fault tests
     }
     starts = _initial_trajectories(
         initialization, initial_poses_w, alignment.transform, t, p, fuse_args, fuse_kwargs
@@ -411,6 +414,10 @@ def solve_session(
     if calibrate_noise:
         fusion, noise = _calibrated(fusion, fuse_args, fuse_kwargs)
     transform = alignment.transform
+    faults = fusion_fault_tests(
+        fusion, motions, association, stations_w, huber_k=HUBER_K if robust else None,
+        false_alarm=false_alarm, per_station_bias=mode == "per_station",
+    )  # fmt: skip
     integrity = check_integrity(
         fusion.range_normalised,
         association.station_ids,
@@ -418,6 +425,9 @@ def solve_session(
         fusion.covariances,
         dof=fusion.dof,
         alignment=alignment,
+        faults=faults,
+        range_keyframes=association.keyframe,
+        global_test=noise is None,
         false_alarm=false_alarm,
         integrity_risk=integrity_risk,
     )

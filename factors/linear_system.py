@@ -1,0 +1,86 @@
+"""GTSAM's whitened linearisation of a solved graph, as sparse numpy, with a solver for its
+information matrix: what the variance components (:mod:`factors.noise_calibration`) and the
+fault tests (:mod:`factors.fault_detection`) are computed from.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from scipy import sparse
+from scipy.sparse.linalg import splu
+
+Solver = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class WhitenedSystem:
+    """``A dx = b`` of a graph linearised at its solution, every factor whitened (and robustly
+    reweighted: GTSAM's ``WhitenSystem``), so that ``b = -e`` is minus the whitened error.
+
+    Attributes:
+        a: (rows, unknowns) sparse whitened Jacobian, columns in GTSAM's key order.
+        b: (rows,) minus the whitened errors.
+        starts: (factors + 1,) the first row of each factor (factor ``i`` holds rows
+            ``starts[i]:starts[i + 1]``).
+        solve: ``x -> N^-1 x`` for the information matrix ``N = A^T A`` (x: (unknowns,) or
+            (unknowns, n)).
+    """
+
+    a: sparse.csr_matrix
+    b: np.ndarray
+    starts: np.ndarray
+    solve: Solver
+
+    @property
+    def unknowns(self) -> int:
+        return int(self.a.shape[1])
+
+    def rows(self, factors: Iterable[int]) -> np.ndarray:
+        """The row indices of the given factor indices, in order."""
+        parts = [np.arange(self.starts[k], self.starts[k + 1]) for k in factors]
+        return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+
+
+def whitened_system(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
+) -> WhitenedSystem | None:
+    """:class:`WhitenedSystem` of ``graph`` at ``values``; None when the information matrix is
+    singular (a direction no factor determines)."""
+    lin = graph.linearize(values)
+    i, j, x = lin.sparseJacobian_()
+    rows, cols = i.astype(np.int64) - 1, j.astype(np.int64) - 1
+    n_col = int(sum(values.dims().values()))
+    dims = np.array([graph.at(k).dim() for k in range(graph.size())], dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(dims)])
+    rhs = cols == n_col  # the augmented column: b
+    a = sparse.csr_matrix((x[~rhs], (rows[~rhs], cols[~rhs])), shape=(int(starts[-1]), n_col))
+    b = np.zeros(int(starts[-1]))
+    b[rows[rhs]] = x[rhs]
+    solve = spd_solver(sparse.csc_matrix(a.T @ a))
+    return None if solve is None else WhitenedSystem(a, b, starts, solve)
+
+
+def spd_solver(n: sparse.csc_matrix) -> Solver | None:
+    """A solver for the symmetric positive definite ``n``: sparse LU without pivoting, the
+    dense columns (the bias and scale, tied to every range) eliminated last so that the chain
+    of poses keeps its band; None when ``n`` is singular."""
+    size = n.shape[0]
+    dense = np.flatnonzero(np.diff(n.indptr) > max(64, size // 50))
+    perm = np.concatenate([np.setdiff1d(np.arange(size), dense), dense])
+    try:
+        lu = splu(
+            n[perm][:, perm].tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0,
+            options={"SymmetricMode": True},
+        )  # fmt: skip
+    except RuntimeError:
+        return None
+    inverse = np.argsort(perm)
+
+    def solve(rhs: np.ndarray) -> np.ndarray:
+        return lu.solve(rhs[perm])[inverse]
+
+    return solve

@@ -25,7 +25,12 @@ from factors.covariance import solution_covariance
 from factors.incremental import IncrementalSmoother
 from factors.linear_system import WhitenedSystem, whitened_system
 from factors.noise import vo_sigmas
-from factors.noise_calibration import VarianceComponent, huber_consistency, variance_components
+from factors.noise_calibration import (
+    VarianceComponent,
+    gross_outliers,
+    huber_consistency,
+    variance_components,
+)
 from factors.optimize import optimize
 from factors.planar_odometry import PlanarOdometryFactor
 from factors.single_range import SingleRangeFactor
@@ -399,14 +404,15 @@ def fuse(
     covs = None
     bias_sig = {sid: float("nan") for sid in slots}
     scale_sig = float("nan")
+    res, res_n, odo_n = _residuals(
+        poses, association, stations_w, sig, slots, biases, mot, msig, scale
+    )
     found = None
     system = whitened_system(graph, result.values) if components or linearize else None
     if components and system is not None:
         n_odo = len(mot)
-        groups = {
-            "odometry": range(n_odo),
-            "ranges": range(n_odo, n_odo + len(association.rows)),
-        }
+        kept = np.flatnonzero(~gross_outliers(res_n)) if robust else np.arange(len(res_n))
+        groups = {"odometry": range(n_odo), "ranges": n_odo + kept}
         consistency = {"ranges": huber_consistency(HUBER_K) if robust else 1.0}
         found = variance_components(system, None, groups, consistency)
     # the scale's sigma is always wanted: it says whether the data show a scale error at all
@@ -418,9 +424,6 @@ def fuse(
         bias_sig = {sid: float(np.sqrt(joint([bias_key(s)])[0, 0])) for sid, s in slots.items()}
     if joint is not None and estimate_scale:
         scale_sig = float(np.sqrt(joint([scale_key()])[0, 0]))
-    res, res_n, odo_n = _residuals(
-        poses, association, stations_w, sig, slots, biases, mot, msig, scale
-    )
     prior_n = np.array(list(biases.values())) / bias_prior_sigma
     if estimate_scale:
         prior_n = np.append(prior_n, scale / scale_prior_sigma)

@@ -46,6 +46,7 @@ from scipy import stats
 
 from factors.alignment import Alignment
 from factors.fault_detection import FaultTest
+from factors.noise_calibration import gross_outliers
 
 DEFAULT_FALSE_ALARM = 1e-3
 DEFAULT_INTEGRITY_RISK = 1e-7
@@ -229,7 +230,7 @@ def check_integrity(
     odo = np.asarray(odometry_normalised, dtype=float).reshape(-1, 3)
     ids = list(station_ids)
     kf = np.zeros(len(r), dtype=int) if range_keyframes is None else np.asarray(range_keyframes)
-    outlier = np.abs(r) > _bonferroni_z(false_alarm, len(r))
+    outlier = gross_outliers(r, false_alarm)
     stations = _station_tests(r, ids, kf, outlier, max_outlier_fraction)
     flags = [
         f"station {st.station_id!r}: {st.reason} (a burst of NLOS or bad ranging?)"

@@ -12,7 +12,8 @@ its variables and ``r_g`` the group's redundancy (its share of the degrees of fr
 ``tr`` term is the factor's leverage). Each group's variances are multiplied by ``f_g`` and the
 problem solved again, until the factors settle near 1. With a robust kernel the residuals and
 Jacobians are the reweighted ones (GTSAM's linearisation), which makes the range sigma a
-robust (Huber) scale estimate of a heavy-tailed radio. A group whose redundancy is below
+robust (Huber) scale estimate of a heavy-tailed radio; gross outliers (:func:`gross_outliers`)
+are left out of the range group altogether. A group whose redundancy is below
 ``MIN_REDUNDANCY`` cannot tell its noise from the other group's: its variances stay as given
 ("not_observable"). The given level counts as ``PRIOR_DOF`` degrees of freedom of evidence:
 the total factor is ``F = (F sum |e_i|^2 / r_g)^(r_g / (r_g + PRIOR_DOF))`` at convergence (a
@@ -28,7 +29,7 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from scipy import sparse
+from scipy import sparse, stats
 
 from factors.linear_system import WhitenedSystem, whitened_system
 
@@ -38,6 +39,7 @@ MIN_REDUNDANCY = 10.0  # a group's redundancy below which its noise level is not
 PRIOR_DOF = 30.0
 FACTOR_BOUNDS = (0.01, 100.0)  # a variance factor is kept within these (per solve and in total)
 _CHUNK = 256  # Jacobian rows solved at once for the leverages
+GROSS_OUTLIER_RISK = 1e-3  # see gross_outliers
 EXACT_ROWS = 2048  # a group's leverage is exact up to this many rows, estimated beyond
 PROBES = 64  # random probes of the leverage estimate
 
@@ -114,6 +116,16 @@ def _leverage(rows: sparse.csr_matrix, solve) -> float:
     z = np.random.default_rng(0).choice([-1.0, 1.0], size=(m, PROBES))
     v = np.asarray(rows.T @ z)
     return float(np.mean(np.sum(v * solve(v), axis=0)))
+
+
+def gross_outliers(normalised: np.ndarray, risk: float = GROSS_OUTLIER_RISK) -> np.ndarray:
+    """(M,) True where ``|z|`` of the (M,) normalised residuals exceeds the Bonferroni bound
+    ``z(1 - risk / 2M)``: what Gaussian noise at these levels explains with probability below
+    ``risk`` over all of them (NLOS, multipath). The range group's VCE leaves them out, so
+    that a few gross errors, which the robust kernel already bounds in the solution, do not
+    set the noise level of every range."""
+    z = np.abs(np.asarray(normalised, dtype=float))
+    return z > float(stats.norm.isf(risk / (2.0 * max(len(z), 1))))
 
 
 def huber_consistency(k: float) -> float:

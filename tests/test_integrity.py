@@ -49,9 +49,9 @@ def test_moved_station_is_flagged() -> None:
 
 
 def test_vo_jump_inside_a_contact_window_is_flagged() -> None:
-    """At the noise the user states, the VO motion that jumped is named. With the noise
-    calibrated from these 45 ranges (the default) the jump inflates the range sigma 3x and is
-    no longer localised to one motion, but the session is still flagged."""
+    """The VO motion that jumped is named, at the noise the user states and with the noise
+    calibrated from these 49 ranges (the default): the ranges the jump spoils are gross
+    outliers, which the calibration leaves out, so the range sigma stays within 2x."""
     drive = simulate.two_station_drive(400)
     k = int(drive.range_keyframes[10])  # inside station A's window
     vo = drive.vo_n.copy()
@@ -62,7 +62,9 @@ def test_vo_jump_inside_a_contact_window_is_flagged() -> None:
     assert k in stated.integrity.vo_flagged
     calibrated = solve_session(*args, sigma_range=0.0, sigma_fraction=0.005)
     assert calibrated.integrity is not None and not calibrated.integrity.consistent
-    assert calibrated.noise is not None and calibrated.noise.range_sigma_scale > 2.0
+    assert k in calibrated.integrity.vo_flagged
+    assert calibrated.integrity.alarms[k] and calibrated.integrity.alarms[k + 1]
+    assert calibrated.noise is not None and calibrated.noise.range_sigma_scale < 2.0
 
 
 def test_protection_level_formula() -> None:

@@ -388,6 +388,11 @@ class TrajectoryOut(_EstimateMeta):
         description="3x3 marginal covariance per keyframe (world frame), or null (the "
         "incremental solver stores the current pose's only, see the pose endpoint)."
     )
+    protection_levels: list[float] | None = Field(
+        default=None,
+        description="Fault-free horizontal protection level per keyframe at integrity risk "
+        "1e-7, metres, from its covariance; null with the covariances.",
+    )
     next_cursor: str | None = Field(
         None, description="Pass as cursor for the next page; null on the last page."
     )
@@ -426,6 +431,14 @@ class PoseOut(_EstimateMeta):
         description="Fault-free horizontal protection level of the pose at integrity risk "
         "1e-7, metres, from its covariance (which grows with the motion since the last range "
         "and carries the bias uncertainty); it does not bound an undetected fault.",
+    )
+    alarm: bool | None = Field(
+        default=None,
+        description="True when a fault test of the estimate concerns this pose (a station "
+        "off its coordinates, a station's ranges biased, a VO scale error or jump, a burst of "
+        "outliers: the estimate's integrity.flags say which), so the protection level does not "
+        "hold; null when no test covered it (the fixed-lag smoother of a resolved session runs "
+        "none).",
     )
 
 

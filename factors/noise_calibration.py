@@ -24,7 +24,7 @@ log-normal prior on ``F``), so that a few residuals, or a fault among few, canno
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 import gtsam
@@ -61,7 +61,7 @@ class VarianceComponent:
 def variance_components(
     graph: gtsam.NonlinearFactorGraph | WhitenedSystem,
     values: gtsam.Values | None,
-    groups: Mapping[str, Sequence[int]],
+    groups: Mapping[str, Iterable[int]],
     consistency: Mapping[str, float] | None = None,
 ) -> dict[str, VarianceComponent] | None:
     """The VCE factor of each group of factor indices of ``graph`` at ``values`` (module

@@ -409,6 +409,9 @@ class OnlineSession:
         current["protection_level"] = (
             float(protection_levels(np.asarray(cov, dtype=float)[None])[0]) if ok else None
         )
+        alarms = (out.get("integrity") or {}).get("alarms")
+        # the batch solve's fault tests cover the current pose; the fixed-lag path runs none
+        current["alarm"] = bool(alarms[-1]) if alarms else None
         return out
 
     def _coverage(self, t: float | None) -> dict[str, Any]:

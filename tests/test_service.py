@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from app import replay
-from factors import simulate, solve_session
+from factors import protection_levels, simulate, solve_session
 from tests.conftest import AS_SERVED
 
 
@@ -64,9 +64,13 @@ def test_batch_solver_equals_solve_session(client, drive) -> None:
     np.testing.assert_allclose(world["covariances"], direct.world_covariances, atol=1e-12)
     tf = client.get(f"/v1/sessions/{sid}/transform").json()
     assert tf["rotation"] == pytest.approx(direct.transform.theta, abs=1e-12)
+    np.testing.assert_allclose(
+        world["protection_levels"], protection_levels(direct.world_covariances), rtol=1e-12
+    )
     pose = client.get("/v1/vehicles/car/pose").json()
     np.testing.assert_allclose(pose["pose"], direct.world_poses[-1], atol=1e-9)
     assert pose["status"] == "resolved" and np.linalg.eigvalsh(pose["covariance"]).min() > 0
+    assert direct.integrity is not None and pose["alarm"] is bool(direct.integrity.alarms[-1])
     est = client.get(f"/v1/sessions/{sid}/estimate").json()
     assert est["status"] == "resolved" and est["keyframes"] == len(drive.times)
     assert est["residuals"]["n_ranges"] == len(drive.range_rows) and est["solve_ms"] > 0
@@ -85,6 +89,7 @@ def test_incremental_solver_tracks_the_batch_solution(client, drive) -> None:
     np.testing.assert_allclose(world["poses"], direct.world_poses, atol=0.02)
     pose = client.get("/v1/vehicles/car/pose").json()
     assert pose["status"] == "resolved" and pose["log_seq"] == seq
+    assert pose["alarm"] is None  # the fixed-lag smoother runs no fault tests
     np.testing.assert_allclose(pose["pose"], direct.world_poses[-1], atol=0.01)
     np.testing.assert_allclose(pose["covariance"], direct.world_covariances[-1], rtol=0.2)
     # and against the truth: the paper's Fig. 10 regime (0.1-0.3 m RMSE), seed fixed

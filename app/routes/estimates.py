@@ -23,6 +23,7 @@ from app.schemas import (
     TrajectoryOut,
     TransformOut,
 )
+from factors import protection_levels
 
 router = APIRouter(prefix="/v1/sessions", tags=["estimates"])
 
@@ -244,14 +245,14 @@ def get_trajectory(
     covariances: list[Any] = [
         json.loads(r.covariance_json) if r.covariance_json else None for r in page
     ]
+    complete = frame == "world" and page and all(c is not None for c in covariances)
     return TrajectoryOut(
         **meta,
         frame=frame,
         status=summary.get("status", "no_fix"),
         times=[r.t for r in page],
         poses=[_row_pose(r, frame) for r in page],
-        covariances=covariances
-        if frame == "world" and page and all(c is not None for c in covariances)
-        else None,
+        covariances=covariances if complete else None,
+        protection_levels=protection_levels(covariances).tolist() if complete else None,
         next_cursor=repr(page[-1].t) if more and page else None,
     )

@@ -130,4 +130,5 @@ def _vehicle_pose(vehicle_id: str, db: DB, tenant: str) -> PoseOut:
         last_range_t=current.get("last_range_t"),
         since_range_s=current.get("since_range_s"),
         protection_level=current.get("protection_level"),
+        alarm=current.get("alarm"),
     )

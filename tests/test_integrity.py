@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy import stats
+import pytest
+from scipy import sparse, stats
 
 from factors import protection_levels, simulate, solve_session
+from factors.fault_detection import FaultHypothesis, glr
+from factors.fault_injection import bias_station, displace_station, scale_vo
+from factors.linear_system import WhitenedSystem
+from factors.plaza import load_plaza, single_link_mask
 
 
 def _solve(drive, rows=None, stations=None):
@@ -72,3 +77,103 @@ def test_protection_level_formula() -> None:
     pl = protection_levels(cov, 1e-7)
     k = np.sqrt(stats.chi2.isf(1e-7, 2))
     np.testing.assert_allclose(pl, [2.0 * k, 0.5 * k])
+
+
+# --- the calibrated heavy-tailed model: nominal drives pass, named faults fire (issue 13) ---
+
+HEAVY = {"sigma": 0.3, "bias": 0.3, "scale": 0.05, "outlier_fraction": 0.03}
+
+
+def _grid(seed: int) -> simulate.StreetGridDrive:
+    return simulate.street_grid_drive(120.0, seed, **HEAVY)  # type: ignore[arg-type]
+
+
+def test_glr_statistic_is_the_chi_square_drop_of_the_refit() -> None:
+    """On a linear system the GLR statistic is exactly the drop of the residual sum of squares
+    when the fault's parameters are estimated with the unknowns, and f_hat their estimate."""
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(40, 6))
+    b = rng.normal(size=40)
+    x = np.linalg.lstsq(a, b, rcond=None)[0]
+    b = b - a @ x  # at the solution: A^T b = 0, as after a converged solve
+    n_inv = np.linalg.inv(a.T @ a)
+    system = WhitenedSystem(sparse.csr_matrix(a), b, np.arange(41), lambda v: n_inv @ v)
+    rows = np.array([3, 7, 8, 20, 31])
+    cols = rng.normal(size=(5, 2))
+    t, est, _ = glr(system, FaultHypothesis("station_position", "s", (0, 1), rows, cols))
+    f = np.zeros((40, 2))
+    f[rows] = cols
+    full = np.linalg.lstsq(np.hstack([a, f]), b, rcond=None)[0]
+    drop = b @ b - np.sum((b - np.hstack([a, f]) @ full) ** 2)
+    assert t == pytest.approx(drop, rel=1e-10)
+    np.testing.assert_allclose(est, full[6:], rtol=1e-9)
+
+
+def test_nominal_heavy_tailed_drives_pass_and_their_levels_bound_the_error() -> None:
+    """8 drives, a radio with a bias, a 5 % scale error and 3 % NLOS outliers, nothing about
+    the noise given: no protection level (1e-5) exceeded in 1,920 poses, at most one drive with
+    an alarm (measured on 1,000 drives: bench/results/integrity.md), 95 % ellipses hold
+    85-99 % of the poses (errors within a drive are correlated: a wide bound)."""
+    alarms = inside = poses = 0
+    for seed in range(8):
+        d = _grid(seed)
+        r = solve_session(d.times, d.vo_n, d.range_rows, d.stations_w)
+        assert r.status == "resolved" and r.integrity is not None
+        alarms += not r.integrity.consistent
+        err = r.world_poses[:, :2] - d.truth_w[:, :2]
+        assert np.all(np.hypot(*err.T) <= protection_levels(r.world_covariances, 1e-5))
+        m2 = np.einsum("ki,kij,kj->k", err, np.linalg.inv(r.world_covariances[:, :2, :2]), err)
+        inside += int(np.sum(m2 <= stats.chi2.ppf(0.95, 2)))
+        poses += len(m2)
+    assert alarms <= 1
+    assert 0.85 <= inside / poses <= 0.99
+
+
+def _first_later_station(d: simulate.StreetGridDrive) -> tuple[str, float]:
+    first: dict[str, float] = {}
+    for t, sid, _ in d.range_rows:
+        first.setdefault(sid, t)
+    sid = min((s for s, t in first.items() if t >= 30.0), key=lambda s: first[s])
+    return sid, first[sid]
+
+
+@pytest.mark.parametrize("kind", ["station", "nlos", "vo_scale"])
+def test_injected_faults_raise_an_alarm(kind: str) -> None:
+    """A station's coordinates 5 m off, its ranges 3 m long (NLOS) from its first range, or
+    the VO 5 % long for 100 m: alarms on at least 4 of 5 drives, and the alarmed poses include
+    the faulted stretch."""
+    detected = 0
+    for seed in range(5):
+        d = _grid(50 + seed)
+        sid, onset = _first_later_station(d)
+        poses, rows, stations = d.vo_n, d.range_rows, d.stations_w
+        if kind == "station":
+            stations = displace_station(stations, sid, (3.0, -4.0))
+        elif kind == "nlos":
+            rows = bias_station(rows, sid, 3.0, onset)
+        else:
+            onset = 40.0
+            k0 = int(np.searchsorted(d.times, onset))
+            poses = scale_vo(poses, 0.05, k0, k0 + 40)
+        r = solve_session(d.times, poses, rows, stations, covariances=False)
+        assert r.integrity is not None
+        if not r.integrity.consistent:
+            detected += 1
+            assert r.integrity.alarms[int(np.searchsorted(d.times, onset))]
+    assert detected >= 4
+
+
+def test_nominal_plaza_drive_passes_and_a_moved_beacon_is_found() -> None:
+    """The real Plaza2 drive at 30 m coverage: no alarm, no pose outside its protection level;
+    with one beacon's coordinates 5 m off, an alarm."""
+    data = load_plaza("Plaza2")
+    rows = data.range_rows(single_link_mask(data, 30.0))
+    sig = np.tile([0.02, 0.02, 0.002], (len(data.motions), 1))
+    args = (data.times, data.dead_reckoning(), rows)
+    r = solve_session(*args, data.beacons, odometry_sigmas_n=sig)
+    assert r.integrity is not None and r.integrity.consistent, r.integrity.flags
+    err = np.hypot(*(r.world_poses[:, :2] - data.gt_xy).T)
+    assert np.all(err <= r.integrity.protection_levels)
+    moved = displace_station(data.beacons, 5, (3.0, 4.0))
+    faulted = solve_session(*args, moved, odometry_sigmas_n=sig, covariances=False)
+    assert faulted.integrity is not None and not faulted.integrity.consistent

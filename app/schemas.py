@@ -436,9 +436,9 @@ class PoseOut(_EstimateMeta):
         default=None,
         description="True when a fault test of the estimate concerns this pose (a station "
         "off its coordinates, a station's ranges biased, a VO scale error or jump, a burst of "
-        "outliers: the estimate's integrity.flags say which), so the protection level does not "
-        "hold; null when no test covered it (the fixed-lag smoother of a resolved session runs "
-        "none).",
+        "outliers: the estimate's integrity.flags say which; on the fixed-lag path, a range in "
+        "the smoother's window failed its innovation test: integrity.events), so the "
+        "protection level does not hold; null before any test ran.",
     )
 
 

@@ -53,6 +53,7 @@ from factors.fusion import (
 )
 from factors.incremental import IncrementalSmoother
 from factors.noise import vo_sigmas
+from factors.range_monitor import DEFAULT_RISK, RangeMonitor
 from factors.vectorized import FactorGraph
 
 DEFAULT_LAG_S = 30.0
@@ -117,6 +118,8 @@ class FixedLagConfig:
         extra_iterations: further iSAM2 updates after a batch of keyframes spanning more than
             ``extra_after_s`` seconds (relinearisation steps: a long batch chained from drifting
             VO starts far from the optimum; short batches are relinearised by the next one).
+        monitor_risk: false-alarm probability of each innovation test of the ranges
+            (:class:`factors.range_monitor.RangeMonitor`), or None for no tests.
     """
 
     lag_s: float = DEFAULT_LAG_S
@@ -136,6 +139,7 @@ class FixedLagConfig:
     extra_after_s: float = 5.0
     refresh_s: float = 5.0
     node_interval_s: float = 0.0
+    monitor_risk: float | None = DEFAULT_RISK
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.lag_s) and self.lag_s > 0.0):
@@ -193,6 +197,8 @@ class FixedLagFusion:
         self._values_at_rebuild: dict[int, np.ndarray] = {}
         self._extra_at_rebuild = np.zeros(0)
         self.rebuilds = 0
+        risk = config.monitor_risk
+        self.monitor = RangeMonitor(risk) if risk is not None else None
 
     # ------------------------------------------------------------ set-up
 
@@ -338,7 +344,10 @@ class FixedLagFusion:
             values.insert(pose_key(kf.kid), last)
             graph.add(kf.odometry)
             prev = kf
-        graph.push_back(self._range_graph(self._attach(rows)))
+        new = self._attach(rows)
+        if new and self.monitor is not None:
+            self._monitor(new, self.window[n_nodes - 1], fresh, values)
+        graph.push_back(self._range_graph(new))
         if graph.size() or values.size():
             long_batch = self._newest_t() - prev_t > self.config.extra_after_s
             extra = self.config.extra_iterations if long_batch else 0
@@ -367,6 +376,44 @@ class FixedLagFusion:
         steps = relative_motions(np.array([k.nav for k in chain]))
         own = np.array([k.sigmas for k in chain[1:]])
         return steps, np.where(np.isfinite(own), own, vo_sigmas(steps, self.config.vo_fraction))
+
+    def _monitor(
+        self,
+        new: Sequence[_Range],
+        base: _Keyframe,
+        fresh: Sequence[_Keyframe],
+        values: gtsam.Values,
+    ) -> None:
+        """Each new range's innovation against the estimate before it is added
+        (:mod:`factors.range_monitor`): the pose of its keyframe as chained by the VO (fresh
+        nodes) or estimated, its position covariance carried from ``base``'s marginal."""
+        assert self.monitor is not None
+        isam = self.smoother.isam
+        tangent = {base.kid: self.smoother.marginal_covariance(pose_key(base.kid))}
+        prev = base
+        for kf in fresh:
+            motion, cov = compound_motion(*self._steps([prev, *kf.inner, kf]))
+            tangent[kf.kid] = carry_covariance(tangent[prev.kid], motion, cov)
+            prev = kf
+        extra = self._extra_values()
+        bias = float(extra[0]) if self.config.bias else 0.0
+        scale = float(extra[-1]) if self.config.estimate_scale else 0.0
+        per_station: dict[str, list[tuple[float, float, float, float]]] = {}
+        for x in new:
+            key = pose_key(x.kid)
+            pose = values.atPose2(key) if values.exists(key) else isam.calculateEstimatePose2(key)
+            ant = np.asarray(pose.transformFrom(gtsam.Point2(*x.offset)), dtype=float)
+            los = ant - np.asarray(self.stations_w[x.row.station_id])
+            dist = max(float(np.hypot(*los)), 1e-9)
+            cov = tangent.get(x.kid, tangent[base.kid])
+            p_xy = tangent_to_world(_pose_array(pose)[None], cov[None])[0][:2, :2]
+            u = los / dist
+            nu = x.row.range_m - ((1.0 + scale) * dist + bias)
+            row = (x.row.t, nu, x.sigma, float(u @ p_xy @ u))
+            per_station.setdefault(str(x.row.station_id), []).append(row)
+        for sid, rows in per_station.items():
+            cols = np.array(rows)  # (n, 4): t, innovation, sigma, common variance
+            self.monitor.observe(cols[:, 0].max(), sid, cols[:, 1], cols[:, 2], cols[:, 3].mean())
 
     def _attach(self, rows: list[RangeRow], reassociate: bool = False) -> list[_Range]:
         """Associate the ranges that have a keyframe after them to the window's keyframes
@@ -701,6 +748,7 @@ class FixedLagFusion:
             ],
             "values": [[k, v.tolist()] for k, v in self._values_at_rebuild.items()],
             "extra": self._extra_at_rebuild.tolist(),
+            "monitor": self.monitor.state() if self.monitor is not None else None,
         }
 
     @classmethod
@@ -729,6 +777,8 @@ class FixedLagFusion:
         values = {int(k): np.array(v, float) for k, v in state["values"]}
         fl._rebuild(values, np.array(state["extra"], dtype=float))
         fl.rebuilds = 0
+        if state.get("monitor") is not None and fl.monitor is not None:
+            fl.monitor = RangeMonitor.from_state(state["monitor"])
         return fl
 
 

@@ -30,6 +30,7 @@ class IncrementalSmoother:
         self.isam = gtsam.ISAM2(params) if params is not None else gtsam.ISAM2()
         # the held reference that makes CustomFactor calls O(1); ISAM2 updates it in place
         self._theta = self.isam.getLinearizationPoint()
+        self._marginals: dict[int, np.ndarray] = {}  # since the last update
 
     def update(
         self,
@@ -48,6 +49,7 @@ class IncrementalSmoother:
         for _ in range(extra_iterations):
             result = self.isam.update()
         self._theta = self.isam.getLinearizationPoint()
+        self._marginals.clear()
         return result
 
     def estimate(self) -> gtsam.Values:
@@ -55,8 +57,12 @@ class IncrementalSmoother:
         return self.isam.calculateEstimate()
 
     def marginal_covariance(self, key: int) -> np.ndarray:
-        """Marginal covariance of one variable, in its tangent space (e.g. x, y, phi for Pose2)."""
-        return np.asarray(self.isam.marginalCovariance(key))
+        """Marginal covariance of one variable, in its tangent space (e.g. x, y, phi for Pose2);
+        kept until the next update (a session's pose read and the next batch's range tests
+        ask for the same one)."""
+        if key not in self._marginals:
+            self._marginals[key] = np.asarray(self.isam.marginalCovariance(key))
+        return self._marginals[key].copy()
 
     def linearization_point(self) -> gtsam.Values:
         """ISAM2's current linearisation point (the held ``Values``)."""

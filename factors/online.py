@@ -36,6 +36,7 @@ from factors.fixed_lag import DEFAULT_LAG_S, FixedLagConfig, FixedLagFusion
 from factors.fusion import odometry_sigmas, relative_motions
 from factors.integrity import protection_levels
 from factors.jsonsafe import jsonable
+from factors.range_monitor import DEFAULT_RISK
 from factors.session import AnchorCache, SessionResult, solve_session
 
 TIME_TOLERANCE_S = 0.02  # a range this close to a keyframe is attached to it
@@ -80,6 +81,8 @@ class OnlineConfig:
             (:func:`factors.solve_session`'s ``calibrate_noise``). Off by default here: the
             fixed-lag smoother that takes over once resolved does not use calibrated levels
             yet, and the unresolved phase re-solves its data at each doubling.
+        monitor_risk: false-alarm probability of each innovation test of the ranges once
+            resolved (:mod:`factors.range_monitor`), or None for no tests.
     """
 
     estimate_bias: bool = True
@@ -92,6 +95,7 @@ class OnlineConfig:
     max_time_jump_s: float = MAX_TIME_JUMP_S
     node_interval_s: float = DEFAULT_NODE_INTERVAL_S
     calibrate_noise: bool = False
+    monitor_risk: float | None = DEFAULT_RISK
 
     def fixed_lag(self) -> FixedLagConfig:
         return FixedLagConfig(
@@ -104,6 +108,7 @@ class OnlineConfig:
             time_tolerance=TIME_TOLERANCE_S,
             max_gap=MAX_GAP_S,
             node_interval_s=self.node_interval_s,
+            monitor_risk=self.monitor_risk,
         )
 
 
@@ -409,9 +414,9 @@ class OnlineSession:
         current["protection_level"] = (
             float(protection_levels(np.asarray(cov, dtype=float)[None])[0]) if ok else None
         )
-        alarms = (out.get("integrity") or {}).get("alarms")
-        # the batch solve's fault tests cover the current pose; the fixed-lag path runs none
-        current["alarm"] = bool(alarms[-1]) if alarms else None
+        if "alarm" not in current:  # the batch solve's fault tests cover every pose
+            alarms = (out.get("integrity") or {}).get("alarms")
+            current["alarm"] = bool(alarms[-1]) if alarms else None
         return out
 
     def _coverage(self, t: float | None) -> dict[str, Any]:
@@ -554,12 +559,17 @@ class OnlineSession:
                 "covariance": cov,
                 "pose_n": res.transform.inverse_poses(pose[None])[0],
                 "ambiguity": None,
+                # a range in the smoother's window failed its innovation test: the window's
+                # poses, the current one included, rest on it
+                "alarm": fl.monitor.alarm_since(t - self.config.lag_s)
+                if fl.monitor is not None
+                else None,
             },
             bias={"shared": fl.bias()} if self.config.estimate_bias else {},
             bias_sigma={},
             scale=fl.scale() if self.config.estimate_scale else None,
             residuals={},
-            integrity=None,
+            integrity=fl.monitor.summary() if fl.monitor is not None else None,
             rejected=res.rejected,
             ignored=dict(fl.ignored),
         )

@@ -89,7 +89,7 @@ def test_incremental_solver_tracks_the_batch_solution(client, drive) -> None:
     np.testing.assert_allclose(world["poses"], direct.world_poses, atol=0.02)
     pose = client.get("/v1/vehicles/car/pose").json()
     assert pose["status"] == "resolved" and pose["log_seq"] == seq
-    assert pose["alarm"] is None  # the fixed-lag smoother runs no fault tests
+    assert pose["alarm"] is False  # the ranges' innovation tests (factors.range_monitor) pass
     np.testing.assert_allclose(pose["pose"], direct.world_poses[-1], atol=0.01)
     np.testing.assert_allclose(pose["covariance"], direct.world_covariances[-1], rtol=0.2)
     # and against the truth: the paper's Fig. 10 regime (0.1-0.3 m RMSE), seed fixed

@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from factors import anchor as anchor_module
 from factors import anchor_crlb, estimate_anchor
 from factors import simulate as sim
+from factors.anchor import mirror_threshold
 from factors.anchor_joint import solve_graph
 from factors.anchor_solver import Kernel
 
@@ -256,3 +258,90 @@ def test_crlb_with_vo_noise_is_larger_than_with_known_poses():
     np.testing.assert_allclose(
         anchor_crlb(SQUARE, SQUARE_STATION, 0.1, odometry_cov=full), joint, rtol=1e-10
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# an "ok" only when the mirror image is rejected at the stated confidence
+
+# a 40 m drive turning 6 degrees, one range per metre, the station 15 m to its right
+NEAR_STRAIGHT = sim.from_segments([(40.0, np.radians(6.0) / 40.0)], 1.0)[:, :2]
+NEAR_STATION = np.array([20.0, -15.0])
+
+
+def reflect(points, station):
+    """``station`` reflected across the principal line of ``points``."""
+    mean = points.mean(axis=0)
+    direction = np.linalg.svd(points - mean, full_matrices=False)[2][0]
+    v = station - mean
+    return mean + 2.0 * direction * (v @ direction) - v
+
+
+def test_mirror_threshold_is_the_squared_normal_quantile_of_the_risk():
+    assert mirror_threshold() == pytest.approx(3.090232306**2)  # risk 1e-3: 9.55
+    assert mirror_threshold(0.0013498980316301) == pytest.approx(9.0)  # Phi(-3): the old 9
+    for bad in (0.0, 0.5, -1e-3):
+        with pytest.raises(ValueError, match="mirror_risk"):
+            mirror_threshold(bad)
+
+
+def test_mirror_preferred_by_less_than_the_threshold_is_not_observable():
+    # ranges two thirds of the way from the station's to its mirror image's: the data prefer
+    # the mirror side, by a Delta chi2 between the old fixed 9 and the derived 9.55
+    mirror = reflect(NEAR_STRAIGHT, NEAR_STATION)
+    rho = 0.33 * exact_ranges(NEAR_STRAIGHT, NEAR_STATION) + 0.67 * exact_ranges(
+        NEAR_STRAIGHT, mirror
+    )
+    est = estimate_anchor(NEAR_STRAIGHT, rho, 0.3)
+    assert est.status == "not_observable" and not est.converged
+    assert np.all(np.isnan(est.position)) and "mirror image" in est.message
+    assert len(est.candidates) == 2
+    delta = 2.0 * (est.candidate_costs[1] - est.candidate_costs[0])
+    assert 9.0 < delta < mirror_threshold()
+    # best first: the mirror side, then the station's
+    assert est.candidates[0][1] > 0.0 and est.candidates[1][1] < 0.0
+    np.testing.assert_allclose(est.candidates[1], NEAR_STATION, atol=0.2)
+    # the old threshold, still accepted explicitly, answered "ok" at the mirror side
+    old = estimate_anchor(NEAR_STRAIGHT, rho, 0.3, ambiguity_chi2=9.0)
+    assert old.status == "ok" and old.position[1] > 0.0
+    # and so does a stated risk of 2e-3 (T = 8.3)
+    assert estimate_anchor(NEAR_STRAIGHT, rho, 0.3, mirror_risk=2e-3).status == "ok"
+
+
+def test_an_unseparated_bias_stays_in_the_covariance():
+    # the constant-range arc of test_bias_over_constant_ranges_is_reported_not_observable: r
+    # absorbs the 3 m bias; the answer's 99.9 % ellipse must still hold the station
+    arc = sim.trajectory("arc", 10.0, radius_m=30.0)[:, :2]
+    station = np.array([0.0, 30.0])
+    rho = exact_ranges(arc, station) + 3.0 + np.random.default_rng(0).normal(0, 0.1, len(arc))
+    est = estimate_anchor(arc, rho, 0.1, estimate_bias=True)
+    free = estimate_anchor(arc, rho, 0.1)
+    assert est.status == free.status == "ok" and est.bias_status == "not_observable"
+    np.testing.assert_allclose(est.position, free.position)
+    assert np.all(np.linalg.eigvalsh(est.covariance - free.covariance) > -1e-12)
+    gate = -2.0 * np.log(1e-3)
+    err = est.position - station
+    assert err @ np.linalg.solve(est.covariance, err) < gate
+    assert err @ np.linalg.solve(free.covariance, err) > gate  # told there is no bias
+
+
+def test_an_azimuth_too_uncertain_for_an_ellipse_is_withheld(monkeypatch):
+    # a station 15 m ahead of a 40 m drive turning 8 degrees, 5 m off its line: the region is
+    # a curved band about the first range's position that the ellipse does not describe
+    track = sim.from_segments([(40.0, np.radians(8.0) / 40.0)], 1.0)[:, :2]
+    station = np.array([55.0, 5.0])
+    exact = exact_ranges(track, station)
+    est = estimate_anchor(track, exact, 0.3)
+    assert est.status == "not_observable" and "azimuth is too uncertain" in est.message
+
+    def misleading(runs=100):
+        rng = np.random.default_rng(4)
+        count = 0
+        for _ in range(runs):
+            a = estimate_anchor(track, exact + rng.normal(0, 0.3, len(exact)), 0.3)
+            err = a.position - station
+            count += a.status == "ok" and err @ np.linalg.solve(a.covariance, err) > 13.8155
+        return count
+
+    assert misleading() == 0
+    monkeypatch.setattr(anchor_module, "MAX_AZIMUTH_BEND", np.inf)
+    assert misleading() >= 3  # without the test: ~6 % misleading answers

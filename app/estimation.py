@@ -101,6 +101,7 @@ def online_config(options: Mapping[str, Any], default_sigma: float) -> OnlineCon
         estimate_bias=bool(options.get("estimate_bias", base.estimate_bias)),
         estimate_scale=bool(options.get("estimate_scale", base.estimate_scale)),
         robust=bool(options.get("robust", base.robust)),
+        calibrate_noise=bool(options.get("calibrate_noise", base.calibrate_noise)),
         solver="batch" if options.get("solver") == "batch" else "incremental",
         lag_s=float(options.get("lag_s") or base.lag_s),
         node_interval_s=float(options.get("node_interval_s", base.node_interval_s)),

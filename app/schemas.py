@@ -131,6 +131,12 @@ class SessionOptions(_Body):
         "for radios whose ranges grow too long with distance.",
     )
     robust: bool = Field(default=True, description="Huber kernel on the ranges.")
+    calibrate_noise: bool = Field(
+        default=True,
+        description="Calibrate the range sigma and a factor on the VO covariances from the "
+        "residuals of the whole-data solves; the fixed-lag smoother keeps the resolving "
+        "solve's levels. The stations' and rows' sigmas are then starting values.",
+    )
     solver: Literal["incremental", "batch"] = Field(
         default="incremental",
         description="incremental: once resolved, a fixed-lag smoother over the last lag_s "
@@ -329,6 +335,13 @@ class EstimateSummaryOut(_EstimateMeta):
     )
     residuals: dict[str, Any] = Field(description="Range residual statistics, metres.")
     integrity: dict[str, Any] | None = Field(description="Residual tests, protection levels.")
+    noise: dict[str, Any] | None = Field(
+        default=None,
+        description="The range and VO noise levels calibrated from the residuals "
+        "(range_sigma m, range_sigma_scale and vo_sigma_scale with their 1-sigma, status), "
+        "or null when not calibrated; once resolved, those of the resolving solve, which the "
+        "fixed-lag smoother keeps.",
+    )
     ignored: dict[str, int] = Field(
         default_factory=dict,
         description="keyframes and ranges in the log that the online (fixed-lag) estimate does "

@@ -9,7 +9,8 @@ What is measured, per pose pooled over drives:
 - **alarm rate**: nominal drives with any alarm (``integrity.consistent`` False);
 - **detection**: faulted drives with an alarm, the share whose strongest fired test names the
   injected fault, and the time from the fault's onset to the first alarm (the drive solved
-  again up to onset + 10, 20, 40, 80 s);
+  again up to onset + 2, 5, 10, 20, 40, 80 s; no alarm is possible before the session is
+  resolved, i.e. before two stations have been located);
 - **anchor misleading "ok"**: ``bench.anchor_integrity`` on near-straight drives.
 
 Simulated drives: ``factors.simulate.street_grid_drive`` (120 s at 5 m/s, 2 keyframes/s,
@@ -36,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from factors import protection_levels, simulate, solve_session
+from factors import OnlineConfig, OnlineSession, protection_levels, simulate, solve_session
 from factors.fault_injection import bias_station, displace_station, scale_vo
 from factors.plaza import load_plaza, single_link_mask
 
@@ -47,11 +48,13 @@ SIM = {"sigma": 0.3, "bias": 0.3, "scale": 0.05, "outlier_fraction": 0.03}
 SIM_DURATION_S = 120.0
 FAULT_AFTER_S = 30.0
 VO_FAULT = (40.0, 20.0, 0.05)  # onset s, duration s, scale
-DELAYS_S = (10.0, 20.0, 40.0, 80.0)
+DELAYS_S = (2.0, 5.0, 10.0, 20.0, 40.0, 80.0)
 PLAZA_RADII = (15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0)
 PLAZA_FAULT_RADII = (20.0, 30.0, 40.0)
 PLAZA_ODO_SIGMAS = np.array([0.02, 0.02, 0.002])
 FAULT_KINDS = ("station", "nlos", "vo_scale")
+ONLINE_DURATION_S = 300.0
+ONLINE_FAULT_AFTER_S = 150.0  # the session is resolved by then
 _KIND_TEST = {"station": "station_position", "nlos": "station_bias", "vo_scale": "vo_scale"}
 
 
@@ -199,6 +202,60 @@ def plaza_faults(name: str, radius: float) -> list[dict[str, Any]]:
     return out
 
 
+def _online_batches(times: np.ndarray, poses: np.ndarray, rows: list) -> Any:
+    """1 s batches of keyframes and ranges, as a vehicle uploads them."""
+    rows = sorted(rows)
+    j = 0
+    for lo in np.arange(0.0, times[-1] + 1.0, 1.0):
+        sel = np.flatnonzero((times >= lo) & (times < lo + 1.0))
+        out = []
+        while j < len(rows) and rows[j][0] < lo + 1.0:
+            out.append((*rows[j], None))
+            j += 1
+        yield [(float(times[i]), *map(float, poses[i]), None) for i in sel], out
+
+
+def online_run(seed: int, kind: str) -> dict[str, Any]:
+    """One fixed-lag session (``OnlineSession``, the service's estimator) on a simulated
+    drive of ``ONLINE_DURATION_S``, nominal or with a station fault on the first station first
+    heard after ``ONLINE_FAULT_AFTER_S`` (after resolution): alarm and time to alarm."""
+    d = simulate.street_grid_drive(ONLINE_DURATION_S, seed, **SIM)  # type: ignore[arg-type]
+    rows, stations, onset, sid = d.range_rows, d.stations_w, None, None
+    if kind != "nominal":
+        first: dict[str, float] = {}
+        for t, s, _ in d.range_rows:
+            first.setdefault(s, t)
+        sid = min((s for s, t in first.items() if t >= ONLINE_FAULT_AFTER_S), key=first.get)
+        onset = first[sid]
+        if kind == "station":
+            angle = np.random.default_rng(seed).uniform(0.0, 2.0 * np.pi)
+            offset = 5.0 * np.array([np.cos(angle), np.sin(angle)])
+            stations = displace_station(stations, sid, offset)
+        else:
+            rows = bias_station(rows, sid, 3.0, onset)
+    session = OnlineSession(stations, OnlineConfig(default_sigma=0.5))
+    alarm_t = None
+    for kfs, rng in _online_batches(d.times, d.vo_n, rows):
+        session.add(kfs, rng)
+        if kfs and alarm_t is None and session.summary()["current"].get("alarm"):
+            alarm_t = kfs[-1][0]
+    summary = session.summary()
+    integ = summary.get("integrity") or {}
+    events = integ.get("events", [])
+    out: dict[str, Any] = {"seed": seed, "kind": kind, "status": summary["status"]}
+    out["tested"] = int(integ.get("tested", 0))
+    if kind == "nominal":
+        out["alarm"] = bool(integ.get("alarm_count", 0))
+        return out
+    after = [e for e in events if onset is not None and e["last_t"] >= onset]
+    out["detected"] = bool(after)
+    out["identified"] = bool(after) and after[0]["station_id"] == sid
+    out["delay_s"] = (
+        float(alarm_t - onset) if alarm_t is not None and onset is not None else float("nan")
+    )
+    return out
+
+
 def _sum(rows: list[dict[str, Any]], key: str) -> int:
     return int(sum(r.get(key, 0) for r in rows))
 
@@ -231,7 +288,7 @@ def _fault_table(label: str, rows: list[dict[str, Any]]) -> str:
     ]
     if len(delays):
         cells.append(
-            f"{np.median(timed):.0f} / {np.max(timed):.0f} s ({len(timed)} within 80 s)"
+            f"{np.median(timed):.0f} / {np.max(timed):.0f} s ({len(timed)} alarmed)"
             if len(timed)
             else "none within 80 s"
         )
@@ -240,9 +297,13 @@ def _fault_table(label: str, rows: list[dict[str, Any]]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
-def _run(sims: int, fault_sims: int, workers: int, plaza: bool) -> dict[str, Any]:
+def _run(sims: int, fault_sims: int, online: int, workers: int, plaza: bool) -> dict[str, Any]:
     with ProcessPoolExecutor(workers) as pool:
         jobs = {
+            **{
+                f"online_{k}": [pool.submit(online_run, 20_000 + s, k) for s in range(online)]
+                for k in ("nominal", "station", "nlos")
+            },
             "nominal": [pool.submit(sim_nominal, s) for s in range(sims)],
             **{
                 k: [pool.submit(sim_fault, 10_000 + s, k) for s in range(fault_sims)]
@@ -273,6 +334,27 @@ def _anchor_section(runs: int) -> list[str]:
     return [
         'Anchor misleading "ok" (`bench.anchor_integrity`, near-straight drives): '
         + ", ".join(f"{k} {v}" for k, v in res.items() if not isinstance(v, dict)),
+    ]
+
+
+def _online_lines(out: dict[str, Any]) -> list[str]:
+    nominal = out.get("online_nominal", [])
+    if not nominal:
+        return []
+    alarms = sum(r["alarm"] for r in nominal)
+    tested = sum(r["tested"] for r in nominal)
+    names = {"station": "station coordinates 5 m off", "nlos": "NLOS 3 m on one station"}
+    return [
+        "",
+        f"## Fixed-lag sessions (the service's estimator), {ONLINE_DURATION_S:.0f} s drives, "
+        f"faults after {ONLINE_FAULT_AFTER_S:.0f} s",
+        "",
+        f"Nominal: {alarms} of {len(nominal)} sessions with an alarm "
+        f"({tested} per-station innovation tests in all).",
+        "",
+        "| fault | resolved / run | detected | first alarm names it | time to alarm median / max |",
+        "|---|---|---|---|---|",
+        *[_fault_table(names[k], out.get(f"online_{k}", [])) for k in ("station", "nlos")],
     ]
 
 
@@ -318,6 +400,7 @@ def report(out: dict[str, Any], anchor: list[str], seconds: float) -> str:
             ]
             if rows:
                 lines.append(_fault_table(f"{name} (R 20/30/40 m): {names[kind]}", rows))
+    lines += _online_lines(out)
     flagged = [r for r in out.get("plaza", []) if r.get("alarm")]
     lines += [
         "",
@@ -341,17 +424,18 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--sims", type=int, default=1000, help="nominal simulated drives")
     parser.add_argument("--fault-sims", type=int, default=200, help="simulated drives per fault")
+    parser.add_argument("--online-sims", type=int, default=100, help="fixed-lag sessions per case")
     parser.add_argument("--anchor-runs", type=int, default=10000, help="anchor Monte Carlo runs")
     parser.add_argument("--workers", type=int, default=2, help="processes")
     parser.add_argument("--no-plaza", action="store_true", help="skip the Plaza runs")
     parser.add_argument("--write", action="store_true", help="write bench/results/integrity.md")
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
-    out = _run(args.sims, args.fault_sims, args.workers, not args.no_plaza)
+    out = _run(args.sims, args.fault_sims, args.online_sims, args.workers, not args.no_plaza)
     anchor = (
         _anchor_section(args.anchor_runs)
         if args.anchor_runs
-        else ["Anchor misleading \"ok\": see [anchor_integrity.md](anchor_integrity.md)."]
+        else ['Anchor misleading "ok": see [anchor_integrity.md](anchor_integrity.md).']
     )
     text = report(out, anchor, time.perf_counter() - t0)
     print(text)

@@ -120,6 +120,8 @@ class FixedLagConfig:
             VO starts far from the optimum; short batches are relinearised by the next one).
         monitor_risk: false-alarm probability of each innovation test of the ranges
             (:class:`factors.range_monitor.RangeMonitor`), or None for no tests.
+        range_sigma_scale, vo_sigma_scale: factors on every range sigma and every VO sigma
+            (the noise levels a calibrated solve found, :mod:`factors.noise_calibration`).
     """
 
     lag_s: float = DEFAULT_LAG_S
@@ -140,6 +142,8 @@ class FixedLagConfig:
     refresh_s: float = 5.0
     node_interval_s: float = 0.0
     monitor_risk: float | None = DEFAULT_RISK
+    range_sigma_scale: float = 1.0
+    vo_sigma_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.lag_s) and self.lag_s > 0.0):
@@ -150,6 +154,10 @@ class FixedLagConfig:
             raise ValueError(f"relinearize_skip must be >= 1, got {self.relinearize_skip}")
         if not (np.isfinite(self.node_interval_s) and 0.0 <= self.node_interval_s < self.lag_s):
             raise ValueError(f"node_interval_s must be in [0, lag_s), got {self.node_interval_s}")
+        for name in ("range_sigma_scale", "vo_sigma_scale"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name} must be a positive number, got {value}")
 
     @property
     def hop(self) -> float:
@@ -375,7 +383,8 @@ class FixedLagFusion:
         (n, 3): the client's, else the VO model's."""
         steps = relative_motions(np.array([k.nav for k in chain]))
         own = np.array([k.sigmas for k in chain[1:]])
-        return steps, np.where(np.isfinite(own), own, vo_sigmas(steps, self.config.vo_fraction))
+        model = vo_sigmas(steps, self.config.vo_fraction)
+        return steps, self.config.vo_sigma_scale * np.where(np.isfinite(own), own, model)
 
     def _monitor(
         self,
@@ -422,7 +431,8 @@ class FixedLagFusion:
         known = [r for r in rows if r.station_id in self.stations_w]
         self.ignored["ranges"] += len(rows) - len(known)
         waiting = [(r, s) for r, s in self.pending] + [
-            (r, r.sigma if np.isfinite(r.sigma) else cfg.default_sigma) for r in known
+            (r, cfg.range_sigma_scale * (r.sigma if np.isfinite(r.sigma) else cfg.default_sigma))
+            for r in known
         ]
         if reassociate:
             waiting += [(x.row, x.sigma) for x in self.ranges]

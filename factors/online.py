@@ -24,7 +24,7 @@ With ``solver="batch"`` every estimate is instead :func:`factors.solve_session` 
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -78,9 +78,8 @@ class OnlineConfig:
             keyframe (or before the first) are set aside, not used: one absurd time would
             otherwise make every later keyframe "late".
         calibrate_noise: calibrate the range and VO noise levels in the whole-data solves
-            (:func:`factors.solve_session`'s ``calibrate_noise``). Off by default here: the
-            fixed-lag smoother that takes over once resolved does not use calibrated levels
-            yet, and the unresolved phase re-solves its data at each doubling.
+            (:func:`factors.solve_session`'s ``calibrate_noise``); the fixed-lag smoother that
+            takes over once resolved keeps the levels the resolving solve found.
         monitor_risk: false-alarm probability of each innovation test of the ranges once
             resolved (:mod:`factors.range_monitor`), or None for no tests.
     """
@@ -94,7 +93,7 @@ class OnlineConfig:
     vo_fraction: float = 0.01
     max_time_jump_s: float = MAX_TIME_JUMP_S
     node_interval_s: float = DEFAULT_NODE_INTERVAL_S
-    calibrate_noise: bool = False
+    calibrate_noise: bool = True
     monitor_risk: float | None = DEFAULT_RISK
 
     def fixed_lag(self) -> FixedLagConfig:
@@ -121,6 +120,7 @@ class _Resolved:
     transform: FrameTransform
     stations: list[str]
     rejected: int
+    noise: dict[str, Any] | None = None  # the calibrated levels the smoother uses
 
 
 class OnlineSession:
@@ -355,13 +355,26 @@ class OnlineSession:
             transform=r.transform,
             stations=[str(s) for s in r.alignment.stations],
             rejected=len(r.rejected),
+            noise=jsonable(r.noise.to_dict()) if r.noise is not None else None,
         )
-        self.fusion = FixedLagFusion(self.stations, self.config.fixed_lag())
+        self.fusion = FixedLagFusion(self.stations, self._fixed_lag_config())
         self.fusion.start(self.times, self.poses, r.world_poses, self.sigmas, self.rows)
         self.times, self.poses, self.sigmas = np.empty(0), np.empty((0, 3)), np.empty((0, 3))
         self.rows, self.result = [], None
         self._anchor_cache = AnchorCache()
         self._take_fusion_rows()
+
+    def _fixed_lag_config(self) -> FixedLagConfig:
+        """The smoother's options, at the noise levels the resolving solve calibrated."""
+        cfg = self.config.fixed_lag()
+        noise = self.resolved.noise if self.resolved is not None else None
+        if not noise:
+            return cfg
+        return replace(
+            cfg,
+            range_sigma_scale=float(noise["range_sigma_scale"]),
+            vo_sigma_scale=float(noise["vo_sigma_scale"]),
+        )
 
     def _add_resolved(self, keyframes: Sequence[KeyframeRow], rows: list[tuple[Any, ...]]) -> None:
         assert self.fusion is not None  # it counts ranges to stations it does not know as ignored
@@ -531,6 +544,7 @@ class OnlineSession:
             scale=r.scale if r and self.config.estimate_scale else None,
             residuals=r.residuals if r else {},
             integrity=r.integrity.to_dict() if r and r.integrity else None,
+            noise=r.noise.to_dict() if r and r.noise else None,
             rejected=len(r.rejected) if r else 0,
             ignored={"keyframes": 0, "ranges": 0},
         )
@@ -570,6 +584,7 @@ class OnlineSession:
             scale=fl.scale() if self.config.estimate_scale else None,
             residuals={},
             integrity=fl.monitor.summary() if fl.monitor is not None else None,
+            noise=res.noise,
             rejected=res.rejected,
             ignored=dict(fl.ignored),
         )
@@ -600,6 +615,7 @@ class OnlineSession:
                 "transform": res.transform.to_dict(),
                 "stations": res.stations,
                 "rejected": res.rejected,
+                "noise": res.noise,
             },
             "fusion": self.fusion.checkpoint(),
         }
@@ -642,9 +658,10 @@ class OnlineSession:
             ),
             stations=list(res["stations"]),
             rejected=int(res["rejected"]),
+            noise=res.get("noise"),
         )
         session.fusion = FixedLagFusion.from_state(
-            session.stations, session.config.fixed_lag(), state["fusion"]
+            session.stations, session._fixed_lag_config(), state["fusion"]
         )
         session._checkpoint = dict(state)
         session._take_fusion_rows()

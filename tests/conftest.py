@@ -16,8 +16,9 @@ def pytest_configure(config: pytest.Config) -> None:
 
 DEV_HEADERS = {"Authorization": "Bearer singlelink-dev-key"}
 #: ``solve_session`` arguments that give what the service's batch solver computes for a session
-#: with default options (range sigma 1 m, scale not estimated, noise levels not calibrated)
-AS_SERVED = {"sigma_range": 1.0, "estimate_scale": False, "calibrate_noise": False}
+#: with default options (range sigma 1 m as the starting level, scale not estimated, noise
+#: levels calibrated)
+AS_SERVED = {"sigma_range": 1.0, "estimate_scale": False, "calibrate_noise": True}
 
 
 @pytest.fixture

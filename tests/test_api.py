@@ -132,6 +132,7 @@ def test_sessions_and_vehicles(client) -> None:
         "estimate_bias": True,
         "estimate_scale": False,
         "robust": False,
+        "calibrate_noise": True,
         "solver": "incremental",
         "lag_s": 30.0,
         "node_interval_s": 0.5,

@@ -182,7 +182,8 @@ def test_checkpoint_of_another_version_is_refused(grid) -> None:
 
 
 def test_late_keyframes_inside_the_window_are_used_older_ones_counted(grid) -> None:
-    config = OnlineConfig(lag_s=20.0, default_sigma=0.3)
+    # the noise levels as given: the rebuild a late keyframe causes is what is tested here
+    config = OnlineConfig(lag_s=20.0, default_sigma=0.3, calibrate_noise=False)
     batches = list(_batches(grid))
     in_order = _run(OnlineSession(grid.stations_w, config), batches)
     late = batches[:300] + batches[301:306] + [batches[300]] + batches[306:]

@@ -30,8 +30,7 @@ def plaza():
         sigma_range=SIGMA_RANGE,
         estimate_scale=True,
         odometry_sigmas_n=np.tile(ODO_SIGMAS, (len(data.motions), 1)),
-        covariances=False,
-        calibrate_noise=False,  # as the service's sessions solve
+        covariances=False,  # the noise levels calibrated, as the service's sessions solve
     )
     assert direct.status == "resolved"
     return data, poses, rows, stations, direct

@@ -89,6 +89,7 @@ def get_estimate(session_id: SessionId, db: DB, tenant: Tenant) -> EstimateSumma
         scale=summary.get("scale"),
         residuals=summary.get("residuals") or {},
         integrity=summary.get("integrity"),
+        noise=summary.get("noise"),
         ignored=summary.get("ignored") or {},
         set_aside=summary.get("set_aside") or SetAside(),
         quarantined_entries=summary.get("quarantined_entries") or [],

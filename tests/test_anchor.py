@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -345,3 +347,18 @@ def test_an_azimuth_too_uncertain_for_an_ellipse_is_withheld(monkeypatch):
     assert misleading() == 0
     monkeypatch.setattr(anchor_module, "MAX_AZIMUTH_BEND", np.inf)
     assert misleading() >= 3  # without the test: ~6 % misleading answers
+
+
+def test_near_straight_drives_answer_no_misleading_ok():
+    # bench.anchor_integrity's Monte Carlo, small. At the 1e-3 target rate, more than 2
+    # misleading answers in 300 runs has a probability of 0.4 %; the old rule gave ~4 % of
+    # the runs (about 12 here) on the headline family, through the unseparated bias
+    from bench.anchor_integrity import NEAR_STRAIGHT as FAMILY
+    from bench.anchor_integrity import misleading_ok_rate
+
+    headline = misleading_ok_rate(300, seed=1)
+    assert headline["runs"] == 300 and headline["misleading_ok"] <= 2
+    unbiased = misleading_ok_rate(
+        300, seed=1, family=replace(FAMILY, bias_share=0.0, estimate_bias=False)
+    )
+    assert unbiased["ok"] >= 20 and unbiased["misleading_ok"] <= 2

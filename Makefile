@@ -27,6 +27,7 @@ bench: $(STAMP)
 	$(BIN)/python -m bench.factors
 	$(BIN)/python -m bench.table1
 	$(BIN)/python -m bench.anchor_integrity --write
+	$(BIN)/python -m bench.integrity --write
 	$(BIN)/python -m bench.fig10
 	$(BIN)/python -m bench.plaza
 	$(BIN)/python -m bench.vo

@@ -3,6 +3,7 @@
 python -m bench.factors   # our factors vs GTSAM's C++ factors  -> bench/results/factors.md
 python -m bench.table1    # Table 1, anchor detection           -> bench/results/table1.md
 python -m bench.anchor_integrity --write  # misleading anchors -> bench/results/anchor_integrity.md
+python -m bench.integrity --write  # PLs, ellipses, alarms, faults -> bench/results/integrity.md
 python -m bench.fig10     # Fig. 10, two-station fusion         -> bench/results/fig10.md
 python -m bench.plaza     # Plaza1/2 single-link vs all-beacon  -> bench/results/plaza.md
 python -m bench.vo        # stereo VO vs an OpenCV baseline     -> bench/results/vo.md

@@ -120,8 +120,8 @@ def test_resume_with_inner_keyframes_is_exact(fast) -> None:
         state = live.checkpoint()
         if state is not None and (not checkpoints or checkpoints[-1][1] is not state):
             checkpoints.append((i, state))
-    at, state = checkpoints[-1]
-    assert at < len(batches) - 1
+    # the newest checkpoint with batches after it to replay
+    at, state = next((i, c) for i, c in reversed(checkpoints) if i < len(batches) - 1)
     fusion = state["fusion"]
     assert len(fusion["keyframes"]["kid"]) > 4 * len(fusion["nodes"])  # inner keyframes held
     resumed = OnlineSession.from_checkpoint(json.loads(json.dumps(state)), fast.stations_w)

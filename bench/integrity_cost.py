@@ -1,0 +1,140 @@
+"""What the integrity checks cost, and how it grows with the drive.
+
+- **online**: the per-station range innovation tests of the fixed-lag session
+  (``OnlineConfig.monitor_risk``), per update (add one 1 s batch, then read the summary as
+  ``GET /pose`` does), with and without them, the two sessions interleaved batch by batch in
+  one run on a 10 Hz street-grid drive;
+- **whole drive**: the share of ``solve_session`` spent in the GLR fault tests
+  (``factors.fault_detection``), by drive length.
+
+    python -m bench.integrity_cost [--write]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from typing import Any
+
+import numpy as np
+
+import factors.session as session_module
+from factors import OnlineConfig, OnlineSession, fault_detection, simulate, solve_session
+
+RESULTS = os.path.join(os.path.dirname(__file__), "results")
+ONLINE_S = 1200.0
+WARMUP_BATCHES = 300
+WHOLE_DRIVE_S = (600.0, 1800.0, 3600.0)
+
+
+def _batches(d: Any) -> list[tuple[list, list]]:
+    rows = sorted(d.range_rows)
+    out, j = [], 0
+    for lo in np.arange(0.0, d.times[-1] + 1.0, 1.0):
+        sel = np.flatnonzero((d.times >= lo) & (d.times < lo + 1.0))
+        rng = []
+        while j < len(rows) and rows[j][0] < lo + 1.0:
+            rng.append((*rows[j], None))
+            j += 1
+        out.append(([(float(d.times[i]), *map(float, d.vo_n[i]), None) for i in sel], rng))
+    return out
+
+
+def online() -> dict[str, Any]:
+    """Per-update ms, p50 and p99 after the warm-up, with the tests on and off."""
+    d = simulate.street_grid_drive(ONLINE_S, 7, keyframe_hz=10.0)
+    sessions = {
+        risk: OnlineSession(d.stations_w, OnlineConfig(default_sigma=0.3, monitor_risk=risk))
+        for risk in (None, 1e-5)
+    }
+    ms: dict[Any, list[float]] = {k: [] for k in sessions}
+    for batch in _batches(d):
+        for risk, s in sessions.items():
+            t0 = time.perf_counter()
+            s.add(*batch)
+            s.summary()
+            ms[risk].append(1e3 * (time.perf_counter() - t0))
+    out = {}
+    for risk, v in ms.items():
+        a = np.array(v[WARMUP_BATCHES:])
+        alarms = (sessions[risk].summary().get("integrity") or {}).get("alarm_count")
+        out["on" if risk else "off"] = (np.percentile(a, 50), np.percentile(a, 99), alarms)
+    return out
+
+
+def whole_drive() -> list[tuple[float, int, float, float, int]]:
+    """(drive s, keyframes, solve s, fault tests s, hypotheses) per drive length."""
+    spent: dict[str, Any] = {}
+    original = fault_detection.fusion_fault_tests
+
+    def timed(*args: Any, **kwargs: Any) -> Any:
+        t0 = time.perf_counter()
+        out = original(*args, **kwargs)
+        spent["s"], spent["n"] = time.perf_counter() - t0, len(out)
+        return out
+
+    session_module.fusion_fault_tests = timed  # type: ignore[assignment]
+    rows = []
+    try:
+        for dur in WHOLE_DRIVE_S:
+            d = simulate.street_grid_drive(dur, 1)
+            t0 = time.perf_counter()
+            solve_session(d.times, d.vo_n, d.range_rows, d.stations_w, covariances=False)
+            rows.append((dur, len(d.times), time.perf_counter() - t0, spent["s"], spent["n"]))
+    finally:
+        session_module.fusion_fault_tests = original
+    return rows
+
+
+def report(on_off: dict[str, Any], whole: list[tuple[float, int, float, float, int]]) -> str:
+    (p50_off, p99_off, _), (p50_on, p99_on, alarms) = on_off["off"], on_off["on"]
+    lines = [
+        "# What the integrity checks cost",
+        "",
+        "Produced by `python -m bench.integrity_cost --write`.",
+        "",
+        f"## Fixed-lag session, {ONLINE_S / 60:.0f} min street grid at 10 Hz, 1 s batches "
+        f"(after {WARMUP_BATCHES} batches), interleaved",
+        "",
+        "| range innovation tests | per update p50 ms | p99 ms | alarms |",
+        "|---|---|---|---|",
+        f"| off | {p50_off:.2f} | {p99_off:.2f} | - |",
+        f"| on (risk 1e-5) | {p50_on:.2f} | {p99_on:.2f} | {alarms} |",
+        f"| on / off | {p50_on / p50_off:.2f} | {p99_on / p99_off:.2f} | |",
+        "",
+        "## Whole-drive solve (2 Hz street grid): the GLR fault tests' share",
+        "",
+        "| drive min | keyframes | solve s | fault tests s | share | hypotheses | ms each |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for dur, k, solve_s, glr_s, n in whole:
+        lines.append(
+            f"| {dur / 60:.0f} | {k} | {solve_s:.1f} | {glr_s:.2f} | "
+            f"{100 * glr_s / solve_s:.1f} % | {n} | {1e3 * glr_s / max(n, 1):.1f} |"
+        )
+    lines += [
+        "",
+        "Each hypothesis costs one solve with the solution's sparse factorisation, O(unknowns),",
+        "and the hypotheses grow with the stations heard and the 200 m VO stretches: the fault",
+        "tests grow as drive x hypotheses, faster than the solve.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--write", action="store_true", help="write bench/results/integrity_cost.md"
+    )
+    args = parser.parse_args(argv)
+    text = report(online(), whole_drive())
+    print(text)
+    if args.write:
+        with open(os.path.join(RESULTS, "integrity_cost.md"), "w") as f:
+            f.write(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from factors import OnlineConfig, OnlineSession, protection_levels, simulate, solve_session
+from factors.batching import online_batches
 from factors.fault_injection import bias_station, displace_station, scale_vo
 from factors.plaza import load_plaza, single_link_mask
 
@@ -202,19 +203,6 @@ def plaza_faults(name: str, radius: float) -> list[dict[str, Any]]:
     return out
 
 
-def _online_batches(times: np.ndarray, poses: np.ndarray, rows: list) -> Any:
-    """1 s batches of keyframes and ranges, as a vehicle uploads them."""
-    rows = sorted(rows)
-    j = 0
-    for lo in np.arange(0.0, times[-1] + 1.0, 1.0):
-        sel = np.flatnonzero((times >= lo) & (times < lo + 1.0))
-        out = []
-        while j < len(rows) and rows[j][0] < lo + 1.0:
-            out.append((*rows[j], None))
-            j += 1
-        yield [(float(times[i]), *map(float, poses[i]), None) for i in sel], out
-
-
 def online_run(seed: int, kind: str) -> dict[str, Any]:
     """One fixed-lag session (``OnlineSession``, the service's estimator) on a simulated
     drive of ``ONLINE_DURATION_S``, nominal or with a station fault on the first station first
@@ -235,7 +223,7 @@ def online_run(seed: int, kind: str) -> dict[str, Any]:
             rows = bias_station(rows, sid, 3.0, onset)
     session = OnlineSession(stations, OnlineConfig(default_sigma=0.5))
     alarm_t = None
-    for kfs, rng in _online_batches(d.times, d.vo_n, rows):
+    for kfs, rng in online_batches(d.times, d.vo_n, rows):
         session.add(kfs, rng)
         if kfs and alarm_t is None and session.summary()["current"].get("alarm"):
             alarm_t = kfs[-1][0]

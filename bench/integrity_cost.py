@@ -21,24 +21,13 @@ import numpy as np
 
 import factors.session as session_module
 from factors import OnlineConfig, OnlineSession, fault_detection, simulate, solve_session
+from factors.batching import online_batches
 
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
 ONLINE_S = 1200.0
 WARMUP_BATCHES = 300
+SEGMENT_BATCHES = 300  # the early and late 5 min compared for growth
 WHOLE_DRIVE_S = (600.0, 1800.0, 3600.0)
-
-
-def _batches(d: Any) -> list[tuple[list, list]]:
-    rows = sorted(d.range_rows)
-    out, j = [], 0
-    for lo in np.arange(0.0, d.times[-1] + 1.0, 1.0):
-        sel = np.flatnonzero((d.times >= lo) & (d.times < lo + 1.0))
-        rng = []
-        while j < len(rows) and rows[j][0] < lo + 1.0:
-            rng.append((*rows[j], None))
-            j += 1
-        out.append(([(float(d.times[i]), *map(float, d.vo_n[i]), None) for i in sel], rng))
-    return out
 
 
 def online() -> dict[str, Any]:
@@ -49,7 +38,7 @@ def online() -> dict[str, Any]:
         for risk in (None, 1e-5)
     }
     ms: dict[Any, list[float]] = {k: [] for k in sessions}
-    for batch in _batches(d):
+    for batch in online_batches(d.times, d.vo_n, d.range_rows):
         for risk, s in sessions.items():
             t0 = time.perf_counter()
             s.add(*batch)
@@ -60,6 +49,12 @@ def online() -> dict[str, Any]:
         a = np.array(v[WARMUP_BATCHES:])
         alarms = (sessions[risk].summary().get("integrity") or {}).get("alarm_count")
         out["on" if risk else "off"] = (np.percentile(a, 50), np.percentile(a, 99), alarms)
+    # growth with the drive: the on/off p50 ratio early (after the warm-up) and at the end
+    early = slice(WARMUP_BATCHES, WARMUP_BATCHES + SEGMENT_BATCHES)
+    late = slice(-SEGMENT_BATCHES, None)
+    out["growth"] = tuple(
+        float(np.median(ms[1e-5][seg]) / np.median(ms[None][seg])) for seg in (early, late)
+    )
     return out
 
 
@@ -102,6 +97,10 @@ def report(on_off: dict[str, Any], whole: list[tuple[float, int, float, float, i
         f"| off | {p50_off:.2f} | {p99_off:.2f} | - |",
         f"| on (risk 1e-5) | {p50_on:.2f} | {p99_on:.2f} | {alarms} |",
         f"| on / off | {p50_on / p50_off:.2f} | {p99_on / p99_off:.2f} | |",
+        "",
+        f"On / off p50 over minutes 5-10: {on_off['growth'][0]:.2f}; over the last 5 min: "
+        f"{on_off['growth'][1]:.2f} (the tests' state is O(stations heard), their work per "
+        "update O(its ranges)).",
         "",
         "## Whole-drive solve (2 Hz street grid): the GLR fault tests' share",
         "",

@@ -395,7 +395,7 @@ def solve_session(
         "covariances": covariances,
         "estimate_scale": bool(estimate_scale),
         "scale_prior_sigma": scale_prior_sigma,
-        "linearize": True,  # for the fault tests
+        "linearize": not calibrate_noise,  # for the fault tests (calibration linearises anyway)
     }
     starts = _initial_trajectories(
         initialization, initial_poses_w, alignment.transform, t, p, fuse_args, fuse_kwargs

@@ -17,6 +17,7 @@ from factors import (
     simulate,
     solve_session,
 )
+from factors.batching import online_batches
 from factors.online import feed
 
 
@@ -27,16 +28,7 @@ def grid() -> simulate.StreetGridDrive:
 
 def _batches(drive, batch_s: float = 1.0):
     """1 s batches of keyframes (t, x, y, phi, None) and ranges (t, sid, r, None)."""
-    t = drive.times
-    rows = sorted(drive.range_rows)
-    j = 0
-    for lo in np.arange(0.0, t[-1] + batch_s, batch_s):
-        sel = np.flatnonzero((t >= lo) & (t < lo + batch_s))
-        out = []
-        while j < len(rows) and rows[j][0] < lo + batch_s:
-            out.append((*rows[j], None))
-            j += 1
-        yield [(float(t[i]), *map(float, drive.vo_n[i]), None) for i in sel], out
+    return online_batches(drive.times, drive.vo_n, drive.range_rows, batch_s)
 
 
 def _run(session: OnlineSession, batches) -> dict[float, np.ndarray]:

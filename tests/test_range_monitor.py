@@ -8,6 +8,7 @@ import json
 import numpy as np
 
 from factors import OnlineConfig, OnlineSession, simulate
+from factors.batching import online_batches
 from factors.fault_injection import bias_station
 from factors.range_monitor import WINDOW, RangeMonitor
 
@@ -70,18 +71,6 @@ def test_state_round_trip_continues_identically() -> None:
     assert a.summary() == b.summary()
 
 
-def _batches(times, vo, rows):
-    rows = sorted(rows)
-    j = 0
-    for lo in np.arange(0.0, times[-1] + 1.0, 1.0):
-        sel = np.flatnonzero((times >= lo) & (times < lo + 1.0))
-        out = []
-        while j < len(rows) and rows[j][0] < lo + 1.0:
-            out.append((*rows[j], None))
-            j += 1
-        yield [(float(times[i]), *map(float, vo[i]), None) for i in sel], out
-
-
 def test_an_nlos_station_after_resolution_raises_the_sessions_alarm() -> None:
     """A 300 s heavy-tailed grid drive: nominal, the current pose carries no alarm; with the
     ranges of the first station heard after 150 s 3 m long from its first range, the session
@@ -99,7 +88,7 @@ def test_an_nlos_station_after_resolution_raises_the_sessions_alarm() -> None:
     ):
         session = OnlineSession(d.stations_w, OnlineConfig(default_sigma=0.5))
         alarm_t = None
-        for kfs, rng in _batches(d.times, d.vo_n, rows):
+        for kfs, rng in online_batches(d.times, d.vo_n, rows):
             session.add(kfs, rng)
             if kfs and alarm_t is None and session.summary()["current"]["alarm"]:
                 alarm_t = kfs[-1][0]

@@ -28,12 +28,14 @@ class WhitenedSystem:
             ``starts[i]:starts[i + 1]``).
         solve: ``x -> N^-1 x`` for the information matrix ``N = A^T A`` (x: (unknowns,) or
             (unknowns, n)).
+        logdet: ``log det N`` (NaN when not computed).
     """
 
     a: sparse.csr_matrix
     b: np.ndarray
     starts: np.ndarray
     solve: Solver
+    logdet: float = float("nan")
 
     @property
     def unknowns(self) -> int:
@@ -60,14 +62,14 @@ def whitened_system(
     a = sparse.csr_matrix((x[~rhs], (rows[~rhs], cols[~rhs])), shape=(int(starts[-1]), n_col))
     b = np.zeros(int(starts[-1]))
     b[rows[rhs]] = x[rhs]
-    solve = spd_solver(sparse.csc_matrix(a.T @ a))
-    return None if solve is None else WhitenedSystem(a, b, starts, solve)
+    factor = spd_factor(sparse.csc_matrix(a.T @ a))
+    return None if factor is None else WhitenedSystem(a, b, starts, *factor)
 
 
-def spd_solver(n: sparse.csc_matrix) -> Solver | None:
-    """A solver for the symmetric positive definite ``n``: sparse LU without pivoting, the
-    dense columns (the bias and scale, tied to every range) eliminated last so that the chain
-    of poses keeps its band; None when ``n`` is singular."""
+def spd_factor(n: sparse.csc_matrix) -> tuple[Solver, float] | None:
+    """``(solver, log det n)`` of the symmetric positive definite ``n``: sparse LU without
+    pivoting, the dense columns (the bias and scale, tied to every range) eliminated last so
+    that the chain of poses keeps its band; None when ``n`` is singular."""
     size = n.shape[0]
     dense = np.flatnonzero(np.diff(n.indptr) > max(64, size // 50))
     perm = np.concatenate([np.setdiff1d(np.arange(size), dense), dense])
@@ -83,4 +85,5 @@ def spd_solver(n: sparse.csc_matrix) -> Solver | None:
     def solve(rhs: np.ndarray) -> np.ndarray:
         return lu.solve(rhs[perm])[inverse]
 
-    return solve
+    # no pivoting: L has a unit diagonal and det n = prod diag(U)
+    return solve, float(np.sum(np.log(np.abs(lu.U.diagonal()))))

@@ -15,9 +15,10 @@ Jacobians are the reweighted ones (GTSAM's linearisation), which makes the range
 robust (Huber) scale estimate of a heavy-tailed radio; gross outliers (:func:`gross_outliers`)
 are left out of the range group altogether. A group whose redundancy is below
 ``MIN_REDUNDANCY`` cannot tell its noise from the other group's: its variances stay as given
-("not_observable"). The given level counts as ``PRIOR_DOF`` degrees of freedom of evidence:
-the total factor is ``F = (F sum |e_i|^2 / r_g)^(r_g / (r_g + PRIOR_DOF))`` at convergence (a
-log-normal prior on ``F``), so that a few residuals, or a fault among few, cannot move it far. The
+("not_observable"). A level the caller stated counts as ``PRIOR_DOF`` degrees of freedom of
+evidence, one the library assumes ``MODEL_PRIOR_DOF``: the total factor is
+``F = (F sum |e_i|^2 / r_g)^(r_g / (r_g + nu))`` at convergence (a log-normal prior on ``F``
+worth ``nu``), so that a few residuals, or a fault among few, cannot move a stated level far. The
 1-sigma of a factor is ``f sqrt(2 / r_g)`` (a chi-square variance).
 """
 
@@ -37,6 +38,9 @@ MIN_REDUNDANCY = 10.0  # a group's redundancy below which its noise level is not
 #: The given noise level counts as this many degrees of freedom of evidence: a short drive
 #: keeps close to what it was given, a long one follows its residuals.
 PRIOR_DOF = 30.0
+#: What a level the library assumes (no sigma stated by the caller) is worth: a guess, which
+#: the residuals overrule as soon as they are observable (wheel odometry is ~10x the VO model).
+MODEL_PRIOR_DOF = 2.0
 FACTOR_BOUNDS = (0.01, 100.0)  # a variance factor is kept within these (per solve and in total)
 _CHUNK = 256  # Jacobian rows solved at once for the leverages
 GROSS_OUTLIER_RISK = 1e-3  # see gross_outliers
@@ -170,32 +174,61 @@ class NoiseEstimate:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
-def _posterior(total: float, c: VarianceComponent) -> float:
+def restricted_log_likelihood(
+    system: WhitenedSystem,
+    error: float,
+    rows: Mapping[str, int],
+    factors: Mapping[str, float],
+    prior_dof: Mapping[str, float],
+) -> float:
+    """The restricted (REML) log-likelihood of a solution at the variance factors it was
+    computed at, up to a constant, with the log-normal prior of the calibration on each factor:
+
+        l = -1/2 (sum_g n_g log F_g + 2 E + log det N) - sum_g nu_g / 4 (log F_g)^2,
+
+    ``n_g`` the rows of group ``g`` (``rows``), ``F_g`` its total factor on the given variances
+    (``factors``), ``nu_g`` what the given level is worth (``prior_dof``), ``E`` the graph's
+    (robust) error at the solution and ``N`` the information matrix of ``system``.
+
+    It compares fixed points of the iteration started from different levels. Where the VO is
+    far too tight for the data the ranges only place the trajectory, the VO's redundancy
+    vanishes and its level cannot move: the iteration is stuck there, and the likelihood
+    tells that point from the level the data support."""
+    logs = {g: math.log(factors[g]) for g in rows}
+    fit = sum(n * logs[g] for g, n in rows.items()) + 2.0 * error + system.logdet
+    return float(-0.5 * fit - sum(prior_dof[g] / 4.0 * v * v for g, v in logs.items()))
+
+
+def _posterior(total: float, c: VarianceComponent, prior_dof: float) -> float:
     """The total variance factor after one solve at ``total``: the residuals' estimate
     ``total sum |e_i|^2 / r_g`` (worth ``r_g`` degrees of freedom) and the given level 1 (worth
-    ``PRIOR_DOF``) averaged in log by their weights (a log-normal prior: a level too high and
+    ``prior_dof``) averaged in log by their weights (a log-normal prior: a level too high and
     one too low by the same ratio are pulled back alike)."""
     if c.status != "calibrated":
         return total
     data = max(total * c.omega / c.redundancy, FACTOR_BOUNDS[0])
-    w = c.redundancy / (c.redundancy + PRIOR_DOF)
+    w = c.redundancy / (c.redundancy + prior_dof)
     return float(np.clip(data**w, *FACTOR_BOUNDS))
 
 
 class Calibration:
     """The running product of the variance factors over the iterations of a solve."""
 
-    def __init__(self) -> None:
+    def __init__(self, vo_factor: float = 1.0, vo_prior_dof: float = PRIOR_DOF) -> None:
+        """``vo_factor``: the VO variance factor the first solve uses (a start point);
+        ``vo_prior_dof``: what the given VO level is worth (``PRIOR_DOF`` when the caller
+        stated it, ``MODEL_PRIOR_DOF`` for the library's model)."""
         self.range_factor = 1.0
-        self.vo_factor = 1.0
+        self.vo_factor = vo_factor
+        self.prior_dof = {"ranges": PRIOR_DOF, "odometry": vo_prior_dof}
         self.iterations = 0
 
     def update(self, comps: dict[str, VarianceComponent], tolerance: float) -> bool:
         """Fold one solve's components in (with the prior on the total factors); True when both
         settled within ``tolerance``."""
         self.iterations += 1
-        new_r = _posterior(self.range_factor, comps["ranges"])
-        new_v = _posterior(self.vo_factor, comps["odometry"])
+        new_r = _posterior(self.range_factor, comps["ranges"], self.prior_dof["ranges"])
+        new_v = _posterior(self.vo_factor, comps["odometry"], self.prior_dof["odometry"])
         settled = abs(new_r / self.range_factor - 1.0) <= tolerance
         settled &= abs(new_v / self.vo_factor - 1.0) <= tolerance
         self.range_factor, self.vo_factor = new_r, new_v

@@ -33,7 +33,6 @@ from numpy.typing import ArrayLike
 from factors.alignment import FrameTransform
 from factors.bounds import covariance_problem, keyframe_problem, range_problem, station_problem
 from factors.fixed_lag import DEFAULT_LAG_S, FixedLagConfig, FixedLagFusion
-from factors.fusion import odometry_sigmas, relative_motions
 from factors.integrity import protection_levels
 from factors.jsonsafe import jsonable
 from factors.range_monitor import DEFAULT_RISK
@@ -44,6 +43,7 @@ MAX_GAP_S = 2.0  # ranges inside a longer keyframe gap are not used
 RESOLVE_GROWTH = 2.0  # unresolved: re-solve when the range count doubles
 STATION_RETRY_GROWTH = 2.0  # ... or an unlocated station's ranges double
 MIN_NEW_RANGES = 8  # ... and grow by at least this many (an anchor needs motion)
+WINDOW_CLOSED_S = 5.0  # ... or its contact window closed (no range for this long) untried
 CHECKPOINT_VERSION = 1
 MAX_TIME_JUMP_S = 86400.0  # a keyframe or range further than this from the session's span
 DEFAULT_NODE_INTERVAL_S = 0.5  # a pose variable every 0.5 s: 1/5 of them at 10 Hz keyframes
@@ -158,6 +158,7 @@ class OnlineSession:
         self.result: SessionResult | None = None
         self.solved_at_ranges = 0
         self._tried: dict[str, int] = {}
+        self._station_last_t: dict[str, float] = {}  # newest range per station, s (unresolved)
         self._anchor_cache = AnchorCache()
         self._needs_solve = False
         # resolved phase
@@ -200,6 +201,7 @@ class OnlineSession:
         rows = [self._row(r) for r in sorted(ranges, key=_range_key)]
         for r in rows:
             self.range_counts[r[1]] = self.range_counts.get(r[1], 0) + 1
+            self._station_last_t[r[1]] = max(float(r[0]), self._station_last_t.get(r[1], -np.inf))
             if r[1] in self.stations and (self.last_range_t is None or r[0] > self.last_range_t):
                 self.last_range_t = float(r[0])
         self._count_anchors(rows)
@@ -287,24 +289,26 @@ class OnlineSession:
         return in_order
 
     def _new_station_worth_trying(self, new_rows: list[tuple[Any, ...]]) -> bool:
-        """True when a station not yet located has gained enough ranges since the last try."""
+        """True when a station not yet located has gained enough ranges since the last try, or
+        its contact window has closed (no range for ``WINDOW_CLOSED_S``) with ranges it was
+        not tried on: the whole window is then in (one extra solve per window at most)."""
         anchors = self.result.anchors if self.result is not None else {}
         located = {str(sid) for sid, a in anchors.items() if a.status == "ok"}
         for sid in {r[1] for r in new_rows} - located:
             have, tried = self.range_counts.get(sid, 0), self._tried.get(sid, 0)
             if have >= max(STATION_RETRY_GROWTH * tried, tried + MIN_NEW_RANGES):
                 return True
+        newest = self.span[1] if self.span is not None else -np.inf
+        for sid, last in self._station_last_t.items():
+            untried = self.range_counts.get(sid, 0) > self._tried.get(sid, 0)
+            if untried and sid not in located and last < newest - WINDOW_CLOSED_S:
+                return True
         return False
 
     def motion_sigmas(self) -> np.ndarray:
-        """(K-1, 3) VO sigmas of the held keyframes: the client's where given, else the model."""
-        motions = relative_motions(self.poses)
-        if not len(motions):
-            return np.empty((0, 3))
-        given = self.sigmas[1:]
-        return np.where(
-            np.isfinite(given), given, odometry_sigmas(motions, self.config.vo_fraction)
-        )
+        """(K-1, 3) VO sigmas of the held keyframes as the client gave them (NaN: not given;
+        ``solve_session`` then uses the model of ``vo_fraction``)."""
+        return self.sigmas[1:] if len(self.poses) > 1 else np.empty((0, 3))
 
     def _solve(self) -> None:
         self._needs_solve = False
@@ -324,6 +328,7 @@ class OnlineSession:
             calibrate_noise=self.config.calibrate_noise,
             robust=self.config.robust,
             odometry_sigmas_n=self.motion_sigmas(),
+            vo_fraction=self.config.vo_fraction,
             covariances=self.config.solver == "batch",
             time_tolerance=TIME_TOLERANCE_S,
             max_gap=MAX_GAP_S,

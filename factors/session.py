@@ -35,13 +35,29 @@ from factors.fusion import (
     relative_motions,
 )
 from factors.integrity import IntegrityReport, check_integrity
-from factors.noise_calibration import Calibration, NoiseEstimate
+from factors.noise_calibration import (
+    MODEL_PRIOR_DOF,
+    PRIOR_DOF,
+    Calibration,
+    NoiseEstimate,
+    restricted_log_likelihood,
+)
 
 SessionStatus = Literal["resolved", "ambiguous", "no_fix"]
 Initialization = Literal["auto", "coarse", "chained"]
 SCALE_SIGNIFICANCE = 3.0  # estimate_scale="auto": a scale error is kept beyond this many sigmas
-CALIBRATION_ITERATIONS = 5  # solves at most, to settle the noise levels
+CALIBRATION_ITERATIONS = 8  # solves at most per start, to settle the noise levels
 CALIBRATION_TOLERANCE = 0.05  # variance factors this close to 1 have settled
+#: VO sigma multipliers the calibration starts from, in turn, while the likelihood rises
+VO_STARTS = (1.0, 10.0, 100.0)
+#: LM iterations of an anchor search: a weakly observed bias is a long ridge along the range
+#: (148 iterations on one 120 s drive of the integrity tests)
+ANCHOR_ITERATIONS = 300
+#: metres: the prior on an anchor's range bias (a radio errs additively by a few metres at
+#: most). Without one a near-straight window can never separate the bias from the range and
+#: the paper's two-station drive leaves its second station unplaced; with it, 0 misleading
+#: answers in 4,000 near-straight windows with biases of 0.5-3 m.
+ANCHOR_BIAS_PRIOR_SIGMA = 2.0
 CHAIN_AFTER_S = 60.0  # auto initialisation: drives longer than this also start from a chain
 
 DEFAULT_SIGMA_RANGE = 0.5  # metres, when neither the call nor the rows give one
@@ -174,13 +190,23 @@ def _locate_station(
     motion_sigmas: np.ndarray,
     joint: bool,
     robust: bool,
+    bias: bool = False,
 ) -> tuple[str, np.ndarray, np.ndarray]:
-    """Locate one station in N: ``(status, position (2,), covariance (2, 2))``."""
+    """Locate one station in N: ``(status, position (2,), covariance (2, 2))``.
+
+    With ``bias`` the window's range bias is estimated, with a zero-mean prior of
+    ``ANCHOR_BIAS_PRIOR_SIGMA``; its uncertainty stays in the covariance and in the mirror
+    test, so a biased radio does not yield a confident anchor about the bias away from the
+    station (bench/results/anchor_integrity.md)."""
     kwargs: dict[str, Any] = {}
     if joint:
         lo, hi = int(keyframes.min()), int(keyframes.max())
         kwargs["odometry"] = (motions[lo:hi], motion_sigmas[lo:hi], keyframes - lo)
-    est = estimate_anchor(positions, ranges, sigmas, robust="huber" if robust else None, **kwargs)
+    est = estimate_anchor(
+        positions, ranges, sigmas, robust="huber" if robust else None, estimate_bias=bias,
+        bias_prior_sigma=ANCHOR_BIAS_PRIOR_SIGMA if bias else None,
+        max_iterations=ANCHOR_ITERATIONS, **kwargs,
+    )  # fmt: skip
     if est.status != "ok" or not est.converged:
         return est.status if est.status != "ok" else "not_converged", _nan(2), _nan(2, 2)
     return "ok", np.asarray(est.position, dtype=float), np.asarray(est.covariance, dtype=float)
@@ -225,6 +251,7 @@ def _anchor_key(
     motion_sigmas: np.ndarray,
     joint: bool,
     robust: bool,
+    bias: bool = False,
 ) -> tuple[Any, ...]:
     """Exact identity of an anchor's inputs (array bytes and shapes)."""
 
@@ -232,7 +259,7 @@ def _anchor_key(
         a = np.ascontiguousarray(a)
         return (a.dtype.str, a.shape, a.tobytes())
 
-    key: tuple[Any, ...] = (joint, robust, exact(positions), exact(ranges), exact(sigmas))
+    key: tuple[Any, ...] = (joint, robust, bias, exact(positions), exact(ranges), exact(sigmas))
     if joint:
         lo, hi = int(keyframes.min()), int(keyframes.max())
         key += (exact(keyframes - lo), exact(motions[lo:hi]), exact(motion_sigmas[lo:hi]))
@@ -294,7 +321,8 @@ def solve_session(
         robust: Huber kernel on the ranges in the anchor search and the fusion.
         sigma_fraction: range noise proportional to the range (the paper's 0.5 % is 0.005).
         vo_fraction: VO translation noise as a fraction of the distance (paper: 1 %), used
-            unless ``odometry_sigmas_n`` (K-1, 3) gives the per-motion sigmas.
+            unless ``odometry_sigmas_n`` (K-1, 3) gives the per-motion sigmas (NaN where the
+            model's are wanted).
         bias: ``shared``, ``per_station`` or ``none``; overrides ``estimate_bias``.
         bias_prior_sigma: zero-mean prior on each bias, metres (bounds a weakly observed bias).
         estimate_scale: estimate a range scale error shared by the radio in the fusion (a range
@@ -339,13 +367,10 @@ def solve_session(
     rejected = tuple(sorted(list(association.rejected) + unknown))
     sig = range_sigmas(association, sigma_range, sigma_fraction)
     motions = relative_motions(p)
-    if odometry_sigmas_n is not None:
-        motion_sigmas = np.asarray(odometry_sigmas_n, dtype=float).reshape(-1, 3)
-        if motion_sigmas.shape != (k_count - 1, 3) or not np.all(motion_sigmas > 0.0):
-            raise ValueError(f"odometry_sigmas_n must be ({k_count - 1}, 3) positive sigmas")
-    else:
-        motion_sigmas = odometry_sigmas(motions, vo_fraction)
+    motion_sigmas, vo_stated = _motion_sigmas(motions, odometry_sigmas_n, vo_fraction)
     positions = association.positions(p)
+    mode: BiasMode = bias if bias is not None else ("shared" if estimate_bias else "none")
+    anchor_bias = mode != "none"
     anchors: dict[Hashable, AnchorSummary] = {}
     station_of = association.station_ids
     for sid in dict.fromkeys(station_of):
@@ -360,6 +385,7 @@ def solve_session(
             motion_sigmas,
             joint_anchors,
             robust,
+            anchor_bias,
         )
         tm = association.times[m]
         anchors[sid] = AnchorSummary(sid, status, pos, cov, int(m.sum()), tm.min(), tm.max())
@@ -386,7 +412,6 @@ def solve_session(
             alignment=alignment,
             rejected=rejected,
         )
-    mode: BiasMode = bias if bias is not None else ("shared" if estimate_bias else "none")
     fuse_args = (motions, motion_sigmas, association, stations_w, sig)
     fuse_kwargs: dict[str, Any] = {
         "bias": mode,
@@ -412,7 +437,8 @@ def solve_session(
         )
     noise = None
     if calibrate_noise:
-        fusion, noise = _calibrated(fusion, fuse_args, fuse_kwargs)
+        vo_prior = PRIOR_DOF if vo_stated else MODEL_PRIOR_DOF
+        fusion, noise = _calibrated(fusion, fuse_args, fuse_kwargs, vo_prior)
     transform = alignment.transform
     faults = fusion_fault_tests(
         fusion, motions, association, stations_w, huber_k=HUBER_K if robust else None,
@@ -454,27 +480,89 @@ def solve_session(
     )
 
 
+def _motion_sigmas(
+    motions: np.ndarray, given: ArrayLike | None, vo_fraction: float
+) -> tuple[np.ndarray, bool]:
+    """(K-1, 3) VO sigmas: the caller's where finite, else the model's (``vo_fraction``); and
+    whether the caller stated every one (which makes them worth ``PRIOR_DOF`` to the noise
+    calibration, against ``MODEL_PRIOR_DOF`` for the model)."""
+    model = odometry_sigmas(motions, vo_fraction)
+    if given is None:
+        return model, False
+    sig = np.asarray(given, dtype=float)
+    if sig.shape != model.shape or np.any(sig[np.isfinite(sig)] <= 0.0):
+        raise ValueError(
+            f"odometry_sigmas_n must be ({len(model)}, 3) positive sigmas (NaN: the model's)"
+        )
+    stated = np.isfinite(sig)
+    return np.where(stated, sig, model), bool(stated.all())
+
+
 def _calibrated(
-    fusion: FusionResult, fuse_args: tuple[Any, ...], fuse_kwargs: Mapping[str, Any]
+    fusion: FusionResult,
+    fuse_args: tuple[Any, ...],
+    fuse_kwargs: Mapping[str, Any],
+    vo_prior_dof: float,
 ) -> tuple[FusionResult, NoiseEstimate | None]:
-    """Iterated VCE (:mod:`factors.noise_calibration`): solve again from the last solution with
-    the range and VO sigmas scaled by the factors found, until they settle."""
+    """Iterated VCE (:mod:`factors.noise_calibration`) from the given levels, then from the VO
+    sigmas ``VO_STARTS`` times looser while that raises the restricted likelihood: VO far too
+    tight for the data is a fixed point the iteration cannot leave (its redundancy vanishes;
+    the library's VO model on wheel odometry is ~10x too tight). A looser start whose VO level
+    falls back towards a level already calibrated is abandoned (the same fixed point)."""
+    best: tuple[FusionResult, NoiseEstimate | None, float] | None = None
+    for start in VO_STARTS:
+        found = None if best is None else best[1]
+        calibrated = found is not None and found.vo_status == "calibrated"
+        floor = found.vo_sigma_scale * start if found is not None and calibrated else None
+        fit, noise, score = _calibrated_from(
+            fusion, fuse_args, fuse_kwargs, start, vo_prior_dof, floor
+        )
+        if best is not None and not score > best[2]:
+            break
+        best = (fit, noise, score)
+        if noise is None:
+            break
+    assert best is not None
+    return best[0], best[1]
+
+
+def _calibrated_from(
+    fusion: FusionResult,
+    fuse_args: tuple[Any, ...],
+    fuse_kwargs: Mapping[str, Any],
+    vo_start: float,
+    vo_prior_dof: float,
+    abandon_below: float | None = None,
+) -> tuple[FusionResult, NoiseEstimate | None, float]:
+    """Iterated VCE from the VO sigmas times ``vo_start``: solve again from the last solution
+    with the range and VO sigmas scaled by the factors found, until they settle; the solution,
+    its levels and its :func:`restricted_log_likelihood` (-inf without the levels, or when the
+    VO variance factor falls below ``abandon_below``)."""
     motions, motion_sigmas, association, stations_w, sigmas = fuse_args
-    calibration = Calibration()
-    fit, comps = fusion, None
+    calibration = Calibration(vo_factor=vo_start**2, vo_prior_dof=vo_prior_dof)
+    fit = fusion
     for _ in range(CALIBRATION_ITERATIONS):
         rs, vs = np.sqrt(calibration.range_factor), np.sqrt(calibration.vo_factor)
         fit = fuse(
             fit.poses, motions, motion_sigmas * vs, association, stations_w, sigmas * rs,
             **{**fuse_kwargs, "components": True, "initial_bias": _first_bias(fit)},
         )  # fmt: skip
-        if fit.components is None:  # the covariance is not available: nothing to estimate
-            return fit, None
+        if fit.components is None or fit.system is None:  # no covariance: nothing to estimate
+            return fit, None, -np.inf
         comps = fit.components
         settled = calibration.update(comps, CALIBRATION_TOLERANCE)
+        if abandon_below is not None and calibration.vo_factor < abandon_below:
+            return fit, None, -np.inf
         if settled or calibration.iterations == CALIBRATION_ITERATIONS:
             # the levels reported are those this solution was computed at
-            return fit, calibration.estimate(comps, sigmas * rs, (rs, vs), settled)
+            score = restricted_log_likelihood(
+                fit.system,
+                fit.error,
+                {"ranges": len(sigmas), "odometry": motion_sigmas.size},
+                {"ranges": rs**2, "odometry": vs**2},
+                calibration.prior_dof,
+            )
+            return fit, calibration.estimate(comps, sigmas * rs, (rs, vs), settled), score
     raise AssertionError("unreachable: the loop returns on its last iteration")
 
 

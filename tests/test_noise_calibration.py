@@ -8,9 +8,14 @@ import gtsam
 import numpy as np
 import pytest
 
-from factors import simulate, solve_session
+from factors import protection_levels, simulate, solve_session
 from factors.fusion import odometry_factors, pose_key
-from factors.noise_calibration import huber_consistency, variance_components
+from factors.linear_system import whitened_system
+from factors.noise_calibration import (
+    huber_consistency,
+    restricted_log_likelihood,
+    variance_components,
+)
 
 
 @pytest.fixture(scope="module")
@@ -19,10 +24,10 @@ def grid():
     return simulate.street_grid_drive(600.0, 5, sigma=0.5)
 
 
-def _chain(n: int = 12):
+def _chain(n: int = 12, odometry_variance: float = 1.0):
     rng = np.random.default_rng(0)
     steps = np.tile([1.0, 0.0, 0.05], (n, 1)) + rng.normal(0, 0.02, (n, 3))
-    graph = odometry_factors(steps, np.full((n, 3), 0.05))
+    graph = odometry_factors(steps, np.full((n, 3), 0.05 * np.sqrt(odometry_variance)))
     noise = gtsam.noiseModel.Isotropic.Sigma(3, 0.3)
     for k in range(0, n + 1, 3):  # pose fixes on every third pose
         fix = gtsam.Pose2(*rng.normal([k, 0.0, 0.05 * k], 0.3))
@@ -86,3 +91,55 @@ def test_scale_is_kept_only_where_the_data_show_one() -> None:
     plain = simulate.two_station_drive(4)
     res = solve_session(plain.times, plain.vo_n, plain.range_rows, plain.stations_w)
     assert res.scale == 0.0 and np.isnan(res.scale_sigma)  # solved again without it
+
+
+def _consistent_chain(n: int, odometry_variance: float):
+    """A straight chain whose odometry (sigma 0.05) and pose fixes (sigma 0.3, every third
+    pose) are drawn at their stated noise, the odometry's variance stated ``x odometry_variance``;
+    solved by LM."""
+    rng = np.random.default_rng(3)
+    steps = np.tile([1.0, 0.0, 0.0], (n, 1)) + rng.normal(0, 0.05, (n, 3))
+    graph = odometry_factors(steps, np.full((n, 3), 0.05 * np.sqrt(odometry_variance)))
+    noise = gtsam.noiseModel.Isotropic.Sigma(3, 0.3)
+    values = gtsam.Values()
+    for k in range(n + 1):
+        values.insert(pose_key(k), gtsam.Pose2(k, 0.0, 0.0))
+        if k % 3 == 0:
+            fix = gtsam.Pose2(*(np.array([k, 0.0, 0.0]) + rng.normal(0, 0.3, 3)))
+            graph.add(gtsam.PriorFactorPose2(pose_key(k), fix, noise))
+    return graph, gtsam.LevenbergMarquardtOptimizer(graph, values).optimize(), n
+
+
+def test_restricted_likelihood_peaks_where_the_variance_factor_is_one() -> None:
+    """Without a prior, the maximum of the restricted log-likelihood over the odometry's level
+    is where its VCE factor is 1 (VCE is REML's fixed-point iteration)."""
+    scores, factors = [], []
+    levels = np.exp(np.linspace(np.log(0.1), np.log(10.0), 81))  # odometry variance x
+    for level in levels:
+        graph, values, n = _consistent_chain(150, level)
+        system = whitened_system(graph, values)
+        assert system is not None
+        odometry, fixes = range(n), range(n, graph.size())
+        rows = {"odometry": 3 * n, "fixes": 3 * len(fixes)}
+        scores.append(restricted_log_likelihood(
+            system, graph.error(values), rows, {"odometry": level, "fixes": 1.0},
+            {"odometry": 0.0, "fixes": 0.0},
+        ))  # fmt: skip
+        comps = variance_components(system, None, {"odometry": odometry, "fixes": fixes})
+        assert comps is not None
+        factors.append(comps["odometry"].omega / comps["odometry"].redundancy)
+    best = int(np.argmax(scores))
+    assert 0 < best < len(levels) - 1  # an interior maximum
+    assert factors[best] == pytest.approx(1.0, abs=0.1)
+    assert np.all(np.diff(factors) < 0.0)  # looser odometry: a smaller factor
+
+
+def test_vo_ten_times_worse_than_the_model_is_found_with_nothing_given() -> None:
+    """The VO drifts 10x the library's model and nothing is stated: the calibration starts again
+    from looser levels, finds ~10x and the protection levels (1e-5) bound every pose."""
+    d = simulate.street_grid_drive(300.0, 7, sigma=0.3, vo_fraction=0.1, heading_sigma_per_m=1e-2)
+    res = solve_session(d.times, d.vo_n, d.range_rows, d.stations_w)
+    assert res.status == "resolved" and res.noise is not None
+    assert res.noise.vo_status == "calibrated" and 6.0 < res.noise.vo_sigma_scale < 15.0
+    err = np.hypot(*(res.world_poses[:, :2] - d.truth_w[:, :2]).T)
+    assert np.all(err <= protection_levels(res.world_covariances, 1e-5))

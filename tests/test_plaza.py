@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from factors import solve_session
+from factors import protection_levels, solve_session
 from factors.plaza import ate, load_plaza, range_bias, range_error_model, single_link_mask
 
 
@@ -60,3 +60,18 @@ def test_slice_of_plaza1_single_link(plaza1) -> None:
     )
     assert result.status == "resolved"
     assert ate(result.world_poses, d.gt_xy) < 1.5
+
+
+def test_plaza2_with_nothing_given_is_calibrated_and_bounded() -> None:
+    """Plaza2 single-link at R = 20 m with no sigma at all (the library's VO model is ~10x too
+    tight for this wheel odometry, a fixed point the VCE cannot leave from there): the looser
+    start is taken, the VO level found is ~10x, ATE within 1.15x of the tuned 0.38 m
+    (bench/results/plaza.md), and no pose outside its protection level at 1e-7."""
+    d = load_plaza("Plaza2")
+    res = solve_session(d.times, d.dead_reckoning(), d.range_rows(single_link_mask(d, 20.0)),
+                        d.beacons)  # fmt: skip
+    assert res.status == "resolved" and res.noise is not None
+    assert res.noise.vo_status == "calibrated" and 5.0 < res.noise.vo_sigma_scale < 20.0
+    assert ate(res.world_poses, d.gt_xy) < 1.15 * 0.38
+    err = np.hypot(*(res.world_poses[:, :2] - d.gt_xy).T)
+    assert np.all(err <= protection_levels(res.world_covariances, 1e-7))

@@ -483,18 +483,19 @@ def solve_session(
 def _motion_sigmas(
     motions: np.ndarray, given: ArrayLike | None, vo_fraction: float
 ) -> tuple[np.ndarray, bool]:
-    """(K-1, 3) VO sigmas: the caller's where finite, else the model's (``vo_fraction``); and
+    """(K-1, 3) VO sigmas: the caller's where not NaN, else the model's (``vo_fraction``); and
     whether the caller stated every one (which makes them worth ``PRIOR_DOF`` to the noise
     calibration, against ``MODEL_PRIOR_DOF`` for the model)."""
     model = odometry_sigmas(motions, vo_fraction)
     if given is None:
         return model, False
     sig = np.asarray(given, dtype=float)
-    if sig.shape != model.shape or np.any(sig[np.isfinite(sig)] <= 0.0):
+    sig = sig.reshape(model.shape) if sig.size == model.size else sig
+    stated = ~np.isnan(sig)
+    if sig.shape != model.shape or not np.all(np.isfinite(sig[stated]) & (sig[stated] > 0.0)):
         raise ValueError(
             f"odometry_sigmas_n must be ({len(model)}, 3) positive sigmas (NaN: the model's)"
         )
-    stated = np.isfinite(sig)
     return np.where(stated, sig, model), bool(stated.all())
 
 

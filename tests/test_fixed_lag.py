@@ -218,3 +218,18 @@ def test_whole_drive_solve_starts_from_the_chain() -> None:
     assert np.sqrt(np.mean(err_c**2)) <= 1.2 * np.sqrt(np.mean(err_t**2))
     with pytest.raises(ValueError, match="initialization"):
         solve_session(d.times, d.vo_n, rows, d.stations_w, initialization="nope")  # type: ignore[arg-type]
+
+
+def test_a_station_is_tried_again_when_its_contact_window_closes() -> None:
+    """The paper's two-station drive in 5 s batches: station B is first tried on part of its
+    window (not enough to place it with the range bias free), and its window ends before its
+    ranges double; its closing (no range for WINDOW_CLOSED_S) brings the whole window in."""
+    drive = simulate.two_station_drive(2)
+    session = OnlineSession(drive.stations_w, config=OnlineConfig())
+    seen_b = []
+    for keyframes, ranges in online_batches(drive.times, drive.vo_n, drive.range_rows, 5.0):
+        session.add(keyframes, ranges)
+        if session.result is not None and "B" in session.result.anchors:
+            seen_b.append(session.result.anchors["B"].status)
+    assert seen_b and seen_b[0] != "ok"  # B's partial window: not placed
+    assert session.status == "resolved"

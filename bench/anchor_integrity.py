@@ -39,6 +39,7 @@ from scipy import stats  # noqa: E402
 from factors import AnchorEstimate, estimate_anchor  # noqa: E402
 from factors import simulate as sim  # noqa: E402
 from factors.anchor import mirror_threshold  # noqa: E402
+from factors.session import ANCHOR_BIAS_PRIOR_SIGMA  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 ELLIPSE = 0.999  # the ellipse a true station must lie in
@@ -65,6 +66,7 @@ class Family:
         sigma_scale: the true range noise over the stated ``sigma_m`` (1: stated correctly).
         joint: solve in joint mode (the VO motions and their sigmas as odometry; needs
             ``vo_fraction > 0``) instead of with the positions held.
+        bias_prior_sigma: zero-mean prior on the bias, metres (None: none), passed on.
     """
 
     length_m: tuple[float, float] = (10.0, 60.0)
@@ -79,6 +81,7 @@ class Family:
     vo_fraction: float = 0.0
     sigma_scale: float = 1.0
     joint: bool = False
+    bias_prior_sigma: float | None = None
 
 
 NEAR_STRAIGHT = Family()
@@ -150,6 +153,7 @@ def _solve(drive: Drive, family: Family, ambiguity_chi2: float | None) -> Anchor
         drive.sigma,
         robust="huber",
         estimate_bias=family.estimate_bias,
+        bias_prior_sigma=family.bias_prior_sigma,
         odometry=drive.odometry if family.joint else None,
         ambiguity_chi2=ambiguity_chi2,
     )
@@ -273,6 +277,12 @@ def _predicted(threshold: float, d2: float, robust: str | None) -> float:
 ROWS: dict[str, Family] = {
     "bias estimated (the headline family)": NEAR_STRAIGHT,
     "bias estimated, radio without bias": replace(NEAR_STRAIGHT, bias_share=0.0),
+    "session's call: bias estimated, 2 m prior": replace(
+        NEAR_STRAIGHT, bias_prior_sigma=ANCHOR_BIAS_PRIOR_SIGMA
+    ),
+    "session's call, radio without bias": replace(
+        NEAR_STRAIGHT, bias_share=0.0, bias_prior_sigma=ANCHOR_BIAS_PRIOR_SIGMA
+    ),
     "bias not estimated, radio without bias": replace(
         NEAR_STRAIGHT, bias_share=0.0, estimate_bias=False
     ),
@@ -316,7 +326,10 @@ FINDINGS = """\
   mirror is rarely rejected: such windows now answer `not_observable`, which is the truth of
   it (the rows "bias estimated"). A caller that states no bias (`estimate_bias=False`) while
   the radio has one still gets misleading answers (the row "half the radios biased"): the
-  window holds no evidence of the bias, so the call has to ask for it.
+  window holds no evidence of the bias, so the call has to ask for it. The session's search
+  now does, with a zero-mean 2 m prior on the bias (the rows "session's call"): the prior
+  lets a window place a station whose bias it cannot separate, within an ellipse that
+  carries the bias's uncertainty.
 - **The mirror image preferred by the data** (a few per 10,000 near-straight drives). The
   threshold is now `z_(1-alpha)^2` (9.55 at alpha = 1e-3, from the Gaussian model of
   `D = 2 (cost_mirror - cost_station)`): at its worst geometry the mirror wins in about
@@ -402,7 +415,9 @@ def report(
         "one-sided 95 % Clopper-Pearson upper bound. `T = 9`: today's solver with the old "
         "fixed threshold given as `ambiguity_chi2`; before: the solver before this change on "
         'the same drives. The rows "bias not estimated" state `estimate_bias=False`, the '
-        "session's call today (`factors.session._locate_station`: Huber, fixed poses).",
+        "session's call before it estimated the bias; the rows \"session's call\" are "
+        "`factors.session._locate_station` today (Huber, fixed poses, the bias estimated "
+        "with a zero-mean prior of `ANCHOR_BIAS_PRIOR_SIGMA` = 2 m).",
         "",
         *_family_table(rows, seed),
         "",

@@ -108,6 +108,10 @@ class IntegrityReport:
         protection_levels: (K,) metres (fault-free, see module docstring).
         alarms: (K,) True where a fired test concerns the pose.
         alignment_chi2, alignment_threshold: the anchors-versus-stations test (reported only).
+        noise_levels: what the tests and protection levels stand on: ``calibrated`` (both noise
+            levels estimated from the residuals), ``stated`` (the caller's, not calibrated) or
+            ``assumed`` (a level the data could not calibrate is the library's model: the
+            protection levels are then only as good as that model; state the sigmas).
     """
 
     consistent: bool
@@ -125,6 +129,7 @@ class IntegrityReport:
     alignment_threshold: float = float("inf")
     faults: tuple[FaultTest, ...] = ()
     alarms: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    noise_levels: str = "stated"
 
     @property
     def detected(self) -> tuple[FaultTest, ...]:
@@ -148,6 +153,7 @@ class IntegrityReport:
             "integrity_risk": self.integrity_risk,
             "alignment_chi2": float(self.alignment_chi2),
             "alignment_threshold": float(self.alignment_threshold),
+            "noise_levels": self.noise_levels,
         }
 
 

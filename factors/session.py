@@ -13,7 +13,7 @@ returns a :class:`SessionResult` that the REST service serialises with ``to_dict
 from __future__ import annotations
 
 from collections.abc import Hashable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from typing import Any, Literal
 
@@ -457,7 +457,13 @@ def solve_session(
         false_alarm=false_alarm,
         integrity_risk=integrity_risk,
     )
+    integrity = replace(integrity, noise_levels=_noise_levels(noise, vo_stated))
     message = f"resolved from {len(alignment.stations)} stations"
+    if integrity.noise_levels == "assumed" and noise is not None:
+        message += (
+            "; the VO noise level is not observable in this drive and was not stated: the "
+            "protection levels assume the library's VO model"
+        )
     if not integrity.consistent:
         message += "; integrity: " + " | ".join(integrity.flags)
     return SessionResult(
@@ -478,6 +484,15 @@ def solve_session(
         rejected=rejected,
         noise=noise,
     )
+
+
+def _noise_levels(noise: NoiseEstimate | None, vo_stated: bool) -> str:
+    """``IntegrityReport.noise_levels``: ``calibrated`` when both levels were estimated from the
+    residuals, else ``stated`` where the VO level is the caller's and ``assumed`` where it is
+    the library's model."""
+    if noise is not None and noise.vo_status == noise.range_status == "calibrated":
+        return "calibrated"
+    return "stated" if vo_stated else "assumed"
 
 
 def _motion_sigmas(

@@ -9,6 +9,7 @@ from scipy import sparse, stats
 from factors import protection_levels, simulate, solve_session
 from factors.fault_detection import FaultHypothesis, glr
 from factors.fault_injection import bias_station, displace_station, scale_vo
+from factors.fusion import odometry_sigmas, relative_motions
 from factors.linear_system import WhitenedSystem
 from factors.plaza import load_plaza, single_link_mask
 
@@ -177,3 +178,20 @@ def test_nominal_plaza_drive_passes_and_a_moved_beacon_is_found() -> None:
     moved = displace_station(data.beacons, 5, (3.0, 4.0))
     faulted = solve_session(*args, moved, odometry_sigmas_n=sig, covariances=False)
     assert faulted.integrity is not None and not faulted.integrity.consistent
+
+
+def test_the_report_says_what_its_noise_levels_stand_on() -> None:
+    """A 40 s drive whose VO level the ranges cannot calibrate (redundancy ~1): with nothing
+    stated the protection levels rest on the library's VO model, and the report says so."""
+    d = simulate.two_station_drive(3)
+    args = (d.times, d.vo_n, d.range_rows, d.stations_w)
+    assumed = solve_session(*args)
+    assert assumed.noise is not None and assumed.noise.vo_status == "not_observable"
+    assert assumed.integrity is not None and assumed.integrity.noise_levels == "assumed"
+    assert "not observable" in assumed.message
+    sig = odometry_sigmas(relative_motions(d.vo_n))
+    stated = solve_session(*args, odometry_sigmas_n=sig)
+    assert stated.integrity is not None and stated.integrity.noise_levels == "stated"
+    grid = simulate.street_grid_drive(300.0, 1)
+    found = solve_session(grid.times, grid.vo_n, grid.range_rows, grid.stations_w)
+    assert found.integrity is not None and found.integrity.noise_levels == "calibrated"

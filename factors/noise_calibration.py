@@ -155,7 +155,8 @@ class NoiseEstimate:
     ``vo_sigma_scale`` every VO motion sigma; ``*_scale_sigma`` are their 1-sigma. ``range_sigma``
     is the resulting median range sigma, metres. ``*_status``: ``calibrated``, or
     ``not_observable`` (too little redundancy: the given level is kept). ``iterations``: solves
-    until the factors settled (within ``tolerance`` of 1) or the limit.
+    until the factors settled (within ``tolerance`` of 1) or the limit, over all ``starts``
+    (the VO levels the iteration was started from, :func:`factors.solve_session`).
     """
 
     range_sigma_scale: float
@@ -169,6 +170,7 @@ class NoiseEstimate:
     vo_redundancy: float
     iterations: int
     converged: bool
+    starts: int = 1
 
     def to_dict(self) -> dict[str, float | int | str | bool]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}

@@ -526,20 +526,24 @@ def _calibrated(
     the library's VO model on wheel odometry is ~10x too tight). A looser start whose VO level
     falls back towards a level already calibrated is abandoned (the same fixed point)."""
     best: tuple[FusionResult, NoiseEstimate | None, float] | None = None
+    solves = starts = 0
     for start in VO_STARTS:
+        starts += 1
         found = None if best is None else best[1]
         calibrated = found is not None and found.vo_status == "calibrated"
         floor = found.vo_sigma_scale * start if found is not None and calibrated else None
-        fit, noise, score = _calibrated_from(
+        fit, noise, score, used = _calibrated_from(
             fusion, fuse_args, fuse_kwargs, start, vo_prior_dof, floor
         )
+        solves += used
         if best is not None and not score > best[2]:
             break
         best = (fit, noise, score)
         if noise is None:
             break
     assert best is not None
-    return best[0], best[1]
+    found = best[1]
+    return best[0], None if found is None else replace(found, iterations=solves, starts=starts)
 
 
 def _calibrated_from(
@@ -549,11 +553,11 @@ def _calibrated_from(
     vo_start: float,
     vo_prior_dof: float,
     abandon_below: float | None = None,
-) -> tuple[FusionResult, NoiseEstimate | None, float]:
+) -> tuple[FusionResult, NoiseEstimate | None, float, int]:
     """Iterated VCE from the VO sigmas times ``vo_start``: solve again from the last solution
     with the range and VO sigmas scaled by the factors found, until they settle; the solution,
-    its levels and its :func:`restricted_log_likelihood` (-inf without the levels, or when the
-    VO variance factor falls below ``abandon_below``)."""
+    its levels, its :func:`restricted_log_likelihood` (-inf without the levels, or when the
+    VO variance factor falls below ``abandon_below``) and the solves made."""
     motions, motion_sigmas, association, stations_w, sigmas = fuse_args
     calibration = Calibration(vo_factor=vo_start**2, vo_prior_dof=vo_prior_dof)
     fit = fusion
@@ -564,11 +568,11 @@ def _calibrated_from(
             **{**fuse_kwargs, "components": True, "initial_bias": _first_bias(fit)},
         )  # fmt: skip
         if fit.components is None or fit.system is None:  # no covariance: nothing to estimate
-            return fit, None, -np.inf
+            return fit, None, -np.inf, calibration.iterations + 1
         comps = fit.components
         settled = calibration.update(comps, CALIBRATION_TOLERANCE)
         if abandon_below is not None and calibration.vo_factor < abandon_below:
-            return fit, None, -np.inf
+            return fit, None, -np.inf, calibration.iterations
         if settled or calibration.iterations == CALIBRATION_ITERATIONS:
             # the levels reported are those this solution was computed at
             score = restricted_log_likelihood(
@@ -578,7 +582,8 @@ def _calibrated_from(
                 {"ranges": rs**2, "odometry": vs**2},
                 calibration.prior_dof,
             )
-            return fit, calibration.estimate(comps, sigmas * rs, (rs, vs), settled), score
+            noise = calibration.estimate(comps, sigmas * rs, (rs, vs), settled)
+            return fit, noise, score, calibration.iterations
     raise AssertionError("unreachable: the loop returns on its last iteration")
 
 

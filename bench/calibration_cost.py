@@ -41,8 +41,9 @@ def main() -> None:
         "Produced by `python -m bench.calibration_cost`. " + __doc__.split("\n\n")[1].strip(),
         "",
         "| drive | keyframes / ranges | off s | on s | on / off | on / off per keyframe vs "
-        "the shortest | solves | range sigma found m (true 0.3) | ATE m on / off |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---|",
+        "the shortest | solves (VO starts) | range sigma found m (true 0.3) | VO sigma factor "
+        "found (true 1) | ATE m on / off |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     base = None
     for dur in (float(d) for d in args.durations.split(",")):
@@ -61,8 +62,9 @@ def main() -> None:
         lines.append(
             f"| {dur / 60:g} min | {len(drive.times)} / {len(drive.range_rows)} | {t_off:.1f} "
             f"| {t_on:.1f} | {t_on / t_off:.2f} | {per_kf / base:.2f} | "
-            f"{n.iterations if n else 'n/a'} | {n.range_sigma if n else float('nan'):.3f} "
-            f"| {ate[0]:.3f} / {ate[1]:.3f} |"
+            f"{f'{n.iterations} ({n.starts})' if n else 'n/a'} "
+            f"| {n.range_sigma if n else float('nan'):.3f} "
+            f"| {n.vo_sigma_scale if n else float('nan'):.2f} | {ate[0]:.3f} / {ate[1]:.3f} |"
         )
         print(lines[-1], flush=True)
     lines += [
@@ -70,7 +72,9 @@ def main() -> None:
         "The calibration's own work per solve is one sparse factorisation and solves for the "
         "leverages (exact up to 2,048 Jacobian rows per group, a 64-probe Hutchinson estimate "
         "beyond), O(drive); the column 'per keyframe vs the shortest' says whether the whole "
-        "calibrated solve stays linear in the drive (1.0 = linear).",
+        "calibrated solve stays linear in the drive (1.0 = linear). Solves: over every VO "
+        "level the calibration started from (1x, then 10x and 100x looser while the restricted "
+        "likelihood rises).",
         "",
     ]
     RESULTS.write_text("\n".join(lines))

@@ -6,10 +6,15 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: demo test lint bench clean
 
-$(STAMP): pyproject.toml
+# The editable install is a tree of links to the source files (so that mypy and every tool see
+# the installed `singlelink.*` names): a module added or removed needs it rebuilt, hence the
+# package folders as prerequisites.
+PACKAGES := $(shell find app factors frontend_vo -name __init__.py -exec dirname {} \;)
+
+$(STAMP): pyproject.toml $(PACKAGES)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[dev]'
+	$(BIN)/python -m pip install -q -e '.[dev]' --config-settings editable_mode=strict
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -18,7 +23,7 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/mypy factors frontend_vo app
+	$(BIN)/mypy -p singlelink.factors -p singlelink.frontend_vo -p singlelink.app
 
 test: lint
 	$(BIN)/python -m pytest

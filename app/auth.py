@@ -17,8 +17,8 @@ from typing import Annotated
 from fastapi import Depends, Request
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 
-from app.errors import ProblemError
-from app.settings import DEFAULT_DEV_KEY, Settings
+from singlelink.app.errors import ProblemError
+from singlelink.app.settings import DEFAULT_DEV_KEY, Settings
 
 _bearer = HTTPBearer(auto_error=False, description="Authorization: Bearer <API key>")
 _api_key = APIKeyHeader(name="X-API-Key", auto_error=False, description="The API key")

@@ -15,8 +15,8 @@ OPENAPI_PATH = Path("openapi") / "openapi.json"
 
 def openapi_document() -> dict:
     """The OpenAPI document the app serves (no database needed)."""
-    from app.main import create_app
-    from app.settings import Settings
+    from singlelink.app.main import create_app
+    from singlelink.app.settings import Settings
 
     return create_app(Settings(), start_workers=False).openapi()
 
@@ -43,8 +43,8 @@ def _cmd_openapi(args: argparse.Namespace) -> int:
 def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from app.auth import dev_key_open_to_network, is_loopback
-    from app.settings import get_settings
+    from singlelink.app.auth import dev_key_open_to_network, is_loopback
+    from singlelink.app.settings import get_settings
 
     if not is_loopback(args.host) and dev_key_open_to_network(get_settings()):
         print(
@@ -54,7 +54,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             flush=True,
         )
     uvicorn.run(
-        "app.main:create_app",
+        "singlelink.app.main:create_app",
         factory=True,
         host=args.host,
         port=args.port,
@@ -66,8 +66,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _database():
-    from app.db import Database
-    from app.settings import get_settings, resolve_database_url
+    from singlelink.app.db import Database
+    from singlelink.app.settings import get_settings, resolve_database_url
 
     settings = get_settings()
     db = Database(resolve_database_url(settings), settings.sqlite_synchronous)
@@ -106,7 +106,7 @@ def _cmd_worker(args: argparse.Namespace) -> int:
     _stop_on_sigterm()
     if args.processes > 1:
         return _run_worker_processes(args.processes, args.threads)
-    from app.worker import Worker
+    from singlelink.app.worker import Worker
 
     settings, db = _database()
     worker = Worker(db, settings, shard=args.shard)
@@ -128,7 +128,7 @@ def _run_worker_processes(count: int, threads: int) -> int:
     """One worker process per shard (each migrates; migrations are safe to run at once). A
     process that dies is restarted (the other shards take its sessions over meanwhile); one
     that keeps dying, or Ctrl-C / SIGTERM, stops them all."""
-    cmd = [sys.executable, "-m", "app.cli", "worker", "--threads", str(threads)]
+    cmd = [sys.executable, "-m", "singlelink.app.cli", "worker", "--threads", str(threads)]
 
     def spawn(i: int) -> subprocess.Popen:
         return subprocess.Popen(cmd + ["--shard", f"{i}/{count}"])
@@ -172,9 +172,9 @@ class _GiveUp(Exception):
 
 
 def _cmd_rebuild(args: argparse.Namespace) -> int:
-    from app import storage
-    from app.errors import ProblemError
-    from app.worker import solve_session_once
+    from singlelink.app import storage
+    from singlelink.app.errors import ProblemError
+    from singlelink.app.worker import solve_session_once
 
     settings, db = _database()
     try:
@@ -194,7 +194,7 @@ def _cmd_rebuild(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from app.demo import run_demo
+    from singlelink.app.demo import run_demo
 
     return run_demo(seed=args.seed, data_dir=args.data_dir)
 

@@ -11,10 +11,10 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from app import replay
-from app.server import BackgroundServer
-from app.settings import DEFAULT_DEV_KEY, Settings
-from factors import simulate
+from singlelink.app import replay
+from singlelink.app.server import BackgroundServer
+from singlelink.app.settings import DEFAULT_DEV_KEY, Settings
+from singlelink.factors import simulate
 
 
 def wait_applied(client: httpx.Client, session_id: str, log_seq: int, timeout_s: float) -> dict:

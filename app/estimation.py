@@ -21,9 +21,9 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from app.storage import SessionLog
-from app.vo_adapter import FrameRow, VoStream
-from factors import KeyframeRow, OnlineConfig, OnlineSession, RangeInput, TrajectoryRow
+from singlelink.app.storage import SessionLog
+from singlelink.app.vo_adapter import FrameRow, VoStream
+from singlelink.factors import KeyframeRow, OnlineConfig, OnlineSession, RangeInput, TrajectoryRow
 
 CHECKPOINT_FORMAT = 1  # of the service's checkpoint wrapper around OnlineSession's
 MAX_LISTED = 20  # quarantined log entries listed in an estimate (all are counted)

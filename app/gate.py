@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from app.auth import Unauthorized, key_of_headers, tenant_of_key
-from app.errors import problem_response
-from app.settings import Settings
+from singlelink.app.auth import Unauthorized, key_of_headers, tenant_of_key
+from singlelink.app.errors import problem_response
+from singlelink.app.settings import Settings
 
 JSON_TYPES = ("application/json",)
 MULTIPART = ("multipart/form-data",)

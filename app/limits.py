@@ -6,7 +6,7 @@ from typing import Any
 
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from app.errors import problem_response
+from singlelink.app.errors import problem_response
 
 
 class BodySizeLimit:

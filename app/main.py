@@ -9,15 +9,15 @@ from typing import Any
 import anyio.to_thread
 from fastapi import FastAPI
 
-from app import __version__
-from app.db import Database
-from app.errors import install_handlers
-from app.gate import RequestGate
-from app.limits import BodySizeLimit
-from app.openapi_doc import problem_only
-from app.routes import batches, estimates, health, sessions, stations, vehicles
-from app.settings import Settings, get_settings, resolve_database_url
-from app.worker import Worker
+from singlelink.app import __version__
+from singlelink.app.db import Database
+from singlelink.app.errors import install_handlers
+from singlelink.app.gate import RequestGate
+from singlelink.app.limits import BodySizeLimit
+from singlelink.app.openapi_doc import problem_only
+from singlelink.app.routes import batches, estimates, health, sessions, stations, vehicles
+from singlelink.app.settings import Settings, get_settings, resolve_database_url
+from singlelink.app.worker import Worker
 
 TAGS = [
     {"name": "stations", "description": "Ranging stations with known coordinates in W."},

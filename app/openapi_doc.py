@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from app.errors import PROBLEM_JSON
-from app.schemas import FieldError, Problem
+from singlelink.app.errors import PROBLEM_JSON
+from singlelink.app.schemas import FieldError, Problem
 
 _COMMON = {
     400: "The body is not valid JSON.",

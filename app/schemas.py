@@ -19,8 +19,8 @@ from pydantic import (
     model_validator,
 )
 
-from factors import OnlineConfig
-from factors import bounds as b
+from singlelink.factors import OnlineConfig
+from singlelink.factors import bounds as b
 
 ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._:\-]*$"
 Finite = Annotated[float, Field(allow_inf_nan=False)]

@@ -9,8 +9,8 @@ from types import TracebackType
 
 import uvicorn
 
-from app.main import create_app
-from app.settings import Settings
+from singlelink.app.main import create_app
+from singlelink.app.settings import Settings
 
 
 def free_port(host: str = "127.0.0.1") -> int:

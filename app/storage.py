@@ -23,8 +23,8 @@ from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session as OrmSession
 
-from app import models as m
-from app.errors import ProblemError, invalid, not_found
+from singlelink.app import models as m
+from singlelink.app.errors import ProblemError, invalid, not_found
 
 
 def body_digest(payload: Any) -> str:

@@ -26,9 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from app import storage
-from app.db import Database
-from app.estimation import (
+from singlelink.app import storage
+from singlelink.app.db import Database
+from singlelink.app.estimation import (
     Entry,
     EstimateOutput,
     SessionEstimator,
@@ -38,7 +38,7 @@ from app.estimation import (
     fold_entries,
     stations_of,
 )
-from app.settings import Settings
+from singlelink.app.settings import Settings
 
 log = logging.getLogger("singlelink.worker")
 StationMap = tuple[dict[str, tuple[float, float]], dict[str, float]]

@@ -36,10 +36,10 @@ from typing import Any  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy import stats  # noqa: E402
 
-from factors import AnchorEstimate, estimate_anchor  # noqa: E402
-from factors import simulate as sim  # noqa: E402
-from factors.anchor import mirror_threshold  # noqa: E402
-from factors.session import ANCHOR_BIAS_PRIOR_SIGMA  # noqa: E402
+from singlelink.factors import AnchorEstimate, estimate_anchor  # noqa: E402
+from singlelink.factors import simulate as sim  # noqa: E402
+from singlelink.factors.anchor import mirror_threshold  # noqa: E402
+from singlelink.factors.session import ANCHOR_BIAS_PRIOR_SIGMA  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 ELLIPSE = 0.999  # the ellipse a true station must lie in

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from factors import simulate, solve_session
+from singlelink.factors import simulate, solve_session
 
 RESULTS = Path(__file__).resolve().parent / "results" / "calibration_cost.md"
 

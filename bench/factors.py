@@ -26,7 +26,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
-import factors
+from singlelink import factors
 
 X = gtsam.symbol_shorthand.X
 L = gtsam.symbol_shorthand.L

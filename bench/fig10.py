@@ -19,7 +19,7 @@ import time
 import numpy as np
 from scipy import stats
 
-from factors import simulate, solve_session
+from singlelink.factors import simulate, solve_session
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 

@@ -37,10 +37,16 @@ from typing import Any
 
 import numpy as np
 
-from factors import OnlineConfig, OnlineSession, protection_levels, simulate, solve_session
-from factors.batching import online_batches
-from factors.fault_injection import bias_station, displace_station, scale_vo
-from factors.plaza import load_plaza, single_link_mask
+from singlelink.factors import (
+    OnlineConfig,
+    OnlineSession,
+    protection_levels,
+    simulate,
+    solve_session,
+)
+from singlelink.factors.batching import online_batches
+from singlelink.factors.fault_injection import bias_station, displace_station, scale_vo
+from singlelink.factors.plaza import load_plaza, single_link_mask
 
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
 RISKS = (1e-7, 1e-5)

@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 
-import factors.session as session_module
-from factors import OnlineConfig, OnlineSession, fault_detection, simulate, solve_session
-from factors.batching import online_batches
+import singlelink.factors.session as session_module
+from singlelink.factors import OnlineConfig, OnlineSession, fault_detection, simulate, solve_session
+from singlelink.factors.batching import online_batches
 
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
 ONLINE_S = 1200.0

@@ -47,15 +47,15 @@ from typing import Any
 
 import numpy as np
 
-from app import models, replay, storage
-from app.db import Database
-from app.estimation import Entry, SessionEstimator
-from app.server import free_port
-from app.worker import _texts
 from bench.service import Connection, _start, _tree_cpu, wait_healthy
-from factors import simulate, solve_session
-from factors.incremental import IncrementalSmoother
-from factors.jsonsafe import jsonable
+from singlelink.app import models, replay, storage
+from singlelink.app.db import Database
+from singlelink.app.estimation import Entry, SessionEstimator
+from singlelink.app.server import free_port
+from singlelink.app.worker import _texts
+from singlelink.factors import simulate, solve_session
+from singlelink.factors.incremental import IncrementalSmoother
+from singlelink.factors.jsonsafe import jsonable
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -608,7 +608,7 @@ def http_lag(drive: simulate.StreetGridDrive, args: argparse.Namespace) -> dict:
         env.pop("DATABASE_URL", None)
         env.pop("SINGLELINK_DATABASE_URL", None)
         port = free_port()
-        cmd = [sys.executable, "-m", "app.cli", "serve", "--port", str(port)]
+        cmd = [sys.executable, "-m", "singlelink.app.cli", "serve", "--port", str(port)]
         proc = _start(cmd + ["--log-level", "warning", "--workers", "1"], env)
         try:
             base = f"http://127.0.0.1:{port}"

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from app import replay
-from app.estimation import Entry, SessionEstimator
-from app.worker import _texts
-from factors import simulate
+from singlelink.app import replay
+from singlelink.app.estimation import Entry, SessionEstimator
+from singlelink.app.worker import _texts
+from singlelink.factors import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 LAST_S = 300  # updates (1 s batches) at the end of the drive that are timed

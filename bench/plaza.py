@@ -30,8 +30,8 @@ import time
 import gtsam
 import numpy as np
 
-from factors import solve_session
-from factors.plaza import (
+from singlelink.factors import solve_session
+from singlelink.factors.plaza import (
     PlazaData,
     ate,
     load_plaza,
@@ -39,7 +39,7 @@ from factors.plaza import (
     range_error_model,
     single_link_mask,
 )
-from factors.simulate import integrate
+from singlelink.factors.simulate import integrate
 
 RADII = (20.0, 30.0, 40.0)
 # odometry sigmas per DR step (x m, y m, heading rad); the same for ours and the reference

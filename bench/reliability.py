@@ -42,10 +42,10 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from app import replay
-from app.server import free_port
 from bench.service import KEY, _children, wait_healthy
-from factors import simulate
+from singlelink.app import replay
+from singlelink.app.server import free_port
+from singlelink.factors import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "bench" / "results" / "reliability.md"
@@ -81,7 +81,7 @@ class Service:
         if database_url is not None:
             self.env["SINGLELINK_DATABASE_URL"] = database_url
         self.api = self.start_api()
-        worker = [sys.executable, "-m", "app.cli", "worker", "--processes", "2"]
+        worker = [sys.executable, "-m", "singlelink.app.cli", "worker", "--processes", "2"]
         self.worker = subprocess.Popen(worker, env=self.env, cwd=ROOT, stderr=subprocess.DEVNULL)
         wait_healthy(self.base, [self.api, self.worker])
         # the drives' N geometry is fixed: seed 0's station placement fits every seed's ranges
@@ -90,7 +90,7 @@ class Service:
                 http.put(f"/v1/stations/{sid}", json={"x": x, "y": y}).raise_for_status()
 
     def start_api(self) -> subprocess.Popen:
-        cmd = [sys.executable, "-m", "app.cli", "serve", "--port", str(self.port)]
+        cmd = [sys.executable, "-m", "singlelink.app.cli", "serve", "--port", str(self.port)]
         cmd += ["--log-level", "warning"]
         return subprocess.Popen(cmd, env=self.env, cwd=ROOT, stderr=subprocess.DEVNULL)
 

@@ -33,9 +33,9 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from app import replay
-from app.server import free_port
-from factors import simulate
+from singlelink.app import replay
+from singlelink.app.server import free_port
+from singlelink.factors import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -365,13 +365,22 @@ def bench(
         py = sys.executable
         procs = [
             _start(
-                [py, "-m", "app.cli", "serve", "--port", str(port), "--log-level", "warning"]
+                [
+                    py,
+                    "-m",
+                    "singlelink.app.cli",
+                    "serve",
+                    "--port",
+                    str(port),
+                    "--log-level",
+                    "warning",
+                ]
                 + ["--workers", str(api_workers)],
                 env,
             )
         ]
         if workers == "process":
-            cmd = [py, "-m", "app.cli", "worker", "--threads", str(worker_threads)]
+            cmd = [py, "-m", "singlelink.app.cli", "worker", "--threads", str(worker_threads)]
             cmd += ["--processes", str(worker_processes)]
             procs.append(_start(cmd, env))
         base = f"http://127.0.0.1:{port}"

@@ -22,10 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from app import storage
-from app.db import Database
-from app.estimation import Entry, SessionEstimator, stations_of
-from factors import simulate
+from singlelink.app import storage
+from singlelink.app.db import Database
+from singlelink.app.estimation import Entry, SessionEstimator, stations_of
+from singlelink.factors import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -25,8 +25,8 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from factors import anchor_crlb, estimate_anchor, trilaterate  # noqa: E402
-from factors import simulate as sim  # noqa: E402
+from singlelink.factors import anchor_crlb, estimate_anchor, trilaterate  # noqa: E402
+from singlelink.factors import simulate as sim  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 STATION = np.array([20.0, -20.0])

@@ -25,10 +25,10 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from frontend_vo import se2  # noqa: E402
-from frontend_vo.evaluate import drift_metrics  # noqa: E402
-from frontend_vo.features import as_grey_u8, normalise  # noqa: E402
-from frontend_vo.render import (  # noqa: E402
+from singlelink.frontend_vo import se2  # noqa: E402
+from singlelink.frontend_vo.evaluate import drift_metrics  # noqa: E402
+from singlelink.frontend_vo.features import as_grey_u8, normalise  # noqa: E402
+from singlelink.frontend_vo.render import (  # noqa: E402
     SequenceSpec,
     build_street_scene,
     path_curved,
@@ -36,10 +36,10 @@ from frontend_vo.render import (  # noqa: E402
     path_straight,
     render_sequence,
 )
-from frontend_vo.rig import StereoRig, kitti_like_rig, wvga_rig  # noqa: E402
-from frontend_vo.stereo_match import StereoMatchConfig, match_stereo  # noqa: E402
-from frontend_vo.vo import StereoVO, TrackStatus, VOConfig  # noqa: E402
-from frontend_vo.window import WindowConfig  # noqa: E402
+from singlelink.frontend_vo.rig import StereoRig, kitti_like_rig, wvga_rig  # noqa: E402
+from singlelink.frontend_vo.stereo_match import StereoMatchConfig, match_stereo  # noqa: E402
+from singlelink.frontend_vo.vo import StereoVO, TrackStatus, VOConfig  # noqa: E402
+from singlelink.frontend_vo.window import WindowConfig  # noqa: E402
 
 cv2.setNumThreads(1)
 
@@ -344,7 +344,7 @@ def real_tracks() -> tuple[list[str], list[str]]:
     GTSAM's full stereo bundle adjustment of the same measurements (computed here)."""
     import gtsam
 
-    from frontend_vo.stereo_tracks import (
+    from singlelink.frontend_vo.stereo_tracks import (
         load_gtsam_stereo_tracks,
         planar_body_poses,
         stereo_bundle_adjustment,

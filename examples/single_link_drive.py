@@ -16,8 +16,8 @@ import argparse
 import gtsam
 import numpy as np
 
-import factors
-from factors import simulate
+from singlelink import factors
+from singlelink.factors import simulate
 
 X = gtsam.symbol_shorthand.X
 Z = gtsam.symbol_shorthand.Z

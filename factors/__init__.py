@@ -3,24 +3,30 @@
 Everything public is importable from here; see the README for a runnable example.
 """
 
-from factors import bounds, decimation, simulate
-from factors.alignment import Alignment, AmbiguityCircle, FrameTransform, align_frames
-from factors.anchor import AnchorEstimate, estimate_anchor
-from factors.association import RangeAssociation, associate_ranges
-from factors.crlb import anchor_crlb
-from factors.fixed_lag import FixedLagConfig, FixedLagFusion
-from factors.fusion import FusionResult, IncrementalFusion, fuse
-from factors.incremental import IncrementalSmoother
-from factors.integrity import IntegrityReport, check_integrity, protection_levels
-from factors.noise import vo_noise, vo_sigmas
-from factors.online import KeyframeRow, OnlineConfig, OnlineSession, RangeInput, TrajectoryRow
-from factors.optimize import OptimizeResult, optimize
-from factors.planar_odometry import PlanarOdometryFactor
-from factors.polar_anchor import PolarAnchorFactor
-from factors.session import SessionResult, solve_session
-from factors.single_range import SingleRangeFactor
-from factors.trilateration import trilaterate
-from factors.vectorized import FactorGraph
+from singlelink.factors import bounds, decimation, simulate
+from singlelink.factors.alignment import Alignment, AmbiguityCircle, FrameTransform, align_frames
+from singlelink.factors.anchor import AnchorEstimate, estimate_anchor
+from singlelink.factors.association import RangeAssociation, associate_ranges
+from singlelink.factors.crlb import anchor_crlb
+from singlelink.factors.fixed_lag import FixedLagConfig, FixedLagFusion
+from singlelink.factors.fusion import FusionResult, IncrementalFusion, fuse
+from singlelink.factors.incremental import IncrementalSmoother
+from singlelink.factors.integrity import IntegrityReport, check_integrity, protection_levels
+from singlelink.factors.noise import vo_noise, vo_sigmas
+from singlelink.factors.online import (
+    KeyframeRow,
+    OnlineConfig,
+    OnlineSession,
+    RangeInput,
+    TrajectoryRow,
+)
+from singlelink.factors.optimize import OptimizeResult, optimize
+from singlelink.factors.planar_odometry import PlanarOdometryFactor
+from singlelink.factors.polar_anchor import PolarAnchorFactor
+from singlelink.factors.session import SessionResult, solve_session
+from singlelink.factors.single_range import SingleRangeFactor
+from singlelink.factors.trilateration import trilaterate
+from singlelink.factors.vectorized import FactorGraph
 
 __all__ = [
     "AnchorEstimate",

@@ -55,11 +55,11 @@ from typing import Literal
 import numpy as np
 from scipy.special import ndtri
 
-from factors import anchor_solver as solver
-from factors.anchor_joint import solve_graph
-from factors.crlb import anchor_crlb, anchor_information
-from factors.simulate import integrate, transform_poses
-from factors.trilateration import trilaterate
+from singlelink.factors import anchor_solver as solver
+from singlelink.factors.anchor_joint import solve_graph
+from singlelink.factors.crlb import anchor_crlb, anchor_information
+from singlelink.factors.simulate import integrate, transform_poses
+from singlelink.factors.trilateration import trilaterate
 
 Status = Literal["ok", "not_observable", "insufficient_data"]
 BiasStatus = Literal["not_requested", "estimated", "not_observable"]

@@ -15,11 +15,11 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from factors.anchor_solver import Kernel
-from factors.optimize import optimize
-from factors.planar_odometry import PlanarOdometryFactor
-from factors.polar_anchor import PolarAnchorFactor
-from factors.vectorized import FactorGraph
+from singlelink.factors.anchor_solver import Kernel
+from singlelink.factors.optimize import optimize
+from singlelink.factors.planar_odometry import PlanarOdometryFactor
+from singlelink.factors.polar_anchor import PolarAnchorFactor
+from singlelink.factors.vectorized import FactorGraph
 
 ANCHOR_KEY = gtsam.symbol("z", 0)
 BIAS_KEY = gtsam.symbol("b", 0)

@@ -25,8 +25,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from factors.alignment import wrap_angle
-from factors.fusion import compose_motions
+from singlelink.factors.alignment import wrap_angle
+from singlelink.factors.fusion import compose_motions
 
 
 def compound_motion(motions: ArrayLike, sigmas: ArrayLike) -> tuple[np.ndarray, np.ndarray]:

@@ -41,11 +41,11 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy import sparse, stats
 
-from factors.linear_system import WhitenedSystem
+from singlelink.factors.linear_system import WhitenedSystem
 
 if TYPE_CHECKING:
-    from factors.association import RangeAssociation
-    from factors.fusion import FusionResult
+    from singlelink.factors.association import RangeAssociation
+    from singlelink.factors.fusion import FusionResult
 
 FaultKind = Literal["station_position", "station_bias", "vo_scale"]
 VO_WINDOW_M = 200.0  # the travel of one VO-scale test, metres

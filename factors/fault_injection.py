@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from factors.fusion import compose_motions, relative_motions
+from singlelink.factors.fusion import compose_motions, relative_motions
 
 
 def displace_station(

@@ -39,10 +39,15 @@ import gtsam
 import numpy as np
 from numpy.typing import ArrayLike
 
-from factors.alignment import wrap_angle
-from factors.association import RangeAssociation, RangeRow, associate_ranges, parse_range_rows
-from factors.decimation import blend, carry_covariance, compound_motion, place
-from factors.fusion import (
+from singlelink.factors.alignment import wrap_angle
+from singlelink.factors.association import (
+    RangeAssociation,
+    RangeRow,
+    associate_ranges,
+    parse_range_rows,
+)
+from singlelink.factors.decimation import blend, carry_covariance, compound_motion, place
+from singlelink.factors.fusion import (
     bias_key,
     odometry_factor,
     pose_key,
@@ -51,10 +56,10 @@ from factors.fusion import (
     scale_key,
     tangent_to_world,
 )
-from factors.incremental import IncrementalSmoother
-from factors.noise import vo_sigmas
-from factors.range_monitor import DEFAULT_RISK, RangeMonitor
-from factors.vectorized import FactorGraph
+from singlelink.factors.incremental import IncrementalSmoother
+from singlelink.factors.noise import vo_sigmas
+from singlelink.factors.range_monitor import DEFAULT_RISK, RangeMonitor
+from singlelink.factors.vectorized import FactorGraph
 
 DEFAULT_LAG_S = 30.0
 ROW_TOLERANCE_M = 0.01  # drain_rows reports a window pose once it moved this much

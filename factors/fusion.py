@@ -20,21 +20,21 @@ import gtsam
 import numpy as np
 from numpy.typing import ArrayLike
 
-from factors.association import RangeAssociation
-from factors.covariance import solution_covariance
-from factors.incremental import IncrementalSmoother
-from factors.linear_system import WhitenedSystem, whitened_system
-from factors.noise import vo_sigmas
-from factors.noise_calibration import (
+from singlelink.factors.association import RangeAssociation
+from singlelink.factors.covariance import solution_covariance
+from singlelink.factors.incremental import IncrementalSmoother
+from singlelink.factors.linear_system import WhitenedSystem, whitened_system
+from singlelink.factors.noise import vo_sigmas
+from singlelink.factors.noise_calibration import (
     VarianceComponent,
     gross_outliers,
     huber_consistency,
     variance_components,
 )
-from factors.optimize import optimize
-from factors.planar_odometry import PlanarOdometryFactor
-from factors.single_range import SingleRangeFactor
-from factors.vectorized import FactorGraph
+from singlelink.factors.optimize import optimize
+from singlelink.factors.planar_odometry import PlanarOdometryFactor
+from singlelink.factors.single_range import SingleRangeFactor
+from singlelink.factors.vectorized import FactorGraph
 
 BiasMode = Literal["shared", "per_station", "none"]
 

@@ -44,9 +44,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy import stats
 
-from factors.alignment import Alignment
-from factors.fault_detection import FaultTest
-from factors.noise_calibration import gross_outliers
+from singlelink.factors.alignment import Alignment
+from singlelink.factors.fault_detection import FaultTest
+from singlelink.factors.noise_calibration import gross_outliers
 
 DEFAULT_FALSE_ALARM = 1e-3
 DEFAULT_INTEGRITY_RISK = 1e-7

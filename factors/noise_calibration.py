@@ -32,7 +32,7 @@ import gtsam
 import numpy as np
 from scipy import sparse, stats
 
-from factors.linear_system import WhitenedSystem, whitened_system
+from singlelink.factors.linear_system import WhitenedSystem, whitened_system
 
 MIN_REDUNDANCY = 10.0  # a group's redundancy below which its noise level is not estimated
 #: The given noise level counts as this many degrees of freedom of evidence: a short drive

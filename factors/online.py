@@ -30,13 +30,18 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-from factors.alignment import FrameTransform
-from factors.bounds import covariance_problem, keyframe_problem, range_problem, station_problem
-from factors.fixed_lag import DEFAULT_LAG_S, FixedLagConfig, FixedLagFusion
-from factors.integrity import protection_levels
-from factors.jsonsafe import jsonable
-from factors.range_monitor import DEFAULT_RISK
-from factors.session import AnchorCache, SessionResult, solve_session
+from singlelink.factors.alignment import FrameTransform
+from singlelink.factors.bounds import (
+    covariance_problem,
+    keyframe_problem,
+    range_problem,
+    station_problem,
+)
+from singlelink.factors.fixed_lag import DEFAULT_LAG_S, FixedLagConfig, FixedLagFusion
+from singlelink.factors.integrity import protection_levels
+from singlelink.factors.jsonsafe import jsonable
+from singlelink.factors.range_monitor import DEFAULT_RISK
+from singlelink.factors.session import AnchorCache, SessionResult, solve_session
 
 TIME_TOLERANCE_S = 0.02  # a range this close to a keyframe is attached to it
 MAX_GAP_S = 2.0  # ranges inside a longer keyframe gap are not used

@@ -23,7 +23,7 @@ from typing import Any, Literal
 import gtsam
 import numpy as np
 
-from factors.vectorized import MIN_FACTORS, build_system
+from singlelink.factors.vectorized import MIN_FACTORS, build_system
 
 Method = Literal["lm", "gn", "dogleg"]
 

@@ -7,7 +7,7 @@ from math import cos, isfinite, pi, sin, tan
 import gtsam
 import numpy as np
 
-from factors._checks import distinct_keys, noise_of_dim
+from singlelink.factors._checks import distinct_keys, noise_of_dim
 
 _SMALL_ANGLE = 1e-4
 

@@ -7,7 +7,7 @@ from math import cos, hypot, sin
 import gtsam
 import numpy as np
 
-from factors._checks import distinct_keys, finite_range, noise_of_dim
+from singlelink.factors._checks import distinct_keys, finite_range, noise_of_dim
 
 _DEGENERATE_RANGE = 1e-9
 

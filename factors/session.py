@@ -20,12 +20,12 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-from factors.alignment import Alignment, AmbiguityCircle, FrameTransform, align_frames
-from factors.anchor import estimate_anchor
-from factors.association import RangeAssociation, associate_ranges, validate_keyframes
-from factors.fault_detection import fusion_fault_tests
-from factors.fixed_lag import FixedLagConfig, FixedLagFusion
-from factors.fusion import (
+from singlelink.factors.alignment import Alignment, AmbiguityCircle, FrameTransform, align_frames
+from singlelink.factors.anchor import estimate_anchor
+from singlelink.factors.association import RangeAssociation, associate_ranges, validate_keyframes
+from singlelink.factors.fault_detection import fusion_fault_tests
+from singlelink.factors.fixed_lag import FixedLagConfig, FixedLagFusion
+from singlelink.factors.fusion import (
     HUBER_K,
     BiasMode,
     FusionResult,
@@ -34,8 +34,8 @@ from factors.fusion import (
     odometry_sigmas,
     relative_motions,
 )
-from factors.integrity import IntegrityReport, check_integrity
-from factors.noise_calibration import (
+from singlelink.factors.integrity import IntegrityReport, check_integrity
+from singlelink.factors.noise_calibration import (
     MODEL_PRIOR_DOF,
     PRIOR_DOF,
     Calibration,

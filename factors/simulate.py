@@ -18,7 +18,7 @@ from typing import Literal
 
 import numpy as np
 
-from factors.noise import vo_sigmas
+from singlelink.factors.noise import vo_sigmas
 
 TrajectoryKind = Literal["straight", "arc", "s_curve", "random_turns", "loop"]
 

@@ -8,7 +8,7 @@ from math import cos, hypot, sin
 import gtsam
 import numpy as np
 
-from factors._checks import distinct_keys, finite_range, finite_xy, noise_of_dim
+from singlelink.factors._checks import distinct_keys, finite_range, finite_xy, noise_of_dim
 
 # Below this distance (metres) the direction to the station is undefined; the Jacobian then uses
 # the body x axis, which keeps error and Jacobian finite (a station at the pose).

@@ -30,10 +30,10 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from factors.anchor_solver import Kernel
-from factors.planar_odometry import _SMALL_ANGLE, PlanarOdometryFactor
-from factors.simulate import between, compose
-from factors.single_range import _DEGENERATE_RANGE, SingleRangeFactor
+from singlelink.factors.anchor_solver import Kernel
+from singlelink.factors.planar_odometry import _SMALL_ANGLE, PlanarOdometryFactor
+from singlelink.factors.simulate import between, compose
+from singlelink.factors.single_range import _DEGENERATE_RANGE, SingleRangeFactor
 
 _EXPMAP_SMALL = 1e-10  # gtsam::Pose2::Expmap's
 

@@ -6,7 +6,7 @@ keyframe-to-keyframe motion out.
 
 Public API::
 
-    from frontend_vo import StereoRig, StereoVO, TrackStatus
+    from singlelink.frontend_vo import StereoRig, StereoVO, TrackStatus
     vo = StereoVO(StereoRig.load("rig.yaml"))
     result = vo.track(left, right, t)          # rectified images, t in seconds
     result = vo.track_features(rows, t)        # rows (n, 4): track_id, u_left, u_right, v (px)

@@ -1,4 +1,4 @@
-"""``python -m frontend_vo``: see :mod:`frontend_vo.cli`."""
+"""``python -m singlelink.frontend_vo``: see :mod:`frontend_vo.cli`."""
 
 from .cli import main
 

@@ -2,7 +2,8 @@
 
 Usage::
 
-    python -m frontend_vo SEQUENCE --rig rig.yaml [--out poses.tum] [--dt 0.1] [--every-frame]
+    python -m singlelink.frontend_vo SEQUENCE --rig rig.yaml [--out poses.tum] [--dt 0.1]
+        [--max-frames N]
 
 ``SEQUENCE`` is either
 
@@ -92,7 +93,8 @@ def _read(path: Path) -> np.ndarray:
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status."""
     ap = argparse.ArgumentParser(
-        prog="python -m frontend_vo", description="Planar stereo visual odometry (TUM poses out)"
+        prog="python -m singlelink.frontend_vo",
+        description="Planar stereo visual odometry (TUM poses out)",
     )
     ap.add_argument("sequence", help="KITTI-style sequence or folder with left/ and right/")
     ap.add_argument("--rig", required=True, help="rig calibration (YAML or JSON)")

@@ -28,8 +28,8 @@ def make_client(tmp_path: Path) -> Iterator[Callable[..., object]]:
     ``worker_threads`` is given. Clients are closed at teardown."""
     from fastapi.testclient import TestClient
 
-    from app.main import create_app
-    from app.settings import Settings
+    from singlelink.app.main import create_app
+    from singlelink.app.settings import Settings
 
     opened: list[TestClient] = []
 

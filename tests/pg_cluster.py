@@ -12,7 +12,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-from app.server import free_port
+from singlelink.app.server import free_port
 
 
 def pg_bin(name: str) -> str | None:

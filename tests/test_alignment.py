@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from factors.alignment import FrameTransform, align_frames, rotation, wrap_angle
+from singlelink.factors.alignment import FrameTransform, align_frames, rotation, wrap_angle
 
 ANCHORS_N = {"A": (12.0, 5.0), "B": (20.0, 38.0), "C": (-7.0, 14.0)}
 

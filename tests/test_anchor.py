@@ -7,12 +7,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from factors import anchor as anchor_module
-from factors import anchor_crlb, estimate_anchor
-from factors import simulate as sim
-from factors.anchor import mirror_threshold
-from factors.anchor_joint import solve_graph
-from factors.anchor_solver import Kernel
+from singlelink.factors import anchor as anchor_module
+from singlelink.factors import anchor_crlb, estimate_anchor
+from singlelink.factors import simulate as sim
+from singlelink.factors.anchor import mirror_threshold
+from singlelink.factors.anchor_joint import solve_graph
+from singlelink.factors.anchor_solver import Kernel
 
 STATION = np.array([20.0, -20.0])
 # the Table 1 geometry: a gentle 40 m left curve from the N origin

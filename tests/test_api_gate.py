@@ -6,8 +6,8 @@ from __future__ import annotations
 import pytest
 from fastapi.testclient import TestClient
 
-from app.main import create_app
-from app.settings import DEFAULT_DEV_KEY, Settings
+from singlelink.app.main import create_app
+from singlelink.app.settings import DEFAULT_DEV_KEY, Settings
 
 DEV = {"Authorization": f"Bearer {DEFAULT_DEV_KEY}"}
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from factors import OnlineSession, bounds, simulate
+from singlelink.factors import OnlineSession, bounds, simulate
 
 GOOD_COV = [[1e-4, 0.0, 0.0], [0.0, 1e-4, 0.0], [0.0, 0.0, 1e-6]]
 

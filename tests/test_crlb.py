@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from factors import simulate as sim
-from factors.crlb import anchor_crlb, joint_information, marginal_covariance
+from singlelink.factors import simulate as sim
+from singlelink.factors.crlb import anchor_crlb, joint_information, marginal_covariance
 
 
 def _window(k: int) -> tuple[np.ndarray, np.ndarray]:

@@ -10,8 +10,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from factors import FixedLagConfig, FixedLagFusion, OnlineConfig, OnlineSession, simulate
-from factors.decimation import blend, carry_covariance, compound_motion, place
+from singlelink.factors import FixedLagConfig, FixedLagFusion, OnlineConfig, OnlineSession, simulate
+from singlelink.factors.decimation import blend, carry_covariance, compound_motion, place
 from tests.test_fixed_lag import _ate, _batches, _run
 
 

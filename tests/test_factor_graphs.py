@@ -14,8 +14,8 @@ import gtsam
 import numpy as np
 import pytest
 
-import factors
-from factors import PlanarOdometryFactor, PolarAnchorFactor, SingleRangeFactor
+from singlelink import factors
+from singlelink.factors import PlanarOdometryFactor, PolarAnchorFactor, SingleRangeFactor
 
 X = gtsam.symbol_shorthand.X
 L = gtsam.symbol_shorthand.L

@@ -11,7 +11,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from factors import PlanarOdometryFactor, PolarAnchorFactor, SingleRangeFactor
+from singlelink.factors import PlanarOdometryFactor, PolarAnchorFactor, SingleRangeFactor
 from tests.factor_helpers import noise_models, numeric_factor, random_pose
 
 N_CONFIGS = 120

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from factors import (
+from singlelink.factors import (
     FixedLagConfig,
     FixedLagFusion,
     OnlineConfig,
@@ -17,8 +17,8 @@ from factors import (
     simulate,
     solve_session,
 )
-from factors.batching import online_batches
-from factors.online import feed
+from singlelink.factors.batching import online_batches
+from singlelink.factors.online import feed
 
 
 @pytest.fixture(scope="module")

@@ -6,10 +6,10 @@ import gtsam
 import numpy as np
 import pytest
 
-from factors import simulate, solve_session
-from factors.association import associate_ranges
-from factors.covariance import dense_covariance, solution_covariance
-from factors.fusion import (
+from singlelink.factors import simulate, solve_session
+from singlelink.factors.association import associate_ranges
+from singlelink.factors.covariance import dense_covariance, solution_covariance
+from singlelink.factors.fusion import (
     IncrementalFusion,
     compose_motions,
     dead_reckoning_covariances,

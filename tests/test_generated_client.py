@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app import replay
-from app.server import BackgroundServer
-from app.settings import DEFAULT_DEV_KEY, Settings
-from factors import simulate
+from singlelink.app import replay
+from singlelink.app.server import BackgroundServer
+from singlelink.app.settings import DEFAULT_DEV_KEY, Settings
+from singlelink.factors import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 GENERATOR = Path(sys.executable).with_name("openapi-python-client")

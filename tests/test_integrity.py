@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 from scipy import sparse, stats
 
-from factors import protection_levels, simulate, solve_session
-from factors.fault_detection import FaultHypothesis, glr
-from factors.fault_injection import bias_station, displace_station, scale_vo
-from factors.fusion import odometry_sigmas, relative_motions
-from factors.linear_system import WhitenedSystem
-from factors.plaza import load_plaza, single_link_mask
+from singlelink.factors import protection_levels, simulate, solve_session
+from singlelink.factors.fault_detection import FaultHypothesis, glr
+from singlelink.factors.fault_injection import bias_station, displace_station, scale_vo
+from singlelink.factors.fusion import odometry_sigmas, relative_motions
+from singlelink.factors.linear_system import WhitenedSystem
+from singlelink.factors.plaza import load_plaza, single_link_mask
 
 
 def _solve(drive, rows=None, stations=None):

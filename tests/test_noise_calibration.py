@@ -8,10 +8,10 @@ import gtsam
 import numpy as np
 import pytest
 
-from factors import protection_levels, simulate, solve_session
-from factors.fusion import odometry_factors, pose_key
-from factors.linear_system import whitened_system
-from factors.noise_calibration import (
+from singlelink.factors import protection_levels, simulate, solve_session
+from singlelink.factors.fusion import odometry_factors, pose_key
+from singlelink.factors.linear_system import whitened_system
+from singlelink.factors.noise_calibration import (
     huber_consistency,
     restricted_log_likelihood,
     variance_components,

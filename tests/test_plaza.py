@@ -5,8 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from factors import protection_levels, solve_session
-from factors.plaza import ate, load_plaza, range_bias, range_error_model, single_link_mask
+from singlelink.factors import protection_levels, solve_session
+from singlelink.factors.plaza import (
+    ate,
+    load_plaza,
+    range_bias,
+    range_error_model,
+    single_link_mask,
+)
 
 
 @pytest.fixture(scope="module")

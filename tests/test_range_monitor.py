@@ -7,10 +7,10 @@ import json
 
 import numpy as np
 
-from factors import OnlineConfig, OnlineSession, simulate
-from factors.batching import online_batches
-from factors.fault_injection import bias_station
-from factors.range_monitor import WINDOW, RangeMonitor
+from singlelink.factors import OnlineConfig, OnlineSession, simulate
+from singlelink.factors.batching import online_batches
+from singlelink.factors.fault_injection import bias_station
+from singlelink.factors.range_monitor import WINDOW, RangeMonitor
 
 
 def _feed(monitor: RangeMonitor, z: np.ndarray, stations: np.ndarray, sigma: float = 0.5) -> None:

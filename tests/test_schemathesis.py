@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from app.server import BackgroundServer
-from app.settings import DEFAULT_DEV_KEY, Settings
+from singlelink.app.server import BackgroundServer
+from singlelink.app.settings import DEFAULT_DEV_KEY, Settings
 
 ROOT = Path(__file__).resolve().parents[1]
 ST = Path(sys.executable).with_name("st")

@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from app import replay
-from factors import protection_levels, simulate, solve_session
+from singlelink.app import replay
+from singlelink.factors import protection_levels, simulate, solve_session
 from tests.conftest import AS_SERVED
 
 
@@ -231,7 +231,7 @@ def test_worker_threads_catch_up_without_help(make_client, drive) -> None:
 
 
 def test_estimator_failure_is_quarantined_not_retried_forever(client, monkeypatch) -> None:
-    from app.estimation import SessionEstimator
+    from singlelink.app.estimation import SessionEstimator
 
     def boom(*_a, **_k):
         raise RuntimeError("solver exploded")
@@ -252,8 +252,8 @@ def test_estimator_failure_is_quarantined_not_retried_forever(client, monkeypatc
 
 
 def test_cli_openapi_check_and_rebuild(make_client, tmp_path, drive, monkeypatch, capsys) -> None:
-    from app import cli
-    from app.settings import get_settings
+    from singlelink.app import cli
+    from singlelink.app.settings import get_settings
 
     assert cli.main(["openapi", "--check"]) == 0
     stale = tmp_path / "stale.json"

@@ -6,9 +6,9 @@ import json
 
 import numpy as np
 
-from factors import simulate, solve_session
-from factors.jsonsafe import jsonable as clean
-from factors.session import AnchorCache
+from singlelink.factors import simulate, solve_session
+from singlelink.factors.jsonsafe import jsonable as clean
+from singlelink.factors.session import AnchorCache
 
 
 def _solve(drive, upto_s: float, cache: AnchorCache | None, joint: bool = False, rows=None):

@@ -9,9 +9,9 @@ import zlib
 
 import pytest
 
-from app import replay, storage
-from app.estimation import SessionEstimator
-from factors import simulate
+from singlelink.app import replay, storage
+from singlelink.app.estimation import SessionEstimator
+from singlelink.factors import simulate
 
 PROBLEM = "application/problem+json"
 
@@ -152,7 +152,7 @@ def _png_header(width: int, height: int) -> bytes:
 
 
 def test_image_bomb_is_refused_from_its_header(client, monkeypatch) -> None:
-    import app.routes.batches as routes
+    import singlelink.app.routes.batches as routes
 
     decoded = []
     monkeypatch.setattr(routes, "decode_image", lambda data: decoded.append(data))

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app import replay, storage
-from app.estimation import SessionEstimator
-from factors import simulate
+from singlelink.app import replay, storage
+from singlelink.app.estimation import SessionEstimator
+from singlelink.factors import simulate
 
 
 @pytest.fixture(scope="module")

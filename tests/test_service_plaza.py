@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app import replay
-from factors import solve_session
-from factors.plaza import ate, load_plaza, single_link_mask
+from singlelink.app import replay
+from singlelink.factors import solve_session
+from singlelink.factors.plaza import ate, load_plaza, single_link_mask
 
 ODO_SIGMAS = (0.02, 0.02, 0.002)  # per DR step: x m, y m, heading rad (bench/plaza.py's)
 SIGMA_RANGE = 0.55  # metres, with the range scale error estimated (bench/plaza.py's)

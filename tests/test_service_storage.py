@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 
-from app import storage
-from app.db import Database
+from singlelink.app import storage
+from singlelink.app.db import Database
 
 
 def test_leases_dirty_sessions_and_estimate_order(tmp_path) -> None:

@@ -7,9 +7,9 @@ import cv2
 import numpy as np
 import pytest
 
-from app import replay
-from factors import simulate, solve_session
-from frontend_vo import StereoVO, kitti_like_rig, wvga_rig
+from singlelink.app import replay
+from singlelink.factors import simulate, solve_session
+from singlelink.frontend_vo import StereoVO, kitti_like_rig, wvga_rig
 from tests.conftest import AS_SERVED
 
 RIG = kitti_like_rig()
@@ -116,7 +116,12 @@ def test_malformed_feature_rows_are_422(client) -> None:
 
 
 def test_image_keyframes_through_the_api(client) -> None:
-    from frontend_vo.render import SequenceSpec, build_street_scene, path_straight, render_sequence
+    from singlelink.frontend_vo.render import (
+        SequenceSpec,
+        build_street_scene,
+        path_straight,
+        render_sequence,
+    )
 
     rig = wvga_rig().scaled(0.5)
     path = path_straight(length=8.0)

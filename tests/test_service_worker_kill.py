@@ -10,14 +10,14 @@ import sys
 import time
 from pathlib import Path
 
-from app import storage
-from app.db import Database
+from singlelink.app import storage
+from singlelink.app.db import Database
 
 ROW = [{"t": 1.0, "x": 0.0, "y": 0.0, "phi": 0.0, "covariance_json": None}]
 
 
 def _worker(shard: str, env: dict[str, str]) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "app.cli", "worker", "--shard", shard]
+    cmd = [sys.executable, "-m", "singlelink.app.cli", "worker", "--shard", shard]
     return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 
 

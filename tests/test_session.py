@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from factors import simulate, solve_session
+from singlelink.factors import simulate, solve_session
 
 
 def _solve(drive: simulate.TwoStationDrive, **kw):

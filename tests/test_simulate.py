@@ -6,8 +6,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from factors import simulate as sim
-from factors import vo_sigmas
+from singlelink.factors import simulate as sim
+from singlelink.factors import vo_sigmas
 
 
 @pytest.mark.parametrize("kind", ["straight", "arc", "s_curve", "random_turns", "loop"])

@@ -12,8 +12,8 @@ import time
 import httpx
 import numpy as np
 
-from app import replay
-from app.server import free_port
+from singlelink.app import replay
+from singlelink.app.server import free_port
 
 
 def test_concurrent_retries_store_one_batch_on_sqlite(make_client) -> None:
@@ -43,7 +43,16 @@ def test_acknowledged_batches_survive_a_kill_9(tmp_path, make_client) -> None:
     }
     env.pop("DATABASE_URL", None)
     env.pop("SINGLELINK_DATABASE_URL", None)
-    cmd = [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--log-level", "warning"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "singlelink.app.cli",
+        "serve",
+        "--port",
+        str(port),
+        "--log-level",
+        "warning",
+    ]
     proc = subprocess.Popen(cmd, env=env)
     headers = {"Authorization": "Bearer singlelink-dev-key"}
     acked: list[str] = []
@@ -77,7 +86,7 @@ def test_acknowledged_batches_survive_a_kill_9(tmp_path, make_client) -> None:
 
 
 def test_sharded_worker_processes_solve_every_session(tmp_path, make_client) -> None:
-    from factors import simulate
+    from singlelink.factors import simulate
 
     c = make_client()
     drive = simulate.two_station_drive(2)
@@ -95,7 +104,7 @@ def test_sharded_worker_processes_solve_every_session(tmp_path, make_client) -> 
     }
     env.pop("DATABASE_URL", None)
     env.pop("SINGLELINK_DATABASE_URL", None)
-    cmd = [sys.executable, "-m", "app.cli", "worker", "--processes", "2"]
+    cmd = [sys.executable, "-m", "singlelink.app.cli", "worker", "--processes", "2"]
     proc = subprocess.Popen(cmd, env=env)
     try:
         deadline = time.monotonic() + 120.0
@@ -121,7 +130,7 @@ def test_processes_starting_together_migrate_one_fresh_database(tmp_path) -> Non
     start = time.time() + 8.0
     code = (
         "import sys, time\n"
-        "from app.db import Database\n"
+        "from singlelink.app.db import Database\n"
         "db = Database(sys.argv[1])\n"
         "time.sleep(max(0.0, float(sys.argv[2]) - time.time()))\n"
         "db.migrate()\n"

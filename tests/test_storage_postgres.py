@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from sqlalchemy import inspect
 
-from app import replay, storage
-from app.db import Database
-from app.settings import Settings, resolve_database_url
-from factors import simulate, solve_session
+from singlelink.app import replay, storage
+from singlelink.app.db import Database
+from singlelink.app.settings import Settings, resolve_database_url
+from singlelink.factors import simulate, solve_session
 from tests.conftest import AS_SERVED
 
 
@@ -91,7 +91,7 @@ def test_migrations_build_the_model_schema(backend, tmp_path, request) -> None:
     from alembic.autogenerate import compare_metadata
     from alembic.migration import MigrationContext
 
-    from app.models import Base
+    from singlelink.app.models import Base
 
     if backend == "sqlite":
         url = f"sqlite:///{tmp_path / 'm.db'}"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from factors import simulate as sim
+from singlelink.factors import simulate as sim
 
 
 def _distances_w(drive: sim.StreetGridDrive) -> tuple[list[str], np.ndarray]:

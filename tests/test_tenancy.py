@@ -7,9 +7,9 @@ import pytest
 from alembic import command
 from sqlalchemy import text
 
-from app import storage
-from app.db import Database, alembic_config
-from app.settings import Settings, resolve_database_url
+from singlelink.app import storage
+from singlelink.app.db import Database, alembic_config
+from singlelink.app.settings import Settings, resolve_database_url
 
 KEYS = {"key-a": "fleet-a", "key-b": "fleet-b", "key-c": "fleet-c"}
 

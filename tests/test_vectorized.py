@@ -6,9 +6,9 @@ import gtsam
 import numpy as np
 import pytest
 
-import factors
-from factors import PlanarOdometryFactor, PolarAnchorFactor, SingleRangeFactor
-from factors.vectorized import (
+from singlelink import factors
+from singlelink.factors import PlanarOdometryFactor, PolarAnchorFactor, SingleRangeFactor
+from singlelink.factors.vectorized import (
     MIN_FACTORS,
     FactorGraph,
     build_system,

@@ -7,7 +7,11 @@ import numpy as np
 import pytest
 import yaml
 
-from frontend_vo.calibration import rig_from_kitti, rig_from_opencv, rig_from_ros_camera_info
+from singlelink.frontend_vo.calibration import (
+    rig_from_kitti,
+    rig_from_opencv,
+    rig_from_ros_camera_info,
+)
 
 # KITTI odometry sequence 00's grey pair
 FX, CX, CY, BASE = 718.856, 607.1928, 185.2157, 386.1448 / 718.856

@@ -1,4 +1,4 @@
-"""python -m frontend_vo on an image folder and a KITTI-style sequence."""
+"""python -m singlelink.frontend_vo on an image folder and a KITTI-style sequence."""
 
 import cv2
 import numpy as np
@@ -6,14 +6,14 @@ import pytest
 
 pytest.importorskip("skimage")
 
-from frontend_vo.cli import find_stereo_pairs, main  # noqa: E402
-from frontend_vo.render import (  # noqa: E402
+from singlelink.frontend_vo.cli import find_stereo_pairs, main  # noqa: E402
+from singlelink.frontend_vo.render import (  # noqa: E402
     SequenceSpec,
     build_street_scene,
     path_straight,
     render_sequence,
 )
-from frontend_vo.rig import wvga_rig  # noqa: E402
+from singlelink.frontend_vo.rig import wvga_rig  # noqa: E402
 
 RIG = wvga_rig().scaled(0.5)
 

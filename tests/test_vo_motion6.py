@@ -8,12 +8,17 @@ import math
 import numpy as np
 import pytest
 
-from frontend_vo import StereoVO, TrackStatus, drift_metrics, wvga_rig
-from frontend_vo.motion6 import estimate_motion_6dof, project_6dof, rotation_zyx, zyx_angles
-from frontend_vo.pose_solver import estimate_planar_motion
-from frontend_vo.render import attitude_pose, body_attitudes
-from frontend_vo.rig import kitti_like_rig
-from frontend_vo.vo import VOConfig
+from singlelink.frontend_vo import StereoVO, TrackStatus, drift_metrics, wvga_rig
+from singlelink.frontend_vo.motion6 import (
+    estimate_motion_6dof,
+    project_6dof,
+    rotation_zyx,
+    zyx_angles,
+)
+from singlelink.frontend_vo.pose_solver import estimate_planar_motion
+from singlelink.frontend_vo.render import attitude_pose, body_attitudes
+from singlelink.frontend_vo.rig import kitti_like_rig
+from singlelink.frontend_vo.vo import VOConfig
 
 DEG = math.radians(1.0)
 
@@ -67,7 +72,7 @@ def test_too_few_points_is_none() -> None:
 
 pytest.importorskip("skimage")
 
-from frontend_vo.render import (  # noqa: E402
+from singlelink.frontend_vo.render import (  # noqa: E402
     SequenceSpec,
     build_street_scene,
     path_curved,

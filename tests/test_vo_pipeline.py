@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from frontend_vo import StereoVO, TrackStatus, kitti_like_rig, se2, wvga_rig
+from singlelink.frontend_vo import StereoVO, TrackStatus, kitti_like_rig, se2, wvga_rig
 
 RIG = kitti_like_rig()
 

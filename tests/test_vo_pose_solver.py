@@ -3,9 +3,14 @@
 import numpy as np
 import pytest
 
-from frontend_vo import estimate_planar_motion, kitti_like_rig, planar_bundle_adjust, wvga_rig
-from frontend_vo.bundle import robust_cost, robust_weight
-from frontend_vo.pose_solver import project_planar
+from singlelink.frontend_vo import (
+    estimate_planar_motion,
+    kitti_like_rig,
+    planar_bundle_adjust,
+    wvga_rig,
+)
+from singlelink.frontend_vo.bundle import robust_cost, robust_weight
+from singlelink.frontend_vo.pose_solver import project_planar
 
 RIG = kitti_like_rig()
 

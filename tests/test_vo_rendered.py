@@ -5,8 +5,8 @@ import pytest
 
 pytest.importorskip("skimage")
 
-from frontend_vo import StereoVO, TrackStatus, VOConfig, drift_metrics, se2, wvga_rig  # noqa: E402
-from frontend_vo.render import (  # noqa: E402
+from singlelink.frontend_vo import StereoVO, TrackStatus, VOConfig, drift_metrics, se2, wvga_rig  # noqa: E402
+from singlelink.frontend_vo.render import (  # noqa: E402
     SequenceSpec,
     build_street_scene,
     path_curved,

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from frontend_vo import StereoRig, kitti_like_rig, wvga_rig
+from singlelink.frontend_vo import StereoRig, kitti_like_rig, wvga_rig
 
 
 @pytest.mark.parametrize("suffix", [".yaml", ".json"])

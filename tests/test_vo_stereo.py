@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from frontend_vo import StereoMatchConfig, match_stereo, refine_disparity
-from frontend_vo.features import as_grey_u8, detect_features, normalise
+from singlelink.frontend_vo import StereoMatchConfig, match_stereo, refine_disparity
+from singlelink.frontend_vo.features import as_grey_u8, detect_features, normalise
 
 
 def test_middlebury_motorcycle_median_error_below_1px():

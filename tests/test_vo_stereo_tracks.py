@@ -11,7 +11,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from frontend_vo import (
+from singlelink.frontend_vo import (
     StereoVO,
     TrackStatus,
     VOConfig,

@@ -16,11 +16,11 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, File, Form, UploadFile, status
 from sqlalchemy.orm import Session
 
-from app import storage
-from app.errors import ProblemError, invalid
-from app.image_header import image_format, image_size
-from app.routes.deps import DB, BatchId, Config, SessionId, Tenant, Workers, problems
-from app.schemas import (
+from singlelink.app import storage
+from singlelink.app.errors import ProblemError, invalid
+from singlelink.app.image_header import image_format, image_size
+from singlelink.app.routes.deps import DB, BatchId, Config, SessionId, Tenant, Workers, problems
+from singlelink.app.schemas import (
     ID_PATTERN,
     BatchAck,
     FeatureKeyframeBatch,
@@ -28,9 +28,9 @@ from app.schemas import (
     PoseKeyframeBatch,
     RangeBatch,
 )
-from app.settings import Settings
-from app.vo_adapter import decode_image
-from factors import bounds
+from singlelink.app.settings import Settings
+from singlelink.app.vo_adapter import decode_image
+from singlelink.factors import bounds
 
 router = APIRouter(prefix="/v1/sessions", tags=["batches"])
 

@@ -6,12 +6,12 @@ from typing import Annotated, Any
 
 from fastapi import Depends, Path, Request
 
-from app.auth import tenant
-from app.db import Database
-from app.errors import PROBLEM_JSON
-from app.schemas import ID_PATTERN, Problem
-from app.settings import Settings
-from app.worker import Worker
+from singlelink.app.auth import tenant
+from singlelink.app.db import Database
+from singlelink.app.errors import PROBLEM_JSON
+from singlelink.app.schemas import ID_PATTERN, Problem
+from singlelink.app.settings import Settings
+from singlelink.app.worker import Worker
 
 
 async def get_db(request: Request) -> Database:

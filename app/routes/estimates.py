@@ -11,11 +11,11 @@ from typing import Any, Literal
 from fastapi import APIRouter, Query
 from fastapi.responses import StreamingResponse
 
-from app import models as m
-from app import storage
-from app.errors import invalid
-from app.routes.deps import DB, SessionId, Tenant, problems
-from app.schemas import (
+from singlelink.app import models as m
+from singlelink.app import storage
+from singlelink.app.errors import invalid
+from singlelink.app.routes.deps import DB, SessionId, Tenant, problems
+from singlelink.app.schemas import (
     AnchorOut,
     AnchorsOut,
     EstimateSummaryOut,
@@ -23,7 +23,7 @@ from app.schemas import (
     TrajectoryOut,
     TransformOut,
 )
-from factors import protection_levels
+from singlelink.factors import protection_levels
 
 router = APIRouter(prefix="/v1/sessions", tags=["estimates"])
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 from sqlalchemy import text
 
-from app.routes.deps import DB
+from singlelink.app.routes.deps import DB
 
 router = APIRouter(tags=["health"])
 

@@ -7,10 +7,10 @@ import json
 from fastapi import APIRouter, status
 from sqlalchemy import update
 
-from app import models as m
-from app import storage
-from app.routes.deps import DB, SessionId, Tenant, Workers, problems
-from app.schemas import SessionOptions, SessionOut, StereoRigIn
+from singlelink.app import models as m
+from singlelink.app import storage
+from singlelink.app.routes.deps import DB, SessionId, Tenant, Workers, problems
+from singlelink.app.schemas import SessionOptions, SessionOut, StereoRigIn
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
 

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from app import models as m
-from app import storage
-from app.routes.deps import DB, StationId, Tenant, problems
-from app.schemas import StationIn, StationList, StationOut
+from singlelink.app import models as m
+from singlelink.app import storage
+from singlelink.app.routes.deps import DB, StationId, Tenant, problems
+from singlelink.app.schemas import StationIn, StationList, StationOut
 
 router = APIRouter(prefix="/v1/stations", tags=["stations"])
 

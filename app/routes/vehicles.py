@@ -6,11 +6,11 @@ import time
 
 from fastapi import APIRouter, Response, status
 
-from app import storage
-from app.routes.deps import DB, Tenant, VehicleId, problems
-from app.routes.estimates import estimate_meta
-from app.routes.sessions import session_out
-from app.schemas import (
+from singlelink.app import storage
+from singlelink.app.routes.deps import DB, Tenant, VehicleId, problems
+from singlelink.app.routes.estimates import estimate_meta
+from singlelink.app.routes.sessions import session_out
+from singlelink.app.schemas import (
     Ambiguity,
     PoseOut,
     SessionCreate,

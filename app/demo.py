@@ -14,7 +14,7 @@ import numpy as np
 from singlelink.app import replay
 from singlelink.app.server import BackgroundServer
 from singlelink.app.settings import DEFAULT_DEV_KEY, Settings
-from singlelink.factors import simulate
+from singlelink.factors import simulation
 
 
 def wait_applied(client: httpx.Client, session_id: str, log_seq: int, timeout_s: float) -> dict:
@@ -28,7 +28,7 @@ def wait_applied(client: httpx.Client, session_id: str, log_seq: int, timeout_s:
 
 
 def run_demo(seed: int = 7, data_dir: str | None = None) -> int:
-    drive = simulate.two_station_drive(seed)
+    drive = simulation.two_station_drive(seed)
     with tempfile.TemporaryDirectory(prefix="singlelink-demo-") as tmp:
         settings = Settings(data_dir=Path(data_dir or tmp), worker_threads=1)
         with BackgroundServer(settings) as server:
@@ -55,7 +55,7 @@ def run_demo(seed: int = 7, data_dir: str | None = None) -> int:
     return 0
 
 
-def _report(client: httpx.Client, session_id: str, drive: simulate.TwoStationDrive) -> None:
+def _report(client: httpx.Client, session_id: str, drive: simulation.TwoStationDrive) -> None:
     anchors = client.get(f"/v1/sessions/{session_id}/anchors").json()["anchors"]
     print("\nstation anchors in N (estimate vs truth, metres; N is the VO's frame, so the")
     print("error includes the VO drift up to the contact window, which the 1-sigma does not):")

@@ -23,7 +23,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from singlelink.frontend_vo import Keyframe, StereoRig, StereoVO, se2
+from singlelink.factors import se2
+from singlelink.frontend_vo import Keyframe, StereoRig, StereoVO
 
 FrameRow = tuple[float, str, str | None, bytes | None, bytes | None]  # t, kind, features, L, R
 

@@ -17,13 +17,13 @@ import gtsam
 import numpy as np
 
 from singlelink import factors
-from singlelink.factors import simulate
+from singlelink.factors import simulation
 
 X = gtsam.symbol_shorthand.X
 Z = gtsam.symbol_shorthand.Z
 
 
-def anchor_in_n(drive: simulate.TwoStationDrive, station: str, hypotheses: int = 8):
+def anchor_in_n(drive: simulation.TwoStationDrive, station: str, hypotheses: int = 8):
     """Station position (2,) in N and its 2x2 covariance from one contact window."""
     keyframes, rho = drive.ranges_of(station)
     first, last = int(keyframes[0]), int(keyframes[-1])
@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=3)
     args = parser.parse_args(argv)
-    drive = simulate.two_station_drive(np.random.default_rng(args.seed))
+    drive = simulation.two_station_drive(np.random.default_rng(args.seed))
     length = float(np.sum(np.hypot(*np.diff(drive.truth_n[:, :2], axis=0).T)))
     vo_end = float(np.linalg.norm(drive.vo_n[-1, :2] - drive.truth_n[-1, :2]))
     print(

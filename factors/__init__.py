@@ -3,7 +3,7 @@
 Everything public is importable from here; see the README for a runnable example.
 """
 
-from singlelink.factors import bounds, decimation, simulate
+from singlelink.factors import bounds, decimation, se2, simulation
 from singlelink.factors.alignment import Alignment, AmbiguityCircle, FrameTransform, align_frames
 from singlelink.factors.anchor import AnchorEstimate, estimate_anchor
 from singlelink.factors.association import RangeAssociation, associate_ranges
@@ -62,7 +62,8 @@ __all__ = [
     "anchor_crlb",
     "estimate_anchor",
     "optimize",
-    "simulate",
+    "se2",
+    "simulation",
     "trilaterate",
     "vo_noise",
     "vo_sigmas",

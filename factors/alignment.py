@@ -17,22 +17,13 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
+from singlelink.factors.se2 import rotation, wrap_angle
+
 Status = Literal["resolved", "ambiguous", "no_fix"]
 
 # A rotation known worse than this (1 sigma, radians) is no better than "ambiguous": the world
 # positions it gives are off by tens of percent of the distance to the stations.
 MAX_SIGMA_THETA = 0.3
-
-
-def rotation(theta: float) -> np.ndarray:
-    """The 2×2 rotation matrix ``R(theta)``."""
-    c, s = cos(theta), sin(theta)
-    return np.array([[c, -s], [s, c]])
-
-
-def wrap_angle(angle: ArrayLike) -> np.ndarray:
-    """Wrap angles (radians) to [-pi, pi)."""
-    return (np.asarray(angle, dtype=float) + pi) % (2.0 * pi) - pi
 
 
 def beacon_azimuth_from_heading(heading: float) -> float:

@@ -58,7 +58,7 @@ from scipy.special import ndtri
 from singlelink.factors import anchor_solver as solver
 from singlelink.factors.anchor_joint import solve_graph
 from singlelink.factors.crlb import anchor_crlb, anchor_information
-from singlelink.factors.simulate import integrate, transform_poses
+from singlelink.factors.se2 import integrate, transform_poses
 from singlelink.factors.trilateration import trilaterate
 
 Status = Literal["ok", "not_observable", "insufficient_data"]
@@ -663,7 +663,7 @@ def estimate_anchor(
         odometry: joint mode: ``(relative, noise)`` with ``relative`` ``(K-1, 3)`` the VO
             body-frame motions ``between(pose_k, pose_k+1)`` (x m, y m, phi rad) and ``noise``
             their ``(K-1, 3)`` sigmas or ``(K-1, 3, 3)`` covariances (e.g. the outputs of
-            :func:`factors.simulate.vo_drift`). Poses become variables tied by
+            :func:`factors.simulation.vo_drift`). Poses become variables tied by
             ``PlanarOdometryFactor``; the first pose of the window is held, so the covariance
             is relative to it. ``positions`` are then the K window poses (or positions, their
             headings taken from the odometry) with ``keyframes`` mapping ranges to them; or

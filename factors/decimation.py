@@ -25,8 +25,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from singlelink.factors.alignment import wrap_angle
-from singlelink.factors.fusion import compose_motions
+from singlelink.factors.se2 import integrate, wrap_angle
 
 
 def compound_motion(motions: ArrayLike, sigmas: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
@@ -44,7 +43,7 @@ def compound_motion(motions: ArrayLike, sigmas: ArrayLike) -> tuple[np.ndarray, 
     """
     m = np.asarray(motions, dtype=float).reshape(-1, 3)
     q = np.asarray(sigmas, dtype=float).reshape(-1, 3) ** 2
-    poses = compose_motions(np.zeros(3), m)  # (n + 1, 3): the chain in the first pose's frame
+    poses = integrate(m)  # (n + 1, 3): the chain in the first pose's frame
     ends, last = poses[1:], poses[-1]
     # step k's noise, in the tangent at its end, carried to the chain's end: Ad(T_k^-1) with
     # T_k the motion from step k's end to the chain's end (carry_covariance, all at once)

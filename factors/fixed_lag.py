@@ -52,13 +52,13 @@ from singlelink.factors.fusion import (
     odometry_factor,
     pose_key,
     range_factors,
-    relative_motions,
     scale_key,
     tangent_to_world,
 )
 from singlelink.factors.incremental import IncrementalSmoother
 from singlelink.factors.noise import vo_sigmas
 from singlelink.factors.range_monitor import DEFAULT_RISK, RangeMonitor
+from singlelink.factors.se2 import relative_motions
 from singlelink.factors.vectorized import FactorGraph
 
 DEFAULT_LAG_S = 30.0

@@ -57,29 +57,6 @@ def scale_key() -> int:
     return gtsam.symbol("k", 0)
 
 
-def relative_motions(poses: ArrayLike) -> np.ndarray:
-    """Body-frame motions (K-1, 3) ``(dx, dy, dphi)`` between consecutive poses (K, 3) of any
-    frame: keyframe ``k+1`` in the body frame of keyframe ``k`` (metres, radians)."""
-    p = np.asarray(poses, dtype=float)
-    d = p[1:, :2] - p[:-1, :2]
-    c, s = np.cos(p[:-1, 2]), np.sin(p[:-1, 2])
-    dphi = (p[1:, 2] - p[:-1, 2] + np.pi) % (2.0 * np.pi) - np.pi
-    return np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], dphi])
-
-
-def compose_motions(start: ArrayLike, motions: ArrayLike) -> np.ndarray:
-    """Chain body-frame motions (K-1, 3) from ``start`` (3,): poses (K, 3) (dead reckoning)."""
-    m = np.asarray(motions, dtype=float).reshape(-1, 3)
-    out = np.empty((len(m) + 1, 3))
-    out[0] = np.asarray(start, dtype=float)
-    for k, (dx, dy, dphi) in enumerate(m):
-        x, y, phi = out[k]
-        c, s = np.cos(phi), np.sin(phi)
-        out[k + 1] = (x + c * dx - s * dy, y + s * dx + c * dy, phi + dphi)
-    out[:, 2] = (out[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
-    return out
-
-
 def dead_reckoning_covariances(poses: ArrayLike, motion_sigmas: ArrayLike) -> np.ndarray:
     """Covariances (K, 3, 3) of poses (K, 3) chained from independent body-frame motions with
     sigmas (K-1, 3), the first pose exact; in the poses' frame axes ``(x, y, phi)`` (first order).
@@ -356,7 +333,8 @@ def fuse(
 
     Args:
         initial_poses_w: (K, 3) initial world poses, e.g. the coarse trajectory of Eq. 15.
-        motions: (K-1, 3) VO body-frame motions (:func:`relative_motions` of the N poses).
+        motions: (K-1, 3) VO body-frame motions (:func:`~singlelink.factors.se2.relative_motions`
+            of the N poses).
         motion_sigmas: (K-1, 3) their standard deviations (metres, metres, radians).
         association: ranges attached to keyframes; every station id must be in ``stations_w``.
         stations_w: station id → (2,) world coordinates, metres.

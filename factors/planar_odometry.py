@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from math import cos, isfinite, pi, sin, tan
+from math import cos, isfinite, sin, tan
 
 import gtsam
 import numpy as np
 
 from singlelink.factors._checks import distinct_keys, noise_of_dim
+from singlelink.factors.se2 import wrap_angle
 
 _SMALL_ANGLE = 1e-4
 
@@ -49,12 +50,6 @@ class PlanarOdometryFactor(gtsam.CustomFactor):
         self.key_j = key_j
 
 
-def _wrap(angle: float) -> float:
-    """Wrap an angle to (-pi, pi]."""
-    a = (angle + pi) % (2.0 * pi) - pi
-    return pi if a == -pi else a
-
-
 def _odometry_error(key_i: int, key_j: int, mx: float, my: float, mt: float):
     """Build the error callback; the SE(2) algebra is written out to avoid binding calls."""
     cm, sm = cos(mt), sin(mt)
@@ -69,7 +64,7 @@ def _odometry_error(key_i: int, key_j: int, mx: float, my: float, mt: float):
         # E = measured^-1 hx
         ex, ey = hx - mx, hy - my
         tx, ty = cm * ex + sm * ey, -sm * ex + cm * ey
-        th = _wrap(ht - mt)
+        th = wrap_angle(ht - mt)
         # Log(E) = (V^-1(th) t, th) with V^-1 = alpha I - (th/2) S, alpha = (th/2) cot(th/2)
         half = 0.5 * th
         if abs(th) < _SMALL_ANGLE:

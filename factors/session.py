@@ -32,7 +32,6 @@ from singlelink.factors.fusion import (
     dead_reckoning_covariances,
     fuse,
     odometry_sigmas,
-    relative_motions,
 )
 from singlelink.factors.integrity import IntegrityReport, check_integrity
 from singlelink.factors.noise_calibration import (
@@ -42,6 +41,7 @@ from singlelink.factors.noise_calibration import (
     NoiseEstimate,
     restricted_log_likelihood,
 )
+from singlelink.factors.se2 import relative_motions
 
 SessionStatus = Literal["resolved", "ambiguous", "no_fix"]
 Initialization = Literal["auto", "coarse", "chained"]

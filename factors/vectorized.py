@@ -32,11 +32,8 @@ import scipy.sparse.linalg as spla
 
 from singlelink.factors.anchor_solver import Kernel
 from singlelink.factors.planar_odometry import _SMALL_ANGLE, PlanarOdometryFactor
-from singlelink.factors.simulate import between, compose
+from singlelink.factors.se2 import expmap_compose, logmap_between, wrap_angle
 from singlelink.factors.single_range import _DEGENERATE_RANGE, SingleRangeFactor
-
-_EXPMAP_SMALL = 1e-10  # gtsam::Pose2::Expmap's
-
 
 _add = gtsam.NonlinearFactorGraph.add  # bound once: add is called per factor
 
@@ -116,33 +113,6 @@ class _Kernels:
         return np.sqrt(w), loss
 
 
-def _wrap(angle: np.ndarray) -> np.ndarray:
-    """Wrap to (-pi, pi] as :func:`factors.planar_odometry._wrap`."""
-    a = (angle + np.pi) % (2.0 * np.pi) - np.pi
-    return np.where(a == -np.pi, np.pi, a)
-
-
-def expmap_compose(poses: np.ndarray, xi: np.ndarray) -> np.ndarray:
-    """``pose * Pose2.Expmap(xi)`` for (P, 3) poses and tangent vectors (x m, y m, phi rad)."""
-    vx, vy, w = xi[:, 0], xi[:, 1], xi[:, 2]
-    small = np.abs(w) < _EXPMAP_SMALL
-    ws = np.where(small, 1.0, w)
-    c, s = np.cos(w), np.sin(w)
-    ox, oy = -vy, vx  # R(pi/2) v
-    tx = np.where(small, vx, (ox - (c * ox - s * oy)) / ws)
-    ty = np.where(small, vy, (oy - (s * ox + c * oy)) / ws)
-    return compose(poses, np.column_stack([tx, ty, w]))
-
-
-def logmap_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``Pose2.Logmap(a^-1 b)`` for (P, 3) poses: the tangent taking ``a`` to ``b``."""
-    tx, ty, th = between(a, b).T
-    half = 0.5 * th
-    small = np.abs(th) < _EXPMAP_SMALL
-    alpha = np.where(small, 1.0, half / np.tan(np.where(small, 1.0, half)))
-    return np.column_stack([alpha * tx + half * ty, alpha * ty - half * tx, th])
-
-
 class _RangeBlock:
     """All vectorised ``SingleRangeFactor``s of a graph."""
 
@@ -216,7 +186,7 @@ class _OdometryBlock:
         hx, hy, ht = ci * dx + si * dy, -si * dx + ci * dy, pj[:, 2] - ti
         ex, ey = hx - self.mx, hy - self.my
         tx, ty = self.cm * ex + self.sm * ey, -self.sm * ex + self.cm * ey
-        th = _wrap(ht - self.mt)
+        th = wrap_angle(ht - self.mt)
         half = 0.5 * th
         small = np.abs(th) < _SMALL_ANGLE
         hs = np.where(small, 1.0, half)

@@ -19,7 +19,6 @@ ground-plane part (:mod:`frontend_vo.motion6`); ``VOConfig(motion="planar")`` is
 3-DOF solver.
 """
 
-from . import se2
 from .bundle import BundleResult, planar_bundle_adjust
 from .calibration import rig_from_kitti, rig_from_opencv, rig_from_ros_camera_info
 from .evaluate import DriftMetrics, drift_metrics
@@ -68,6 +67,5 @@ __all__ = [
     "rig_from_kitti",
     "rig_from_opencv",
     "rig_from_ros_camera_info",
-    "se2",
     "wvga_rig",
 ]

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import se2
+from singlelink.factors import se2
 
 __all__ = ["DriftMetrics", "drift_metrics", "align_se2", "path_length"]
 

@@ -35,7 +35,8 @@ from typing import Literal
 
 import numpy as np
 
-from . import se2
+from singlelink.factors import se2
+
 from .features import as_grey_u8, detect_features, image_is_blank, image_sharpness, normalise
 from .motion6 import estimate_motion_6dof, points_in_reference
 from .pose_solver import SolverConfig, estimate_planar_motion, project_planar

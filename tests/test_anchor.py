@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from singlelink.factors import anchor as anchor_module
-from singlelink.factors import anchor_crlb, estimate_anchor
-from singlelink.factors import simulate as sim
+from singlelink.factors import anchor_crlb, estimate_anchor, se2
+from singlelink.factors import simulation as sim
 from singlelink.factors.anchor import mirror_threshold
 from singlelink.factors.anchor_joint import solve_graph
 from singlelink.factors.anchor_solver import Kernel
@@ -50,7 +50,7 @@ def test_exact_recovery_on_noise_free_data(parameterization):
 
 def test_exact_recovery_joint_and_with_bias():
     rho = exact_ranges(SQUARE, SQUARE_STATION)
-    rel = sim.relative_motion(SQUARE)
+    rel = se2.relative_motions(SQUARE)
     sig = sim.vo_sigmas_array(rel)
     joint = estimate_anchor(SQUARE, rho, 0.1, odometry=(rel, sig))
     assert joint.mode == "joint" and joint.status == "ok"
@@ -86,7 +86,7 @@ def test_numpy_fixed_pose_path_matches_the_gtsam_graph():
 def test_seeded_monte_carlo_converges_at_least_98_percent():
     rng = np.random.default_rng(2024)
     crlb = anchor_crlb(
-        TABLE1, STATION, 1.0, odometry_cov=sim.vo_sigmas_array(sim.relative_motion(TABLE1))
+        TABLE1, STATION, 1.0, odometry_cov=sim.vo_sigmas_array(se2.relative_motions(TABLE1))
     )
     hits, errors, nees = 0, [], []
     for _ in range(100):
@@ -171,7 +171,7 @@ def test_bad_shapes_and_positions_raise():
         estimate_anchor(TABLE1[:, :2], rho, np.ones(3))
     with pytest.raises(ValueError, match=r"keyframes\[1\]"):
         estimate_anchor(TABLE1, rho[:3], 1.0, keyframes=[0, 41, 2])
-    rel = sim.relative_motion(TABLE1)
+    rel = se2.relative_motions(TABLE1)
     with pytest.raises(ValueError, match="relative motions"):
         estimate_anchor(TABLE1, rho, 1.0, odometry=(rel[:-1], np.ones((39, 3))))
 
@@ -252,7 +252,7 @@ def test_joint_mode_accepts_window_positions_or_per_range_positions():
 
 
 def test_crlb_with_vo_noise_is_larger_than_with_known_poses():
-    sig = sim.vo_sigmas_array(sim.relative_motion(SQUARE), fraction=0.02)
+    sig = sim.vo_sigmas_array(se2.relative_motions(SQUARE), fraction=0.02)
     known = anchor_crlb(SQUARE[:, :2], SQUARE_STATION, 0.1)
     joint = anchor_crlb(SQUARE, SQUARE_STATION, 0.1, odometry_cov=sig)
     assert np.all(np.linalg.eigvalsh(joint - known) > 0.0)

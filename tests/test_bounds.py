@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from singlelink.factors import OnlineSession, bounds, simulate
+from singlelink.factors import OnlineSession, bounds, simulation
 
 GOOD_COV = [[1e-4, 0.0, 0.0], [0.0, 1e-4, 0.0], [0.0, 0.0, 1e-6]]
 
@@ -40,7 +40,7 @@ def test_row_problems_at_the_limits() -> None:
     assert "coordinates" in bounds.station_problem((1e308, 0.0))
 
 
-def _batches(drive: simulate.TwoStationDrive) -> list[tuple[list, list]]:
+def _batches(drive: simulation.TwoStationDrive) -> list[tuple[list, list]]:
     """The drive as 1 s batches of keyframe and range rows."""
     out = []
     for lo in np.arange(0.0, drive.times[-1] + 1.0, 1.0):
@@ -63,7 +63,7 @@ def _run(drive, batches, stations) -> OnlineSession:
 
 
 def test_poison_rows_are_set_aside_and_change_nothing() -> None:
-    drive = simulate.two_station_drive(3)
+    drive = simulation.two_station_drive(3)
     clean = _run(drive, _batches(drive), drive.stations_w)
     poisoned = _batches(drive)
     t_end = float(drive.times[-1])

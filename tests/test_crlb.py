@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from singlelink.factors import simulate as sim
+from singlelink.factors import se2
+from singlelink.factors import simulation as sim
 from singlelink.factors.crlb import anchor_crlb, joint_information, marginal_covariance
 
 
 def _window(k: int) -> tuple[np.ndarray, np.ndarray]:
     truth = sim.trajectory("arc", length_m=float(k - 1), radius_m=60.0)
-    return truth, sim.vo_sigmas_array(sim.relative_motion(truth))
+    return truth, sim.vo_sigmas_array(se2.relative_motions(truth))
 
 
 def test_sparse_bound_equals_dense_inverse() -> None:

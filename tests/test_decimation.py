@@ -10,7 +10,13 @@ import gtsam
 import numpy as np
 import pytest
 
-from singlelink.factors import FixedLagConfig, FixedLagFusion, OnlineConfig, OnlineSession, simulate
+from singlelink.factors import (
+    FixedLagConfig,
+    FixedLagFusion,
+    OnlineConfig,
+    OnlineSession,
+    simulation,
+)
 from singlelink.factors.decimation import blend, carry_covariance, compound_motion, place
 from tests.test_fixed_lag import _ate, _batches, _run
 
@@ -77,9 +83,9 @@ def test_place_and_blend() -> None:
 
 
 @pytest.fixture(scope="module")
-def fast() -> simulate.StreetGridDrive:
+def fast() -> simulation.StreetGridDrive:
     """10 min of the street grid with keyframes at 10 Hz."""
-    return simulate.street_grid_drive(600.0, 3, keyframe_hz=10.0, sigma=0.3)
+    return simulation.street_grid_drive(600.0, 3, keyframe_hz=10.0, sigma=0.3)
 
 
 def _config(interval: float, **kw: object) -> OnlineConfig:

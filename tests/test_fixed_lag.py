@@ -14,7 +14,7 @@ from singlelink.factors import (
     FixedLagFusion,
     OnlineConfig,
     OnlineSession,
-    simulate,
+    simulation,
     solve_session,
 )
 from singlelink.factors.batching import online_batches
@@ -22,8 +22,8 @@ from singlelink.factors.online import feed
 
 
 @pytest.fixture(scope="module")
-def grid() -> simulate.StreetGridDrive:
-    return simulate.street_grid_drive(600.0, 3)
+def grid() -> simulation.StreetGridDrive:
+    return simulation.street_grid_drive(600.0, 3)
 
 
 def _batches(drive, batch_s: float = 1.0):
@@ -49,7 +49,7 @@ def _ate(stored: dict[float, np.ndarray], drive) -> float:
 
 def test_window_longer_than_the_drive_is_the_batch_solution() -> None:
     """Nothing marginalised: the online smoother ends at the batch optimum of the same graph."""
-    d = simulate.two_station_drive(4)
+    d = simulation.two_station_drive(4)
     rows = [(t, s, r, sg) for (t, s, r), sg in zip(d.range_rows, d.range_sigmas, strict=True)]
     batch = solve_session(d.times, d.vo_n, rows, d.stations_w, covariances=False)
     fl = FixedLagFusion(d.stations_w, FixedLagConfig(lag_s=1e3, extra_iterations=3))
@@ -205,7 +205,7 @@ def test_feed_helper_and_bad_config(grid) -> None:
 
 def test_whole_drive_solve_starts_from_the_chain() -> None:
     """Long drive: the chained start reaches the optimum that the truth start reaches."""
-    d = simulate.street_grid_drive(900.0, 5)
+    d = simulation.street_grid_drive(900.0, 5)
     rows = [(t, s, r, 0.3) for t, s, r in d.range_rows]
     chained = solve_session(
         d.times, d.vo_n, rows, d.stations_w, covariances=False, initialization="chained"
@@ -224,7 +224,7 @@ def test_a_station_is_tried_again_when_its_contact_window_closes() -> None:
     """The paper's two-station drive in 5 s batches: station B is first tried on part of its
     window (not enough to place it with the range bias free), and its window ends before its
     ranges double; its closing (no range for WINDOW_CLOSED_S) brings the whole window in."""
-    drive = simulate.two_station_drive(2)
+    drive = simulation.two_station_drive(2)
     session = OnlineSession(drive.stations_w, config=OnlineConfig())
     seen_b = []
     for keyframes, ranges in online_batches(drive.times, drive.vo_n, drive.range_rows, 5.0):

@@ -6,33 +6,32 @@ import gtsam
 import numpy as np
 import pytest
 
-from singlelink.factors import simulate, solve_session
+from singlelink.factors import simulation, solve_session
 from singlelink.factors.association import associate_ranges
 from singlelink.factors.covariance import dense_covariance, solution_covariance
 from singlelink.factors.fusion import (
     IncrementalFusion,
-    compose_motions,
     dead_reckoning_covariances,
     fuse,
     odometry_factors,
     odometry_sigmas,
     pose_key,
-    relative_motions,
 )
+from singlelink.factors.se2 import integrate, relative_motions
 
 
 def test_relative_motions_round_trip() -> None:
-    poses = simulate.trajectory("s_curve", 40.0)
+    poses = simulation.trajectory("s_curve", 40.0)
     motions = relative_motions(poses)
-    np.testing.assert_allclose(compose_motions(poses[0], motions), poses, atol=1e-9)
+    np.testing.assert_allclose(integrate(motions, poses[0]), poses, atol=1e-9)
 
 
 def test_dead_reckoning_covariance_matches_monte_carlo() -> None:
-    truth = simulate.trajectory("arc", 30.0)
+    truth = simulation.trajectory("arc", 30.0)
     rng = np.random.default_rng(0)
     ends = []
     for _ in range(400):
-        vo, _, sig = simulate.vo_drift(truth, 0.01, rng)
+        vo, _, sig = simulation.vo_drift(truth, 0.01, rng)
         ends.append(vo[-1, :2] - truth[-1, :2])
     cov = dead_reckoning_covariances(truth, sig)[-1, :2, :2]
     emp = np.cov(np.array(ends).T)
@@ -40,7 +39,7 @@ def test_dead_reckoning_covariance_matches_monte_carlo() -> None:
 
 
 def test_incremental_matches_batch_within_1_cm() -> None:
-    drive = simulate.two_station_drive(7)
+    drive = simulation.two_station_drive(7)
     session = solve_session(
         drive.times,
         drive.vo_n,
@@ -86,7 +85,7 @@ def test_range_scale_error_recovered_within_three_sigma() -> None:
     with_scale, without = [], []
     kept = 0
     for seed in range(10):
-        drive = simulate.two_station_drive(seed, scale=0.05, sigma=0.1, sigma_fraction=0.0)
+        drive = simulation.two_station_drive(seed, scale=0.05, sigma=0.1, sigma_fraction=0.0)
         args = (drive.times, drive.vo_n, drive.range_rows, drive.stations_w)
         fitted = solve_session(*args, sigma_range=0.1, estimate_scale=True)
         plain = solve_session(*args, sigma_range=0.1, estimate_scale=False)
@@ -104,7 +103,7 @@ def test_range_scale_error_recovered_within_three_sigma() -> None:
 
 
 def test_incremental_with_scale_matches_batch() -> None:
-    drive = simulate.two_station_drive(3, scale=0.05, sigma=0.1, sigma_fraction=0.0)
+    drive = simulation.two_station_drive(3, scale=0.05, sigma=0.1, sigma_fraction=0.0)
     session = solve_session(
         drive.times, drive.vo_n, drive.range_rows, drive.stations_w, sigma_range=0.1
     )

@@ -15,7 +15,7 @@ import pytest
 from singlelink.app import replay
 from singlelink.app.server import BackgroundServer
 from singlelink.app.settings import DEFAULT_DEV_KEY, Settings
-from singlelink.factors import simulate
+from singlelink.factors import simulation
 
 ROOT = Path(__file__).resolve().parents[1]
 GENERATOR = Path(sys.executable).with_name("openapi-python-client")
@@ -52,7 +52,7 @@ def test_generated_client_round_trip(client_package, tmp_path) -> None:
         StationIn,
     )
 
-    drive = simulate.two_station_drive(2)
+    drive = simulation.two_station_drive(2)
     rows = [(t, s, r, g) for (t, s, r), g in zip(drive.range_rows, drive.range_sigmas, strict=True)]
     settings = Settings(data_dir=tmp_path / "db", worker_threads=0)  # the test drains
     with BackgroundServer(settings) as server:

@@ -6,12 +6,13 @@ import numpy as np
 import pytest
 from scipy import sparse, stats
 
-from singlelink.factors import protection_levels, simulate, solve_session
+from singlelink.factors import protection_levels, simulation, solve_session
+from singlelink.factors.datasets.plaza import load_plaza, single_link_mask
 from singlelink.factors.fault_detection import FaultHypothesis, glr
-from singlelink.factors.fault_injection import bias_station, displace_station, scale_vo
-from singlelink.factors.fusion import odometry_sigmas, relative_motions
+from singlelink.factors.fusion import odometry_sigmas
 from singlelink.factors.linear_system import WhitenedSystem
-from singlelink.factors.plaza import load_plaza, single_link_mask
+from singlelink.factors.se2 import relative_motions
+from singlelink.factors.simulation import bias_station, displace_station, scale_vo
 
 
 def _solve(drive, rows=None, stations=None):
@@ -28,7 +29,7 @@ def _solve(drive, rows=None, stations=None):
 def test_fault_free_runs_are_consistent() -> None:
     flagged = 0
     for seed in range(10):
-        result = _solve(simulate.two_station_drive(100 + seed))
+        result = _solve(simulation.two_station_drive(100 + seed))
         assert result.integrity is not None
         flagged += not result.integrity.consistent
     assert flagged <= 1  # per-test false alarm 1e-3, a handful of tests per run
@@ -36,7 +37,7 @@ def test_fault_free_runs_are_consistent() -> None:
 
 def test_misidentified_station_is_flagged() -> None:
     for seed in range(5):
-        drive = simulate.two_station_drive(200 + seed)
+        drive = simulation.two_station_drive(200 + seed)
         # the radio reports B's ranges as coming from a third, known station C
         c = np.asarray(drive.stations_w["B"]) + np.array([6.0, -4.0])
         stations = {**drive.stations_w, "C": tuple(c)}
@@ -48,7 +49,7 @@ def test_misidentified_station_is_flagged() -> None:
 
 
 def test_moved_station_is_flagged() -> None:
-    drive = simulate.two_station_drive(300)
+    drive = simulation.two_station_drive(300)
     moved = {**drive.stations_w, "A": tuple(np.asarray(drive.stations_w["A"]) + [3.0, 0.0])}
     result = _solve(drive, stations=moved)
     assert result.integrity is not None and not result.integrity.consistent
@@ -58,7 +59,7 @@ def test_vo_jump_inside_a_contact_window_is_flagged() -> None:
     """The VO motion that jumped is named, at the noise the user states and with the noise
     calibrated from these 49 ranges (the default): the ranges the jump spoils are gross
     outliers, which the calibration leaves out, so the range sigma stays within 2x."""
-    drive = simulate.two_station_drive(400)
+    drive = simulation.two_station_drive(400)
     k = int(drive.range_keyframes[10])  # inside station A's window
     vo = drive.vo_n.copy()
     vo[k + 1 :, 1] += 1.5  # VO loses 1.5 m sideways in one step
@@ -85,8 +86,8 @@ def test_protection_level_formula() -> None:
 HEAVY = {"sigma": 0.3, "bias": 0.3, "scale": 0.05, "outlier_fraction": 0.03}
 
 
-def _grid(seed: int) -> simulate.StreetGridDrive:
-    return simulate.street_grid_drive(120.0, seed, **HEAVY)  # type: ignore[arg-type]
+def _grid(seed: int) -> simulation.StreetGridDrive:
+    return simulation.street_grid_drive(120.0, seed, **HEAVY)  # type: ignore[arg-type]
 
 
 def test_glr_statistic_is_the_chi_square_drop_of_the_refit() -> None:
@@ -130,7 +131,7 @@ def test_nominal_heavy_tailed_drives_pass_and_their_levels_bound_the_error() -> 
     assert 0.85 <= inside / poses <= 0.99
 
 
-def _first_later_station(d: simulate.StreetGridDrive) -> tuple[str, float]:
+def _first_later_station(d: simulation.StreetGridDrive) -> tuple[str, float]:
     first: dict[str, float] = {}
     for t, sid, _ in d.range_rows:
         first.setdefault(sid, t)
@@ -183,7 +184,7 @@ def test_nominal_plaza_drive_passes_and_a_moved_beacon_is_found() -> None:
 def test_the_report_says_what_its_noise_levels_stand_on() -> None:
     """A 40 s drive whose VO level the ranges cannot calibrate (redundancy ~1): with nothing
     stated the protection levels rest on the library's VO model, and the report says so."""
-    d = simulate.two_station_drive(3)
+    d = simulation.two_station_drive(3)
     args = (d.times, d.vo_n, d.range_rows, d.stations_w)
     assumed = solve_session(*args)
     assert assumed.noise is not None and assumed.noise.vo_status == "not_observable"
@@ -192,6 +193,6 @@ def test_the_report_says_what_its_noise_levels_stand_on() -> None:
     sig = odometry_sigmas(relative_motions(d.vo_n))
     stated = solve_session(*args, odometry_sigmas_n=sig)
     assert stated.integrity is not None and stated.integrity.noise_levels == "stated"
-    grid = simulate.street_grid_drive(300.0, 1)
+    grid = simulation.street_grid_drive(300.0, 1)
     found = solve_session(grid.times, grid.vo_n, grid.range_rows, grid.stations_w)
     assert found.integrity is not None and found.integrity.noise_levels == "calibrated"

@@ -8,7 +8,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from singlelink.factors import protection_levels, simulate, solve_session
+from singlelink.factors import protection_levels, simulation, solve_session
 from singlelink.factors.fusion import odometry_factors, pose_key
 from singlelink.factors.linear_system import whitened_system
 from singlelink.factors.noise_calibration import (
@@ -21,7 +21,7 @@ from singlelink.factors.noise_calibration import (
 @pytest.fixture(scope="module")
 def grid():
     """10 min of street-grid driving, range sigma 0.5 m (seeded)."""
-    return simulate.street_grid_drive(600.0, 5, sigma=0.5)
+    return simulation.street_grid_drive(600.0, 5, sigma=0.5)
 
 
 def _chain(n: int = 12, odometry_variance: float = 1.0):
@@ -77,7 +77,7 @@ def test_range_sigma_given_4x_off_is_recovered(grid, given: float) -> None:
 
 def test_a_short_drive_stays_near_the_level_it_was_given() -> None:
     """45 ranges against a prior worth 30: a level given 2x too high moves part of the way."""
-    d = simulate.two_station_drive(3)
+    d = simulation.two_station_drive(3)
     res = solve_session(d.times, d.vo_n, d.range_rows, d.stations_w, sigma_range=0.0,
                         sigma_fraction=0.01)  # fmt: skip  # twice the simulated 0.5 %
     assert res.noise is not None
@@ -85,10 +85,10 @@ def test_a_short_drive_stays_near_the_level_it_was_given() -> None:
 
 
 def test_scale_is_kept_only_where_the_data_show_one() -> None:
-    scaled = simulate.street_grid_drive(600.0, 6, sigma=0.3, scale=0.05)
+    scaled = simulation.street_grid_drive(600.0, 6, sigma=0.3, scale=0.05)
     res = solve_session(scaled.times, scaled.vo_n, scaled.range_rows, scaled.stations_w)
     assert res.scale == pytest.approx(0.05, abs=0.01) and np.isfinite(res.scale_sigma)
-    plain = simulate.two_station_drive(4)
+    plain = simulation.two_station_drive(4)
     res = solve_session(plain.times, plain.vo_n, plain.range_rows, plain.stations_w)
     assert res.scale == 0.0 and np.isnan(res.scale_sigma)  # solved again without it
 
@@ -137,7 +137,7 @@ def test_restricted_likelihood_peaks_where_the_variance_factor_is_one() -> None:
 def test_vo_ten_times_worse_than_the_model_is_found_with_nothing_given() -> None:
     """The VO drifts 10x the library's model and nothing is stated: the calibration starts again
     from looser levels, finds ~10x and the protection levels (1e-5) bound every pose."""
-    d = simulate.street_grid_drive(300.0, 7, sigma=0.3, vo_fraction=0.1, heading_sigma_per_m=1e-2)
+    d = simulation.street_grid_drive(300.0, 7, sigma=0.3, vo_fraction=0.1, heading_sigma_per_m=1e-2)
     res = solve_session(d.times, d.vo_n, d.range_rows, d.stations_w)
     assert res.status == "resolved" and res.noise is not None
     assert res.noise.vo_status == "calibrated" and 6.0 < res.noise.vo_sigma_scale < 15.0

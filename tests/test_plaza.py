@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from singlelink.factors import protection_levels, solve_session
-from singlelink.factors.plaza import (
+from singlelink.factors.datasets.plaza import (
     ate,
     load_plaza,
     range_bias,

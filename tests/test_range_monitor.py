@@ -7,10 +7,10 @@ import json
 
 import numpy as np
 
-from singlelink.factors import OnlineConfig, OnlineSession, simulate
+from singlelink.factors import OnlineConfig, OnlineSession, simulation
 from singlelink.factors.batching import online_batches
-from singlelink.factors.fault_injection import bias_station
 from singlelink.factors.range_monitor import WINDOW, RangeMonitor
+from singlelink.factors.simulation import bias_station
 
 
 def _feed(monitor: RangeMonitor, z: np.ndarray, stations: np.ndarray, sigma: float = 0.5) -> None:
@@ -75,7 +75,7 @@ def test_an_nlos_station_after_resolution_raises_the_sessions_alarm() -> None:
     """A 300 s heavy-tailed grid drive: nominal, the current pose carries no alarm; with the
     ranges of the first station heard after 150 s 3 m long from its first range, the session
     alarms within 10 s and names it."""
-    d = simulate.street_grid_drive(
+    d = simulation.street_grid_drive(
         300.0, 100, sigma=0.3, bias=0.3, scale=0.05, outlier_fraction=0.03
     )
     first: dict[str, float] = {}

@@ -9,16 +9,16 @@ import numpy as np
 import pytest
 
 from singlelink.app import replay
-from singlelink.factors import protection_levels, simulate, solve_session
+from singlelink.factors import protection_levels, simulation, solve_session
 from tests.conftest import AS_SERVED
 
 
 @pytest.fixture(scope="module")
-def drive() -> simulate.TwoStationDrive:
-    return simulate.two_station_drive(11)
+def drive() -> simulation.TwoStationDrive:
+    return simulation.two_station_drive(11)
 
 
-def _rows(drive: simulate.TwoStationDrive) -> list[tuple]:
+def _rows(drive: simulation.TwoStationDrive) -> list[tuple]:
     return [
         (t, s, r, sg) for (t, s, r), sg in zip(drive.range_rows, drive.range_sigmas, strict=True)
     ]

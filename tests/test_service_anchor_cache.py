@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 
-from singlelink.factors import simulate, solve_session
+from singlelink.factors import simulation, solve_session
 from singlelink.factors.jsonsafe import jsonable as clean
 from singlelink.factors.session import AnchorCache
 
@@ -29,7 +29,7 @@ def _solve(drive, upto_s: float, cache: AnchorCache | None, joint: bool = False,
 
 
 def test_cached_solves_of_a_growing_session_equal_solves_from_scratch() -> None:
-    drive = simulate.two_station_drive(3, step_m=0.5)
+    drive = simulation.two_station_drive(3, step_m=0.5)
     for joint in (False, True):
         cache = AnchorCache()
         statuses = set()
@@ -44,7 +44,7 @@ def test_cached_solves_of_a_growing_session_equal_solves_from_scratch() -> None:
 
 
 def test_a_changed_contact_window_is_searched_again() -> None:
-    drive = simulate.two_station_drive(3, step_m=0.5)
+    drive = simulation.two_station_drive(3, step_m=0.5)
     cache = AnchorCache()
     _solve(drive, 20.0, cache)
     misses = cache.misses

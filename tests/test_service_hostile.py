@@ -11,14 +11,14 @@ import pytest
 
 from singlelink.app import replay, storage
 from singlelink.app.estimation import SessionEstimator
-from singlelink.factors import simulate
+from singlelink.factors import simulation
 
 PROBLEM = "application/problem+json"
 
 
 @pytest.fixture(scope="module")
-def drive() -> simulate.TwoStationDrive:
-    return simulate.two_station_drive(5)
+def drive() -> simulation.TwoStationDrive:
+    return simulation.two_station_drive(5)
 
 
 def _rows(drive) -> list[tuple]:

@@ -8,12 +8,12 @@ import pytest
 
 from singlelink.app import replay, storage
 from singlelink.app.estimation import SessionEstimator
-from singlelink.factors import simulate
+from singlelink.factors import simulation
 
 
 @pytest.fixture(scope="module")
-def grid() -> simulate.StreetGridDrive:
-    return simulate.street_grid_drive(240.0, 8)
+def grid() -> simulation.StreetGridDrive:
+    return simulation.street_grid_drive(240.0, 8)
 
 
 def _start(client, grid) -> tuple[str, list]:

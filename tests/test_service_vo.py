@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from singlelink.app import replay
-from singlelink.factors import simulate, solve_session
+from singlelink.factors import simulation, solve_session
 from singlelink.frontend_vo import StereoVO, kitti_like_rig, wvga_rig
 from tests.conftest import AS_SERVED
 
@@ -51,7 +51,7 @@ def _rows(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def feature_drive():
-    drive = simulate.two_station_drive(2)
+    drive = simulation.two_station_drive(2)
     points = _world(drive.truth_n, np.random.default_rng(3))
     frames = [_rows(points, p) for p in drive.truth_n]
     return drive, frames

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from singlelink.factors import simulate, solve_session
+from singlelink.factors import simulation, solve_session
 
 
-def _solve(drive: simulate.TwoStationDrive, **kw):
+def _solve(drive: simulation.TwoStationDrive, **kw):
     return solve_session(
         drive.times,
         drive.vo_n,
@@ -25,7 +25,7 @@ def _solve(drive: simulate.TwoStationDrive, **kw):
 def test_small_fig10_run_meets_0_3_m() -> None:
     errors = []
     for seed in range(12):
-        drive = simulate.two_station_drive(seed)
+        drive = simulation.two_station_drive(seed)
         result = _solve(drive)
         assert result.status == "resolved"
         errors.append(np.hypot(*(result.world_poses[:, :2] - drive.truth_w[:, :2]).T))
@@ -34,7 +34,7 @@ def test_small_fig10_run_meets_0_3_m() -> None:
 
 
 def test_one_station_is_ambiguous() -> None:
-    drive = simulate.two_station_drive(1)
+    drive = simulation.two_station_drive(1)
     rows = [r for r in drive.range_rows if r[1] == "A"]
     result = solve_session(drive.times, drive.vo_n, rows, drive.stations_w, sigma_range=0.05)
     assert result.status == "ambiguous"
@@ -47,13 +47,13 @@ def test_one_station_is_ambiguous() -> None:
 
 
 def test_no_ranges_is_no_fix() -> None:
-    drive = simulate.two_station_drive(2)
+    drive = simulation.two_station_drive(2)
     result = solve_session(drive.times, drive.vo_n, [], drive.stations_w)
     assert result.status == "no_fix"
 
 
 def test_ranges_outside_keyframes_are_rejected_with_reason() -> None:
-    drive = simulate.two_station_drive(4)
+    drive = simulation.two_station_drive(4)
     rows = [(-5.0, "A", 10.0), *drive.range_rows, (drive.times[-1] + 9.0, "B", 3.0)]
     rows.append((drive.times[3], "nobody", 4.0))
     result = _solve(drive.__class__(**{**drive.__dict__, "range_rows": rows}))
@@ -65,7 +65,7 @@ def test_ranges_outside_keyframes_are_rejected_with_reason() -> None:
 
 
 def test_bad_rows_name_the_index() -> None:
-    drive = simulate.two_station_drive(5)
+    drive = simulation.two_station_drive(5)
     rows = list(drive.range_rows)
     rows[7] = (rows[7][0], "A", float("nan"))
     with pytest.raises(ValueError, match="row 7"):
@@ -77,7 +77,7 @@ def test_bad_rows_name_the_index() -> None:
 
 
 def test_result_serialises_to_json() -> None:
-    drive = simulate.two_station_drive(6)
+    drive = simulation.two_station_drive(6)
     d = _solve(drive).to_dict()
     text = json.dumps(d)
     back = json.loads(text)

@@ -6,8 +6,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from singlelink.factors import simulate as sim
-from singlelink.factors import vo_sigmas
+from singlelink.factors import se2, vo_sigmas
+from singlelink.factors import simulation as sim
 
 
 @pytest.mark.parametrize("kind", ["straight", "arc", "s_curve", "random_turns", "loop"])
@@ -18,7 +18,7 @@ def test_trajectories_start_at_origin_and_step_along_the_path(kind):
     # chords of arcs are a little shorter than the arc length
     assert np.all(steps <= 1.5 + 1e-9) and np.all(steps > 1.49)
     if kind in ("random_turns", "s_curve"):
-        turn = np.abs(sim.relative_motion(poses)[:, 2])
+        turn = np.abs(se2.relative_motions(poses)[:, 2])
         assert np.all(turn <= 0.1 * 1.5 + 1e-12)
 
 
@@ -38,15 +38,15 @@ def test_waypoints_with_rounded_and_sharp_corners():
     np.testing.assert_allclose(sharp[-1], [10.0, 10.0, np.pi / 2])
     round_ = sim.from_waypoints(pts, step_m=0.5, turn_radius_m=3.0)
     np.testing.assert_allclose(round_[-1], [10.0, 10.0, np.pi / 2], atol=1e-9)
-    assert np.all(np.abs(sim.relative_motion(round_)[:, 2]) <= 0.5 / 3.0 + 1e-12)
+    assert np.all(np.abs(se2.relative_motions(round_)[:, 2]) <= 0.5 / 3.0 + 1e-12)
     with pytest.raises(ValueError, match="waypoint 1"):
         sim.from_waypoints([(0.0, 0.0), (0.0, 0.0)])
 
 
 def test_integrate_inverts_relative_motion_and_matches_gtsam():
     poses = sim.trajectory("random_turns", 80.0, rng=1)
-    rel = sim.relative_motion(poses)
-    np.testing.assert_allclose(sim.integrate(rel, poses[0]), poses, atol=1e-9)
+    rel = se2.relative_motions(poses)
+    np.testing.assert_allclose(se2.integrate(rel, poses[0]), poses, atol=1e-9)
     a, b = gtsam.Pose2(*poses[10]), gtsam.Pose2(*poses[11])
     np.testing.assert_allclose(
         rel[10], (lambda p: [p.x(), p.y(), p.theta()])(a.between(b)), atol=1e-12
@@ -57,13 +57,13 @@ def test_vo_drift_is_a_random_walk_of_the_stated_sigmas():
     truth = sim.trajectory("s_curve", 1000.0, rng=0)
     vo, rel, sig = sim.vo_drift(truth, fraction=0.02, rng=7)
     np.testing.assert_allclose(vo[0], truth[0])
-    np.testing.assert_allclose(sim.integrate(rel, truth[0]), vo, atol=1e-9)
-    z = (rel - sim.relative_motion(truth)) / sig
-    z[:, 2] = sim.wrap_angle(z[:, 2] * sig[:, 2]) / sig[:, 2]
+    np.testing.assert_allclose(se2.integrate(rel, truth[0]), vo, atol=1e-9)
+    z = (rel - se2.relative_motions(truth)) / sig
+    z[:, 2] = se2.wrap_angle(z[:, 2] * sig[:, 2]) / sig[:, 2]
     assert abs(z.std() - 1.0) < 0.1 and abs(z.mean()) < 0.1
     assert np.linalg.norm(vo[-1, :2] - truth[-1, :2]) > 0.0
     # the same sigmas as the factor library's VO noise
-    step = gtsam.Pose2(*sim.relative_motion(truth)[3])
+    step = gtsam.Pose2(*se2.relative_motions(truth)[3])
     np.testing.assert_allclose(
         sig[3], vo_sigmas(step, fraction=0.02, heading_rad_per_m=1e-3), rtol=1e-12
     )
@@ -89,13 +89,13 @@ def test_ranges_coverage_noise_outliers_and_bias():
 def test_two_station_drive_is_single_link_with_a_turn_in_each_circle():
     drive = sim.two_station_drive(rng=11)
     angle, t = drive.T_NW
-    np.testing.assert_allclose(sim.transform_poses(drive.truth_n, angle, t), drive.truth_w)
+    np.testing.assert_allclose(se2.transform_poses(drive.truth_n, angle, t), drive.truth_w)
     for sid, xy in drive.stations_n.items():
         np.testing.assert_allclose(
-            sim.transform_poses(np.array([xy]), angle, t)[0], drive.stations_w[sid]
+            se2.transform_poses(np.array([xy]), angle, t)[0], drive.stations_w[sid]
         )
     np.testing.assert_allclose(drive.truth_n[0], 0.0, atol=1e-12)
-    np.testing.assert_allclose(sim.integrate(drive.vo_relative, drive.vo_n[0]), drive.vo_n)
+    np.testing.assert_allclose(se2.integrate(drive.vo_relative, drive.vo_n[0]), drive.vo_n)
     times = [row[0] for row in drive.range_rows]
     assert times == sorted(times) and len(set(times)) == len(times)
     a, b = drive.stations_n["A"], drive.stations_n["B"]

@@ -86,10 +86,10 @@ def test_acknowledged_batches_survive_a_kill_9(tmp_path, make_client) -> None:
 
 
 def test_sharded_worker_processes_solve_every_session(tmp_path, make_client) -> None:
-    from singlelink.factors import simulate
+    from singlelink.factors import simulation
 
     c = make_client()
-    drive = simulate.two_station_drive(2)
+    drive = simulation.two_station_drive(2)
     replay.put_stations(c, drive.stations_w)
     sessions = []
     for i in range(4):

@@ -11,7 +11,7 @@ from sqlalchemy import inspect
 from singlelink.app import replay, storage
 from singlelink.app.db import Database
 from singlelink.app.settings import Settings, resolve_database_url
-from singlelink.factors import simulate, solve_session
+from singlelink.factors import simulation, solve_session
 from tests.conftest import AS_SERVED
 
 
@@ -20,7 +20,7 @@ def _pg_client(make_client, url: str):
 
 
 def test_drive_through_the_api_on_postgres(make_client, postgres_url) -> None:
-    drive = simulate.two_station_drive(4)
+    drive = simulation.two_station_drive(4)
     rows = [(t, s, r, g) for (t, s, r), g in zip(drive.range_rows, drive.range_sigmas, strict=True)]
     c = _pg_client(make_client, postgres_url)
     assert c.app.state.db.engine.dialect.name == "postgresql"

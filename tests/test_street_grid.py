@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from singlelink.factors import simulate as sim
+from singlelink.factors import se2
+from singlelink.factors import simulation as sim
+from singlelink.factors.simulation import drives
 
 
 def _distances_w(drive: sim.StreetGridDrive) -> tuple[list[str], np.ndarray]:
@@ -54,17 +56,17 @@ def test_truth_stays_on_the_streets_inside_the_grid(blocks):
     # a rounded corner leaves the street lines by at most r (1 - 1/sqrt 2)
     assert np.all(np.minimum(off_x, off_y) <= radius * (1.0 - np.sqrt(0.5)) + 1e-6)
     # it turns, on arcs: the heading changes, and never jumps (no U-turns)
-    turn = np.abs(sim.relative_motion(drive.truth_w)[:, 2])
+    turn = np.abs(se2.relative_motions(drive.truth_w)[:, 2])
     assert np.all(turn <= drive.meta["step_m"] / radius + 1e-9) and turn.sum() > np.pi
 
 
 def test_start_is_mid_street_and_frames_are_consistent():
     drive = sim.street_grid_drive(200.0, 7)
     angle, t = drive.T_NW
-    np.testing.assert_array_equal(sim.transform_poses(drive.truth_n, angle, t), drive.truth_w)
+    np.testing.assert_array_equal(se2.transform_poses(drive.truth_n, angle, t), drive.truth_w)
     np.testing.assert_allclose(drive.truth_n[0], 0.0, atol=1e-12)
     np.testing.assert_allclose(drive.vo_n[0], drive.truth_n[0])
-    np.testing.assert_allclose(sim.integrate(drive.vo_relative, drive.vo_n[0]), drive.vo_n)
+    np.testing.assert_allclose(se2.integrate(drive.vo_relative, drive.vo_n[0]), drive.vo_n)
     # the start: halfway along a block, heading along the street
     start = drive.truth_w[0]
     assert sorted(np.mod(start[:2], 100.0).round(9).tolist()) == [0.0, 50.0]
@@ -73,14 +75,14 @@ def test_start_is_mid_street_and_frames_are_consistent():
     assert len(drive.stations_w) == 81 and drive.stations_w["s_03_05"] == (300.0, 500.0)
     for sid, xy in drive.stations_n.items():
         np.testing.assert_allclose(
-            sim.transform_poses(np.array([xy]), angle, t)[0], drive.stations_w[sid], atol=1e-9
+            se2.transform_poses(np.array([xy]), angle, t)[0], drive.stations_w[sid], atol=1e-9
         )
 
 
 @pytest.mark.parametrize("coverage", [30.0, 70.0, 120.0])
 def test_ranges_follow_the_single_link_rule_within_coverage(coverage, monkeypatch):
     # small chunks, so the link is carried across chunk boundaries many times
-    monkeypatch.setattr(sim, "_GRID_CHUNK", 41)
+    monkeypatch.setattr(drives, "_GRID_CHUNK", 41)
     drive = sim.street_grid_drive(600.0, 3, coverage_radius=coverage, blocks=4)
     ids, dist = _distances_w(drive)
     link = _links(drive, ids)

@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from singlelink.frontend_vo import StereoVO, TrackStatus, kitti_like_rig, se2, wvga_rig
+from singlelink.factors import se2
+from singlelink.frontend_vo import StereoVO, TrackStatus, kitti_like_rig, wvga_rig
 
 RIG = kitti_like_rig()
 

@@ -19,6 +19,13 @@ from typing import Literal
 import numpy as np
 
 from singlelink.factors.noise import vo_sigmas
+from singlelink.factors.se2 import (
+    compose,
+    integrate,
+    relative_motions,
+    transform_poses,
+    wrap_angle,
+)
 
 TrajectoryKind = Literal["straight", "arc", "s_curve", "random_turns", "loop"]
 
@@ -31,64 +38,6 @@ _STRAIGHT = 1e-12
 
 def _rng(rng: np.random.Generator | int | None) -> np.random.Generator:
     return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-
-
-def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
-    """Wrap angles (radians) to [-pi, pi)."""
-    return (np.asarray(angle, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
-
-
-def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """SE(2) product ``a * b`` of ``(..., 3)`` pose rows (b expressed in a's body frame)."""
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    x = a[..., 0] + c * b[..., 0] - s * b[..., 1]
-    y = a[..., 1] + s * b[..., 0] + c * b[..., 1]
-    return np.stack([x, y, wrap_angle(a[..., 2] + b[..., 2])], axis=-1)
-
-
-def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """SE(2) ``a^-1 * b`` of ``(..., 3)`` pose rows: b in a's body frame (``Pose2.between``)."""
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
-    return np.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[..., 2] - a[..., 2])], axis=-1)
-
-
-def relative_motion(poses: np.ndarray) -> np.ndarray:
-    """Body-frame relative motions ``(K-1, 3)`` between consecutive poses ``(K, 3)``."""
-    poses = np.asarray(poses, dtype=float)
-    return between(poses[:-1], poses[1:])
-
-
-def integrate(relative: np.ndarray, start: Sequence[float] = (0.0, 0.0, 0.0)) -> np.ndarray:
-    """Chain body-frame relative motions ``(K-1, 3)`` from ``start``: poses ``(K, 3)``."""
-    relative = np.asarray(relative, dtype=float).reshape(-1, 3)
-    poses = np.empty((len(relative) + 1, 3))
-    poses[0] = start
-    # headings are a cumulative sum; positions then rotate each step by the heading before it
-    poses[1:, 2] = poses[0, 2] + np.cumsum(relative[:, 2])
-    c, s = np.cos(poses[:-1, 2]), np.sin(poses[:-1, 2])
-    steps = np.stack(
-        [c * relative[:, 0] - s * relative[:, 1], s * relative[:, 0] + c * relative[:, 1]], -1
-    )
-    poses[1:, :2] = poses[0, :2] + np.cumsum(steps, axis=0)
-    poses[:, 2] = wrap_angle(poses[:, 2])
-    return poses
-
-
-def transform_poses(
-    poses: np.ndarray, angle: float, translation: Sequence[float] | np.ndarray
-) -> np.ndarray:
-    """Apply ``T = (R(angle), translation)`` to poses ``(K, 3)`` (or positions ``(K, 2)``)."""
-    poses = np.asarray(poses, dtype=float)
-    c, s = np.cos(angle), np.sin(angle)
-    out = poses.copy()
-    out[..., 0] = c * poses[..., 0] - s * poses[..., 1] + translation[0]
-    out[..., 1] = s * poses[..., 0] + c * poses[..., 1] + translation[1]
-    if poses.shape[-1] == 3:
-        out[..., 2] = wrap_angle(poses[..., 2] + angle)
-    return out
 
 
 def _arc(curvature: np.ndarray, length: np.ndarray) -> np.ndarray:
@@ -264,7 +213,7 @@ def vo_drift(
         relative_sigmas (K-1, 3) their standard deviations)``.
     """
     truth = np.asarray(truth, dtype=float)
-    true_rel = relative_motion(truth)
+    true_rel = relative_motions(truth)
     sigmas = vo_sigmas_array(true_rel, fraction, heading_sigma_per_m)
     measured = true_rel + _rng(rng).normal(size=true_rel.shape) * sigmas
     measured[:, 2] = wrap_angle(measured[:, 2])

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from singlelink.factors.fusion import compose_motions, relative_motions
+from singlelink.factors.se2 import integrate, relative_motions
 
 
 def displace_station(
@@ -44,4 +44,4 @@ def scale_vo(poses_n: ArrayLike, scale: float, first: int, last: int) -> np.ndar
     p = np.asarray(poses_n, dtype=float)
     motions = relative_motions(p)
     motions[first:last, :2] *= 1.0 + scale
-    return compose_motions(p[0], motions)
+    return integrate(motions, p[0])

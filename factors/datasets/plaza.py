@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.io
 
-from singlelink.factors.simulate import single_link
+from singlelink.factors.simulation import single_link
 
 PLAZA_NAMES = ("Plaza1", "Plaza2")
 
@@ -57,7 +57,7 @@ class PlazaData:
 
     def dead_reckoning(self) -> np.ndarray:
         """(K, 3) odometry poses in N (origin at the first pose, x along its heading)."""
-        from singlelink.factors.simulate import integrate
+        from singlelink.factors.se2 import integrate
 
         return integrate(self.motions)
 

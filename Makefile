@@ -29,15 +29,15 @@ test: lint
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)
-	$(BIN)/python -m bench.factors
-	$(BIN)/python -m bench.table1
+	$(BIN)/python -m bench.factors --write
+	$(BIN)/python -m bench.table1 --write
 	$(BIN)/python -m bench.anchor_integrity --write
 	$(BIN)/python -m bench.integrity --write
-	$(BIN)/python -m bench.fig10
-	$(BIN)/python -m bench.plaza
-	$(BIN)/python -m bench.vo
-	$(BIN)/python -m bench.service
-	$(BIN)/python -m bench.longdrive
+	$(BIN)/python -m bench.fig10 --write
+	$(BIN)/python -m bench.plaza --write
+	$(BIN)/python -m bench.vo --write
+	$(BIN)/python -m bench.service --write
+	$(BIN)/python -m bench.longdrive --write
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -25,7 +25,6 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     # small dense problems: BLAS threads only contend with each other
     os.environ.setdefault(_var, "1")
 
-import argparse  # noqa: E402
 import re  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -36,6 +35,7 @@ from typing import Any  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy import stats  # noqa: E402
 
+from bench.cli import bench_parser, progress, write_result  # noqa: E402
 from singlelink.factors import AnchorEstimate, estimate_anchor  # noqa: E402
 from singlelink.factors import simulate as sim  # noqa: E402
 from singlelink.factors.anchor import mirror_threshold  # noqa: E402
@@ -441,13 +441,12 @@ def report(
 def main(argv: list[str] | None = None) -> int:
     from concurrent.futures import ProcessPoolExecutor
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = bench_parser(__doc__)
     parser.add_argument("--runs", type=int, default=10000, help="runs of the headline family")
     parser.add_argument("--other-runs", type=int, default=2000, help="runs of the other rows")
     parser.add_argument("--worst-runs", type=int, default=10000, help="runs at the worst geometry")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="run i: default_rng((seed, i))")
     parser.add_argument("--workers", type=int, default=2, help="processes")
-    parser.add_argument("--write", action="store_true", help="write the results file")
     args = parser.parse_args(argv)
     command = "python -m bench.anchor_integrity" + "".join(
         f" {a}" for a in (argv if argv is not None else sys.argv[1:])
@@ -457,14 +456,12 @@ def main(argv: list[str] | None = None) -> int:
         rows = [pool.submit(_row, labels[0], args.runs, args.seed)]
         rows += [pool.submit(_row, lb, args.other_runs, args.seed) for lb in labels[1:]]
         worst = [pool.submit(_worst, r, args.worst_runs, args.seed) for r in (None, "huber")]
+        for job in progress(rows + worst, desc="rows"):
+            job.result()
         text = report(
             dict(f.result() for f in rows), dict(f.result() for f in worst), command, args.seed
         )
-    print(text)
-    if args.write:
-        RESULTS.mkdir(parents=True, exist_ok=True)
-        (RESULTS / "anchor_integrity.md").write_text(text)
-        print(f"wrote {RESULTS / 'anchor_integrity.md'}")
+    write_result(RESULTS / "anchor_integrity.md", text, args.write)
     return 0
 
 

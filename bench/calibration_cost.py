@@ -6,17 +6,17 @@ alternately (the host's speed drifts), ``covariances=False``, coarse start. Repo
 the ratio on / off, the solves calibration took, the range sigma found and ATE. Writes
 ``bench/results/calibration_cost.md``.
 
-    python -m bench.calibration_cost [--durations 600,1800,3600,7200]
+    python -m bench.calibration_cost [--durations 600,1800,3600,7200] [--write]
 """
 
 from __future__ import annotations
 
-import argparse
 import time
 from pathlib import Path
 
 import numpy as np
 
+from bench.cli import bench_parser, progress, write_result
 from singlelink.factors import simulate, solve_session
 
 RESULTS = Path(__file__).resolve().parent / "results" / "calibration_cost.md"
@@ -31,10 +31,10 @@ def _solve(drive: simulate.StreetGridDrive, calibrate: bool) -> tuple[float, obj
     return time.perf_counter() - t0, res
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> None:
+    ap = bench_parser(__doc__)
     ap.add_argument("--durations", default="600,1800,3600,7200", help="drive lengths, s")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     lines = [
         "# Noise calibration: cost of a whole-drive solve by drive length",
         "",
@@ -46,7 +46,7 @@ def main() -> None:
         "|---|---|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     base = None
-    for dur in (float(d) for d in args.durations.split(",")):
+    for dur in progress([float(d) for d in args.durations.split(",")], desc="drives"):
         drive = simulate.street_grid_drive(dur, 0, sigma=0.3)
         t_off, off = _solve(drive, False)
         t_on, on = _solve(drive, True)
@@ -77,8 +77,7 @@ def main() -> None:
         "likelihood rises).",
         "",
     ]
-    RESULTS.write_text("\n".join(lines))
-    print(f"wrote {RESULTS}")
+    write_result(RESULTS, "\n".join(lines), args.write)
 
 
 if __name__ == "__main__":

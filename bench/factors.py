@@ -13,12 +13,11 @@ Python call per factor (``vectorize=False``) and the C++ graph in ``factors.opti
 Incremental: ours with ``factors.IncrementalSmoother``, C++ with ``gtsam.ISAM2``, one keyframe
 (its odometry and range factors) per update. Both sides run in the same process, interleaved.
 
-    python -m bench.factors [--sizes 1000 4000 10000] [--out bench/results/factors.md]
+    python -m bench.factors [--sizes 1000 4000 10000] [--out bench/results/factors.md] [--write]
 """
 
 from __future__ import annotations
 
-import argparse
 import platform
 import time
 from pathlib import Path
@@ -26,6 +25,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
+from bench.cli import bench_parser, progress, write_result
 from singlelink import factors
 
 X = gtsam.symbol_shorthand.X
@@ -146,14 +146,18 @@ def _verdict(target: str, value: float, limit: float) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", type=int, nargs="+", default=[1000, 4000, 10000])
-    parser.add_argument("--out", type=Path, default=Path("bench/results/factors.md"))
+    parser = bench_parser(__doc__)
+    parser.add_argument(
+        "--sizes", type=int, nargs="+", default=[1000, 4000, 10000], help="keyframes per graph"
+    )
+    parser.add_argument(
+        "--out", type=Path, default=Path("bench/results/factors.md"), help="file for --write"
+    )
     args = parser.parse_args(argv)
 
     batch_rows, inc_rows, inc_means = [], [], {}
     batch_ratios, inc_ratios = [], []
-    for n in args.sizes:
+    for n in progress(args.sizes, desc="sizes"):
         truth, odometry, ranges, initial = drive(n)
         graphs = {ours: whole_graph(n, odometry, ranges, initial, ours) for ours in (False, True)}
         t_cpp, e_cpp, it_cpp = batch(*graphs[False], python_loop=False)
@@ -258,9 +262,7 @@ def main(argv: list[str] | None = None) -> None:
         "30 % from run to run; the ratios are of runs side by side.",
         "",
     ]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines))
-    print(f"wrote {args.out}")
+    write_result(args.out, "\n".join(lines), args.write)
 
 
 if __name__ == "__main__":

@@ -7,18 +7,18 @@ N, and of ours expressed in N (the fused world trajectory mapped into N by our e
 ``T_NW``: the trajectory error without the frame error). Covariance honesty: the share of
 (run, keyframe) pairs whose true world position lies inside our 95 % error ellipse.
 
-    python -m bench.fig10 [runs]
+    python -m bench.fig10 [runs] [--write]
 """
 
 from __future__ import annotations
 
 import os
-import sys
 import time
 
 import numpy as np
 from scipy import stats
 
+from bench.cli import bench_parser, progress, save_figure, write_result
 from singlelink.factors import simulate, solve_session
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
@@ -28,7 +28,7 @@ def run(runs: int, seed0: int = 0) -> dict:
     world, vo, nav, inside, statuses, consistent, pls_ok = [], [], [], [], [], [], []
     k95 = stats.chi2.ppf(0.95, 2)
     times = None
-    for i in range(runs):
+    for i in progress(range(runs), desc="runs"):
         d = simulate.two_station_drive(seed0 + i)
         times = d.times
         res = solve_session(
@@ -62,8 +62,11 @@ def run(runs: int, seed0: int = 0) -> dict:
     }
 
 
-def main() -> None:
-    runs = int(sys.argv[1]) if len(sys.argv) > 1 else 500
+def main(argv: list[str] | None = None) -> None:
+    parser = bench_parser(__doc__)
+    parser.add_argument("runs", type=int, nargs="?", default=500, help="drives simulated")
+    args = parser.parse_args(argv)
+    runs = args.runs
     t0 = time.perf_counter()
     r = run(runs)
     secs = time.perf_counter() - t0
@@ -82,7 +85,7 @@ def main() -> None:
     ax.grid(True, alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(os.path.join(RESULTS, "fig10.png"), dpi=120)
+    save_figure(fig, os.path.join(RESULTS, "fig10.png"), args.write, dpi=120)
     t = r["times"]
     picks = np.unique(np.linspace(0, len(t) - 1, 9).round().astype(int))
     lines = [
@@ -113,9 +116,7 @@ def main() -> None:
     ]
     for k in picks:
         lines.append(f"| {t[k]:.1f} | {r['vo'][k]:.3f} | {r['nav'][k]:.3f} | {r['world'][k]:.3f} |")
-    with open(os.path.join(RESULTS, "fig10.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_result(os.path.join(RESULTS, "fig10.md"), "\n".join(lines) + "\n", args.write)
 
 
 if __name__ == "__main__":

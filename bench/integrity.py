@@ -28,7 +28,6 @@ into the station's ranges) and a 5 % VO scale error over 300 m at 20 % and 50 % 
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -37,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from bench.cli import bench_parser, progress, write_result
 from singlelink.factors import (
     OnlineConfig,
     OnlineSession,
@@ -313,7 +313,7 @@ def _run(sims: int, fault_sims: int, online: int, workers: int, plaza: bool) -> 
                 for n in ("Plaza1", "Plaza2")
                 for r in PLAZA_FAULT_RADII
             ]
-        out = {k: [j.result() for j in v] for k, v in jobs.items()}
+        out = {k: [j.result() for j in progress(v, desc=k)] for k, v in jobs.items()}
     if plaza:
         out["plaza_faults"] = [x for group in out["plaza_faults"] for x in group]
     return out
@@ -411,18 +411,13 @@ def report(out: dict[str, Any], anchor: list[str], seconds: float) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(
-        description="Integrity of solve_session: protection levels, ellipses, alarms and fault "
-        "detection on Plaza and simulated drives.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
+    parser = bench_parser(__doc__)
     parser.add_argument("--sims", type=int, default=1000, help="nominal simulated drives")
     parser.add_argument("--fault-sims", type=int, default=200, help="simulated drives per fault")
     parser.add_argument("--online-sims", type=int, default=100, help="fixed-lag sessions per case")
     parser.add_argument("--anchor-runs", type=int, default=10000, help="anchor Monte Carlo runs")
     parser.add_argument("--workers", type=int, default=2, help="processes")
     parser.add_argument("--no-plaza", action="store_true", help="skip the Plaza runs")
-    parser.add_argument("--write", action="store_true", help="write bench/results/integrity.md")
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
     out = _run(args.sims, args.fault_sims, args.online_sims, args.workers, not args.no_plaza)
@@ -432,10 +427,7 @@ def main(argv: list[str] | None = None) -> None:
         else ['Anchor misleading "ok": see [anchor_integrity.md](anchor_integrity.md).']
     )
     text = report(out, anchor, time.perf_counter() - t0)
-    print(text)
-    if args.write:
-        with open(os.path.join(RESULTS, "integrity.md"), "w") as f:
-            f.write(text)
+    write_result(os.path.join(RESULTS, "integrity.md"), text, args.write)
 
 
 if __name__ == "__main__":

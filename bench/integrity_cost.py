@@ -12,7 +12,6 @@
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 from typing import Any
@@ -20,6 +19,7 @@ from typing import Any
 import numpy as np
 
 import singlelink.factors.session as session_module
+from bench.cli import bench_parser, progress, write_result
 from singlelink.factors import OnlineConfig, OnlineSession, fault_detection, simulate, solve_session
 from singlelink.factors.batching import online_batches
 
@@ -38,7 +38,7 @@ def online() -> dict[str, Any]:
         for risk in (None, 1e-5)
     }
     ms: dict[Any, list[float]] = {k: [] for k in sessions}
-    for batch in online_batches(d.times, d.vo_n, d.range_rows):
+    for batch in progress(online_batches(d.times, d.vo_n, d.range_rows), desc="online batches"):
         for risk, s in sessions.items():
             t0 = time.perf_counter()
             s.add(*batch)
@@ -72,7 +72,7 @@ def whole_drive() -> list[tuple[float, int, float, float, int]]:
     session_module.fusion_fault_tests = timed  # type: ignore[assignment]
     rows = []
     try:
-        for dur in WHOLE_DRIVE_S:
+        for dur in progress(WHOLE_DRIVE_S, desc="whole drives"):
             d = simulate.street_grid_drive(dur, 1)
             t0 = time.perf_counter()
             solve_session(d.times, d.vo_n, d.range_rows, d.stations_w, covariances=False)
@@ -123,16 +123,9 @@ def report(on_off: dict[str, Any], whole: list[tuple[float, int, float, float, i
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--write", action="store_true", help="write bench/results/integrity_cost.md"
-    )
-    args = parser.parse_args(argv)
+    args = bench_parser(__doc__).parse_args(argv)
     text = report(online(), whole_drive())
-    print(text)
-    if args.write:
-        with open(os.path.join(RESULTS, "integrity_cost.md"), "w") as f:
-            f.write(text)
+    write_result(os.path.join(RESULTS, "integrity_cost.md"), text, args.write)
 
 
 if __name__ == "__main__":

@@ -3,8 +3,8 @@
 Street-grid drives through the service's estimator, a late batch, and the service itself.
 Writes ``bench/results/longdrive.md`` (and the figures as ``.json`` beside it).
 
-    python -m bench.longdrive                                  # 10 min, 1 h, 4 h, 8 h
-    python -m bench.longdrive --durations 600,3600 --skip-http # quick
+    python -m bench.longdrive --write                          # 10 min, 1 h, 4 h, 8 h
+    python -m bench.longdrive --durations 600,3600 --skip-http # quick, printed only
 
 Every drive is ``factors.simulate.street_grid_drive``: 5 m/s, 2 Hz keyframes, an 8 x 8 grid of
 100 m blocks with a station at every intersection, 30 m coverage (dead zones between
@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from bench.cli import bench_parser, progress, write_result
 from bench.service import Connection, _start, _tree_cpu, wait_healthy
 from singlelink.app import models, replay, storage
 from singlelink.app.db import Database
@@ -933,12 +934,9 @@ def write(results: dict, args: argparse.Namespace) -> None:
         lines.append("Not run (`--skip-http`).")
     lines += ["", "## Notes", ""]
     lines += [f"- {n}" for n in results["notes"]]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines) + "\n")
-    js = out.with_suffix(".json")
-    js.write_text(json.dumps(jsonable(results), indent=1) + "\n")
-    print("\n".join(lines))
-    print(f"wrote {out} and {js}")
+    write_result(out, "\n".join(lines) + "\n", args.write)
+    js = json.dumps(jsonable(results), indent=1) + "\n"
+    write_result(out.with_suffix(".json"), js, args.write, echo=False)
 
 
 def analysis(results: dict, args: argparse.Namespace) -> list[str]:
@@ -1020,9 +1018,7 @@ def analysis(results: dict, args: argparse.Namespace) -> list[str]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__.splitlines()[0],
-    )
+    parser = bench_parser(__doc__)
     parser.add_argument(
         "--durations",
         default="600,3600,14400,28800",
@@ -1073,7 +1069,7 @@ def main() -> None:
     parser.add_argument(
         "--output",
         default=None,
-        help="markdown file to write (default bench/results/longdrive.md); the figures also go "
+        help="markdown file for --write (default bench/results/longdrive.md); the figures go "
         "to the same name with .json",
     )
     args = parser.parse_args()
@@ -1102,7 +1098,7 @@ def main() -> None:
         "notes": [],
     }
     ref: tuple | None = None
-    for duration in [reference] + [d for d in durations if d != reference]:
+    for duration in progress([reference] + [d for d in durations if d != reference], desc="drives"):
         drive = drive_of(duration, args.seed)
         entries = entries_of(drive)
         results["load"][f"timing {label(duration)}"] = load()

@@ -1,7 +1,7 @@
 """Per-update cost of the service's estimator at 10 Hz keyframes against the drive's length.
 
-``python -m bench.node_interval`` -> ``bench/results/node_interval.md``. The street-grid drive
-(5 m/s, 10 Hz keyframes, a station every 100 m) is fed as 1 s batches through
+``python -m bench.node_interval --write`` -> ``bench/results/node_interval.md``. The street-grid
+drive (5 m/s, 10 Hz keyframes, a station every 100 m) is fed as 1 s batches through
 ``app.estimation.SessionEstimator`` exactly as the worker folds them (fold, output, the JSON
 texts), with the default ``node_interval_s`` (a pose variable every 0.5 s) and with 0 (a
 variable per keyframe). For each drive length: the per-update time over the drive's last 300 s
@@ -11,12 +11,12 @@ the stored rows. The per-update figures should not grow with the drive's length.
 
 from __future__ import annotations
 
-import argparse
 import time
 from pathlib import Path
 
 import numpy as np
 
+from bench.cli import bench_parser, progress, write_result
 from singlelink.app import replay
 from singlelink.app.estimation import Entry, SessionEstimator
 from singlelink.app.worker import _texts
@@ -72,13 +72,20 @@ def run(duration_s: float, interval: float, seed: int = 3) -> dict:
     }
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--durations", type=float, nargs="+", default=[600.0, 3600.0])
-    parser.add_argument("--output", default=str(ROOT / "bench" / "results" / "node_interval.md"))
-    args = parser.parse_args()
+def main(argv: list[str] | None = None) -> None:
+    parser = bench_parser(__doc__)
+    parser.add_argument(
+        "--durations", type=float, nargs="+", default=[600.0, 3600.0], help="drive lengths, s"
+    )
+    parser.add_argument(
+        "--output",
+        default=str(ROOT / "bench" / "results" / "node_interval.md"),
+        help="file for --write",
+    )
+    args = parser.parse_args(argv)
     rows = []
-    for d in args.durations:  # interleaved: the machine's speed drifts over minutes
+    # interleaved: the machine's speed drifts over minutes
+    for d in progress(args.durations, desc="drives"):
         for interval in (0.5, 0.0):
             r = run(d, interval)
             print(r, flush=True)
@@ -99,8 +106,7 @@ def main() -> None:
             f"| {r['mean']:.2f} / {r['p50']:.2f} / {r['p99']:.2f} "
             f"| {r['nodes']} / {r['keyframes']} | {r['ate']:.3f} |"
         )
-    Path(args.output).write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_result(args.output, "\n".join(lines) + "\n", args.write)
 
 
 if __name__ == "__main__":

@@ -17,19 +17,18 @@ odometry (DR) stands in for VO; the start pose is unknown to our solver. Reporte
 ATE = sqrt(mean ||p_est - p_gt||^2) over all poses, in W, with NO alignment: the world frame is
 known from the beacon coordinates.
 
-    python -m bench.plaza
+    python -m bench.plaza [--write]
 """
 
 from __future__ import annotations
 
-import argparse
 import os
-import sys
 import time
 
 import gtsam
 import numpy as np
 
+from bench.cli import bench_parser, progress, save_figure, write_result
 from singlelink.factors import solve_session
 from singlelink.factors.plaza import (
     PlazaData,
@@ -131,17 +130,14 @@ def ours(data: PlazaData, radius: float, variant: str):
 
 
 def main() -> None:
-    argparse.ArgumentParser(
-        description="Single-link positioning on the real Plaza1/Plaza2 drives: writes "
-        "bench/results/plaza.md and the trajectory plots (a few minutes)."
-    ).parse_args()
+    args = bench_parser(__doc__).parse_args()
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     rows = []
-    for name in ("Plaza1", "Plaza2"):
+    for name in progress(("Plaza1", "Plaza2"), desc="drives"):
         data = load_plaza(name)
         bias, _ = range_bias(data)
         model = range_error_model(data)
@@ -201,12 +197,12 @@ def main() -> None:
             ax.set_aspect("equal")
             ax.legend(fontsize=7, loc="best")
         fig.tight_layout()
-        fig.savefig(os.path.join(RESULTS, f"plaza_{name.lower()}.png"), dpi=110)
+        save_figure(fig, os.path.join(RESULTS, f"plaza_{name.lower()}.png"), args.write, dpi=110)
         plt.close(fig)
-    write_table(rows)
+    write_table(rows, args.write)
 
 
-def write_table(rows: list) -> None:
+def write_table(rows: list, write: bool = False) -> None:
     lines = [
         "# Single-link positioning on Plaza1/Plaza2",
         "",
@@ -273,10 +269,7 @@ def write_table(rows: list) -> None:
         "(robust residual std 0.53 m Plaza1, 0.56 m Plaza2), which is why a median bias of",
         "about 2.8 m and a residual std of 1.2 m describe it badly.",
     ]
-    with open(os.path.join(RESULTS, "plaza.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
-    print(f"wrote {os.path.join(RESULTS, 'plaza.md')} ({' '.join(sys.argv)})")
+    write_result(os.path.join(RESULTS, "plaza.md"), "\n".join(lines) + "\n", write)
 
 
 if __name__ == "__main__":

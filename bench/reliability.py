@@ -1,7 +1,7 @@
 """Faults under load: kills of the API and of a worker during a 20-vehicle replay, and the
 server's memory under concurrent maximal image uploads and image bombs.
 
-    python -m bench.reliability                # writes bench/results/reliability.md
+    python -m bench.reliability --write        # writes bench/results/reliability.md
     python -m bench.reliability --vehicles 10 --duration 40
 
 Each part runs real processes on loopback (``singlelink serve``, ``singlelink worker
@@ -42,6 +42,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from bench.cli import bench_parser, progress, write_result
 from bench.service import KEY, _children, wait_healthy
 from singlelink.app import replay
 from singlelink.app.server import free_port
@@ -415,24 +416,25 @@ def write(w: dict, a: dict, p: dict, m: dict, args: argparse.Namespace) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = bench_parser(__doc__)
     parser.add_argument("--vehicles", type=int, default=20, help="vehicles replaying drives")
     parser.add_argument("--duration", type=float, default=40.0, help="seconds of load per kill")
     parser.add_argument("--clients", type=int, default=20, help="concurrent image uploads")
-    parser.add_argument("--output", default=str(OUT), help="the results file")
+    parser.add_argument("--output", default=str(OUT), help="the results file, for --write")
     args = parser.parse_args()
-    print("worker kill ...", flush=True)
-    w = worker_kill(args.vehicles, args.duration)
-    print(w, "\napi kill ...", flush=True)
-    a = api_kill(args.vehicles, args.duration)
-    print(a, "\npostgresql kill ...", flush=True)
-    p = postgres_kill(args.vehicles, args.duration)
-    print(p, "\nimages ...", flush=True)
-    m = images(args.clients)
-    print(m, flush=True)
-    text = write(w, a, p, m, args)
-    Path(args.output).write_text(text)
-    print(text)
+    parts = {
+        "worker kill": lambda: worker_kill(args.vehicles, args.duration),
+        "api kill": lambda: api_kill(args.vehicles, args.duration),
+        "postgresql kill": lambda: postgres_kill(args.vehicles, args.duration),
+        "images": lambda: images(args.clients),
+    }
+    got = []
+    for name, part in progress(parts.items(), desc="parts", total=len(parts)):
+        print(f"{name} ...", flush=True)
+        got.append(part())
+        print(got[-1], flush=True)
+    w, a, p, m = got
+    write_result(args.output, write(w, a, p, m, args), args.write)
 
 
 if __name__ == "__main__":

@@ -4,10 +4,10 @@ over loopback HTTP to uvicorn on SQLite, while one reader per vehicle polls ``/p
 Measures sustained ingest (measurements/s), POST and GET latency (p50/p99), the estimate lag
 (from a batch's acknowledgement to the stored estimate that reflects it, on the server's own
 ``computed_at`` clock) and the CPU the server (and worker) processes used. Writes
-``bench/results/service.md``.
+``bench/results/service.md`` with ``--write``.
 
-    python -m bench.service                      # 10 and 100 vehicles, 60 s each
-    python -m bench.service --vehicles 100 --workers process --api-workers 2 --append
+    python -m bench.service --write              # 10 and 100 vehicles, 60 s each
+    python -m bench.service --vehicles 100 --workers process --api-workers 2 --append --write
 
 Every vehicle drives ``factors.simulate.two_station_drive`` (0.2 m keyframes at 2 m/s = 10 Hz,
 two stations, single link), one session per drive, drives back to back; vehicle starts are
@@ -33,6 +33,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from bench.cli import bench_parser, progress, write_result
 from singlelink.app import replay
 from singlelink.app.server import free_port
 from singlelink.factors import simulate
@@ -430,12 +431,23 @@ def bench(
 
 def main() -> None:
     global _STATIONS
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--vehicles", type=int, nargs="+", default=[10, 100])
-    parser.add_argument("--duration", type=float, default=60.0)
-    parser.add_argument("--warmup", type=float, default=20.0)
-    parser.add_argument("--workers", choices=["inprocess", "process"], default="inprocess")
-    parser.add_argument("--synchronous", choices=["FULL", "NORMAL"], default="FULL")
+    parser = bench_parser(__doc__)
+    parser.add_argument(
+        "--vehicles", type=int, nargs="+", default=[10, 100], help="fleet sizes, one run each"
+    )
+    parser.add_argument(
+        "--duration", type=float, default=60.0, help="seconds of load per run, warm-up included"
+    )
+    parser.add_argument("--warmup", type=float, default=20.0, help="seconds before measuring")
+    parser.add_argument(
+        "--workers",
+        choices=["inprocess", "process"],
+        default="inprocess",
+        help="estimation in the API process or in `singlelink worker` processes",
+    )
+    parser.add_argument(
+        "--synchronous", choices=["FULL", "NORMAL"], default="FULL", help="SQLite synchronous"
+    )
     parser.add_argument("--api-workers", type=int, default=1, help="uvicorn worker processes")
     parser.add_argument("--worker-threads", type=int, default=1, help="estimation threads")
     parser.add_argument(
@@ -449,7 +461,11 @@ def main() -> None:
         "seeded with this many seconds of a street-grid drive (10 Hz keyframes, 5 m/s, uploaded "
         "in 60 s batches and estimated) and the load goes on with that drive",
     )
-    parser.add_argument("--output", default=str(ROOT / "bench" / "results" / "service.md"))
+    parser.add_argument(
+        "--output",
+        default=str(ROOT / "bench" / "results" / "service.md"),
+        help="file for --write",
+    )
     parser.add_argument("--append", action="store_true", help="add rows to an existing table")
     args = parser.parse_args()
     # the drives' N-frame geometry is fixed and their ranges are taken in N, so one world
@@ -465,7 +481,7 @@ def main() -> None:
         _STATIONS = simulate.two_station_drive(0, step_m=0.2).stations_w
         _DRIVES[:] = [_drive_batches(seed) for seed in range(8)]
     rows = []
-    for n in args.vehicles:
+    for n in progress(args.vehicles, desc="fleet sizes"):
         r = bench(
             n,
             args.duration,
@@ -524,9 +540,7 @@ def write(rows: list[dict], args: argparse.Namespace) -> None:
             f"{args.warmup:.0f} s ramp-up, over {args.duration - args.warmup:.0f} s; the load "
             "generator runs on the same 2 cores).\n\n" + HEADER + body + "<!-- rows -->\n"
         )
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text)
-    print(f"wrote {out}")
+    write_result(out, text, args.write)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ worker re-reads the map only when the tenant's station table changed. This measu
 estimator's per-entry cost on the 10 min street-grid drive with the grid's 81 stations plus N
 unused far-away ones.
 
-    python -m bench.station_count            # N = 0, 1,000, 10,000
+    python -m bench.station_count --write    # N = 0, 1,000, 10,000
 
 A second table times what the worker does with the station table on SQLite: the check that it
 has not changed (``storage.station_version``, once per tenant per pass) and a full re-read
@@ -15,13 +15,13 @@ has not changed (``storage.station_version``, once per tenant per pass) and a fu
 
 from __future__ import annotations
 
-import argparse
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from bench.cli import bench_parser, progress, write_result
 from singlelink.app import storage
 from singlelink.app.db import Database
 from singlelink.app.estimation import Entry, SessionEstimator, stations_of
@@ -73,11 +73,17 @@ def table_costs(count: int, repeats: int = 50) -> tuple[float, float]:
     return 1000.0 * float(np.median(check)), 1000.0 * float(np.median(read))
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--extra", type=int, nargs="+", default=[0, 1000, 10000])
-    parser.add_argument("--output", default=str(ROOT / "bench" / "results" / "station_count.md"))
-    args = parser.parse_args()
+def main(argv: list[str] | None = None) -> None:
+    parser = bench_parser(__doc__)
+    parser.add_argument(
+        "--extra", type=int, nargs="+", default=[0, 1000, 10000], help="unused stations added"
+    )
+    parser.add_argument(
+        "--output",
+        default=str(ROOT / "bench" / "results" / "station_count.md"),
+        help="file for --write",
+    )
+    args = parser.parse_args(argv)
     drive = simulate.street_grid_drive(600.0, 0)
     lines = [
         "# Per-update cost against the tenant's station count\n\n",
@@ -85,7 +91,7 @@ def main() -> None:
         "output per 1 s entry once resolved; the grid's 81 stations plus unused ones).\n\n",
         "| stations in the tenant | p50 ms | p99 ms |\n|---:|---:|---:|\n",
     ]
-    for extra in args.extra:
+    for extra in progress(args.extra, desc="station counts"):
         p50, p99 = run(extra, drive)
         lines.append(f"| {81 + extra} | {p50:.2f} | {p99:.1f} |\n")
         print(lines[-1], end="", flush=True)
@@ -98,7 +104,7 @@ def main() -> None:
         check, read = table_costs(81 + extra)
         lines.append(f"| {81 + extra} | {check:.3f} | {read:.2f} |\n")
         print(lines[-1], end="", flush=True)
-    Path(args.output).write_text("".join(lines))
+    write_result(args.output, "".join(lines), args.write)
 
 
 if __name__ == "__main__":

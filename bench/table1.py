@@ -1,6 +1,6 @@
 """Reproduce the paper's Table 1 (anchor detection in N, Eq. 7-12) and test the joint mode.
 
-    python -m bench.table1            # 500 runs, writes bench/results/table1.md + PNG
+    python -m bench.table1 --write    # 500 runs, writes bench/results/table1.md + PNG
 
 Part 1 is the paper's setting: a station at (20, -20) m in N, ranging sigma 1 m, VO error 1 % of
 each translation as a random walk, 500 instances; the polar estimator (8 azimuth hypotheses,
@@ -17,7 +17,6 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     # small dense problems: BLAS threads only contend with each other
     os.environ.setdefault(_var, "1")
 
-import argparse  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
@@ -25,6 +24,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from bench.cli import bench_parser, progress, write_result  # noqa: E402
 from singlelink.factors import anchor_crlb, estimate_anchor, trilaterate  # noqa: E402
 from singlelink.factors import simulate as sim  # noqa: E402
 
@@ -104,7 +104,7 @@ def table1(runs: int, seed: int) -> tuple[dict[str, Tally], dict[str, np.ndarray
     rng = np.random.default_rng(seed)
     coarse = {"three_point": [], "least_squares": []}
     example = {}
-    for run in range(runs):
+    for run in progress(range(runs), desc="Table 1 runs"):
         vo, rel, sig = sim.vo_drift(truth, VO_FRACTION, rng, HEADING_SIGMA_PER_M)
         _, rho = sim.ranges(truth, STATION, rng, sigma=SIGMA)
         for method in coarse:
@@ -371,29 +371,32 @@ def report(runs, seed, tallies, crlb, info, drift, drift_runs, outliers, command
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--runs", type=int, default=500)
-    parser.add_argument("--drift-runs", type=int, default=200)
-    parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser = bench_parser(__doc__)
+    parser.add_argument("--runs", type=int, default=500, help="runs of part 1 (Table 1)")
+    parser.add_argument(
+        "--drift-runs", type=int, default=200, help="runs per row of part 2 and the outliers"
+    )
+    parser.add_argument("--seed", type=int, default=1, help="random seed")
+    parser.add_argument(
+        "--out", type=Path, default=RESULTS, help="directory for table1.md and .png with --write"
+    )
     args = parser.parse_args(argv)
     command = "python -m bench.table1" + "".join(
         f" {a}" for a in (argv if argv is not None else sys.argv[1:])
     )
-    args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     tallies, crlb, info = table1(args.runs, args.seed)
     drift = drift_table(args.drift_runs, args.seed, [0.005, 0.01, 0.02, 0.05])
     outliers: dict = outlier_table(args.drift_runs, args.seed)
     outliers["runs"] = args.drift_runs
-    plot(tallies, crlb, info, args.out / "table1.png")
+    if args.write:
+        args.out.mkdir(parents=True, exist_ok=True)
+        plot(tallies, crlb, info, args.out / "table1.png")
     text = report(
         args.runs, args.seed, tallies, crlb, info, drift, args.drift_runs, outliers, command
     )
     text += f"\nTotal wall time {time.perf_counter() - t0:.0f} s on a shared 2-core machine.\n"
-    (args.out / "table1.md").write_text(text)
-    print(text)
-    print(f"wrote {args.out / 'table1.md'} and table1.png")
+    write_result(args.out / "table1.md", text, args.write)
     return 0
 
 

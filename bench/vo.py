@@ -1,8 +1,8 @@
 """Stereo VO benchmark: frontend_vo against a plain OpenCV baseline on the same frames.
 
-Writes ``bench/results/vo.md``. Run from the repository root::
+Writes ``bench/results/vo.md`` with ``--write``. Run from the repository root::
 
-    python -m bench.vo                 # full benchmark (rendered sequences of >= 300 m)
+    python -m bench.vo --write         # full benchmark (rendered sequences of >= 300 m)
     python -m bench.vo --quick         # 60-frame sequences, for a smoke test
 
 Everything runs on one core (OpenCV and BLAS threads pinned to 1). Rendered sequences come from
@@ -16,7 +16,6 @@ import os
 for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "TBB_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
-import argparse  # noqa: E402
 import math  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
@@ -25,6 +24,7 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
+from bench.cli import bench_parser, progress, write_result  # noqa: E402
 from singlelink.frontend_vo import se2  # noqa: E402
 from singlelink.frontend_vo.evaluate import drift_metrics  # noqa: E402
 from singlelink.frontend_vo.features import as_grey_u8, normalise  # noqa: E402
@@ -445,10 +445,12 @@ def middlebury() -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = bench_parser(__doc__)
     ap.add_argument("--quick", action="store_true", help="60-frame sequences (smoke test)")
-    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "vo.md"))
-    ap.add_argument("--rigs", default="kitti_like,wvga")
+    ap.add_argument(
+        "--out", default=str(Path(__file__).parent / "results" / "vo.md"), help="file for --write"
+    )
+    ap.add_argument("--rigs", default="kitti_like,wvga", help="rigs, comma-separated")
     ap.add_argument("--no-hard", action="store_true", help="skip the hard-condition runs")
     args = ap.parse_args(argv)
     max_frames = 60 if args.quick else None
@@ -462,7 +464,7 @@ def main(argv: list[str] | None = None) -> int:
     acc, hard_rows, moving, speed = [], [], [], []
     render_total = 0.0
     t_start = time.perf_counter()
-    for rname in args.rigs.split(","):
+    for rname in progress(args.rigs.split(","), desc="rigs"):
         rig = rigs[rname]
         for pname, path in paths.items():
             o, b, rs = run_sequence(rig, path, clean)
@@ -580,9 +582,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{render_total:.0f} s.",
         "",
     ]
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text("\n".join(lines))
-    print("\n".join(lines))
+    write_result(args.out, "\n".join(lines), args.write)
     return 0
 
 

@@ -22,12 +22,14 @@ A summary goes to stderr. Exit status 0 on success, 2 on bad input.
 from __future__ import annotations
 
 import argparse
-import math
+import itertools
 import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from singlelink.factors import trajectory_io
 
 from .rig import StereoRig
 from .vo import StereoVO, TrackStatus
@@ -68,16 +70,10 @@ def find_stereo_pairs(root: str | Path) -> tuple[list[Path], list[Path], np.ndar
 
 def write_tum(vo: StereoVO, out) -> int:
     """Write ``vo.keyframes`` in TUM format to a text stream; returns the number of poses."""
-    session = None
-    for kf in vo.keyframes:
-        if kf.session != session:
-            session = kf.session
-            out.write(f"# session {session}\n")
-        x, y, phi = kf.pose_n
-        out.write(
-            f"{kf.t:.6f} {x:.6f} {y:.6f} 0.000000 0.000000 0.000000 "
-            f"{math.sin(phi / 2):.9f} {math.cos(phi / 2):.9f}\n"
-        )
+    for session, group in itertools.groupby(vo.keyframes, key=lambda kf: kf.session):
+        kfs = list(group)
+        times, poses = [kf.t for kf in kfs], [kf.pose_n for kf in kfs]
+        trajectory_io.write_tum(out, times, poses, header=f"session {session}")
     return len(vo.keyframes)
 
 

@@ -24,6 +24,7 @@ from singlelink.app.schemas import (
     TransformOut,
 )
 from singlelink.factors import protection_levels
+from singlelink.factors.trajectory_io import format_tum
 
 router = APIRouter(prefix="/v1/sessions", tags=["estimates"])
 
@@ -127,17 +128,6 @@ def get_transform(session_id: SessionId, db: DB, tenant: Tenant) -> TransformOut
     return TransformOut(**meta, **transform)
 
 
-def tum_line(t: float, x: float, y: float, phi: float) -> str:
-    """One TUM trajectory line: ``t tx ty tz qx qy qz qw`` (z = 0, yaw-only rotation)."""
-    qz, qw = math.sin(phi / 2.0), math.cos(phi / 2.0)
-    return f"{t:.6f} {x:.6f} {y:.6f} 0.000000 0.000000 0.000000 {qz:.9f} {qw:.9f}\n"
-
-
-def tum_text(times: list[float], poses: list[list[float]]) -> str:
-    """TUM trajectory text of poses ``(x, y, phi)`` at ``times``."""
-    return "".join(tum_line(t, *p) for t, p in zip(times, poses, strict=True))
-
-
 PAGE_DEFAULT = 10_000
 PAGE_MAX = 100_000
 TUM_CHUNK = 5_000
@@ -186,7 +176,7 @@ def _tum_stream(
     after: float | None = None
     while page := _rows(db, session_id, frame, window, after, TUM_CHUNK):
         after = page[-1].t
-        yield "".join(tum_line(r.t, *_row_pose(r, frame)) for r in page)
+        yield format_tum([r.t for r in page], [_row_pose(r, frame) for r in page])
         if len(page) < TUM_CHUNK:
             return
 

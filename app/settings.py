@@ -101,12 +101,14 @@ def get_settings() -> Settings:
     return Settings()
 
 
-def resolve_database_url(settings: Settings) -> str:
-    """The database URL in force: the setting, else ``DATABASE_URL``, else SQLite under data_dir."""
+def resolve_database_url(settings: Settings, create_dir: bool = True) -> str:
+    """The database URL in force: the setting, else ``DATABASE_URL``, else SQLite under data_dir
+    (created unless ``create_dir`` is false, for commands that only read an existing database)."""
     url = settings.database_url or os.environ.get("DATABASE_URL")
     if url:
         if url.startswith("postgresql://") or url.startswith("postgres://"):
             url = "postgresql+psycopg://" + url.split("://", 1)[1]
         return url
-    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    if create_dir:
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
     return f"sqlite:///{(settings.data_dir / 'singlelink.db').as_posix()}"

@@ -415,7 +415,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--truth-times", default=None, help="times file of a KITTI --truth")
     p.add_argument(
         "--sigma-range", type=float, default=None,
-        help="range noise, m (default: the rows' sigma_m, else the library's default)",
+        help="absolute range noise, m, of rows without sigma_m (default: 0.5 without "
+        "--sigma-fraction, else 0)",
     )  # fmt: skip
     p.add_argument(
         "--sigma-fraction", type=float, default=0.0, help="range noise proportional to range"

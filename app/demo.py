@@ -15,6 +15,7 @@ from singlelink.app import replay
 from singlelink.app.server import BackgroundServer
 from singlelink.app.settings import DEFAULT_DEV_KEY, Settings
 from singlelink.factors import simulation
+from singlelink.factors.trajectory import ate
 
 
 def wait_applied(client: httpx.Client, session_id: str, log_seq: int, timeout_s: float) -> dict:
@@ -100,5 +101,4 @@ def _report(client: httpx.Client, session_id: str, drive: simulation.TwoStationD
         )
     traj = client.get(f"/v1/sessions/{session_id}/trajectory").json()
     est = np.asarray(traj["poses"])[:, :2]
-    ate = float(np.sqrt(np.mean(np.sum((est - drive.truth_w[:, :2]) ** 2, axis=1))))
-    print(f"  world trajectory ATE over {len(est)} keyframes: {ate:.3f} m")
+    print(f"  world trajectory ATE over {len(est)} keyframes: {ate(est, drive.truth_w):.3f} m")

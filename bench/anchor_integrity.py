@@ -36,8 +36,11 @@ import numpy as np  # noqa: E402
 from scipy import stats  # noqa: E402
 
 from bench.cli import bench_parser, progress, write_result  # noqa: E402
-from singlelink.factors import AnchorEstimate, estimate_anchor  # noqa: E402
-from singlelink.factors import simulate as sim  # noqa: E402
+from singlelink.factors import (  # noqa: E402
+    AnchorEstimate,
+    estimate_anchor,  # noqa: E402
+)
+from singlelink.factors import simulation as sim  # noqa: E402
 from singlelink.factors.anchor import mirror_threshold  # noqa: E402
 from singlelink.factors.session import ANCHOR_BIAS_PRIOR_SIGMA  # noqa: E402
 

@@ -1,6 +1,6 @@
 """What noise calibration costs a whole-drive solve, by drive length.
 
-``factors.solve_session`` on street-grid drives (``factors.simulate.street_grid_drive``, seed 0,
+``factors.solve_session`` on street-grid drives (``factors.simulation.street_grid_drive``, seed 0,
 2 Hz keyframes, range sigma 0.3 m given as 1.0 m) with ``calibrate_noise`` on and off, run
 alternately (the host's speed drifts), ``covariances=False``, coarse start. Reports wall time,
 the ratio on / off, the solves calibration took, the range sigma found and ATE. Writes
@@ -17,12 +17,12 @@ from pathlib import Path
 import numpy as np
 
 from bench.cli import bench_parser, progress, write_result
-from singlelink.factors import simulate, solve_session
+from singlelink.factors import simulation, solve_session
 
 RESULTS = Path(__file__).resolve().parent / "results" / "calibration_cost.md"
 
 
-def _solve(drive: simulate.StreetGridDrive, calibrate: bool) -> tuple[float, object]:
+def _solve(drive: simulation.StreetGridDrive, calibrate: bool) -> tuple[float, object]:
     t0 = time.perf_counter()
     res = solve_session(
         drive.times, drive.vo_n, drive.range_rows, drive.stations_w, sigma_range=1.0,
@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> None:
     ]
     base = None
     for dur in progress([float(d) for d in args.durations.split(",")], desc="drives"):
-        drive = simulate.street_grid_drive(dur, 0, sigma=0.3)
+        drive = simulation.street_grid_drive(dur, 0, sigma=0.3)
         t_off, off = _solve(drive, False)
         t_on, on = _solve(drive, True)
         t_off = min(t_off, _solve(drive, False)[0])  # alternated, the faster of two

@@ -1,6 +1,6 @@
 """Fig. 10 of the paper: 500 runs of the two-station single-link drive.
 
-Scenario (``factors.simulate.two_station_drive``): two stations with 10 m coverage, no overlap,
+Scenario (``factors.simulation.two_station_drive``): two stations with 10 m coverage, no overlap,
 a dead zone between them, ranging sigma 0.5 % of the range, VO 1 % of the translation, a random
 unknown ``T_NW`` per run. Per keyframe, over the runs: RMSE of our world position, of VO alone in
 N, and of ours expressed in N (the fused world trajectory mapped into N by our estimated
@@ -19,7 +19,7 @@ import numpy as np
 from scipy import stats
 
 from bench.cli import bench_parser, progress, save_figure, write_result
-from singlelink.factors import simulate, solve_session
+from singlelink.factors import simulation, solve_session
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
@@ -29,7 +29,7 @@ def run(runs: int, seed0: int = 0) -> dict:
     k95 = stats.chi2.ppf(0.95, 2)
     times = None
     for i in progress(range(runs), desc="runs"):
-        d = simulate.two_station_drive(seed0 + i)
+        d = simulation.two_station_drive(seed0 + i)
         times = d.times
         res = solve_session(
             d.times, d.vo_n, d.range_rows, d.stations_w, sigma_range=0.0, sigma_fraction=0.005
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> None:
         "",
         f"Produced by `python -m bench.fig10 {runs}` ({secs:.0f} s).",
         "",
-        "Scenario: `factors.simulate.two_station_drive` (10 m coverage, no overlap, dead zone,",
+        "Scenario: `factors.simulation.two_station_drive` (10 m coverage, no overlap, dead zone,",
         "ranging sigma 0.5 % of range, VO 1 % random walk, unknown T_NW drawn per run), solved by",
         "`factors.solve_session(..., sigma_fraction=0.005)` (batch LM, shared bias estimated,",
         "Huber). RMSE over runs per keyframe. *Ours in N* is our world trajectory mapped into N",

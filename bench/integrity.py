@@ -13,10 +13,10 @@ What is measured, per pose pooled over drives:
   resolved, i.e. before two stations have been located);
 - **anchor misleading "ok"**: ``bench.anchor_integrity`` on near-straight drives.
 
-Simulated drives: ``factors.simulate.street_grid_drive`` (120 s at 5 m/s, 2 keyframes/s,
+Simulated drives: ``factors.simulation.street_grid_drive`` (120 s at 5 m/s, 2 keyframes/s,
 stations every 100 m with 30 m coverage), a heavy-tailed radio (0.3 m sigma, 0.3 m bias, 5 %
 scale error, 3 % NLOS outliers of +5-20 m), VO with 1 % drift; nothing about the noise is passed
-to the solver. Faults (``factors.fault_injection``), on the first station first heard after 30 s:
+to the solver. Faults (``factors.simulation.faults``), on the first station first heard after 30 s:
 its coordinates wrong by 5 m in a random direction; its ranges 3 m long from its first range on
 (NLOS); or the VO translations 5 % long for 20 s (100 m) from 40 s. Plaza: the real drives at
 coverage radii 15-45 m, DR as VO with its sigmas per step (what a user of that odometry has),
@@ -41,12 +41,12 @@ from singlelink.factors import (
     OnlineConfig,
     OnlineSession,
     protection_levels,
-    simulate,
+    simulation,
     solve_session,
 )
 from singlelink.factors.batching import online_batches
-from singlelink.factors.fault_injection import bias_station, displace_station, scale_vo
-from singlelink.factors.plaza import load_plaza, single_link_mask
+from singlelink.factors.datasets.plaza import load_plaza, single_link_mask
+from singlelink.factors.simulation import bias_station, displace_station, scale_vo
 
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
 RISKS = (1e-7, 1e-5)
@@ -79,8 +79,8 @@ def pose_stats(result: Any, truth_xy: np.ndarray) -> dict[str, Any]:
     return out
 
 
-def sim_drive(seed: int) -> simulate.StreetGridDrive:
-    return simulate.street_grid_drive(SIM_DURATION_S, seed, **SIM)  # type: ignore[arg-type]
+def sim_drive(seed: int) -> simulation.StreetGridDrive:
+    return simulation.street_grid_drive(SIM_DURATION_S, seed, **SIM)  # type: ignore[arg-type]
 
 
 def sim_nominal(seed: int) -> dict[str, Any]:
@@ -93,7 +93,7 @@ def sim_nominal(seed: int) -> dict[str, Any]:
     return out
 
 
-def _faulted(d: simulate.StreetGridDrive, kind: str, seed: int) -> tuple[Any, ...] | None:
+def _faulted(d: simulation.StreetGridDrive, kind: str, seed: int) -> tuple[Any, ...] | None:
     """``(poses_n, rows, stations, onset s, subject)`` of drive ``d`` with fault ``kind``."""
     if kind == "vo_scale":
         onset, length, scale = VO_FAULT
@@ -213,7 +213,7 @@ def online_run(seed: int, kind: str) -> dict[str, Any]:
     """One fixed-lag session (``OnlineSession``, the service's estimator) on a simulated
     drive of ``ONLINE_DURATION_S``, nominal or with a station fault on the first station first
     heard after ``ONLINE_FAULT_AFTER_S`` (after resolution): alarm and time to alarm."""
-    d = simulate.street_grid_drive(ONLINE_DURATION_S, seed, **SIM)  # type: ignore[arg-type]
+    d = simulation.street_grid_drive(ONLINE_DURATION_S, seed, **SIM)  # type: ignore[arg-type]
     rows, stations, onset, sid = d.range_rows, d.stations_w, None, None
     if kind != "nominal":
         first: dict[str, float] = {}

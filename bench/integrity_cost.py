@@ -20,7 +20,13 @@ import numpy as np
 
 import singlelink.factors.session as session_module
 from bench.cli import bench_parser, progress, write_result
-from singlelink.factors import OnlineConfig, OnlineSession, fault_detection, simulate, solve_session
+from singlelink.factors import (
+    OnlineConfig,
+    OnlineSession,
+    fault_detection,
+    simulation,
+    solve_session,
+)
 from singlelink.factors.batching import online_batches
 
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
@@ -32,7 +38,7 @@ WHOLE_DRIVE_S = (600.0, 1800.0, 3600.0)
 
 def online() -> dict[str, Any]:
     """Per-update ms, p50 and p99 after the warm-up, with the tests on and off."""
-    d = simulate.street_grid_drive(ONLINE_S, 7, keyframe_hz=10.0)
+    d = simulation.street_grid_drive(ONLINE_S, 7, keyframe_hz=10.0)
     sessions = {
         risk: OnlineSession(d.stations_w, OnlineConfig(default_sigma=0.3, monitor_risk=risk))
         for risk in (None, 1e-5)
@@ -73,7 +79,7 @@ def whole_drive() -> list[tuple[float, int, float, float, int]]:
     rows = []
     try:
         for dur in progress(WHOLE_DRIVE_S, desc="whole drives"):
-            d = simulate.street_grid_drive(dur, 1)
+            d = simulation.street_grid_drive(dur, 1)
             t0 = time.perf_counter()
             solve_session(d.times, d.vo_n, d.range_rows, d.stations_w, covariances=False)
             rows.append((dur, len(d.times), time.perf_counter() - t0, spent["s"], spent["n"]))

@@ -6,7 +6,7 @@ Writes ``bench/results/longdrive.md`` (and the figures as ``.json`` beside it).
     python -m bench.longdrive --write                          # 10 min, 1 h, 4 h, 8 h
     python -m bench.longdrive --durations 600,3600 --skip-http # quick, printed only
 
-Every drive is ``factors.simulate.street_grid_drive``: 5 m/s, 2 Hz keyframes, an 8 x 8 grid of
+Every drive is ``factors.simulation.street_grid_drive``: 5 m/s, 2 Hz keyframes, an 8 x 8 grid of
 100 m blocks with a station at every intersection, 30 m coverage (dead zones between
 intersections), range sigma 0.3 m, VO 1 %. Parts:
 
@@ -54,7 +54,7 @@ from singlelink.app.db import Database
 from singlelink.app.estimation import Entry, SessionEstimator
 from singlelink.app.server import free_port
 from singlelink.app.worker import _texts
-from singlelink.factors import simulate, solve_session
+from singlelink.factors import simulation, solve_session
 from singlelink.factors.incremental import IncrementalSmoother
 from singlelink.factors.jsonsafe import jsonable
 
@@ -88,8 +88,8 @@ KEY = "singlelink-dev-key"
 # ------------------------------------------------------------------ drives
 
 
-def drive_of(duration: float, seed: int) -> simulate.StreetGridDrive:
-    return simulate.street_grid_drive(
+def drive_of(duration: float, seed: int) -> simulation.StreetGridDrive:
+    return simulation.street_grid_drive(
         duration,
         seed,
         speed_mps=5.0,
@@ -102,7 +102,7 @@ def drive_of(duration: float, seed: int) -> simulate.StreetGridDrive:
     )
 
 
-def entries_of(drive: simulate.StreetGridDrive) -> list[Entry]:
+def entries_of(drive: simulation.StreetGridDrive) -> list[Entry]:
     """One entry per second of the drive (seq 1, 2, ...): that second's keyframes and ranges."""
     n = int(np.floor(drive.times[-1])) + 1
     entries = [Entry(w + 1) for w in range(n)]
@@ -121,7 +121,7 @@ def label(duration: float) -> str:
     return f"{duration:g} s"
 
 
-def ate(traj: dict[float, np.ndarray | None], drive: simulate.StreetGridDrive) -> dict:
+def ate(traj: dict[float, np.ndarray | None], drive: simulation.StreetGridDrive) -> dict:
     """RMS and max position error of the stored trajectory's world poses vs the truth."""
     index = {float(t): i for i, t in enumerate(drive.times)}
     have = [(index[t], xy) for t, xy in traj.items() if xy is not None and t in index]
@@ -154,7 +154,7 @@ def load() -> float:
 # ------------------------------------------------------------------ 1. per-update cost
 
 
-def feed(entries: list[Entry], drive: simulate.StreetGridDrive) -> dict:
+def feed(entries: list[Entry], drive: simulation.StreetGridDrive) -> dict:
     """Fold ``entries`` (in list order) into one estimator, timing each worker pass."""
     estimator = SessionEstimator({}, SIGMA)
     ms = np.zeros(len(entries))
@@ -215,7 +215,7 @@ def feed(entries: list[Entry], drive: simulate.StreetGridDrive) -> dict:
 
 
 def resume_and_time(
-    entries: list[Entry], checkpoint: tuple[int, str], drive: simulate.StreetGridDrive
+    entries: list[Entry], checkpoint: tuple[int, str], drive: simulation.StreetGridDrive
 ) -> np.ndarray:
     """Per-update ms of the worker passes over the entries after ``checkpoint``, resumed from
     it (the same state as the uninterrupted run's)."""
@@ -233,7 +233,7 @@ def resume_and_time(
 
 
 def relinearised_per_update(
-    entries: list[Entry], checkpoint: tuple[int, str], drive: simulate.StreetGridDrive, last: int
+    entries: list[Entry], checkpoint: tuple[int, str], drive: simulation.StreetGridDrive, last: int
 ) -> float:
     """Mean number of variables iSAM2 relinearised per update over the last ``last`` entries
     after ``checkpoint`` (an untimed replay): how much work the route's data asks for."""
@@ -261,7 +261,7 @@ def relinearised_per_update(
     return float(sum(counts)) / max(1, min(last, len(todo)))
 
 
-def interleaved(ref: tuple, entries: list[Entry], drive: simulate.StreetGridDrive, run: dict):
+def interleaved(ref: tuple, entries: list[Entry], drive: simulation.StreetGridDrive, run: dict):
     """The reference drive's updates after resolution and this drive's last 10 min, each
     replayed from a checkpoint, alternately ``ROUNDS`` times: the host's speed drifts by tens
     of percent over minutes, which a comparison of passes run minutes apart cannot tell from a
@@ -292,7 +292,7 @@ def interleaved(ref: tuple, entries: list[Entry], drive: simulate.StreetGridDriv
     }
 
 
-def per_update(duration: float, drive: simulate.StreetGridDrive, run: dict) -> dict:
+def per_update(duration: float, drive: simulation.StreetGridDrive, run: dict) -> dict:
     ms, resolved = run["ms"], run["resolved"]
     n = len(ms)
     first = int(np.argmax(resolved)) if resolved.any() else n
@@ -331,7 +331,7 @@ def per_update(duration: float, drive: simulate.StreetGridDrive, run: dict) -> d
     }
 
 
-def memory_pass(entries: list[Entry], drive: simulate.StreetGridDrive) -> dict:
+def memory_pass(entries: list[Entry], drive: simulation.StreetGridDrive) -> dict:
     """The same worker passes under tracemalloc: the memory the estimator holds (Python and
     numpy allocations; GTSAM's C++ heap is not traced) and the peak during the drive.
 
@@ -376,7 +376,7 @@ def memory_pass(entries: list[Entry], drive: simulate.StreetGridDrive) -> dict:
 # ------------------------------------------------------------------ 2. restart
 
 
-def restart(entries: list[Entry], drive: simulate.StreetGridDrive, run: dict) -> dict:
+def restart(entries: list[Entry], drive: simulation.StreetGridDrive, run: dict) -> dict:
     if run["checkpoint"] is None:
         return {"checkpoint_seq": None}
     seq, text = run["checkpoint"]
@@ -402,7 +402,7 @@ def restart(entries: list[Entry], drive: simulate.StreetGridDrive, run: dict) ->
 # ------------------------------------------------------------------ 3. whole-drive solve
 
 
-def whole_drive(drive: simulate.StreetGridDrive) -> list[dict]:
+def whole_drive(drive: simulation.StreetGridDrive) -> list[dict]:
     rows = [(t, sid, r, SIGMA) for t, sid, r in drive.range_rows]
     out = []
     for init in INITS:
@@ -435,7 +435,7 @@ def whole_drive(drive: simulate.StreetGridDrive) -> list[dict]:
 # ------------------------------------------------------------------ 4. late entry
 
 
-def late_batch(entries: list[Entry], drive: simulate.StreetGridDrive, in_order: dict) -> dict:
+def late_batch(entries: list[Entry], drive: simulation.StreetGridDrive, in_order: dict) -> dict:
     late = int(LATE_AT * drive.meta["duration_s"])
     order = [w for w in range(len(entries)) if w != late]
     order.insert(order.index(late + LATE_BY) + 1, late)
@@ -491,7 +491,7 @@ def query_plan(path: Path) -> list[str]:
 
 
 async def _upload(
-    base: str, db: Database, drive: simulate.StreetGridDrive, args: argparse.Namespace
+    base: str, db: Database, drive: simulation.StreetGridDrive, args: argparse.Namespace
 ) -> dict:
     host, port = base.rsplit("//", 1)[1].split(":")
     conn = Connection(host, int(port))
@@ -597,7 +597,7 @@ async def _upload(
     }
 
 
-def http_lag(drive: simulate.StreetGridDrive, args: argparse.Namespace) -> dict:
+def http_lag(drive: simulation.StreetGridDrive, args: argparse.Namespace) -> dict:
     with tempfile.TemporaryDirectory(prefix="singlelink-longdrive-") as tmp:
         env = {
             **os.environ,
@@ -656,7 +656,7 @@ def write(results: dict, args: argparse.Namespace) -> None:
         "# Long drives: per-update cost, memory, restart, whole-drive solve, late batch, "
         "service lag",
         "",
-        "Street-grid drives (`factors.simulate.street_grid_drive`, seed "
+        "Street-grid drives (`factors.simulation.street_grid_drive`, seed "
         f"{args.seed}): 5 m/s, keyframes at",
         "2 Hz, an 8 x 8 grid of 100 m blocks with a station at every intersection (81), 30 m",
         "coverage (dead zones between intersections), range sigma 0.3 m, VO 1 %. The estimator",

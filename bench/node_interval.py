@@ -20,7 +20,7 @@ from bench.cli import bench_parser, progress, write_result
 from singlelink.app import replay
 from singlelink.app.estimation import Entry, SessionEstimator
 from singlelink.app.worker import _texts
-from singlelink.factors import simulate
+from singlelink.factors import simulation
 
 ROOT = Path(__file__).resolve().parents[1]
 LAST_S = 300  # updates (1 s batches) at the end of the drive that are timed
@@ -36,7 +36,7 @@ def _entry(batch, seq: int) -> Entry:
 
 
 def run(duration_s: float, interval: float, seed: int = 3) -> dict:
-    drive = simulate.street_grid_drive(duration_s, seed, keyframe_hz=10.0, sigma=0.3)
+    drive = simulation.street_grid_drive(duration_s, seed, keyframe_hz=10.0, sigma=0.3)
     stations = {k: tuple(map(float, v)) for k, v in drive.stations_w.items()}
     sigmas = {k: 0.3 for k in stations}
     est = SessionEstimator({"node_interval_s": interval}, 1.0)

@@ -11,7 +11,7 @@ odometry (DR) stands in for VO; the start pose is unknown to our solver. Reporte
   fixed), ``BetweenFactorPose2`` odometry, Huber, the range bias removed (the GT median), the
   start position known (its heading found by a search over the ranges, never from GT heading);
   and the same with the ranges calibrated against GT (offset and scale removed,
-  ``factors.plaza.range_error_model``), so that ours is also compared with a reference that
+  ``factors.datasets.plaza.range_error_model``), so that ours is also compared with a reference that
   knows the range model ours estimates.
 
 ATE = sqrt(mean ||p_est - p_gt||^2) over all poses, in W, with NO alignment: the world frame is
@@ -30,15 +30,15 @@ import numpy as np
 
 from bench.cli import bench_parser, progress, save_figure, write_result
 from singlelink.factors import solve_session
-from singlelink.factors.plaza import (
+from singlelink.factors.datasets.plaza import (
     PlazaData,
-    ate,
     load_plaza,
     range_bias,
     range_error_model,
     single_link_mask,
 )
-from singlelink.factors.simulate import integrate
+from singlelink.factors.se2 import integrate
+from singlelink.factors.trajectory import ate
 
 RADII = (20.0, 30.0, 40.0)
 # odometry sigmas per DR step (x m, y m, heading rad); the same for ours and the reference
@@ -230,7 +230,7 @@ def write_table(rows: list, write: bool = False) -> None:
         "  beacons (all ranges), `BetweenFactorPose2` DR, Huber, range bias removed (GT median),",
         f"  range sigma {SIGMA_RANGE_BIAS} m, known start position.",
         "- **reference, calibrated**: the same on ranges with the GT-fitted offset and scale",
-        f"  removed (`factors.plaza.range_error_model`), range sigma {SIGMA_RANGE} m.",
+        f"  removed (`factors.datasets.plaza.range_error_model`), range sigma {SIGMA_RANGE} m.",
         f"- odometry sigmas per step {ODO_SIGMAS.tolist()} (m, m, rad).",
         "",
         "Found by the user run, beside the GT fit (`range_error_model`: range - distance =",

@@ -46,7 +46,7 @@ from bench.cli import bench_parser, progress, write_result
 from bench.service import KEY, _children, wait_healthy
 from singlelink.app import replay
 from singlelink.app.server import free_port
-from singlelink.factors import simulate
+from singlelink.factors import simulation
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "bench" / "results" / "reliability.md"
@@ -87,7 +87,7 @@ class Service:
         wait_healthy(self.base, [self.api, self.worker])
         # the drives' N geometry is fixed: seed 0's station placement fits every seed's ranges
         with httpx.Client(base_url=self.base, headers=KEY, timeout=30.0) as http:
-            for sid, (x, y) in simulate.two_station_drive(0, step_m=0.2).stations_w.items():
+            for sid, (x, y) in simulation.two_station_drive(0, step_m=0.2).stations_w.items():
                 http.put(f"/v1/stations/{sid}", json={"x": x, "y": y}).raise_for_status()
 
     def start_api(self) -> subprocess.Popen:
@@ -104,7 +104,7 @@ class Service:
 
 def _send(base: str, vehicle: int, stop: threading.Event, ledger: Ledger) -> None:
     """One vehicle: a two-station drive in 1 s windows, each batch retried until acknowledged."""
-    drive = simulate.two_station_drive(vehicle % 8, step_m=0.2)
+    drive = simulation.two_station_drive(vehicle % 8, step_m=0.2)
     rows = [(t, s, r, g) for (t, s, r), g in zip(drive.range_rows, drive.range_sigmas, strict=True)]
     batches = list(replay.batches(drive.times, drive.vo_n, rows, 1.0))
     with httpx.Client(base_url=base, headers=KEY, timeout=30.0) as http:

@@ -9,7 +9,7 @@ Measures sustained ingest (measurements/s), POST and GET latency (p50/p99), the 
     python -m bench.service --write              # 10 and 100 vehicles, 60 s each
     python -m bench.service --vehicles 100 --workers process --api-workers 2 --append --write
 
-Every vehicle drives ``factors.simulate.two_station_drive`` (0.2 m keyframes at 2 m/s = 10 Hz,
+Every vehicle drives ``factors.simulation.two_station_drive`` (0.2 m keyframes at 2 m/s = 10 Hz,
 two stations, single link), one session per drive, drives back to back; vehicle starts are
 staggered over the first 20 s so that the fleet is spread over the drive's phases. With
 ``--long-drive-s S`` each vehicle instead drives a street grid (10 Hz keyframes at 5 m/s, a
@@ -36,7 +36,7 @@ import numpy as np
 from bench.cli import bench_parser, progress, write_result
 from singlelink.app import replay
 from singlelink.app.server import free_port
-from singlelink.factors import simulate
+from singlelink.factors import simulation
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -128,7 +128,7 @@ class VehicleState:
 
 
 def _drive_batches(seed: int) -> list[replay.Batch]:
-    drive = simulate.two_station_drive(seed, step_m=0.2)
+    drive = simulation.two_station_drive(seed, step_m=0.2)
     rows = [(t, s, r, g) for (t, s, r), g in zip(drive.range_rows, drive.range_sigmas, strict=True)]
     return list(replay.batches(drive.times, drive.vo_n, rows, 1.0))
 
@@ -308,7 +308,7 @@ async def run_load(
 
 
 _STATIONS: dict[str, tuple[float, float]] = {}
-_LONG: list[simulate.StreetGridDrive] = []  # long-drive mode: one street-grid drive per seed
+_LONG: list[simulation.StreetGridDrive] = []  # long-drive mode: one street-grid drive per seed
 _RANGE_SIGMA = 0.3  # metres, the street-grid drives' range noise
 
 
@@ -473,12 +473,12 @@ def main() -> None:
     if args.long_drive_s > 0:
         total = args.long_drive_s + args.duration + STAGGER_S + 5.0
         _LONG[:] = [
-            simulate.street_grid_drive(total, seed, keyframe_hz=10.0, sigma=_RANGE_SIGMA)
+            simulation.street_grid_drive(total, seed, keyframe_hz=10.0, sigma=_RANGE_SIGMA)
             for seed in range(8)
         ]
         _STATIONS = _LONG[0].stations_w  # the same grid of stations for every seed
     else:
-        _STATIONS = simulate.two_station_drive(0, step_m=0.2).stations_w
+        _STATIONS = simulation.two_station_drive(0, step_m=0.2).stations_w
         _DRIVES[:] = [_drive_batches(seed) for seed in range(8)]
     rows = []
     for n in progress(args.vehicles, desc="fleet sizes"):

@@ -25,12 +25,12 @@ from bench.cli import bench_parser, progress, write_result
 from singlelink.app import storage
 from singlelink.app.db import Database
 from singlelink.app.estimation import Entry, SessionEstimator, stations_of
-from singlelink.factors import simulate
+from singlelink.factors import simulation
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run(extra: int, drive: simulate.StreetGridDrive) -> tuple[float, float]:
+def run(extra: int, drive: simulation.StreetGridDrive) -> tuple[float, float]:
     """(p50, p99) ms of fold + output over the resolved updates, with ``extra`` stations."""
     stations = dict(drive.stations_w)
     stations.update({f"far-{i}": (1e6 + i, 1e6) for i in range(extra)})
@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> None:
         help="file for --write",
     )
     args = parser.parse_args(argv)
-    drive = simulate.street_grid_drive(600.0, 0)
+    drive = simulation.street_grid_drive(600.0, 0)
     lines = [
         "# Per-update cost against the tenant's station count\n\n",
         "Command: `python -m bench.station_count` (10 min street-grid drive, 2 Hz, fold + "

@@ -25,8 +25,13 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bench.cli import bench_parser, progress, write_result  # noqa: E402
-from singlelink.factors import anchor_crlb, estimate_anchor, trilaterate  # noqa: E402
-from singlelink.factors import simulate as sim  # noqa: E402
+from singlelink.factors import (  # noqa: E402
+    anchor_crlb,
+    estimate_anchor,
+    se2,  # noqa: E402
+    trilaterate,
+)
+from singlelink.factors import simulation as sim  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 STATION = np.array([20.0, -20.0])
@@ -88,7 +93,7 @@ def table1(runs: int, seed: int) -> tuple[dict[str, Tally], dict[str, np.ndarray
         TRAJECTORY["step_m"],
         radius_m=TRAJECTORY["radius_m"],
     )
-    true_rel = sim.relative_motion(truth)
+    true_rel = se2.relative_motions(truth)
     vo_sig = sim.vo_sigmas_array(true_rel, VO_FRACTION, HEADING_SIGMA_PER_M)
     crlb = {
         "joint": anchor_crlb(truth, STATION, SIGMA, odometry_cov=vo_sig),
@@ -130,7 +135,7 @@ def drift_table(runs: int, seed: int, fractions: list[float]) -> list[dict]:
     rows = []
     for fraction in fractions:
         rng = np.random.default_rng(seed)
-        sig_true = sim.vo_sigmas_array(sim.relative_motion(truth), fraction, HEADING_SIGMA_PER_M)
+        sig_true = sim.vo_sigmas_array(se2.relative_motions(truth), fraction, HEADING_SIGMA_PER_M)
         crlb = anchor_crlb(truth, SQUARE_STATION, SQUARE_SIGMA, odometry_cov=sig_true)
         gate = max(2.0, 3.0 * float(np.sqrt(np.linalg.eigvalsh(crlb).max())))
         fixed, joint = Tally(), Tally()
@@ -239,7 +244,7 @@ def report(runs, seed, tallies, crlb, info, drift, drift_runs, outliers, command
         f"- {runs} instances (seed {seed}); station at (20, -20) m in N; ranging sigma "
         f"{SIGMA} m at every keyframe; VO error {VO_FRACTION:.0%} of each translation (x and y) "
         f"plus {HEADING_SIGMA_PER_M} rad/m in heading, as a random walk re-integrated from "
-        "the first pose (`factors.simulate.vo_drift`).",
+        "the first pose (`factors.simulation.vo_drift`).",
         "- Trajectory (Fig. 8 is not reproducible from the paper's text; this is our stand-in): "
         "a gentle left curve of 40 m from the N origin, radius 80 m (29 deg of turn), one "
         "keyframe per metre (41 keyframes); the station is 22-28 m away, to the right.",

@@ -25,8 +25,8 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bench.cli import bench_parser, progress, write_result  # noqa: E402
-from singlelink.frontend_vo import se2  # noqa: E402
-from singlelink.frontend_vo.evaluate import drift_metrics  # noqa: E402
+from singlelink.factors import se2  # noqa: E402
+from singlelink.factors.trajectory import drift_metrics  # noqa: E402
 from singlelink.frontend_vo.features import as_grey_u8, normalise  # noqa: E402
 from singlelink.frontend_vo.render import (  # noqa: E402
     SequenceSpec,
@@ -167,7 +167,7 @@ def relative_nees(vo: StereoVO, gt_by_t: dict[float, np.ndarray]) -> float:
         if a.session != b.session:
             continue
         e = b.relative - se2.between(gt_by_t[a.t], gt_by_t[b.t])
-        e[2] = se2.wrap(e[2])
+        e[2] = se2.wrap_angle(e[2])
         try:
             vals.append(float(e @ np.linalg.solve(b.relative_cov, e)) / 3.0)
         except np.linalg.LinAlgError:

@@ -58,12 +58,13 @@ from scipy.special import ndtri
 from singlelink.factors import anchor_solver as solver
 from singlelink.factors.anchor_joint import solve_graph
 from singlelink.factors.crlb import anchor_crlb, anchor_information
+from singlelink.factors.robust import Kernel
 from singlelink.factors.se2 import integrate, transform_poses
 from singlelink.factors.trilateration import trilaterate
 
 Status = Literal["ok", "not_observable", "insufficient_data"]
 BiasStatus = Literal["not_requested", "estimated", "not_observable"]
-Robust = str | tuple[str, float] | solver.Kernel | None
+Robust = str | tuple[str, float] | Kernel | None
 
 _NAN2 = np.full(2, np.nan)
 _NAN22 = np.full((2, 2), np.nan)
@@ -456,7 +457,7 @@ def _fixed_answer(
 def _joint_answer(
     data: _Inputs,
     minima: list[_Minimum],
-    kernel: solver.Kernel,
+    kernel: Kernel,
     use_bias: bool,
     bias_prior_sigma: float | None,
     max_iterations: int,
@@ -697,7 +698,7 @@ def estimate_anchor(
     threshold = mirror_threshold(mirror_risk)  # also checks the risk the bend test uses
     if ambiguity_chi2 is not None:
         threshold = float(ambiguity_chi2)
-    kernel = solver.Kernel.parse(robust)
+    kernel = Kernel.parse(robust)
     mode: Literal["fixed", "joint"] = "fixed" if data.relative is None else "joint"
     points, rho, sig = data.points, data.rho, data.sig
     m = len(rho)

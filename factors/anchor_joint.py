@@ -15,10 +15,10 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from singlelink.factors.anchor_solver import Kernel
 from singlelink.factors.optimize import optimize
 from singlelink.factors.planar_odometry import PlanarOdometryFactor
 from singlelink.factors.polar_anchor import PolarAnchorFactor
+from singlelink.factors.robust import Kernel
 from singlelink.factors.vectorized import FactorGraph
 
 ANCHOR_KEY = gtsam.symbol("z", 0)

@@ -15,68 +15,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-import gtsam
 import numpy as np
 
+from singlelink.factors.robust import Kernel
+
 Parameterization = Literal["polar", "cartesian"]
-KernelName = Literal["gaussian", "huber", "cauchy"]
-
-_DEFAULT_K = {"gaussian": 0.0, "huber": 1.345, "cauchy": 2.3849}
-
-
-@dataclass(frozen=True)
-class Kernel:
-    """A robust loss on whitened residuals ``e``, with GTSAM's conventions (0.5 e² at the core).
-
-    ``huber``: quadratic below ``k``, linear above; ``cauchy``: ``0.5 k² log(1 + e²/k²)``.
-    """
-
-    name: KernelName = "gaussian"
-    k: float = 0.0
-
-    @classmethod
-    def parse(cls, robust: str | tuple[str, float] | Kernel | None) -> Kernel:
-        """``None``, ``"huber"``, ``"cauchy"``, ``(name, k)`` or a :class:`Kernel`."""
-        if robust is None:
-            return cls()
-        if isinstance(robust, Kernel):
-            return robust
-        name, k = (robust, None) if isinstance(robust, str) else robust
-        if name not in _DEFAULT_K:
-            raise ValueError(f"robust must be None, 'huber' or 'cauchy', got {name!r}")
-        k = _DEFAULT_K[name] if k is None else float(k)
-        if name != "gaussian" and not k > 0.0:
-            raise ValueError(f"robust kernel width must be > 0, got {k}")
-        return cls(name, k)  # type: ignore[arg-type]
-
-    def loss(self, e: np.ndarray) -> np.ndarray:
-        if self.name == "huber":
-            a = np.abs(e)
-            return np.where(a <= self.k, 0.5 * e * e, self.k * a - 0.5 * self.k**2)
-        if self.name == "cauchy":
-            return 0.5 * self.k**2 * np.log1p((e / self.k) ** 2)
-        return 0.5 * e * e
-
-    def weight(self, e: np.ndarray) -> np.ndarray:
-        """IRLS weight ``loss'(e) / e``."""
-        if self.name == "huber":
-            return np.minimum(1.0, self.k / np.maximum(np.abs(e), 1e-300))
-        if self.name == "cauchy":
-            return 1.0 / (1.0 + (e / self.k) ** 2)
-        return np.ones_like(e)
-
-    def noise_model(self, sigma: float) -> gtsam.noiseModel.Base:
-        """The GTSAM 1-D noise model of range std ``sigma`` (metres) with this kernel."""
-        base = gtsam.noiseModel.Isotropic.Sigma(1, sigma)
-        if self.name == "huber":
-            return gtsam.noiseModel.Robust.Create(
-                gtsam.noiseModel.mEstimator.Huber.Create(self.k), base
-            )
-        if self.name == "cauchy":
-            return gtsam.noiseModel.Robust.Create(
-                gtsam.noiseModel.mEstimator.Cauchy.Create(self.k), base
-            )
-        return base
 
 
 @dataclass(frozen=True)

@@ -28,17 +28,16 @@ from singlelink.factors.noise import vo_sigmas
 from singlelink.factors.noise_calibration import (
     VarianceComponent,
     gross_outliers,
-    huber_consistency,
     variance_components,
 )
 from singlelink.factors.optimize import optimize
 from singlelink.factors.planar_odometry import PlanarOdometryFactor
+from singlelink.factors.robust import HUBER_K, Kernel, huber_consistency
 from singlelink.factors.single_range import SingleRangeFactor
 from singlelink.factors.vectorized import FactorGraph
 
 BiasMode = Literal["shared", "per_station", "none"]
 
-HUBER_K = 1.345  # 95 % efficiency at the Gaussian; residuals beyond 1.345 sigma are down-weighted
 SHARED = "shared"
 
 
@@ -103,10 +102,7 @@ def _slot_of(slots: Mapping[Hashable, int], sid: Hashable) -> int | None:
 
 def range_noise(sigma: float, robust: bool) -> gtsam.noiseModel.Base:
     """1-D range noise model, metres, Huber-robust when ``robust``."""
-    base = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))
-    if not robust:
-        return base
-    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K), base)
+    return Kernel("huber" if robust else "gaussian", HUBER_K).noise_model(sigma)
 
 
 def range_factors(

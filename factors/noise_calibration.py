@@ -132,12 +132,6 @@ def gross_outliers(normalised: np.ndarray, risk: float = GROSS_OUTLIER_RISK) -> 
     return z > float(stats.norm.isf(risk / (2.0 * max(len(z), 1))))
 
 
-def huber_consistency(k: float) -> float:
-    """``E[w(z) z^2]`` for unit Gaussian ``z`` under a Huber kernel of threshold ``k`` (GTSAM's
-    reweighting ``w = min(1, k / |z|)``): ``2 Phi(k) - 1``."""
-    return float(math.erf(k / math.sqrt(2.0)))
-
-
 def _component(omega: float, redundancy: float) -> VarianceComponent:
     if redundancy < MIN_REDUNDANCY:
         return VarianceComponent(1.0, float("nan"), redundancy, omega, "not_observable")

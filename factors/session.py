@@ -26,7 +26,6 @@ from singlelink.factors.association import RangeAssociation, associate_ranges, v
 from singlelink.factors.fault_detection import fusion_fault_tests
 from singlelink.factors.fixed_lag import FixedLagConfig, FixedLagFusion
 from singlelink.factors.fusion import (
-    HUBER_K,
     BiasMode,
     FusionResult,
     dead_reckoning_covariances,
@@ -41,6 +40,7 @@ from singlelink.factors.noise_calibration import (
     NoiseEstimate,
     restricted_log_likelihood,
 )
+from singlelink.factors.robust import HUBER_K
 from singlelink.factors.se2 import relative_motions
 
 SessionStatus = Literal["resolved", "ambiguous", "no_fix"]

@@ -30,8 +30,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from singlelink.factors.anchor_solver import Kernel
 from singlelink.factors.planar_odometry import _SMALL_ANGLE, PlanarOdometryFactor
+from singlelink.factors.robust import Kernel
 from singlelink.factors.se2 import expmap_compose, logmap_between, wrap_angle
 from singlelink.factors.single_range import _DEGENERATE_RANGE, SingleRangeFactor
 
@@ -91,7 +91,8 @@ def _parse_noise(noise: gtsam.noiseModel.Base) -> _Noise | None:
 class _Kernels:
     """The robust kernels of a block's factors, grouped by (kernel, width) once: per factor
     ``(sqrt weight, loss)`` of whitened-error norms, by GTSAM's rules (the system is scaled by
-    ``sqrt(weight(|e|))``, the error is ``loss(|e|)``), with :class:`factors.anchor_solver.Kernel`
+    ``sqrt(weight(|e|))``, the error is ``loss(|e|)``), with
+    :class:`~singlelink.factors.robust.Kernel`
     doing the arithmetic."""
 
     def __init__(self, noises: list[_Noise]) -> None:

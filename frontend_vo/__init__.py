@@ -21,7 +21,6 @@ ground-plane part (:mod:`frontend_vo.motion6`); ``VOConfig(motion="planar")`` is
 
 from .bundle import BundleResult, planar_bundle_adjust
 from .calibration import rig_from_kitti, rig_from_opencv, rig_from_ros_camera_info
-from .evaluate import DriftMetrics, drift_metrics
 from .motion6 import estimate_motion_6dof, project_6dof
 from .pose_solver import PoseEstimate, SolverConfig, estimate_planar_motion, project_planar
 from .rig import StereoRig, kitti_like_rig, planar_to_pose3, wvga_rig
@@ -37,7 +36,6 @@ from .window import SlidingWindow, WindowConfig
 
 __all__ = [
     "BundleResult",
-    "DriftMetrics",
     "Keyframe",
     "SessionLink",
     "PoseEstimate",
@@ -51,7 +49,6 @@ __all__ = [
     "TrackStatus",
     "VOConfig",
     "WindowConfig",
-    "drift_metrics",
     "estimate_motion_6dof",
     "estimate_planar_motion",
     "load_gtsam_stereo_tracks",

@@ -21,13 +21,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from singlelink.factors.robust import Kernel, KernelName
+
 from .rig import StereoRig
 
 __all__ = [
     "BundleResult",
     "planar_bundle_adjust",
-    "robust_cost",
-    "robust_weight",
     "stereo_residuals",
 ]
 
@@ -105,7 +105,7 @@ def planar_bundle_adjust(
     iterations: int = 8,
     width: float = 1.345,
     pixel_sigma: float | None = None,
-    kernel: str = "huber",
+    kernel: KernelName = "huber",
     adapt_sigma: bool = False,
 ) -> BundleResult:
     """Levenberg-Marquardt over free poses and all points (see module docstring).
@@ -140,7 +140,7 @@ def planar_bundle_adjust(
         e = np.sqrt(np.sum(r * r, axis=1)) / sigma
         ok = np.isfinite(e)
         e = np.where(ok, e, 1e3)
-        return float(robust_cost(e, kernel, width).sum()), e
+        return float(Kernel(kernel, width).loss(e).sum()), e
 
     cost, e = cost_of(poses, points)
     S = np.zeros((3 * F, 3 * F))
@@ -149,7 +149,7 @@ def planar_bundle_adjust(
         pred, Jpose, Jpt, _ = _project_and_jacobians(rig, poses, points, kidx, jidx)
         r = (pred - obs) / sigma
         en = np.sqrt(np.sum(r * r, axis=1))
-        w = robust_weight(en, kernel, width)
+        w = Kernel(kernel, width).weight(en)
         r = np.where(np.isfinite(r), r, 0.0)
         Jpose = Jpose / sigma
         Jpt = Jpt / sigma
@@ -214,24 +214,6 @@ def planar_bundle_adjust(
     return BundleResult(poses, points, err_px, scale, cov, it)
 
 
-def robust_cost(e: np.ndarray, kernel: str, k: float) -> np.ndarray:
-    """Robust cost rho(e) of residual norms ``e`` in sigmas: ``"huber"`` (quadratic up to ``k``,
-    then linear) or ``"cauchy"`` (``k^2/2 log(1 + (e/k)^2)``, which redescends: a residual of
-    several sigmas has almost no pull)."""
-    if kernel == "cauchy":
-        return 0.5 * k * k * np.log1p((e / k) ** 2)
-    return np.where(e <= k, 0.5 * e * e, k * (e - 0.5 * k))
-
-
-def robust_weight(e: np.ndarray, kernel: str, k: float) -> np.ndarray:
-    """IRLS weights rho'(e) / e of :func:`robust_cost`; zero for non-finite residuals."""
-    if kernel == "cauchy":
-        w = 1.0 / (1.0 + (e / k) ** 2)
-    else:
-        w = np.where(e <= k, 1.0, k / np.maximum(e, 1e-12))
-    return np.where(np.isfinite(e), w, 0.0)
-
-
 def _reduced_system(
     rig, poses, points, kidx, jidx, obs, n_fixed, sigma, width, kernel="huber"
 ) -> np.ndarray:
@@ -243,7 +225,7 @@ def _reduced_system(
     pred, Jpose, Jpt, _ = _project_and_jacobians(rig, poses, points, kidx, jidx)
     r = (pred - obs) / sigma
     en = np.sqrt(np.sum(r * r, axis=1))
-    w = robust_weight(en, kernel, width)
+    w = Kernel(kernel, width).weight(en)
     Jpose, Jpt = Jpose / sigma, Jpt / sigma
     wJpt = Jpt * w[:, None, None]
     Hll = np.zeros((M, 3, 3))

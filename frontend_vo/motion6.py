@@ -25,7 +25,8 @@ import math
 
 import numpy as np
 
-from .bundle import robust_weight
+from singlelink.factors.robust import Kernel
+
 from .pose_solver import (
     PoseEstimate,
     SolverConfig,
@@ -257,7 +258,7 @@ def two_view_refine(
         jq = ((pr[:6] - pr[6:]) / (2.0 * _EPS[:, None, None])).transpose(1, 2, 0)  # (m, 3, 6)
         e = np.sqrt(np.concatenate([np.sum(r0**2, axis=1), np.sum(r1**2, axis=1)]))
         scale = max(1.4826 * float(np.median(e)) / math.sqrt(3.0), 0.05)
-        w = robust_weight(e / max(scale, 0.3), cfg.kernel, width)
+        w = Kernel(cfg.kernel, width).weight(e / max(scale, 0.3))
         w0, w1 = w[:m, None, None], w[m:, None, None]
         hjj = np.einsum("mki,mkj->mij", jp0 * w0, jp0) + np.einsum("mki,mkj->mij", jp1 * w1, jp1)
         hqj = np.einsum("mki,mkj->mij", jq * w1, jp1)  # (m, 6, 3)
@@ -304,7 +305,7 @@ def _refine(
         e = np.sqrt(np.sum(p[0] ** 2, axis=1))
         scale = max(1.4826 * float(np.median(e)) / math.sqrt(3.0), 0.05)
         w = np.repeat(
-            robust_weight(e / max(scale, 0.3), cfg.kernel, cfg.kernel_width * math.sqrt(3.0)), 3
+            Kernel(cfg.kernel, cfg.kernel_width * math.sqrt(3.0)).weight(e / max(scale, 0.3)), 3
         )
         a = jac.T @ (jac * w[:, None])
         try:

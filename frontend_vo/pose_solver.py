@@ -21,7 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .bundle import planar_bundle_adjust, robust_weight
+from singlelink.factors.robust import Kernel, KernelName
+
+from .bundle import planar_bundle_adjust
 from .rig import StereoRig
 
 __all__ = ["PoseEstimate", "project_planar", "estimate_planar_motion", "SolverConfig"]
@@ -39,7 +41,7 @@ class SolverConfig:
     #: Robust kernel ("cauchy" or "huber") and its width in sigmas of the residual norm, sigma
     #: being the robust scale of the residuals (not the rig's nominal ``pixel_sigma``): KLT errors
     #: are heavy-tailed, 0.1-0.4 px typically with a tail to 2 px (bench/results/vo.md).
-    kernel: str = "cauchy"
+    kernel: KernelName = "cauchy"
     kernel_width: float = 1.5
 
 
@@ -247,7 +249,7 @@ def _refine(rig: StereoRig, Xb: np.ndarray, obs: np.ndarray, x0: np.ndarray, cfg
             )
         e = np.sqrt(np.sum(r.reshape(-1, 3) ** 2, axis=1))
         scale = max(1.4826 * float(np.median(e)) / math.sqrt(3.0), 0.05)
-        w = robust_weight(e / max(scale, 0.3), cfg.kernel, cfg.kernel_width * math.sqrt(3.0))
+        w = Kernel(cfg.kernel, cfg.kernel_width * math.sqrt(3.0)).weight(e / max(scale, 0.3))
         W = np.repeat(w, 3)
         A = J.T @ (J * W[:, None])
         b = J.T @ (W * r)

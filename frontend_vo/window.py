@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from singlelink.factors.robust import KernelName
+
 from .bundle import planar_bundle_adjust
 from .rig import StereoRig
 
@@ -39,7 +41,7 @@ class WindowConfig:
 
     size: int = 3
     iterations: int = 4
-    kernel: str = "cauchy"
+    kernel: KernelName = "cauchy"
     kernel_width: float = 1.5
     max_points: int = 400
 

@@ -12,7 +12,7 @@ from singlelink.factors import anchor_crlb, estimate_anchor, se2
 from singlelink.factors import simulation as sim
 from singlelink.factors.anchor import mirror_threshold
 from singlelink.factors.anchor_joint import solve_graph
-from singlelink.factors.anchor_solver import Kernel
+from singlelink.factors.robust import Kernel
 
 STATION = np.array([20.0, -20.0])
 # the Table 1 geometry: a gentle 40 m left curve from the N origin

@@ -12,10 +12,10 @@ from singlelink.factors import protection_levels, simulation, solve_session
 from singlelink.factors.fusion import odometry_factors, pose_key
 from singlelink.factors.linear_system import whitened_system
 from singlelink.factors.noise_calibration import (
-    huber_consistency,
     restricted_log_likelihood,
     variance_components,
 )
+from singlelink.factors.robust import huber_consistency
 
 
 @pytest.fixture(scope="module")

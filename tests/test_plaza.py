@@ -7,12 +7,12 @@ import pytest
 
 from singlelink.factors import protection_levels, solve_session
 from singlelink.factors.datasets.plaza import (
-    ate,
     load_plaza,
     range_bias,
     range_error_model,
     single_link_mask,
 )
+from singlelink.factors.trajectory import ate
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,8 @@ import pytest
 
 from singlelink.app import replay
 from singlelink.factors import solve_session
-from singlelink.factors.datasets.plaza import ate, load_plaza, single_link_mask
+from singlelink.factors.datasets.plaza import load_plaza, single_link_mask
+from singlelink.factors.trajectory import ate
 
 ODO_SIGMAS = (0.02, 0.02, 0.002)  # per DR step: x m, y m, heading rad (bench/plaza.py's)
 SIGMA_RANGE = 0.55  # metres, with the range scale error estimated (bench/plaza.py's)

@@ -8,7 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from singlelink.frontend_vo import StereoVO, TrackStatus, drift_metrics, wvga_rig
+from singlelink.factors.trajectory import drift_metrics
+from singlelink.frontend_vo import StereoVO, TrackStatus, wvga_rig
 from singlelink.frontend_vo.motion6 import (
     estimate_motion_6dof,
     project_6dof,

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
+from singlelink.factors.robust import Kernel
 from singlelink.frontend_vo import (
     estimate_planar_motion,
     kitti_like_rig,
     planar_bundle_adjust,
     wvga_rig,
 )
-from singlelink.frontend_vo.bundle import robust_cost, robust_weight
 from singlelink.frontend_vo.pose_solver import project_planar
 
 RIG = kitti_like_rig()
@@ -85,13 +85,13 @@ def test_bundle_adjustment_converges_exactly():
 def test_robust_kernels_exact():
     e = np.array([0.0, 0.5, 1.5, 4.0, np.nan])
     k = 1.5
-    np.testing.assert_allclose(robust_cost(e[:4], "huber", k), [0.0, 0.125, 1.125, 4.875])
+    np.testing.assert_allclose(Kernel("huber", k).loss(e[:4]), [0.0, 0.125, 1.125, 4.875])
     np.testing.assert_allclose(
-        robust_cost(e[:4], "cauchy", k), 0.5 * k * k * np.log1p((e[:4] / k) ** 2)
+        Kernel("cauchy", k).loss(e[:4]), 0.5 * k * k * np.log1p((e[:4] / k) ** 2)
     )
-    np.testing.assert_allclose(robust_weight(e, "huber", k), [1.0, 1.0, 1.0, 0.375, 0.0])
+    np.testing.assert_allclose(Kernel("huber", k).weight(e), [1.0, 1.0, 1.0, 0.375, 0.0])
     np.testing.assert_allclose(
-        robust_weight(e, "cauchy", k), [1.0, 0.9, 0.5, 0.1233, 0.0], atol=1e-4
+        Kernel("cauchy", k).weight(e), [1.0, 0.9, 0.5, 0.1233, 0.0], atol=1e-4
     )
 
 

@@ -6,7 +6,8 @@ import pytest
 pytest.importorskip("skimage")
 
 from singlelink.factors import se2  # noqa: E402
-from singlelink.frontend_vo import StereoVO, TrackStatus, VOConfig, drift_metrics, wvga_rig  # noqa: E402
+from singlelink.factors.trajectory import drift_metrics  # noqa: E402
+from singlelink.frontend_vo import StereoVO, TrackStatus, VOConfig, wvga_rig  # noqa: E402
 from singlelink.frontend_vo.render import (  # noqa: E402
     SequenceSpec,
     build_street_scene,

@@ -11,14 +11,14 @@ import gtsam
 import numpy as np
 import pytest
 
+from singlelink.factors import se2
+from singlelink.factors.trajectory import drift_metrics
 from singlelink.frontend_vo import (
     StereoVO,
     TrackStatus,
     VOConfig,
-    drift_metrics,
     load_gtsam_stereo_tracks,
     planar_body_poses,
-    se2,
     stereo_bundle_adjustment,
 )
 

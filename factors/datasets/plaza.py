@@ -184,14 +184,3 @@ def range_error_model(data: PlazaData, iterations: int = 3) -> RangeErrorModel:
         sigma = float(1.4826 * np.median(np.abs(res[keep] - np.median(res[keep]))))
         keep = np.abs(res) < 3.0 * sigma
     return RangeErrorModel(float(offset), float(scale), sigma, int(keep.sum()))
-
-
-def ate(estimate_xy: np.ndarray, truth_xy: np.ndarray) -> float:
-    """Absolute trajectory error without alignment: ``sqrt(mean ||p_est - p_gt||^2)``, metres.
-
-    Both in W; no rotation or translation is fitted, because the world frame is known (the
-    stations' coordinates define it), and a fitted alignment would hide exactly the errors the
-    single-link method must resolve.
-    """
-    e = np.asarray(estimate_xy, dtype=float)[:, :2] - np.asarray(truth_xy, dtype=float)[:, :2]
-    return float(np.sqrt(np.mean(np.sum(e**2, axis=1))))

@@ -3,7 +3,16 @@
 Everything public is importable from here; see the README for a runnable example.
 """
 
-from singlelink.factors import bounds, decimation, se2, simulation
+from singlelink.factors import (
+    bounds,
+    decimation,
+    ranging_io,
+    robust,
+    se2,
+    simulation,
+    trajectory,
+    trajectory_io,
+)
 from singlelink.factors.alignment import Alignment, AmbiguityCircle, FrameTransform, align_frames
 from singlelink.factors.anchor import AnchorEstimate, estimate_anchor
 from singlelink.factors.association import RangeAssociation, associate_ranges
@@ -20,11 +29,12 @@ from singlelink.factors.online import (
     RangeInput,
     TrajectoryRow,
 )
-from singlelink.factors.optimize import OptimizeResult, optimize
+from singlelink.factors.optimize import OptimizeResult, SlowPathWarning, optimize
 from singlelink.factors.planar_odometry import PlanarOdometryFactor
 from singlelink.factors.polar_anchor import PolarAnchorFactor
 from singlelink.factors.session import SessionResult, solve_session
 from singlelink.factors.single_range import SingleRangeFactor
+from singlelink.factors.solve_files import FileSolution, solve_files
 from singlelink.factors.trilateration import trilaterate
 from singlelink.factors.vectorized import FactorGraph
 
@@ -48,6 +58,8 @@ __all__ = [
     "TrajectoryRow",
     "RangeAssociation",
     "SessionResult",
+    "FileSolution",
+    "solve_files",
     "align_frames",
     "associate_ranges",
     "check_integrity",
@@ -56,13 +68,18 @@ __all__ = [
     "solve_session",
     "IncrementalSmoother",
     "OptimizeResult",
+    "SlowPathWarning",
     "PlanarOdometryFactor",
     "PolarAnchorFactor",
     "SingleRangeFactor",
     "anchor_crlb",
     "estimate_anchor",
     "optimize",
+    "ranging_io",
+    "robust",
     "se2",
+    "trajectory",
+    "trajectory_io",
     "simulation",
     "trilaterate",
     "vo_noise",

@@ -46,3 +46,14 @@ def distinct_keys(keys: Sequence[int], factor: str) -> None:
     """Raise ``ValueError`` if a factor would connect the same variable twice."""
     if len(set(keys)) != len(keys):
         raise ValueError(f"{factor}: keys must be distinct, got {list(keys)}")
+
+
+def picklable_noise(noise_model: gtsam.noiseModel.Base, where: str) -> gtsam.noiseModel.Base:
+    """Return ``noise_model``, or raise ``TypeError`` for one GTSAM does not pickle faithfully:
+    its ``mEstimator.Tukey`` comes back with another threshold (GTSAM 4.3: the loss at 3 sigma
+    of a c = 4 Tukey reads 2.91 after a round trip instead of 2.44)."""
+    if isinstance(noise_model, gtsam.noiseModel.Robust) and isinstance(
+        noise_model.robust(), gtsam.noiseModel.mEstimator.Tukey
+    ):
+        raise TypeError(f"{where}: GTSAM does not pickle a Tukey noise model faithfully")
+    return noise_model

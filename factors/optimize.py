@@ -2,19 +2,25 @@
 
 GTSAM's own optimisers hand a ``CustomFactor`` a ``Values`` that Python does not hold, and
 pybind11 then copies the whole ``Values`` for every factor call, so a Python factor costs O(N)
-per call (design.md §5). Here the nonlinear loop runs in Python on a ``Values`` Python holds:
-``graph.linearize(values)`` and the sparse elimination stay in C++ and each factor call is O(1).
-The iterations follow GTSAM's Gauss-Newton, Levenberg-Marquardt (default parameters) and Powell
-Dogleg optimisers, so the answers agree with theirs to the convergence tolerance.
+per call and a linearisation O(N^2). Here the nonlinear loop runs in Python on a ``Values``
+Python holds: ``graph.linearize(values)`` and the sparse elimination stay in C++ and each
+factor call is O(1). The iterations follow GTSAM's Gauss-Newton, Levenberg-Marquardt (default
+parameters) and Powell Dogleg optimisers, so the answers agree with theirs to the convergence
+tolerance.
 
 For LM and Gauss-Newton, a graph whose ``SingleRangeFactor``s and ``PlanarOdometryFactor``s are
-alive (built in a :class:`factors.FactorGraph`) is linearised vectorised instead
-(:mod:`factors.vectorized`): the same iterations on the same linear system, without a Python
-call per factor.
+alive is linearised vectorised instead (:mod:`~singlelink.factors.vectorized`): the same
+iterations on the same linear system, without a Python call per factor. "Alive" means that
+``graph.at(i)`` still returns our Python object: always in a
+:class:`~singlelink.factors.FactorGraph`; in a plain ``gtsam.NonlinearFactorGraph`` only while
+the caller keeps a reference to each factor (otherwise pybind11 hands back a bare
+``CustomFactor``, and :func:`optimize` warns with :class:`SlowPathWarning`).
+:attr:`OptimizeResult.path` says which path ran.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from math import sqrt
@@ -26,6 +32,12 @@ import numpy as np
 from singlelink.factors.vectorized import MIN_FACTORS, build_system
 
 Method = Literal["lm", "gn", "dogleg"]
+Path = Literal["vectorized", "gtsam"]
+
+
+class SlowPathWarning(RuntimeWarning):
+    """:func:`optimize` linearises many Python factors one pybind11 call each, because their
+    Python objects are gone (a plain ``gtsam.NonlinearFactorGraph`` does not keep them)."""
 
 
 @dataclass(frozen=True)
@@ -38,6 +50,9 @@ class OptimizeResult:
         initial_error: the error at the initial values.
         iterations: nonlinear iterations run (linearisations).
         converged: True when the relative or absolute decrease fell below its tolerance.
+        path: ``"vectorized"`` when our range and odometry factors were linearised in numpy
+            (:mod:`~singlelink.factors.vectorized`), ``"gtsam"`` when every factor went through
+            ``graph.linearize``.
     """
 
     values: gtsam.Values
@@ -45,6 +60,7 @@ class OptimizeResult:
     initial_error: float
     iterations: int
     converged: bool
+    path: Path = "gtsam"
 
 
 def _converged(
@@ -108,6 +124,8 @@ def optimize(
         system = build_system(graph, initial, ordering, min_factors=minimum)
     if system is None and vectorize:
         raise ValueError("vectorize=True, but the graph holds none of our factors alive")
+    if system is None and vectorize is None and method in ("lm", "gn"):
+        _warn_orphaned(graph)
     if method == "dogleg" or system is None:
         order = ordering if ordering is not None else graph.orderingCOLAMD()
         if method == "dogleg":
@@ -138,7 +156,23 @@ def optimize(
         tolerances=tolerances,
         lambdas=(lambda_initial, lambda_factor, lambda_upper_bound),
     )
-    return OptimizeResult(system.values(state), error, initial_error, iterations, converged)
+    path: Path = "gtsam" if isinstance(system, _GtsamSystem) else "vectorized"
+    return OptimizeResult(system.values(state), error, initial_error, iterations, converged, path)
+
+
+def _warn_orphaned(graph: gtsam.NonlinearFactorGraph) -> None:
+    """Warn when the graph holds many bare ``CustomFactor``s: Python factors (ours among them,
+    perhaps) whose objects are gone, so each linearisation is a Python call per factor."""
+    orphans = sum(type(graph.at(i)) is gtsam.CustomFactor for i in range(graph.size()))
+    if orphans >= MIN_FACTORS:
+        warnings.warn(
+            f"optimize: {orphans} CustomFactors of this graph have no live Python object (a "
+            "plain gtsam.NonlinearFactorGraph does not keep them), so each is linearised by a "
+            "Python call; build the graph in singlelink.factors.FactorGraph, or keep the "
+            "factors referenced, for the vectorised path",
+            SlowPathWarning,
+            stacklevel=3,
+        )
 
 
 class _GtsamLinear:
@@ -166,7 +200,8 @@ class _GtsamLinear:
 
 
 class _GtsamSystem:
-    """A graph linearised by GTSAM on a ``Values`` that Python holds (design.md §5)."""
+    """A graph linearised by GTSAM on a ``Values`` that Python holds, so that each Python
+    factor's call gets that ``Values`` without a copy."""
 
     def __init__(
         self, graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, order: gtsam.Ordering

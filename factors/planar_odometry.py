@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from math import cos, isfinite, sin, tan
+from typing import Any
 
 import gtsam
 import numpy as np
 
-from singlelink.factors._checks import distinct_keys, noise_of_dim
+from singlelink.factors._checks import distinct_keys, noise_of_dim, picklable_noise
 from singlelink.factors.se2 import wrap_angle
 
 _SMALL_ANGLE = 1e-4
@@ -18,7 +19,7 @@ class PlanarOdometryFactor(gtsam.CustomFactor):
 
     Args:
         key_i, key_j: keys of the two ``gtsam.Pose2`` keyframes (any one frame, N or W: the
-            body-frame relative motion is the same in both, design.md §3.4).
+            body-frame relative motion ``x_i^-1 x_j`` is the same in both).
         measured_pose2: the measured motion of keyframe j in the body frame of keyframe i
             (metres, radians); non-finite values raise ``ValueError``.
         noise_model: any 3-D GTSAM noise model on the (x, y, phi) tangent; see
@@ -48,6 +49,12 @@ class PlanarOdometryFactor(gtsam.CustomFactor):
         self.noise = noise_model  # read by factors.vectorized
         self.key_i = key_i
         self.key_j = key_j
+        self._args = (key_i, key_j, self.measured, noise_model)
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        """Pickle by the constructor's arguments (GTSAM cannot serialise a ``CustomFactor``)."""
+        picklable_noise(self._args[3], type(self).__name__)
+        return (type(self), self._args)
 
 
 def _odometry_error(key_i: int, key_j: int, mx: float, my: float, mt: float):

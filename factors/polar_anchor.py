@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from math import cos, hypot, sin
+from typing import Any
 
 import gtsam
 import numpy as np
 
-from singlelink.factors._checks import distinct_keys, finite_range, noise_of_dim
+from singlelink.factors._checks import distinct_keys, finite_range, noise_of_dim, picklable_noise
 
 _DEGENERATE_RANGE = 1e-9
 
@@ -58,6 +59,12 @@ class PolarAnchorFactor(gtsam.CustomFactor):
         self.pose_key = pose_key
         self.center_key = center_key
         self.bias_key = bias_key
+        self._args = (anchor_key, pose_key, rho, noise_model, center_key, bias_key)
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        """Pickle by the constructor's arguments (GTSAM cannot serialise a ``CustomFactor``)."""
+        picklable_noise(self._args[3], type(self).__name__)
+        return (type(self), self._args)
 
 
 def _polar_error(

@@ -4,11 +4,18 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from math import cos, hypot, sin
+from typing import Any
 
 import gtsam
 import numpy as np
 
-from singlelink.factors._checks import distinct_keys, finite_range, finite_xy, noise_of_dim
+from singlelink.factors._checks import (
+    distinct_keys,
+    finite_range,
+    finite_xy,
+    noise_of_dim,
+    picklable_noise,
+)
 
 # Below this distance (metres) the direction to the station is undefined; the Jacobian then uses
 # the body x axis, which keeps error and Jacobian finite (a station at the pose).
@@ -61,6 +68,12 @@ class SingleRangeFactor(gtsam.CustomFactor):
         self.pose_key = pose_key
         self.bias_key = bias_key
         self.scale_key = scale_key
+        self._args = (pose_key, (sx, sy), rho, noise_model, bias_key, (ax, ay), scale_key)
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        """Pickle by the constructor's arguments (GTSAM cannot serialise a ``CustomFactor``)."""
+        picklable_noise(self._args[3], type(self).__name__)
+        return (type(self), self._args)
 
 
 def _range_error(

@@ -31,11 +31,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike
 
 from singlelink.factors.jsonsafe import jsonable
 from singlelink.factors.ranging_io import RangeRow, read_ranges, read_stations
 from singlelink.factors.session import SessionResult, solve_session
+from singlelink.factors.trajectory import ate_statistics
 from singlelink.factors.trajectory_io import (
     Trajectory,
     TrajectoryFormat,
@@ -46,7 +46,6 @@ from singlelink.factors.trajectory_io import (
 __all__ = [
     "FileSolution",
     "SessionInputs",
-    "absolute_trajectory_error",
     "plot_solution",
     "read_session_inputs",
     "solve_files",
@@ -54,7 +53,6 @@ __all__ = [
 
 PathLike = str | os.PathLike[str]
 #: seconds: a truth pose is matched to an estimated one this close in time (evo's default)
-ATE_MAX_DT = 0.01
 
 
 @dataclass(frozen=True)
@@ -103,68 +101,6 @@ def read_session_inputs(
     return SessionInputs(
         traj.times, traj.poses, read_ranges(ranges_path), read_stations(stations_path)
     )
-
-
-def absolute_trajectory_error(
-    times: ArrayLike,
-    poses: ArrayLike,
-    truth: Trajectory,
-    max_dt: float = ATE_MAX_DT,
-) -> dict[str, Any]:
-    """Absolute trajectory error of the positions, without alignment (evo's APE, translation
-    part, no ``--align``): per matched pose the distance between estimate and truth, metres.
-
-    Args:
-        times: (K,) estimate times, seconds.
-        poses: (K, 3) estimated ``(x, y, yaw)`` (in the truth's frame, W).
-        truth: the reference; with times, each estimated pose is matched to the truth pose
-            nearest in time within ``max_dt`` seconds (others are left out); without times
-            (KITTI), pose by pose, and the lengths must agree.
-        max_dt: seconds.
-
-    Returns:
-        ``{"n": matched poses, "rmse", "mean", "median", "std", "min", "max", "sse"}``, metres
-        (m² for ``sse``; statistics ``None`` when nothing matched).
-
-    Raises:
-        ValueError: a truth without times of another length than the estimate.
-    """
-    t = np.asarray(times, dtype=float)
-    p = np.asarray(poses, dtype=float).reshape(-1, 3)
-    ref = np.asarray(truth.poses, dtype=float).reshape(-1, 3)
-    if truth.times is None:
-        if len(ref) != len(p):
-            raise ValueError(f"truth has {len(ref)} poses (no times) for {len(p)} estimated")
-        est_i = ref_i = np.arange(len(p))
-    else:
-        rt = np.asarray(truth.times, dtype=float)
-        order = np.argsort(rt, kind="stable")
-        rs = rt[order]
-        if len(rs) == 0:
-            est_i = ref_i = np.zeros(0, dtype=int)
-        else:
-            hi = np.clip(np.searchsorted(rs, t), 0, len(rs) - 1)
-            lo = np.clip(hi - 1, 0, len(rs) - 1)
-            near = np.where(np.abs(rs[lo] - t) <= np.abs(rs[hi] - t), lo, hi)
-            ok = np.abs(rs[near] - t) <= max_dt
-            est_i, ref_i = np.flatnonzero(ok), order[near[ok]]
-    e = np.hypot(*(p[est_i, :2] - ref[ref_i, :2]).T) if len(est_i) else np.zeros(0)
-    ok_e = np.isfinite(e)
-    e = e[ok_e]
-    stats: dict[str, Any] = {"n": int(len(e))}
-    if len(e):
-        stats.update(
-            rmse=float(np.sqrt(np.mean(e**2))),
-            mean=float(np.mean(e)),
-            median=float(np.median(e)),
-            std=float(np.std(e)),
-            min=float(np.min(e)),
-            max=float(np.max(e)),
-            sse=float(np.sum(e**2)),
-        )
-    else:
-        stats.update(rmse=None, mean=None, median=None, std=None, min=None, max=None, sse=None)
-    return stats
 
 
 @dataclass(frozen=True)
@@ -219,7 +155,7 @@ class FileSolution:
         """A JSON-safe report: ``SessionResult.to_dict()`` (status, message, anchors, transform
         ``T_NW``, integrity, world poses and covariances, ...; NaN as ``None``), the keyframe
         ``times``, input counts, and with ``truth`` the ``ate`` of
-        :func:`absolute_trajectory_error` (``None`` unless resolved)."""
+        :func:`singlelink.factors.trajectory.ate_statistics` (``None`` unless resolved)."""
         out: dict[str, Any] = {
             "status": self.result.status,
             "message": self.result.message,
@@ -233,7 +169,7 @@ class FileSolution:
         }
         if truth is not None:
             out["ate"] = (
-                absolute_trajectory_error(self.times, self.result.world_poses, truth)
+                ate_statistics(self.times, self.result.world_poses, truth.times, truth.poses)
                 if self.result.status == "resolved"
                 else None
             )

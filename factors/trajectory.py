@@ -10,13 +10,25 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from singlelink.factors import se2
 
-__all__ = ["DriftMetrics", "align_se2", "ate", "drift_metrics", "path_length"]
+__all__ = [
+    "DriftMetrics",
+    "align_se2",
+    "ate",
+    "ate_statistics",
+    "drift_metrics",
+    "match_times",
+    "path_length",
+]
+
+# Estimate and truth poses further apart in time than this (s) are not matched.
+ATE_MAX_DT = 0.01
 
 
 def path_length(xy: np.ndarray) -> float:
@@ -60,8 +72,81 @@ def ate(estimate: ArrayLike, truth: ArrayLike, align: bool = False) -> float:
         raise ValueError(f"estimate has {est.shape[0]} rows, truth {gt.shape[0]}")
     if align:
         est = align_se2(est, gt)
-    e = est[:, :2] - gt[:, :2]
-    return float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
+    return float(np.sqrt(np.mean(_position_errors(est, gt) ** 2)))
+
+
+def _position_errors(est: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """(K,) distances ``||p_est - p_gt||``, metres, of matched rows."""
+    return np.hypot(est[:, 0] - gt[:, 0], est[:, 1] - gt[:, 1])
+
+
+def match_times(
+    times: ArrayLike, truth_times: ArrayLike, max_dt: float = ATE_MAX_DT
+) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs ``(estimate rows, truth rows)``: each estimate time (s) matched to the nearest
+    truth time within ``max_dt`` seconds (evo's ``associate_trajectories``); unmatched estimate
+    rows are left out."""
+    t = np.asarray(times, dtype=float)
+    rt = np.asarray(truth_times, dtype=float)
+    if len(rt) == 0 or len(t) == 0:
+        return np.zeros(0, dtype=int), np.zeros(0, dtype=int)
+    order = np.argsort(rt, kind="stable")
+    rs = rt[order]
+    hi = np.clip(np.searchsorted(rs, t), 0, len(rs) - 1)
+    lo = np.clip(hi - 1, 0, len(rs) - 1)
+    near = np.where(np.abs(rs[lo] - t) <= np.abs(rs[hi] - t), lo, hi)
+    ok = np.abs(rs[near] - t) <= max_dt
+    return np.flatnonzero(ok), order[near[ok]]
+
+
+def ate_statistics(
+    times: ArrayLike,
+    poses: ArrayLike,
+    truth_times: ArrayLike | None,
+    truth_poses: ArrayLike,
+    max_dt: float = ATE_MAX_DT,
+) -> dict[str, Any]:
+    """Absolute trajectory error statistics without alignment (evo's APE, translation part, no
+    ``--align``) over the matched poses: the same per-pose errors as :func:`ate`.
+
+    Args:
+        times: (K,) estimate times, seconds.
+        poses: (K, 2|3) estimated positions/poses in the truth's frame (W), metres.
+        truth_times: (M,) truth times (s), matched by :func:`match_times`; ``None`` (KITTI
+            files hold no times) matches pose by pose, and then ``M`` must equal ``K``.
+        truth_poses: (M, 2|3) the reference.
+        max_dt: seconds.
+
+    Returns:
+        ``{"n": matched poses, "rmse", "mean", "median", "std", "min", "max", "sse"}``, metres
+        (m^2 for ``sse``; the statistics are ``None`` when nothing matched).
+
+    Raises:
+        ValueError: a truth without times of another length than the estimate.
+    """
+    p = np.asarray(poses, dtype=float)
+    ref = np.asarray(truth_poses, dtype=float)
+    if truth_times is None:
+        if len(ref) != len(p):
+            raise ValueError(f"truth has {len(ref)} poses (no times) for {len(p)} estimated")
+        est_i = ref_i = np.arange(len(p))
+    else:
+        est_i, ref_i = match_times(times, truth_times, max_dt)
+    e = _position_errors(p[est_i], ref[ref_i]) if len(est_i) else np.zeros(0)
+    e = e[np.isfinite(e)]
+    names = ("rmse", "mean", "median", "std", "min", "max", "sse")
+    if not len(e):
+        return {"n": 0, **dict.fromkeys(names)}
+    values = (
+        np.sqrt(np.mean(e**2)),
+        e.mean(),
+        np.median(e),
+        e.std(),
+        e.min(),
+        e.max(),
+        (e**2).sum(),
+    )
+    return {"n": int(len(e)), **{k: float(v) for k, v in zip(names, values, strict=True)}}
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """Vectorised linearisation of a graph's range and odometry factors, for the batch optimisers.
 
-A Python factor costs a C++-to-Python call per linearisation (about 7 µs, design.md §5), which
+A Python factor costs a C++-to-Python call per linearisation (about 7 µs, measured), which
 makes a batch solve of a long drive several times slower than the same graph of GTSAM's C++
 factors. Here the graph's :class:`~factors.SingleRangeFactor` and
 :class:`~factors.PlanarOdometryFactor` are gathered into arrays once, and every iteration
@@ -30,6 +30,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from singlelink.factors._checks import picklable_noise
 from singlelink.factors.planar_odometry import _SMALL_ANGLE, PlanarOdometryFactor
 from singlelink.factors.robust import Kernel
 from singlelink.factors.se2 import expmap_compose, logmap_between, wrap_angle
@@ -40,8 +41,26 @@ _add = gtsam.NonlinearFactorGraph.add  # bound once: add is called per factor
 
 class FactorGraph(gtsam.NonlinearFactorGraph):
     """A ``gtsam.NonlinearFactorGraph`` that keeps the Python objects of the factors added to
-    it, so that :func:`factors.optimize` can linearise our factors vectorised. Use it exactly
-    like a ``NonlinearFactorGraph``."""
+    it, so that :func:`~singlelink.factors.optimize` can linearise our factors vectorised. Use it
+    exactly like a ``NonlinearFactorGraph``.
+
+    It pickles (``pickle``, ``copy.deepcopy``, multiprocessing): our factors by their
+    constructor arguments, GTSAM's own factors by GTSAM's serialisation. ``graph.serialize()``
+    (GTSAM's Boost text format) cannot hold a ``CustomFactor``, ours included; use pickle.
+    """
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        factors = []
+        for i in range(self.size()):
+            f = self.at(i)
+            if type(f) is gtsam.CustomFactor:
+                raise TypeError(
+                    f"factor {i} is a CustomFactor without its Python object; it cannot be pickled"
+                )
+            if isinstance(f, gtsam.NoiseModelFactor) and not isinstance(f, gtsam.CustomFactor):
+                picklable_noise(f.noiseModel(), f"factor {i} ({type(f).__name__})")
+            factors.append(f)
+        return (_graph_of, (factors,))
 
     def __init__(self, *args: Any) -> None:
         super().__init__(*args)
@@ -58,6 +77,16 @@ class FactorGraph(gtsam.NonlinearFactorGraph):
             self._held.extend(other._held)
         elif isinstance(other, gtsam.NonlinearFactor):
             self._held.append(other)
+
+
+def _graph_of(factors: list[Any]) -> FactorGraph:
+    """The :class:`FactorGraph` of ``factors`` in order (unpickling; removed slots are not
+    kept)."""
+    graph = FactorGraph()
+    for f in factors:
+        if f is not None:
+            graph.add(f)
+    return graph
 
 
 @dataclass(frozen=True)

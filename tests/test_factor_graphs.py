@@ -28,6 +28,10 @@ HUBER = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(
 PRIOR_NOISE = gtsam.noiseModel.Diagonal.Sigmas([0.1, 0.1, 0.05])
 FIXED = gtsam.noiseModel.Isotropic.Sigma(2, 1e-7)
 
+# These tests drive plain GTSAM graphs on purpose (interoperability), so the slow-path hint
+# optimize() gives for them is expected.
+pytestmark = pytest.mark.filterwarnings("ignore::singlelink.factors.SlowPathWarning")
+
 
 @dataclass
 class Drive:

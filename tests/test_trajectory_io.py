@@ -208,12 +208,12 @@ def test_evo_reads_our_tum_and_kitti(tmp_path) -> None:
     from evo.core import sync
     from evo.tools import file_interface
 
-    from singlelink.factors.solve_files import absolute_trajectory_error
+    from singlelink.factors.trajectory import ate_statistics
 
     times, truth, _ = _trajectory(5, k=40)
     rng = np.random.default_rng(6)
     est = truth + rng.normal(0.0, [0.3, 0.3, 0.02], truth.shape)
-    ours = absolute_trajectory_error(times, est, tio.Trajectory(times, truth))
+    ours = ate_statistics(times, est, times, truth)
     tio.write_tum(tmp_path / "truth.tum", times, truth)
     tio.write_tum(tmp_path / "est.tum", times, est)
     ref_t = file_interface.read_tum_trajectory_file(str(tmp_path / "truth.tum"))

@@ -8,13 +8,8 @@ import pytest
 
 from singlelink import factors
 from singlelink.factors import PlanarOdometryFactor, PolarAnchorFactor, SingleRangeFactor
-from singlelink.factors.vectorized import (
-    MIN_FACTORS,
-    FactorGraph,
-    build_system,
-    expmap_compose,
-    logmap_between,
-)
+from singlelink.factors.se2 import expmap_compose, logmap_between
+from singlelink.factors.vectorized import MIN_FACTORS, FactorGraph, build_system
 
 X = gtsam.symbol_shorthand.X
 B = gtsam.symbol("b", 0)

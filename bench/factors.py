@@ -27,6 +27,7 @@ import numpy as np
 
 from bench.cli import bench_parser, progress, write_result
 from singlelink import factors
+from singlelink.factors.trajectory import ate
 
 X = gtsam.symbol_shorthand.X
 L = gtsam.symbol_shorthand.L
@@ -132,11 +133,8 @@ def incremental(n, odometry, ranges, initial, ours: bool):
 
 
 def position_rmse(values: gtsam.Values, truth) -> float:
-    err = [
-        np.linalg.norm(values.atPose2(X(k)).translation() - p.translation())
-        for k, p in enumerate(truth)
-    ]
-    return float(np.sqrt(np.mean(np.square(err))))
+    est = [values.atPose2(X(k)).translation() for k in range(len(truth))]
+    return ate(np.array(est), np.array([p.translation() for p in truth]))
 
 
 def _verdict(target: str, value: float, limit: float) -> str:

@@ -47,6 +47,7 @@ from singlelink.factors import (
 from singlelink.factors.batching import online_batches
 from singlelink.factors.datasets.plaza import load_plaza, single_link_mask
 from singlelink.factors.simulation import bias_station, displace_station, scale_vo
+from singlelink.factors.trajectory import ate
 
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
 RISKS = (1e-7, 1e-5)
@@ -173,8 +174,11 @@ def plaza_nominal(name: str, radius: float) -> dict[str, Any]:
     )
     out: dict[str, Any] = {"data": name, "radius": radius, "status": r.status}
     if r.status == "resolved" and r.integrity is not None:
-        ate = float(np.sqrt(np.mean(np.sum((r.world_poses[:, :2] - d.gt_xy) ** 2, axis=1))))
-        out |= {"alarm": not r.integrity.consistent, "flags": list(r.integrity.flags), "ate": ate}
+        out |= {
+            "alarm": not r.integrity.consistent,
+            "flags": list(r.integrity.flags),
+            "ate": ate(r.world_poses, d.gt_xy),
+        }
         out |= pose_stats(r, d.gt_xy)
     return out
 

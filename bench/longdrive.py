@@ -57,6 +57,7 @@ from singlelink.app.worker import _texts
 from singlelink.factors import simulation, solve_session
 from singlelink.factors.incremental import IncrementalSmoother
 from singlelink.factors.jsonsafe import jsonable
+from singlelink.factors.trajectory import ate_statistics
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -123,16 +124,15 @@ def label(duration: float) -> str:
 
 def ate(traj: dict[float, np.ndarray | None], drive: simulation.StreetGridDrive) -> dict:
     """RMS and max position error of the stored trajectory's world poses vs the truth."""
-    index = {float(t): i for i, t in enumerate(drive.times)}
-    have = [(index[t], xy) for t, xy in traj.items() if xy is not None and t in index]
-    if not have:
-        return {"ate": float("nan"), "max": float("nan"), "with_world": 0}
-    idx = np.array([i for i, _ in have])
-    err = np.hypot(*(np.array([xy for _, xy in have]) - drive.truth_w[idx, :2]).T)
+    have = [(t, xy) for t, xy in traj.items() if xy is not None]
+    times = np.array([t for t, _ in have], dtype=float)
+    xy = np.array([p for _, p in have], dtype=float).reshape(-1, 2)
+    stats = ate_statistics(times, xy, drive.times, drive.truth_w, max_dt=1e-9)
+    nan = float("nan")
     return {
-        "ate": float(np.sqrt(np.mean(err**2))),
-        "max": float(err.max()),
-        "with_world": len(have),
+        "ate": nan if stats["rmse"] is None else stats["rmse"],
+        "max": nan if stats["max"] is None else stats["max"],
+        "with_world": stats["n"],
     }
 
 
@@ -414,17 +414,18 @@ def whole_drive(drive: simulation.StreetGridDrive) -> list[dict]:
             drive.times, drive.vo_n, rows, drive.stations_w, covariances=False, **kwargs
         )
         took = time.perf_counter() - started
-        err = (
-            np.hypot(*(res.world_poses[:, :2] - drive.truth_w[:, :2]).T)
+        nan = {"rmse": float("nan"), "max": float("nan")}
+        stats = (
+            ate_statistics(drive.times, res.world_poses, drive.times, drive.truth_w)
             if res.status == "resolved"
-            else np.array([np.nan])
+            else nan
         )
         out.append(
             {
                 "init": init,
                 "status": res.status,
-                "ate": float(np.sqrt(np.mean(err**2))),
-                "max": float(err.max()),
+                "ate": stats["rmse"],
+                "max": stats["max"],
                 "wall_s": took,
             }
         )

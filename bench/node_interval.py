@@ -21,6 +21,7 @@ from singlelink.app import replay
 from singlelink.app.estimation import Entry, SessionEstimator
 from singlelink.app.worker import _texts
 from singlelink.factors import simulation
+from singlelink.factors.trajectory import ate
 
 ROOT = Path(__file__).resolve().parents[1]
 LAST_S = 300  # updates (1 s batches) at the end of the drive that are timed
@@ -59,7 +60,6 @@ def run(duration_s: float, interval: float, seed: int = 3) -> dict:
     assert fl is not None, "the drive did not resolve"
     tt = np.array(sorted(stored))
     poses = np.array([stored[t] for t in tt])
-    err = np.hypot(*(poses[:, :2] - drive.truth_w[np.searchsorted(drive.times, tt), :2]).T)
     return {
         "duration": duration_s,
         "interval": interval,
@@ -68,7 +68,7 @@ def run(duration_s: float, interval: float, seed: int = 3) -> dict:
         "p99": float(np.percentile(last, 99)),
         "nodes": len(fl.window),
         "keyframes": len(fl.window_poses()[0]),
-        "ate": float(np.sqrt(np.mean(err**2))),
+        "ate": ate(poses, drive.truth_w[np.searchsorted(drive.times, tt)]),
     }
 
 

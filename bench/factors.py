@@ -163,7 +163,8 @@ def main(argv: list[str] | None = None) -> None:
         t_calls, _, _ = batch(*graphs[True], python_loop=True, vectorize=False)
         t_cpp_loop, _, _ = batch(*graphs[False], python_loop=True)  # the loop's own share
         batch_ratios.append(t_ours / t_cpp)
-        if n == min(args.sizes):  # the pitfall of design.md §5: our graph in GTSAM's own LM
+        # docs/design.md, "GTSAM pitfalls": our graph in GTSAM's own LM copies the Values per call
+        if n == min(args.sizes):
             t_pitfall, _, _ = batch(*graphs[True], python_loop=False)
             pitfall = (
                 f"{t_pitfall * 1e3:.0f} ms at N = {n:,} "

@@ -1,4 +1,4 @@
-"""Single-link positioning on the real Plaza1/Plaza2 ranging data (design.md §6).
+"""Single-link positioning on the real Plaza1/Plaza2 ranging data.
 
 For each data set and coverage radius R the single-link protocol selects the ranges; the
 odometry (DR) stands in for VO; the start pose is unknown to our solver. Reported side by side:

@@ -1,7 +1,7 @@
 """A simulated single-link drive solved with the singlelink factors alone.
 
 The vehicle drives through station A's coverage circle, a dead zone, then station B's
-(design.md §6, the paper's Fig. 7). For each contact window, the VO keyframes become Pose2
+(the paper's Fig. 7). For each contact window, the VO keyframes become Pose2
 variables tied by ``PlanarOdometryFactor`` and the station a polar anchor about the first pose
 of the window (``PolarAnchorFactor``, Eq. 8-12); the graph is solved from several azimuth
 hypotheses (Eq. 11) with ``factors.optimize`` and the lowest cost wins.

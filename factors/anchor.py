@@ -15,7 +15,8 @@ Beyond the paper: the mirror image of the station across the line of motion is a
 (an extra start), and the answer is ``ok`` only when every other minimum, the mirror image
 first, is rejected at a stated confidence; otherwise it is ``not_observable`` with both
 candidates, never one of them. A range bias can be estimated and is reported
-``not_observable`` when the window cannot separate it from the range ``r`` (design.md §6);
+``not_observable`` when the window cannot separate it from the range ``r`` (over a window
+whose ranges barely change, a bias trades against ``r``);
 robust kernels down-weight NLOS outliers.
 
 **The mirror test.** Let ``d`` be the whitened difference of the ranges predicted from the

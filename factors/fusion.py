@@ -2,7 +2,7 @@
 
 Eq. 17 writes the VO term with ``l_k`` in N against positions in W; in SE(2) the body-frame
 relative motion is frame-invariant, so the VO term here is a ``PlanarOdometryFactor`` on the
-body-frame motion (design.md §3.4). Ranges are ``SingleRangeFactor``s to the stations' known
+body-frame motion. Ranges are ``SingleRangeFactor``s to the stations' known
 world coordinates (with the lever arm from :mod:`factors.association` for ranges between
 keyframes), an optional additive range bias, one shared by the radio or one per station, and an
 optional range scale error shared by the radio (ranges read ``(1 + k)`` times the distance).
@@ -174,7 +174,7 @@ def odometry_factors(
 
 def bias_priors(slots: Mapping[Hashable, int], prior_sigma: float) -> gtsam.NonlinearFactorGraph:
     """A zero-mean prior of ``prior_sigma`` metres on each bias: it bounds a bias that the data
-    barely observe (design.md §6: a free per-station bias trades off against range)."""
+    barely observe (a free per-station bias trades off against the station's ranges)."""
     graph = FactorGraph()
     for slot in slots.values():
         graph.add(

@@ -2,9 +2,9 @@
 
 ``gtsam.ISAM2`` linearises new and relinearised factors at its own linearisation point. When
 Python holds no reference to that ``Values``, pybind11 copies it for every ``CustomFactor``
-call (O(N) per call, design.md §5). :class:`IncrementalSmoother` keeps a Python reference to
-``isam.getLinearizationPoint()`` for its whole life, so each call sees the same object and costs
-O(1). Everything else is plain ``gtsam.ISAM2``.
+call (O(N) per call; docs/design.md, "GTSAM pitfalls"). :class:`IncrementalSmoother` keeps a
+Python reference to ``isam.getLinearizationPoint()`` for its whole life, so each call sees the
+same object and costs O(1). Everything else is plain ``gtsam.ISAM2``.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Rectified stereo rig model (paper Eq. 1-3) and its calibration file format.
 
-Frames (design notes §2):
+Frames (docs/design.md, "Frames and units"):
 
 * **C**: left camera; z forward, x right, y down. The right camera sits at ``[l, 0, 0]`` in C
   (Eq. 2); both cameras share the intrinsics ``fx, fy, cx, cy`` (the images are rectified).

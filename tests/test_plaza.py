@@ -31,7 +31,8 @@ def test_loader_shapes_and_bias(plaza1) -> None:
 
 
 def test_range_error_is_a_scale_error(plaza1) -> None:
-    # the ~2.8 m "bias" of design.md §6 is a ~7 % scale: the residual about the fit halves
+    # the ~2.8 m median "bias" of the Plaza ranges is a ~7 % scale error: the residual about the
+    # fit halves
     model = range_error_model(plaza1)
     assert 0.06 < model.scale < 0.08 and abs(model.offset) < 0.3
     assert model.sigma < 0.6 < range_bias(plaza1)[1]

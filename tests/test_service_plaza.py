@@ -1,4 +1,4 @@
-"""Plaza1 single-link (R = 30 m, design.md §6) uploaded through the API as a fleet backend would:
+"""Plaza1 single-link (R = 30 m) uploaded through the API as a fleet backend would:
 the same world ATE as ``factors.solve_session`` on the same data."""
 
 from __future__ import annotations

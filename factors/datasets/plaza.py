@@ -1,6 +1,6 @@
 """The Plaza1/Plaza2 ranging data sets (CMU, Djugash & Singh) and the single-link protocol.
 
-Files (design.md §6), shipped in the gtsam wheel under ``gtsam/Data``: ``GT`` [t, x, y, heading]
+Files, shipped in the gtsam wheel under ``gtsam/Data``: ``GT`` [t, x, y, heading]
 ground truth, ``DR`` [t, distance travelled, heading change] odometry increments (one per GT row
 after the first), ``TD`` [t, antenna id, beacon id, range m], ``TL`` [beacon id, x, y]. Positions
 are metres in the data set's world frame W. The odometry's heading convention differs from the
@@ -118,7 +118,7 @@ def load_plaza(name: str = "Plaza1", path: str | None = None) -> PlazaData:
 
 
 def single_link_mask(data: PlazaData, radius: float) -> np.ndarray:
-    """The single-link protocol of design.md §6: which ranges (M,) the vehicle may use.
+    """The single-link protocol: which ranges (M,) the vehicle may use.
 
     A beacon is in coverage within ``radius`` metres of the ground-truth position; the vehicle
     keeps its current link while that beacon is in coverage, otherwise links to the nearest
@@ -157,7 +157,7 @@ class RangeErrorModel:
 
     Attributes:
         offset: additive range error, metres.
-        scale: range scale error, dimensionless (0.066 = ranges read 6.6 % long).
+        scale: range scale error, dimensionless (0.069 = ranges read 6.9 % long).
         sigma: robust std (1.4826 MAD) of the residual about the fit, metres.
         inliers: how many ranges the final fit used (residual within 3 sigma).
     """

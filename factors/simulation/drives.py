@@ -1,8 +1,8 @@
 """A pure-numpy simulator of a planar ground vehicle with VO and single-link ranging.
 
-Frames and units (design.md §2): poses are ``(x, y, phi)`` rows, metres and radians; ground
-truth and VO live in the navigation frame N (origin and heading of the first keyframe), station
-coordinates are given in N or in the world frame W; ``T_NW`` maps N to W as
+Frames and units (docs/design.md, "Frames and units"): poses are ``(x, y, phi)`` rows, metres
+and radians; ground truth and VO live in the navigation frame N (origin and heading of the first
+keyframe), station coordinates are given in N or in the world frame W; ``T_NW`` maps N to W as
 ``p_W = R(angle) p_N + translation``. Relative motions are body-frame ``Pose2.between`` rows
 ``(x, y, phi)`` of keyframe k+1 seen from keyframe k, which are the same in N and W.
 
@@ -312,7 +312,7 @@ _DRIVE_STATIONS_N = {"A": (12.0, 5.0), "B": (20.0, 38.0)}
 
 
 def single_link(distances: np.ndarray, coverage_radius: float) -> np.ndarray:
-    """The single-link protocol (design.md §6) over ``(K, S)`` true distances, metres.
+    """The single-link protocol over ``(K, S)`` true distances, metres.
 
     Keep the current station while it is in coverage, else link to the nearest one in coverage,
     else none. Returns ``(K,)`` station column indices, -1 for no link.

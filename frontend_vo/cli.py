@@ -28,6 +28,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from singlelink.factors import trajectory_io
 
@@ -91,12 +92,15 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m singlelink.frontend_vo",
         description="Planar stereo visual odometry (TUM poses out)",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     ap.add_argument("sequence", help="KITTI-style sequence or folder with left/ and right/")
     ap.add_argument("--rig", required=True, help="rig calibration (YAML or JSON)")
     ap.add_argument("--out", default="-", help="TUM output file ('-' = stdout)")
     ap.add_argument("--dt", type=float, default=0.1, help="frame period (s) without times.txt")
-    ap.add_argument("--max-frames", type=int, default=None)
+    ap.add_argument(
+        "--max-frames", type=int, default=None, help="stop after this many frames (None: all)"
+    )
     args = ap.parse_args(argv)
     try:
         rig = StereoRig.load(args.rig)
@@ -107,7 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     vo = StereoVO(rig)
     n = len(lefts) if args.max_frames is None else min(len(lefts), args.max_frames)
     lost = skipped = 0
-    for i in range(n):
+    # a progress bar on a terminal only (disable=None), on stderr beside the summary
+    for i in tqdm(range(n), desc="VO", unit="frame", disable=None, file=sys.stderr):
         t = float(times[i]) if times is not None else i * args.dt
         try:
             res = vo.track(_read(lefts[i]), _read(rights[i]), t)
@@ -116,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         if res.status is TrackStatus.LOST:
             lost += 1
-            print(f"frame {i}: lost: {res.reason}", file=sys.stderr)
+            tqdm.write(f"frame {i}: lost: {res.reason}", file=sys.stderr)
         elif res.status is TrackStatus.SKIPPED:
             skipped += 1
     if args.out == "-":

@@ -215,7 +215,8 @@ def _cmd_rebuild(args: argparse.Namespace) -> int:
             key = storage.get_session(s, args.tenant, args.session_id).session_id
     except ProblemError as e:
         raise CommandError(f"{e.detail} (tenant {args.tenant!r})") from None
-    out = solve_session_once(db, key, settings.default_range_sigma)
+    with _StatusLine(f"rebuild: re-estimating {args.session_id}", enabled=True):
+        out = solve_session_once(db, key, settings.default_range_sigma)
     with db.read() as s:
         stored = storage.get_estimate(s, key)
     print(json.dumps(out.summary, indent=2))
@@ -232,8 +233,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 class _StatusLine:
-    """``singlelink solve: <what> ... 3 s`` on stderr, refreshed while a long call runs (from
-    one second on, on a terminal only); cleared at the end."""
+    """``singlelink <command>: <what> ... 3 s`` on stderr, refreshed while a long call runs
+    (from one second on, on a terminal only); cleared at the end."""
 
     def __init__(self, what: str, enabled: bool) -> None:
         self._what = what
@@ -250,7 +251,7 @@ class _StatusLine:
         i = 0
         while not self._done.is_set():
             elapsed = time.monotonic() - start
-            sys.stderr.write(f"\rsinglelink solve: {self._what} {frames[i % 4]} {elapsed:.0f} s")
+            sys.stderr.write(f"\rsinglelink {self._what} {frames[i % 4]} {elapsed:.0f} s")
             sys.stderr.flush()
             self._shown = True
             i += 1
@@ -289,7 +290,7 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     truth = None
     if args.truth is not None:
         truth = read_trajectory(args.truth, args.truth_format, times=args.truth_times)
-    what = f"solving {len(inputs.times)} keyframes, {len(inputs.ranges)} ranges"
+    what = f"solve: {len(inputs.times)} keyframes, {len(inputs.ranges)} ranges"
     with _StatusLine(what, enabled=not args.quiet):
         result = solve_session(
             inputs.times,

@@ -21,6 +21,8 @@ from math import isfinite
 import numpy as np
 from numpy.typing import ArrayLike
 
+from singlelink.factors.se2 import between, compose
+
 
 @dataclass(frozen=True)
 class RangeRow:
@@ -74,9 +76,8 @@ class RangeAssociation:
         """(M, 2) positions of the vehicle at the range times, from keyframe poses (K, 3)
         ``(x, y, phi)`` in any frame (the lever arm is applied in each keyframe's body frame)."""
         p = np.asarray(poses, dtype=float)[self.keyframe]
-        c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
-        ox, oy = self.offset_body[:, 0], self.offset_body[:, 1]
-        return np.column_stack([p[:, 0] + c * ox - s * oy, p[:, 1] + s * ox + c * oy])
+        lever = np.column_stack([self.offset_body, np.zeros(len(p))])
+        return compose(p, lever)[:, :2]
 
     def select(self, mask: ArrayLike) -> RangeAssociation:
         """The subset of accepted ranges where ``mask`` (M,) is true (rejections kept)."""
@@ -200,9 +201,8 @@ def associate_ranges(
         else:
             s = (row.t - t[lo]) / (t[hi] - t[lo])
             xy = (1.0 - s) * p[lo, :2] + s * p[hi, :2]
-            d = xy - p[k, :2]
-            c, sn = np.cos(p[k, 2]), np.sin(p[k, 2])
-            offset = (float(c * d[0] + sn * d[1]), float(-sn * d[0] + c * d[1]))
+            ox, oy, _ = between(p[k], (*xy, p[k, 2]))
+            offset = (float(ox), float(oy))
         accepted.append(row)
         index.append(i)
         kf.append(k)

@@ -46,7 +46,7 @@ from singlelink.factors.association import (
     associate_ranges,
     parse_range_rows,
 )
-from singlelink.factors.decimation import blend, carry_covariance, compound_motion, place
+from singlelink.factors.decimation import blend, compound_motion, place
 from singlelink.factors.fusion import (
     bias_key,
     odometry_factor,
@@ -58,7 +58,7 @@ from singlelink.factors.fusion import (
 from singlelink.factors.incremental import IncrementalSmoother
 from singlelink.factors.noise import vo_sigmas
 from singlelink.factors.range_monitor import DEFAULT_RISK, RangeMonitor
-from singlelink.factors.se2 import relative_motions
+from singlelink.factors.se2 import compose_covariance, relative_motions
 from singlelink.factors.vectorized import FactorGraph
 
 DEFAULT_LAG_S = 30.0
@@ -407,7 +407,7 @@ class FixedLagFusion:
         prev = base
         for kf in fresh:
             motion, cov = compound_motion(*self._steps([prev, *kf.inner, kf]))
-            tangent[kf.kid] = carry_covariance(tangent[prev.kid], motion, cov)
+            tangent[kf.kid] = compose_covariance(tangent[prev.kid], motion, cov)
             prev = kf
         extra = self._extra_values()
         bias = float(extra[0]) if self.config.bias else 0.0
@@ -648,7 +648,7 @@ class FixedLagFusion:
         if self.tail:
             motion, cov = compound_motion(*self._steps([node, *self.tail]))
             pose = place(pose, node.nav, self.tail[-1].nav)[0]
-            tangent = carry_covariance(tangent, motion, cov)
+            tangent = compose_covariance(tangent, motion, cov)
         return self._newest_t(), pose, tangent_to_world(pose[None], tangent[None])[0]
 
     def bias(self) -> float:

@@ -125,18 +125,24 @@ def scale_motion(d: ArrayLike, f: float) -> np.ndarray:
 
 
 def adjoint(a: ArrayLike) -> np.ndarray:
-    """(3, 3) adjoint of pose ``a`` in the ``(x, y, phi)`` tangent (``Pose2.AdjointMap``)."""
-    x, y, phi = np.asarray(a, dtype=float)
-    c, s = math.cos(phi), math.sin(phi)
-    return np.array([[c, -s, y], [s, c, -x], [0.0, 0.0, 1.0]])
+    """(..., 3, 3) adjoint of pose(s) ``a`` in the ``(x, y, phi)`` tangent
+    (``Pose2.AdjointMap``)."""
+    a = np.asarray(a, dtype=float)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    out = np.zeros((*a.shape[:-1], 3, 3))
+    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = c, -s, a[..., 1]
+    out[..., 1, 0], out[..., 1, 1], out[..., 1, 2] = s, c, -a[..., 0]
+    out[..., 2, 2] = 1.0
+    return out
 
 
 def compose_covariance(cov_a: ArrayLike, b: ArrayLike, cov_b: ArrayLike) -> np.ndarray:
     """(3, 3) first-order covariance of ``a * b`` in its body tangent, for independent ``a``
     (covariance ``cov_a`` in its tangent) and ``b`` (``cov_b``):
-    ``Ad(b^-1) cov_a Ad(b^-1)^T + cov_b``."""
+    ``Ad(b^-1) cov_a Ad(b^-1)^T + cov_b``, symmetrised."""
     ad = adjoint(inverse(b))
-    return ad @ np.asarray(cov_a, float) @ ad.T + np.asarray(cov_b, float)
+    out = ad @ np.asarray(cov_a, float) @ ad.T + np.asarray(cov_b, float)
+    return 0.5 * (out + out.T)
 
 
 def expmap_compose(poses: ArrayLike, xi: ArrayLike) -> np.ndarray:

@@ -36,7 +36,7 @@ class SingleRangeFactor(gtsam.CustomFactor):
         antenna_offset: the radio antenna's lever arm ``a`` in the body frame, metres.
         scale_key: optional key of a 1-vector ``k`` (dimensionless), a range scale error: radios
             whose clock or propagation constant is off measure ``(1 + k)`` times the distance
-            (the Plaza radios read about 6.6 % long, see ``bench/results/plaza.md``).
+            (the Plaza radios read about 6.9 % long, see ``bench/results/plaza.md``).
 
     The error is ``h(x) - rho`` as in GTSAM's ``RangeFactor2D``, with analytic Jacobians with
     respect to the pose's tangent space (right perturbation, ``Pose2.retract``), the bias and the

@@ -17,7 +17,8 @@ from singlelink.factors import (
     OnlineSession,
     simulation,
 )
-from singlelink.factors.decimation import blend, carry_covariance, compound_motion, place
+from singlelink.factors.decimation import blend, compound_motion, place
+from singlelink.factors.se2 import compose_covariance
 from tests.test_fixed_lag import _ate, _batches, _run
 
 
@@ -29,14 +30,14 @@ def _array(p: gtsam.Pose2) -> np.ndarray:
     return np.array([p.x(), p.y(), p.theta()])
 
 
-def test_carry_covariance_is_the_adjoint_of_the_inverse_motion() -> None:
+def test_compose_covariance_is_the_adjoint_of_the_inverse_motion() -> None:
     rng = np.random.default_rng(0)
     for _ in range(20):
         motion = rng.normal(size=3) * [3.0, 3.0, 1.0]
         a = rng.normal(size=(3, 3))
         p, q = a @ a.T, np.diag(rng.uniform(0.01, 0.1, 3))
         ad = _pose(motion).inverse().AdjointMap()
-        np.testing.assert_allclose(carry_covariance(p, motion, q), ad @ p @ ad.T + q, atol=1e-12)
+        np.testing.assert_allclose(compose_covariance(p, motion, q), ad @ p @ ad.T + q, atol=1e-12)
 
 
 def test_compound_motion_equals_the_marginal_of_the_chain() -> None:

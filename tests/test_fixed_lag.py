@@ -19,6 +19,7 @@ from singlelink.factors import (
 )
 from singlelink.factors.batching import online_batches
 from singlelink.factors.online import feed
+from singlelink.factors.trajectory import ate
 
 
 @pytest.fixture(scope="module")
@@ -42,9 +43,8 @@ def _run(session: OnlineSession, batches) -> dict[float, np.ndarray]:
 
 
 def _ate(stored: dict[float, np.ndarray], drive) -> float:
-    idx = {float(t): i for i, t in enumerate(drive.times)}
-    err = [np.hypot(*(p[:2] - drive.truth_w[idx[t], :2])) for t, p in stored.items()]
-    return float(np.sqrt(np.mean(np.square(err))))
+    idx = [int(np.flatnonzero(drive.times == t)[0]) for t in stored]
+    return ate(np.array(list(stored.values())), drive.truth_w[idx])
 
 
 def test_window_longer_than_the_drive_is_the_batch_solution() -> None:
@@ -213,9 +213,7 @@ def test_whole_drive_solve_starts_from_the_chain() -> None:
     truth = solve_session(
         d.times, d.vo_n, rows, d.stations_w, covariances=False, initial_poses_w=d.truth_w
     )
-    err_c = np.hypot(*(chained.world_poses[:, :2] - d.truth_w[:, :2]).T)
-    err_t = np.hypot(*(truth.world_poses[:, :2] - d.truth_w[:, :2]).T)
-    assert np.sqrt(np.mean(err_c**2)) <= 1.2 * np.sqrt(np.mean(err_t**2))
+    assert ate(chained.world_poses, d.truth_w) <= 1.2 * ate(truth.world_poses, d.truth_w)
     with pytest.raises(ValueError, match="initialization"):
         solve_session(d.times, d.vo_n, rows, d.stations_w, initialization="nope")  # type: ignore[arg-type]
 

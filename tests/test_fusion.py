@@ -18,6 +18,7 @@ from singlelink.factors.fusion import (
     pose_key,
 )
 from singlelink.factors.se2 import integrate, relative_motions
+from singlelink.factors.trajectory import ate
 
 
 def test_relative_motions_round_trip() -> None:
@@ -76,8 +77,7 @@ def test_incremental_matches_batch_within_1_cm() -> None:
 
 
 def _world_rmse(result, drive) -> float:
-    e = result.world_poses[:, :2] - drive.truth_w[:, :2]
-    return float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
+    return ate(result.world_poses, drive.truth_w)
 
 
 def test_range_scale_error_recovered_within_three_sigma() -> None:

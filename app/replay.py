@@ -10,6 +10,8 @@ from typing import Any
 import httpx
 import numpy as np
 
+from singlelink.app.client import Client
+
 
 @dataclass(frozen=True)
 class Batch:
@@ -73,23 +75,25 @@ def batches(
             yield Batch("ranges", {"batch_id": f"{prefix}r{w}", "ranges": rs}, rs[-1]["t"])
 
 
+def _api(client: Client | httpx.Client) -> Client:
+    return client if isinstance(client, Client) else Client(http=client)
+
+
 def put_stations(
-    client: httpx.Client,
+    client: Client | httpx.Client,
     stations_w: Mapping[str, Sequence[float]],
     coverage_radius: float | None = None,
     range_sigma: float | None = None,
 ) -> None:
-    for sid, xy in stations_w.items():
-        body: dict[str, Any] = {"x": float(xy[0]), "y": float(xy[1])}
-        if coverage_radius is not None:
-            body["coverage_radius"] = float(coverage_radius)
-        if range_sigma is not None:
-            body["range_sigma"] = float(range_sigma)
-        client.put(f"/v1/stations/{sid}", json=body).raise_for_status()
+    """Every station of ``{station_id: (x, y)}`` (metres in W), with the optional fields."""
+    fields = {"coverage_radius": coverage_radius, "range_sigma": range_sigma}
+    _api(client).put_stations(
+        stations_w, **{k: float(v) for k, v in fields.items() if v is not None}
+    )
 
 
 def upload(
-    client: httpx.Client,
+    client: Client | httpx.Client,
     vehicle_id: str,
     times: np.ndarray,
     poses_n: np.ndarray,
@@ -98,12 +102,9 @@ def upload(
     session_body: dict[str, Any] | None = None,
 ) -> tuple[str, int]:
     """Create a session and upload everything in batches. Returns (session_id, last log_seq)."""
-    r = client.post(f"/v1/vehicles/{vehicle_id}/sessions", json=session_body or {})
-    r.raise_for_status()
-    session_id = r.json()["session_id"]
+    api = _api(client)
+    session_id = api.create_session(vehicle_id, **(session_body or {})).session_id
     seq = 0
     for b in batches(times, poses_n, ranges, batch_s):
-        ack = client.post(f"/v1/sessions/{session_id}/{b.path}", json=b.body)
-        ack.raise_for_status()
-        seq = ack.json()["log_seq"]
+        seq = api.post_batch(session_id, b.path, b.body).log_seq
     return session_id, seq

@@ -34,33 +34,12 @@ from typing import Any
 
 import yaml
 
+from singlelink.factors.trajectory_io import csv_table
+
 __all__ = ["RangeRow", "read_ranges", "read_stations", "write_ranges", "write_stations"]
 
 RangeRow = tuple[float, str, float] | tuple[float, str, float, float]
 PathLike = str | os.PathLike[str]
-
-
-def _csv_rows(path: PathLike, required: Sequence[str]) -> tuple[dict[str, int], list[tuple]]:
-    """(column → index, [(line number, fields)]) of a CSV file with a header."""
-    name = os.fspath(path)
-    with open(path, encoding="utf-8", newline="") as fh:
-        numbered = [(n, ln) for n, ln in enumerate(fh, 1) if ln.strip() and not ln.startswith("#")]
-    if not numbered:
-        raise ValueError(f"{name}: empty, expected a header {','.join(required)}")
-    rows = list(csv.reader(ln for _, ln in numbered))
-    header = [h.strip().lower() for h in rows[0]]
-    col = {h: i for i, h in enumerate(header)}
-    missing = [c for c in required if c not in col]
-    if missing:
-        raise ValueError(
-            f"{name}, line {numbered[0][0]}: header {','.join(header)!r} lacks {', '.join(missing)}"
-        )
-    body = []
-    for (n, _), row in zip(numbered[1:], rows[1:], strict=True):
-        if len(row) != len(header):
-            raise ValueError(f"{name}, line {n}: {len(row)} fields for {len(header)} columns")
-        body.append((n, [v.strip() for v in row]))
-    return col, body
 
 
 def _number(name: str, n: int, column: str, text: str, *, positive: bool = False) -> float:
@@ -86,7 +65,7 @@ def read_ranges(path: PathLike) -> list[RangeRow]:
             a finite number (range, sigma: positive), naming the file and line.
     """
     name = os.fspath(path)
-    col, body = _csv_rows(path, ("t", "station_id", "range_m"))
+    col, body, _ = csv_table(path, ("t", "station_id", "range_m"))
     out: list[RangeRow] = []
     for n, f in body:
         t = _number(name, n, "t", f[col["t"]])
@@ -178,7 +157,7 @@ def read_stations(path: PathLike) -> dict[str, tuple[float, float]]:
     if Path(path).suffix.lower() in (".yaml", ".yml"):
         return _read_stations_yaml(path)
     name = os.fspath(path)
-    col, body = _csv_rows(path, ("station_id", "x", "y"))
+    col, body, _ = csv_table(path, ("station_id", "x", "y"))
     out: dict[str, tuple[float, float]] = {}
     for n, f in body:
         sid = f[col["station_id"]]

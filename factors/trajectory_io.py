@@ -44,7 +44,7 @@ import csv
 import io
 import math
 import os
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Literal, NamedTuple, get_args
@@ -339,6 +339,41 @@ def write_kitti(
 # --- CSV ------------------------------------------------------------------------------------
 
 
+def csv_table(
+    source: PathOrStream, required: Sequence[str], aliases: Mapping[str, str] | None = None
+) -> tuple[dict[str, int], list[tuple[int, list[str]]], int]:
+    """A CSV file with a header (blank lines and ``#`` comments skipped): ``(column -> index,
+    [(line number, stripped fields)], header line number)``. ``aliases`` maps a required column
+    to another name it may have (``{"yaw": "phi"}``). One reader for every CSV file we take.
+
+    Raises:
+        ValueError: an empty file, a required column missing, or a row of another length than
+            the header (naming file and line).
+    """
+    name = _name(source)
+    with _opened(source, "r") as fh:
+        lines = [(n, ln) for n, ln in enumerate(fh, 1) if ln.strip() and not ln.startswith("#")]
+    if not lines:
+        raise ValueError(f"{name}: empty, expected a header {','.join(required)}")
+    rows = list(csv.reader(ln for _, ln in lines))
+    header = [h.strip().lower() for h in rows[0]]
+    col = {h: i for i, h in enumerate(header)}
+    for want, other in (aliases or {}).items():
+        if want not in col and other in col:
+            col[want] = col[other]
+    missing = [c for c in required if c not in col]
+    if missing:
+        raise ValueError(
+            f"{name}, line {lines[0][0]}: header {','.join(header)!r} lacks {', '.join(missing)}"
+        )
+    body = []
+    for (n, _), row in zip(lines[1:], rows[1:], strict=True):
+        if len(row) != len(header):
+            raise ValueError(f"{name}, line {n}: {len(row)} fields for {len(header)} columns")
+        body.append((n, [v.strip() for v in row]))
+    return col, body, lines[0][0]
+
+
 def read_csv(source: PathOrStream) -> Trajectory:
     """Read a CSV trajectory with a header ``t,x,y,yaw`` (or ``phi``) and optional covariance
     columns :data:`CSV_COVARIANCE_COLUMNS` (all six or none; empty cells are NaN).
@@ -348,37 +383,22 @@ def read_csv(source: PathOrStream) -> Trajectory:
             and line).
     """
     name = _name(source)
-    with _opened(source, "r") as fh:
-        lines = [(n, ln) for n, ln in enumerate(fh, 1) if ln.strip() and not ln.startswith("#")]
-    if not lines:
-        raise ValueError(f"{name}: empty, expected a header t,x,y,yaw")
-    rows = list(csv.reader(ln for _, ln in lines))
-    header = [h.strip().lower() for h in rows[0]]
-    col = {h: i for i, h in enumerate(header)}
-    if "yaw" not in col and "phi" in col:
-        col["yaw"] = col["phi"]
-    missing = [c for c in ("t", "x", "y", "yaw") if c not in col]
-    if missing:
-        raise ValueError(
-            f"{name}, line {lines[0][0]}: header {','.join(header)!r} lacks {', '.join(missing)}"
-        )
+    col, body, header_line = csv_table(source, ("t", "x", "y", "yaw"), aliases={"yaw": "phi"})
     cov_cols = [c for c in CSV_COVARIANCE_COLUMNS if c in col]
     if cov_cols and len(cov_cols) != len(CSV_COVARIANCE_COLUMNS):
         lack = [c for c in CSV_COVARIANCE_COLUMNS if c not in col]
-        raise ValueError(f"{name}, line {lines[0][0]}: covariance columns lack {', '.join(lack)}")
+        raise ValueError(f"{name}, line {header_line}: covariance columns lack {', '.join(lack)}")
     times: list[float] = []
     poses: list[list[float]] = []
     covs: list[list[float]] = []
-    for (n, _), row in zip(lines[1:], rows[1:], strict=True):
-        if len(row) != len(header):
-            raise ValueError(f"{name}, line {n}: {len(row)} fields for {len(header)} columns")
-        fields = [row[col[c]].strip() for c in ("t", "x", "y", "yaw")]
+    for n, row in body:
+        fields = [row[col[c]] for c in ("t", "x", "y", "yaw")]
         t, x, y, yaw = _floats(name, n, fields, 4, "t,x,y,yaw")
         times.append(t)
         poses.append([x, y, yaw])
         if cov_cols:
             try:
-                covs.append([float(row[col[c]]) if row[col[c]].strip() else math.nan
+                covs.append([float(row[col[c]]) if row[col[c]] else math.nan
                              for c in CSV_COVARIANCE_COLUMNS])  # fmt: skip
             except ValueError:
                 raise ValueError(f"{name}, line {n}: a covariance is not a number") from None

@@ -84,6 +84,10 @@ class StationOut(StationIn):
 
 class StationList(BaseModel):
     stations: list[StationOut]
+    next_cursor: str | None = Field(
+        default=None,
+        description="Pass as cursor for the next page; null on the last page.",
+    )
 
 
 class VehicleOut(BaseModel):
@@ -94,6 +98,10 @@ class VehicleOut(BaseModel):
 
 class VehicleList(BaseModel):
     vehicles: list[VehicleOut]
+    next_cursor: str | None = Field(
+        default=None,
+        description="Pass as cursor for the next page; null on the last page.",
+    )
 
 
 # ---------------------------------------------------------------- sessions
@@ -193,6 +201,10 @@ class SessionOut(BaseModel):
 
 class SessionList(BaseModel):
     sessions: list[SessionOut]
+    next_cursor: str | None = Field(
+        default=None,
+        description="Pass as cursor for the next page; null on the last page.",
+    )
 
 
 # ---------------------------------------------------------------- batches
@@ -452,6 +464,16 @@ class PoseOut(_EstimateMeta):
         "outliers: the estimate's integrity.flags say which; on the fixed-lag path, a range in "
         "the smoother's window failed its innovation test: integrity.events), so the "
         "protection level does not hold; null before any test ran.",
+    )
+
+
+class PoseList(BaseModel):
+    poses: list[PoseOut] = Field(
+        description="The current pose of each vehicle (its newest session), by vehicle_id."
+    )
+    next_cursor: str | None = Field(
+        default=None,
+        description="Pass as cursor for the next page; null on the last page.",
     )
 
 

@@ -682,6 +682,50 @@ def latest_pose_row(db: OrmSession, tenant: str, vehicle_id: str) -> PoseRow | N
     return PoseRow(*row) if row is not None else None
 
 
+_VEHICLES = cast(Table, m.Vehicle.__table__)
+
+
+def fleet_pose_rows(
+    db: OrmSession,
+    tenant: str,
+    after: str | None,
+    limit: int,
+    vehicle_ids: Sequence[str] | None = None,
+) -> list[tuple[str, PoseRow]]:
+    """``(vehicle id, its newest session's PoseRow)`` of the tenant's vehicles that have a
+    session, by vehicle id, after ``after`` (a keyset cursor), at most ``limit``, only
+    ``vehicle_ids`` when given: one query for the whole page (the page's vehicles from the
+    primary key, each one's newest session from ``ix_sessions_vehicle``)."""
+    v, s, e = _VEHICLES.c, _SESSIONS.c, _ESTIMATES.c
+    has_session = (
+        select(s.session_id).where(s.tenant == v.tenant, s.vehicle_id == v.vehicle_id).exists()
+    )
+    page_q = select(v.vehicle_id).where(v.tenant == tenant, has_session)
+    if after is not None:
+        page_q = page_q.where(v.vehicle_id > after)
+    if vehicle_ids is not None:
+        page_q = page_q.where(v.vehicle_id.in_(list(vehicle_ids)))
+    page = page_q.order_by(v.vehicle_id).limit(limit).subquery()
+    newest = (
+        select(s.session_id)
+        .where(s.tenant == tenant, s.vehicle_id == page.c.vehicle_id)
+        .order_by(s.created_at.desc(), s.client_id.desc())
+        .limit(1)
+        .correlate(page)
+        .scalar_subquery()
+    )
+    q = (
+        select(page.c.vehicle_id, s.client_id, s.log_seq, e.log_seq, e.computed_at, e.summary_json)
+        .select_from(
+            page.join(_SESSIONS, s.session_id == newest).outerjoin(
+                _ESTIMATES, e.session_id == s.session_id
+            )
+        )
+        .order_by(page.c.vehicle_id)
+    )
+    return [(row[0], PoseRow(*row[1:])) for row in db.connection().execute(q)]
+
+
 _ESTIMATE_SEQ = select(_ESTIMATES.c.log_seq).where(_ESTIMATES.c.session_id == bindparam("sid"))
 _INSERT_ESTIMATE = insert(_ESTIMATES)
 _ESTIMATE_COLUMNS = ("log_seq", "computed_at", "solve_ms", "status", "summary_json")

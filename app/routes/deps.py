@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import Depends, Path, Request
+from fastapi import Depends, Path, Query, Request, Response
 
 from singlelink.app.auth import tenant
+from singlelink.app.cursors import CURSOR_MAX_CHARS, PAGE_DEFAULT, PAGE_MAX, next_link
 from singlelink.app.db import Database
 from singlelink.app.errors import PROBLEM_JSON
 from singlelink.app.schemas import ID_PATTERN, Problem
@@ -40,6 +41,35 @@ StationId = Annotated[str, _id_path("Station")]
 VehicleId = Annotated[str, _id_path("Vehicle")]
 SessionId = Annotated[str, _id_path("Session")]
 BatchId = Annotated[str, _id_path("Batch")]
+
+Limit = Annotated[
+    int, Query(ge=1, le=PAGE_MAX, description=f"Items per page ({PAGE_MAX} at most).")
+]
+Cursor = Annotated[
+    str | None,
+    Query(
+        min_length=1,
+        max_length=CURSOR_MAX_CHARS,
+        description="next_cursor of the previous page (opaque); absent: the first page.",
+    ),
+]
+DEFAULT_LIMIT = PAGE_DEFAULT
+
+
+def link_next(request: Request, response: Response, cursor: str | None) -> str | None:
+    """Set ``Link: <...>; rel="next"`` when there is a next page; returns ``cursor``."""
+    if cursor is not None:
+        query = request.query_params.multi_items()
+        response.headers["Link"] = next_link(request.url.path, query, cursor)
+    return cursor
+
+
+LINK_HEADER = {
+    "Link": {
+        "description": 'The next page, `<path?...&cursor=...>; rel="next"`; absent on the last.',
+        "schema": {"type": "string"},
+    }
+}
 
 
 def problems(*statuses: int) -> dict[int | str, dict[str, Any]]:

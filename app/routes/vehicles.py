@@ -107,13 +107,18 @@ def _vehicle_pose(vehicle_id: str, db: DB, tenant: str) -> PoseOut:
         if row is None:
             storage.get_vehicle(s, tenant, vehicle_id)  # 404 for an unknown vehicle first
             raise storage.not_found(f"session of vehicle {vehicle_id!r}")
+    return pose_out(vehicle_id, row, time.time())
+
+
+def pose_out(vehicle_id: str, row: storage.PoseRow, now: float) -> PoseOut:
+    """The pose answer of a vehicle from its newest session's stored estimate."""
     meta, summary = estimate_meta(
         row.session_id,
         row.latest_log_seq,
         row.log_seq,
         row.computed_at,
         row.summary_json,
-        time.time(),
+        now,
     )
     current = summary.get("current") or {}
     ambiguity = current.get("ambiguity")

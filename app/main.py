@@ -15,7 +15,15 @@ from singlelink.app.errors import install_handlers
 from singlelink.app.gate import RequestGate
 from singlelink.app.limits import BodySizeLimit
 from singlelink.app.openapi_doc import problem_only
-from singlelink.app.routes import batches, estimates, health, sessions, stations, vehicles
+from singlelink.app.routes import (
+    batches,
+    estimates,
+    health,
+    poses,
+    sessions,
+    stations,
+    vehicles,
+)
 from singlelink.app.routes import ui as ui_routes
 from singlelink.app.settings import Settings, get_settings, resolve_database_url
 from singlelink.app.worker import Worker
@@ -65,7 +73,7 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True) 
     install_handlers(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(RequestGate, settings=settings)  # outermost: 401/415 before the body
-    for module in (stations, vehicles, sessions, batches, estimates, health):
+    for module in (stations, vehicles, poses, sessions, batches, estimates, health):
         app.include_router(module.router)
     app.include_router(ui_routes.router)  # /ui: the operator map, not in the schema
     fastapi_openapi = app.openapi

@@ -61,7 +61,7 @@ def test_other_tenant_data_is_404(make_client) -> None:
     a.put("/v1/stations/S1", json={"x": 1, "y": 2})
     sid = _session(a)
     _problem(a.get("/v1/stations/S1", headers=b), 404)
-    assert a.get("/v1/stations", headers=b).json() == {"stations": []}
+    assert a.get("/v1/stations", headers=b).json() == {"stations": [], "next_cursor": None}
     _problem(a.get(f"/v1/sessions/{sid}", headers=b), 404)
     _problem(a.get("/v1/vehicles/car-1/pose", headers=b), 404)
     body = {"batch_id": "x", "keyframes": _kf([0, 1])}

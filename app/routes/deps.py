@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import Depends, Path, Query, Request, Response
+from fastapi import Depends, Header, Path, Query, Request, Response
 
 from singlelink.app.auth import tenant
 from singlelink.app.cursors import CURSOR_MAX_CHARS, PAGE_DEFAULT, PAGE_MAX, next_link
 from singlelink.app.db import Database
 from singlelink.app.errors import PROBLEM_JSON
+from singlelink.app.etags import none_match
 from singlelink.app.schemas import ID_PATTERN, Problem
 from singlelink.app.settings import Settings
 from singlelink.app.worker import Worker
@@ -84,4 +85,54 @@ def problems(*statuses: int) -> dict[int | str, dict[str, Any]]:
     return {
         s: {"model": Problem, "description": text[s], "content": {PROBLEM_JSON: {}}}
         for s in (401, *statuses)
+    }
+
+
+IfNoneMatch = Annotated[
+    str | None,
+    Header(
+        max_length=4096,
+        description="ETags the client holds (a list, or *): 304 without a body when the "
+        "current one is among them (weak comparison).",
+    ),
+]
+
+
+def not_modified(
+    response: Response, if_none_match: str | None, etag: str, log_seq: int | None = None
+) -> Response | None:
+    """A 304 (``ETag``, ``X-Log-Seq``, no body) when ``If-None-Match`` holds ``etag``; else
+    None, with the headers set on ``response``."""
+    headers = {"ETag": etag}
+    if log_seq is not None:
+        headers["X-Log-Seq"] = str(log_seq)
+    if none_match(if_none_match, etag):
+        return Response(status_code=304, headers=headers)
+    response.headers.update(headers)
+    return None
+
+
+_ETAG = {
+    "description": 'Weak tag of the estimate this answer is made of (`W/"..."`): send it back '
+    "as If-None-Match to get a 304 while it has not changed.",
+    "schema": {"type": "string"},
+}
+_LOG_SEQ = {
+    "description": "The log entry the estimate reflects (log_seq).",
+    "schema": {"type": "string"},
+}
+
+
+def conditional(
+    description: str, *, log_seq: bool = True, extra_headers: dict[str, Any] | None = None
+) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` of a conditional GET: 200 with ``ETag`` (and ``X-Log-Seq``),
+    304 without a body."""
+    headers = {"ETag": _ETAG, **({"X-Log-Seq": _LOG_SEQ} if log_seq else {})}
+    return {
+        200: {"description": description, "headers": headers | (extra_headers or {})},
+        304: {
+            "description": "Not modified: If-None-Match holds the current ETag; no body.",
+            "headers": headers,
+        },
     }

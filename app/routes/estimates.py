@@ -8,13 +8,24 @@ import time
 from collections.abc import Iterator
 from typing import Any, Literal
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import StreamingResponse
 
 from singlelink.app import models as m
 from singlelink.app import storage
 from singlelink.app.errors import invalid
-from singlelink.app.routes.deps import DB, SessionId, Tenant, problems
+from singlelink.app.etags import estimate_identity, weak_etag
+from singlelink.app.routes.deps import (
+    DB,
+    LINK_HEADER,
+    IfNoneMatch,
+    SessionId,
+    Tenant,
+    conditional,
+    link_next,
+    not_modified,
+    problems,
+)
 from singlelink.app.schemas import (
     AnchorOut,
     AnchorsOut,
@@ -69,14 +80,36 @@ def _load(db: DB, tenant: str, session_id: str) -> tuple[m.Session, m.Estimate |
         return session, storage.get_estimate(s, session.session_id)
 
 
+def _unchanged(
+    session: m.Session,
+    estimate: m.Estimate | None,
+    response: Response,
+    if_none_match: str | None,
+) -> Response | None:
+    """A 304 when the client holds the current estimate's ETag; else None, with the ETag and
+    X-Log-Seq headers set on ``response``."""
+    log_seq = estimate.log_seq if estimate is not None else 0
+    computed_at = estimate.computed_at if estimate is not None else None
+    identity = estimate_identity(session.client_id, log_seq, computed_at, session.log_seq)
+    return not_modified(response, if_none_match, weak_etag([identity]), log_seq)
+
+
 @router.get(
     "/{session_id}/estimate",
     operation_id="get_estimate",
     summary="The stored estimate's status, message, range bias and scale, residuals and integrity",
-    responses=problems(404),
+    responses=problems(404) | conditional("The estimate."),
 )
-def get_estimate(session_id: SessionId, db: DB, tenant: Tenant) -> EstimateSummaryOut:
+def get_estimate(
+    session_id: SessionId,
+    db: DB,
+    tenant: Tenant,
+    response: Response,
+    if_none_match: IfNoneMatch = None,
+) -> EstimateSummaryOut:
     session, estimate = _load(db, tenant, session_id)
+    if (unchanged := _unchanged(session, estimate, response, if_none_match)) is not None:
+        return unchanged  # type: ignore[return-value]
     meta, summary = _meta(session, estimate, time.time())
     return EstimateSummaryOut(
         **meta,
@@ -104,10 +137,18 @@ def get_estimate(session_id: SessionId, db: DB, tenant: Tenant) -> EstimateSumma
     "/{session_id}/anchors",
     operation_id="get_anchors",
     summary="Each heard station's position in the session's N frame",
-    responses=problems(404),
+    responses=problems(404) | conditional("The anchors."),
 )
-def get_anchors(session_id: SessionId, db: DB, tenant: Tenant) -> AnchorsOut:
+def get_anchors(
+    session_id: SessionId,
+    db: DB,
+    tenant: Tenant,
+    response: Response,
+    if_none_match: IfNoneMatch = None,
+) -> AnchorsOut:
     session, estimate = _load(db, tenant, session_id)
+    if (unchanged := _unchanged(session, estimate, response, if_none_match)) is not None:
+        return unchanged  # type: ignore[return-value]
     meta, summary = _meta(session, estimate, time.time())
     return AnchorsOut(**meta, anchors=[AnchorOut(**a) for a in summary.get("anchors", [])])
 
@@ -119,10 +160,18 @@ _NO_TRANSFORM = {"status": "no_fix", "rotation": None, "translation": None, "cov
     "/{session_id}/transform",
     operation_id="get_transform",
     summary="The N->W transform: p_W = R(rotation) p_N + translation",
-    responses=problems(404),
+    responses=problems(404) | conditional("The transform."),
 )
-def get_transform(session_id: SessionId, db: DB, tenant: Tenant) -> TransformOut:
+def get_transform(
+    session_id: SessionId,
+    db: DB,
+    tenant: Tenant,
+    response: Response,
+    if_none_match: IfNoneMatch = None,
+) -> TransformOut:
     session, estimate = _load(db, tenant, session_id)
+    if (unchanged := _unchanged(session, estimate, response, if_none_match)) is not None:
+        return unchanged  # type: ignore[return-value]
     meta, summary = _meta(session, estimate, time.time())
     transform = {"stations": [], **_NO_TRANSFORM, **summary.get("transform", {})}
     return TransformOut(**meta, **transform)
@@ -181,23 +230,28 @@ def _tum_stream(
             return
 
 
+_TRAJECTORY_RESPONSES = conditional(
+    "JSON (format=json, one page; next_cursor for the next) or the whole selection as TUM "
+    "text (format=tum, streamed).",
+    extra_headers=LINK_HEADER,
+)
+_TRAJECTORY_RESPONSES[200]["content"] = {
+    "text/plain": {"example": "0.000000 1.0 2.0 0 0 0 0.0 1.0\n"}
+}
+
+
 @router.get(
     "/{session_id}/trajectory",
     operation_id="get_trajectory",
     summary="The smoothed trajectory in W (or N), as JSON pages or streamed TUM text",
-    responses=problems(404, 422)
-    | {
-        200: {
-            "description": "JSON (format=json, one page; next_cursor for the next) or the "
-            "whole selection as TUM text (format=tum, streamed).",
-            "content": {"text/plain": {"example": "0.000000 1.0 2.0 0 0 0 0.0 1.0\n"}},
-        }
-    },
+    responses=problems(404, 422) | _TRAJECTORY_RESPONSES,
 )
 def get_trajectory(
     session_id: SessionId,
     db: DB,
     tenant: Tenant,
+    request: Request,
+    response: Response,
     frame: Literal["world", "nav"] = Query("world", description="world: W; nav: the session's N."),
     format: Literal["json", "tum"] = Query("json", description="json, or TUM text for evo."),
     since: float | None = Query(
@@ -217,19 +271,22 @@ def get_trajectory(
         None, min_length=1, max_length=64, description="next_cursor of the previous page."
     ),
     limit: int = Query(PAGE_DEFAULT, ge=1, le=PAGE_MAX, description="Rows per JSON page."),
+    if_none_match: IfNoneMatch = None,
 ) -> Any:
     window = (since, until, changed_after_seq)
     after = _parse_cursor(cursor)
     with db.read() as s:
         session = storage.get_session(s, tenant, session_id)
         estimate = storage.get_estimate(s, session.session_id)
+    if (unchanged := _unchanged(session, estimate, response, if_none_match)) is not None:
+        return unchanged
     meta, summary = _meta(session, estimate, time.time())
     key = session.session_id
     if format == "tum":
         return StreamingResponse(
             _tum_stream(db, key, frame, window),
             media_type="text/plain",
-            headers={"X-Log-Seq": str(meta["log_seq"])},
+            headers={"X-Log-Seq": str(meta["log_seq"]), "ETag": response.headers["ETag"]},
         )
     rows = _rows(db, key, frame, window, after, limit + 1)
     page, more = rows[:limit], len(rows) > limit
@@ -245,5 +302,5 @@ def get_trajectory(
         poses=[_row_pose(r, frame) for r in page],
         covariances=covariances if complete else None,
         protection_levels=protection_levels(covariances).tolist() if complete else None,
-        next_cursor=repr(page[-1].t) if more and page else None,
+        next_cursor=link_next(request, response, repr(page[-1].t) if more and page else None),
     )

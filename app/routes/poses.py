@@ -10,17 +10,21 @@ from fastapi import APIRouter, Query, Request, Response
 
 from singlelink.app import storage
 from singlelink.app.cursors import PAGE_MAX, decode_cursor, encode_cursor
+from singlelink.app.etags import weak_etag
 from singlelink.app.routes.deps import (
     DB,
     DEFAULT_LIMIT,
     LINK_HEADER,
     Cursor,
+    IfNoneMatch,
     Limit,
     Tenant,
+    conditional,
     link_next,
+    not_modified,
     problems,
 )
-from singlelink.app.routes.vehicles import pose_out
+from singlelink.app.routes.vehicles import pose_identity, pose_out
 from singlelink.app.schemas import Identifier, PoseList
 
 router = APIRouter(prefix="/v1/poses", tags=["vehicles"])
@@ -31,7 +35,8 @@ CURSOR_KIND = "poses"
     "",
     operation_id="list_poses",
     summary="The current pose of every vehicle (as GET /v1/vehicles/{vehicle_id}/pose), paged",
-    responses=problems(422) | {200: {"description": "One page of poses.", "headers": LINK_HEADER}},
+    responses=problems(422)
+    | conditional("One page of poses.", log_seq=False, extra_headers=LINK_HEADER),
 )
 def list_poses(
     request: Request,
@@ -47,6 +52,7 @@ def list_poses(
     ] = None,
     limit: Limit = DEFAULT_LIMIT,
     cursor: Cursor = None,
+    if_none_match: IfNoneMatch = None,
 ) -> PoseList:
     after = decode_cursor(CURSOR_KIND, cursor, (str,))
     with db.read() as s:
@@ -57,6 +63,10 @@ def list_poses(
     page = rows[:limit]
     more = len(rows) > limit
     next_cursor = encode_cursor(CURSOR_KIND, [page[-1][0]]) if more else None
+    etag = weak_etag([(vid, *pose_identity(row)) for vid, row in page], next_cursor)
+    unchanged = not_modified(response, if_none_match, etag)
+    if unchanged is not None:
+        return unchanged  # type: ignore[return-value]
     return PoseList(
         poses=[pose_out(vid, row, now) for vid, row in page],
         next_cursor=link_next(request, response, next_cursor),

@@ -7,7 +7,16 @@ import time
 from fastapi import APIRouter, Response, status
 
 from singlelink.app import storage
-from singlelink.app.routes.deps import DB, Tenant, VehicleId, problems
+from singlelink.app.etags import Identity, estimate_identity, weak_etag
+from singlelink.app.routes.deps import (
+    DB,
+    IfNoneMatch,
+    Tenant,
+    VehicleId,
+    conditional,
+    not_modified,
+    problems,
+)
 from singlelink.app.routes.estimates import estimate_meta
 from singlelink.app.routes.sessions import session_out
 from singlelink.app.schemas import (
@@ -92,22 +101,38 @@ def list_sessions(vehicle_id: VehicleId, db: DB, tenant: Tenant) -> SessionList:
     "/{vehicle_id}/pose",
     operation_id="get_vehicle_pose",
     summary="Current world pose of the vehicle (its newest session), with covariance and status",
-    responses=problems(404),
+    responses=problems(404) | conditional("The pose."),
 )
-async def get_vehicle_pose(vehicle_id: VehicleId, db: DB, tenant: Tenant) -> PoseOut:
+async def get_vehicle_pose(
+    vehicle_id: VehicleId,
+    db: DB,
+    tenant: Tenant,
+    response: Response,
+    if_none_match: IfNoneMatch = None,
+) -> PoseOut:
     # async on purpose: one indexed read (a WAL snapshot on SQLite, never waiting for writers)
     # is cheaper on the event loop than a hop through the thread pool, where batch uploads may
     # be queued waiting for their commit
-    return _vehicle_pose(vehicle_id, db, tenant)
+    row = _pose_row(vehicle_id, db, tenant)
+    etag = weak_etag([pose_identity(row)])
+    unchanged = not_modified(response, if_none_match, etag, row.log_seq or 0)
+    if unchanged is not None:
+        return unchanged  # type: ignore[return-value]
+    return pose_out(vehicle_id, row, time.time())
 
 
-def _vehicle_pose(vehicle_id: str, db: DB, tenant: str) -> PoseOut:
+def _pose_row(vehicle_id: str, db: DB, tenant: str) -> storage.PoseRow:
     with db.read() as s:
         row = storage.latest_pose_row(s, tenant, vehicle_id)
         if row is None:
             storage.get_vehicle(s, tenant, vehicle_id)  # 404 for an unknown vehicle first
             raise storage.not_found(f"session of vehicle {vehicle_id!r}")
-    return pose_out(vehicle_id, row, time.time())
+    return row
+
+
+def pose_identity(row: storage.PoseRow) -> Identity:
+    """What the pose answer's ETag is made of."""
+    return estimate_identity(row.session_id, row.log_seq, row.computed_at, row.latest_log_seq)
 
 
 def pose_out(vehicle_id: str, row: storage.PoseRow, now: float) -> PoseOut:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any, cast
 
-from sqlalchemy import Table, bindparam, func, insert, or_, select, update
+from sqlalchemy import Table, bindparam, func, insert, or_, select, tuple_, update
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session as OrmSession
@@ -64,8 +64,16 @@ def get_station(db: OrmSession, tenant: str, station_id: str) -> m.Station:
     return station
 
 
-def list_stations(db: OrmSession, tenant: str) -> list[m.Station]:
-    q = select(m.Station).where(m.Station.tenant == tenant).order_by(m.Station.station_id)
+def list_stations(
+    db: OrmSession, tenant: str, after: str | None = None, limit: int | None = None
+) -> list[m.Station]:
+    """The tenant's stations by id, after ``after`` (a keyset cursor), at most ``limit``."""
+    q = select(m.Station).where(m.Station.tenant == tenant)
+    if after is not None:
+        q = q.where(m.Station.station_id > after)
+    q = q.order_by(m.Station.station_id)
+    if limit is not None:
+        q = q.limit(limit)
     return list(db.scalars(q))
 
 
@@ -80,19 +88,23 @@ def get_vehicle(db: OrmSession, tenant: str, vehicle_id: str) -> m.Vehicle:
     return vehicle
 
 
-def list_vehicles(db: OrmSession, tenant: str) -> list[tuple[m.Vehicle, int]]:
+def list_vehicles(
+    db: OrmSession, tenant: str, after: str | None = None, limit: int | None = None
+) -> list[tuple[m.Vehicle, int]]:
+    """The tenant's vehicles by id with their session counts, after ``after`` (a keyset
+    cursor), at most ``limit`` (the counts: one indexed count per vehicle of the page)."""
     counts = (
-        select(m.Session.vehicle_id, func.count().label("n"))
-        .where(m.Session.tenant == tenant)
-        .group_by(m.Session.vehicle_id)
-        .subquery()
+        select(func.count())
+        .where(m.Session.tenant == tenant, m.Session.vehicle_id == m.Vehicle.vehicle_id)
+        .correlate(m.Vehicle)
+        .scalar_subquery()
     )
-    q = (
-        select(m.Vehicle, func.coalesce(counts.c.n, 0))
-        .outerjoin(counts, counts.c.vehicle_id == m.Vehicle.vehicle_id)
-        .where(m.Vehicle.tenant == tenant)
-        .order_by(m.Vehicle.vehicle_id)
-    )
+    q = select(m.Vehicle, counts).where(m.Vehicle.tenant == tenant)
+    if after is not None:
+        q = q.where(m.Vehicle.vehicle_id > after)
+    q = q.order_by(m.Vehicle.vehicle_id)
+    if limit is not None:
+        q = q.limit(limit)
     return [(v, int(n)) for v, n in db.execute(q)]
 
 
@@ -185,12 +197,21 @@ def session_by_id(db: OrmSession, session_id: str) -> m.Session:
     return session
 
 
-def list_sessions(db: OrmSession, tenant: str, vehicle_id: str) -> list[m.Session]:
-    q = (
-        select(m.Session)
-        .where(m.Session.tenant == tenant, m.Session.vehicle_id == vehicle_id)
-        .order_by(m.Session.created_at, m.Session.client_id)
-    )
+def list_sessions(
+    db: OrmSession,
+    tenant: str,
+    vehicle_id: str,
+    after: tuple[float, str] | None = None,
+    limit: int | None = None,
+) -> list[m.Session]:
+    """The vehicle's sessions oldest first (``created_at``, then id), after ``after`` (the
+    keyset cursor ``(created_at, client id)``), at most ``limit``."""
+    q = select(m.Session).where(m.Session.tenant == tenant, m.Session.vehicle_id == vehicle_id)
+    if after is not None:
+        q = q.where(tuple_(m.Session.created_at, m.Session.client_id) > tuple_(*after))
+    q = q.order_by(m.Session.created_at, m.Session.client_id)
+    if limit is not None:
+        q = q.limit(limit)
     return list(db.scalars(q))
 
 

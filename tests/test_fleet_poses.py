@@ -68,7 +68,7 @@ def test_filter_and_pages(client) -> None:
     assert [p["vehicle_id"] for p in r.json()["poses"]] == ["v1", "v3"]
     cursor = r.json()["next_cursor"]
     assert r.headers["link"] == (
-        f'</v1/poses?vehicle_id=v5&vehicle_id=v1&vehicle_id=v3&vehicle_id=nope&limit=2'
+        f"</v1/poses?vehicle_id=v5&vehicle_id=v1&vehicle_id=v3&vehicle_id=nope&limit=2"
         f'&cursor={cursor}>; rel="next"'
     )
     nxt = client.get(r.headers["link"][1 : r.headers["link"].index(">")]).json()
@@ -76,7 +76,9 @@ def test_filter_and_pages(client) -> None:
     whole = []
     cursor = None
     while True:
-        page = client.get("/v1/poses", params={"limit": 3, **({"cursor": cursor} if cursor else {})})
+        page = client.get(
+            "/v1/poses", params={"limit": 3, **({"cursor": cursor} if cursor else {})}
+        )
         whole += [p["vehicle_id"] for p in page.json()["poses"]]
         cursor = page.json()["next_cursor"]
         if cursor is None:

@@ -2,14 +2,26 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request, Response
 
 from singlelink.app import models as m
 from singlelink.app import storage
-from singlelink.app.routes.deps import DB, StationId, Tenant, problems
+from singlelink.app.cursors import decode_cursor, encode_cursor
+from singlelink.app.routes.deps import (
+    DB,
+    DEFAULT_LIMIT,
+    LINK_HEADER,
+    Cursor,
+    Limit,
+    StationId,
+    Tenant,
+    link_next,
+    problems,
+)
 from singlelink.app.schemas import StationIn, StationList, StationOut
 
 router = APIRouter(prefix="/v1/stations", tags=["stations"])
+CURSOR_KIND = "stations"
 
 
 def station_out(s: m.Station) -> StationOut:
@@ -42,7 +54,26 @@ def get_station(station_id: StationId, db: DB, tenant: Tenant) -> StationOut:
         return station_out(storage.get_station(s, tenant, station_id))
 
 
-@router.get("", operation_id="list_stations", summary="All stations", responses=problems())
-def list_stations(db: DB, tenant: Tenant) -> StationList:
+@router.get(
+    "",
+    operation_id="list_stations",
+    summary="The stations, by id, one page at a time",
+    responses=problems(422) | {200: {"description": "One page.", "headers": LINK_HEADER}},
+)
+def list_stations(
+    request: Request,
+    response: Response,
+    db: DB,
+    tenant: Tenant,
+    limit: Limit = DEFAULT_LIMIT,
+    cursor: Cursor = None,
+) -> StationList:
+    after = decode_cursor(CURSOR_KIND, cursor, (str,))
     with db.read() as s:
-        return StationList(stations=[station_out(x) for x in storage.list_stations(s, tenant)])
+        rows = storage.list_stations(s, tenant, after[0] if after else None, limit + 1)
+    page = rows[:limit]
+    next_cursor = encode_cursor(CURSOR_KIND, [page[-1].station_id]) if len(rows) > limit else None
+    return StationList(
+        stations=[station_out(x) for x in page],
+        next_cursor=link_next(request, response, next_cursor),
+    )

@@ -4,16 +4,22 @@ from __future__ import annotations
 
 import time
 
-from fastapi import APIRouter, Response, status
+from fastapi import APIRouter, Request, Response, status
 
 from singlelink.app import storage
+from singlelink.app.cursors import decode_cursor, encode_cursor
 from singlelink.app.etags import Identity, estimate_identity, weak_etag
 from singlelink.app.routes.deps import (
     DB,
+    DEFAULT_LIMIT,
+    LINK_HEADER,
+    Cursor,
     IfNoneMatch,
+    Limit,
     Tenant,
     VehicleId,
     conditional,
+    link_next,
     not_modified,
     problems,
 )
@@ -32,15 +38,32 @@ from singlelink.app.schemas import (
 router = APIRouter(prefix="/v1/vehicles", tags=["vehicles"])
 
 
-@router.get("", operation_id="list_vehicles", summary="All vehicles", responses=problems())
-def list_vehicles(db: DB, tenant: Tenant) -> VehicleList:
+@router.get(
+    "",
+    operation_id="list_vehicles",
+    summary="The vehicles, by id, one page at a time",
+    responses=problems(422) | {200: {"description": "One page.", "headers": LINK_HEADER}},
+)
+def list_vehicles(
+    request: Request,
+    response: Response,
+    db: DB,
+    tenant: Tenant,
+    limit: Limit = DEFAULT_LIMIT,
+    cursor: Cursor = None,
+) -> VehicleList:
+    after = decode_cursor("vehicles", cursor, (str,))
     with db.read() as s:
-        rows = storage.list_vehicles(s, tenant)
+        rows = storage.list_vehicles(s, tenant, after[0] if after else None, limit + 1)
+    page = rows[:limit]
+    more = len(rows) > limit
+    next_cursor = encode_cursor("vehicles", [page[-1][0].vehicle_id]) if more else None
     return VehicleList(
         vehicles=[
             VehicleOut(vehicle_id=v.vehicle_id, created_at=v.created_at, sessions=n)
-            for v, n in rows
-        ]
+            for v, n in page
+        ],
+        next_cursor=link_next(request, response, next_cursor),
     )
 
 
@@ -86,15 +109,32 @@ def create_session(
 @router.get(
     "/{vehicle_id}/sessions",
     operation_id="list_sessions",
-    summary="The vehicle's sessions, oldest first",
-    responses=problems(404),
+    summary="The vehicle's sessions, oldest first, one page at a time",
+    responses=problems(404, 422) | {200: {"description": "One page.", "headers": LINK_HEADER}},
 )
-def list_sessions(vehicle_id: VehicleId, db: DB, tenant: Tenant) -> SessionList:
+def list_sessions(
+    vehicle_id: VehicleId,
+    request: Request,
+    response: Response,
+    db: DB,
+    tenant: Tenant,
+    limit: Limit = DEFAULT_LIMIT,
+    cursor: Cursor = None,
+) -> SessionList:
+    after = decode_cursor("sessions", cursor, (float, str))
     with db.read() as s:
         storage.get_vehicle(s, tenant, vehicle_id)
-        return SessionList(
-            sessions=[session_out(x) for x in storage.list_sessions(s, tenant, vehicle_id)]
-        )
+        key = (after[0], after[1]) if after else None
+        rows = storage.list_sessions(s, tenant, vehicle_id, key, limit + 1)
+    page = rows[:limit]
+    next_cursor = None
+    if len(rows) > limit:
+        last = page[-1]
+        next_cursor = encode_cursor("sessions", [last.created_at, last.client_id])
+    return SessionList(
+        sessions=[session_out(x) for x in page],
+        next_cursor=link_next(request, response, next_cursor),
+    )
 
 
 @router.get(

@@ -8,6 +8,7 @@ from typing import Any
 
 import anyio.to_thread
 from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
 
 from singlelink.app import __version__
 from singlelink.app.db import Database
@@ -36,6 +37,15 @@ TAGS = [
     {"name": "estimates", "description": "Anchors, the N->W transform and trajectories."},
     {"name": "health", "description": "Liveness."},
 ]
+
+CORS_REQUEST_HEADERS = [
+    "Authorization",
+    "X-API-Key",
+    "Content-Type",
+    "If-None-Match",
+    "Last-Event-ID",
+]
+CORS_EXPOSED_HEADERS = ["ETag", "Location", "X-Log-Seq", "Link", "Retry-After"]
 
 
 def create_app(settings: Settings | None = None, *, start_workers: bool = True) -> FastAPI:
@@ -72,7 +82,16 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True) 
     app.state.settings = settings
     install_handlers(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
-    app.add_middleware(RequestGate, settings=settings)  # outermost: 401/415 before the body
+    app.add_middleware(RequestGate, settings=settings)  # 401/415 before the body
+    if settings.cors_origins:  # outermost: preflights carry no key, and 401s need CORS too
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST", "PUT", "DELETE"],
+            allow_headers=CORS_REQUEST_HEADERS,
+            expose_headers=CORS_EXPOSED_HEADERS,
+            max_age=600,
+        )
     for module in (stations, vehicles, poses, sessions, batches, estimates, health):
         app.include_router(module.router)
     app.include_router(ui_routes.router)  # /ui: the operator map, not in the schema

@@ -2,7 +2,8 @@
 
 Frames: W is the world frame of the stations (metres); N is a session's navigation frame (origin
 at its first keyframe, x along the initial heading; metres and radians). Times ``t`` are seconds
-on the client's clock, finite, and within the session's [t_start, t_end] when those are set.
+on the vehicle's own clock, finite, and within the session's [t_start, t_end] when those are set;
+``*_at`` times are Unix epoch seconds (UTC) on the service's clock.
 """
 
 from __future__ import annotations
@@ -23,6 +24,12 @@ from singlelink.factors import OnlineConfig
 from singlelink.factors import bounds as b
 
 ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._:\-]*$"
+# the two clocks of the API: measurement times are the vehicle's, bookkeeping the service's
+VEHICLE_CLOCK = (
+    "seconds on the vehicle's own clock (whatever epoch it counts from: the service only orders "
+    "and subtracts the times of one session, never compares them with its own clock)"
+)
+SERVER_CLOCK = "Unix epoch seconds (UTC) on the service's clock"
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 # physical bounds (factors.bounds): a finite but absurd value would swamp an estimate
 Coordinate = Annotated[
@@ -79,7 +86,7 @@ class StationIn(_Body):
 
 class StationOut(StationIn):
     station_id: str = Field(description="The station's identifier.")
-    updated_at: float = Field(description="Last change, Unix time in seconds.")
+    updated_at: float = Field(description="Last change: " + SERVER_CLOCK + ".")
 
 
 class StationList(BaseModel):
@@ -92,7 +99,7 @@ class StationList(BaseModel):
 
 class VehicleOut(BaseModel):
     vehicle_id: str
-    created_at: float = Field(description="First seen, Unix time in seconds.")
+    created_at: float = Field(description="First seen: " + SERVER_CLOCK + ".")
     sessions: int = Field(description="Number of sessions of this vehicle.")
 
 
@@ -179,8 +186,12 @@ class SessionCreate(_Body):
     session_id: Identifier | None = Field(
         default=None, description="Client-chosen id (idempotent create); generated when absent."
     )
-    t_start: Time | None = Field(default=None, description="Earliest accepted time, s.")
-    t_end: Time | None = Field(default=None, description="Latest accepted time, s.")
+    t_start: Time | None = Field(
+        default=None, description="Earliest accepted time t: " + VEHICLE_CLOCK + "."
+    )
+    t_end: Time | None = Field(
+        default=None, description="Latest accepted time t: " + VEHICLE_CLOCK + "."
+    )
     rig: StereoRigIn | None = Field(
         default=None, description="Stereo rig; needed for feature and image keyframes."
     )
@@ -190,9 +201,9 @@ class SessionCreate(_Body):
 class SessionOut(BaseModel):
     session_id: str
     vehicle_id: str
-    created_at: float = Field(description="Unix time in seconds.")
-    t_start: float | None
-    t_end: float | None
+    created_at: float = Field(description="Created: " + SERVER_CLOCK + ".")
+    t_start: float | None = Field(description="Earliest accepted time t: " + VEHICLE_CLOCK + ".")
+    t_end: float | None = Field(description="Latest accepted time t: " + VEHICLE_CLOCK + ".")
     rig: StereoRigIn | None
     options: SessionOptions
     log_seq: int = Field(description="Sequence number of the newest log entry (batch).")
@@ -211,7 +222,7 @@ class SessionList(BaseModel):
 
 
 class PoseKeyframe(_Body):
-    t: Time = Field(description="Keyframe time, s (|t| <= 1e10).")
+    t: Time = Field(description="Keyframe time: " + VEHICLE_CLOCK + " (|t| <= 1e10).")
     x: Coordinate = Field(description="Position x in N, metres (|x| <= 1e7).")
     y: Coordinate = Field(description="Position y in N, metres (|y| <= 1e7).")
     phi: Heading = Field(
@@ -232,7 +243,7 @@ class PoseKeyframeBatch(_Body):
 
 
 class FeatureFrame(_Body):
-    t: Time = Field(description="Frame time, s (|t| <= 1e10).")
+    t: Time = Field(description="Frame time: " + VEHICLE_CLOCK + " (|t| <= 1e10).")
     features: list[Annotated[list[Pixel], Field(min_length=4, max_length=4)]] = Field(
         description="Rows (track_id, u_left, u_right, v) of rectified pixel coordinates."
     )
@@ -256,7 +267,7 @@ KeyframeBatch = Annotated[
 
 
 class RangeIn(_Body):
-    t: Time = Field(description="Measurement time, s (|t| <= 1e10).")
+    t: Time = Field(description="Measurement time: " + VEHICLE_CLOCK + " (|t| <= 1e10).")
     station_id: Identifier = Field(description="A station registered with PUT /v1/stations.")
     range: RangeM = Field(description="Measured range, metres (0 to 1e6).")
     sigma: SigmaM | None = Field(
@@ -278,7 +289,7 @@ class BatchAck(BaseModel):
         description="accepted: stored durably; applied: reflected in the stored estimate."
     )
     log_seq: int = Field(description="The batch's sequence number in the session's log.")
-    received_at: float = Field(description="When it was first stored, Unix time in seconds.")
+    received_at: float = Field(description="When it was first stored: " + SERVER_CLOCK + ".")
     items: int = Field(description="Measurements in the batch.")
     new: int = Field(description="Measurements stored (first seen).")
     duplicates: int = Field(description="Measurements already in the log (same time), ignored.")
@@ -292,8 +303,18 @@ class _EstimateMeta(BaseModel):
     session_id: str
     log_seq: int = Field(description="Log entry this estimate reflects (0: no data).")
     latest_log_seq: int = Field(description="Newest log entry of the session.")
-    computed_at: float | None = Field(description="Unix time in seconds; null before any.")
-    age_s: float | None = Field(description="Seconds since computed_at.")
+    computed_at: float | None = Field(
+        description="When the estimate was stored: " + SERVER_CLOCK + "; null before any."
+    )
+    computed_at_rfc3339: str | None = Field(
+        default=None,
+        description="computed_at as an RFC 3339 UTC timestamp (2026-01-31T12:00:00.123456Z); "
+        "null before any.",
+    )
+    age_s: float | None = Field(
+        description="Seconds from computed_at to this answer (the service's clock); null before "
+        "any."
+    )
 
 
 class SetAside(BaseModel):
@@ -407,7 +428,7 @@ class TransformOut(_EstimateMeta):
 class TrajectoryOut(_EstimateMeta):
     frame: Literal["world", "nav"]
     status: Status
-    times: list[float] = Field(description="Keyframe times, s.")
+    times: list[float] = Field(description="Keyframe times t: " + VEHICLE_CLOCK + ".")
     poses: list[list[float]] = Field(description="(x, y, phi) per keyframe: metres, radians.")
     covariances: list[list[list[float]]] | None = Field(
         description="3x3 marginal covariance per keyframe (world frame), or null (the "
@@ -432,7 +453,9 @@ class Ambiguity(BaseModel):
 class PoseOut(_EstimateMeta):
     vehicle_id: str
     status: Status
-    t: float | None = Field(description="Time of the newest estimated keyframe, s.")
+    t: float | None = Field(
+        description="Time of the newest estimated keyframe: " + VEHICLE_CLOCK + "."
+    )
     pose: list[float] | None = Field(description="(x, y, phi) in W: metres, radians.")
     covariance: list[list[float]] | None = Field(description="3x3, m^2 and rad^2.")
     pose_n: list[float] | None = Field(description="(x, y, phi) in N: metres, radians.")
@@ -446,10 +469,12 @@ class PoseOut(_EstimateMeta):
         "with that motion); null without a pose.",
     )
     last_range_t: float | None = Field(
-        default=None, description="Time of the newest range to a known station, s."
+        default=None,
+        description="Time of the newest range to a known station: " + VEHICLE_CLOCK + ".",
     )
     since_range_s: float | None = Field(
-        default=None, description="Seconds from that range to the pose's time t."
+        default=None,
+        description="Seconds from that range to the pose's time t (both on the vehicle's clock).",
     )
     protection_level: float | None = Field(
         default=None,

@@ -5,10 +5,10 @@ from __future__ import annotations
 import os
 from functools import lru_cache
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import Field, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 DEFAULT_DEV_KEY = "singlelink-dev-key"
 
@@ -84,6 +84,19 @@ class Settings(BaseSettings):
     default_range_sigma: float = Field(
         default=1.0, description="Range sigma when neither range nor station gives one, metres."
     )
+
+    cors_origins: Annotated[list[str], NoDecode] = Field(
+        default=[],
+        description="Origins allowed to call the API from a browser (CORS), comma-separated "
+        "(e.g. 'https://ops.example.com,http://localhost:5173', or '*'); empty: no CORS headers.",
+    )
+
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _comma_list(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            return [part.strip() for part in value.split(",") if part.strip()]
+        return value
 
     @model_validator(mode="after")
     def _heartbeat_within_lease(self) -> Settings:

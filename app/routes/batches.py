@@ -13,7 +13,7 @@ import math
 import threading
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, File, Form, UploadFile, status
+from fastapi import APIRouter, Body, File, Form, Response, UploadFile, status
 from sqlalchemy.orm import Session
 
 from singlelink.app import storage
@@ -22,6 +22,7 @@ from singlelink.app.image_header import image_format, image_size
 from singlelink.app.routes.deps import DB, BatchId, Config, SessionId, Tenant, Workers, problems
 from singlelink.app.schemas import (
     ID_PATTERN,
+    VEHICLE_CLOCK,
     BatchAck,
     FeatureKeyframeBatch,
     KeyframeBatch,
@@ -57,6 +58,7 @@ def _too_many(n: int, limit: int, what: str) -> None:
 
 
 def _store(
+    response: Response,
     db: DB,
     worker: Workers,
     tenant: str,
@@ -76,7 +78,22 @@ def _store(
     result = db.write_grouped(job)  # returns once committed: only then acknowledged
     if not result.replayed:
         worker.notify()
+    response.headers["Location"] = f"/v1/sessions/{session_id}/batches/{batch_id}"
     return _ack(session_id, result)
+
+
+ACCEPTED: dict[int | str, dict[str, Any]] = {
+    202: {
+        "description": "Stored durably; the estimate follows. Location: the batch's status "
+        "(GET it to see when it is applied).",
+        "headers": {
+            "Location": {
+                "description": "/v1/sessions/{session_id}/batches/{batch_id}",
+                "schema": {"type": "string"},
+            }
+        },
+    }
+}
 
 
 @router.post(
@@ -84,7 +101,7 @@ def _store(
     operation_id="post_keyframes",
     summary="Upload a batch of keyframes: VO poses in N, or stereo feature observations",
     status_code=status.HTTP_202_ACCEPTED,
-    responses=problems(404, 409, 413, 422),
+    responses=problems(404, 409, 413, 422) | ACCEPTED,
 )
 def post_keyframes(
     session_id: SessionId,
@@ -93,6 +110,7 @@ def post_keyframes(
     tenant: Tenant,
     config: Config,
     worker: Workers,
+    response: Response,
 ) -> BatchAck:
     if isinstance(batch, PoseKeyframeBatch):
         _too_many(len(batch.keyframes), config.max_batch_items, "keyframes")
@@ -130,7 +148,9 @@ def post_keyframes(
         ]
         field = "frames"
     digest = storage.body_digest(batch.model_dump(mode="json"))
-    return _store(db, worker, tenant, session_id, batch.kind, batch.batch_id, digest, rows, field)
+    return _store(
+        response, db, worker, tenant, session_id, batch.kind, batch.batch_id, digest, rows, field
+    )
 
 
 # decoding is the memory-heavy step: at most this many at once per process
@@ -175,7 +195,7 @@ def _image_bytes(
     operation_id="post_keyframe_images",
     summary="Upload rectified stereo image pairs (multipart PNG/JPEG) for the built-in VO",
     status_code=status.HTTP_202_ACCEPTED,
-    responses=problems(404, 409, 413, 422),
+    responses=problems(404, 409, 413, 422) | ACCEPTED,
 )
 def post_keyframe_images(
     session_id: SessionId,
@@ -183,10 +203,13 @@ def post_keyframe_images(
     tenant: Tenant,
     config: Config,
     worker: Workers,
+    response: Response,
     batch_id: Annotated[
         str, Form(max_length=128, pattern=ID_PATTERN, description="Client id of the batch.")
     ],
-    t: Annotated[list[float], Form(description="Frame times, s; one per image pair.")],
+    t: Annotated[
+        list[float], Form(description="Frame times: " + VEHICLE_CLOCK + "; one per image pair.")
+    ],
     left: Annotated[list[UploadFile], File(description="Rectified left images, PNG/JPEG.")],
     right: Annotated[list[UploadFile], File(description="Rectified right images, PNG/JPEG.")],
 ) -> BatchAck:
@@ -224,7 +247,9 @@ def post_keyframe_images(
                 "right_image": right_bytes,
             }
         )
-    return _store(db, worker, tenant, session_id, "images", batch_id, digest.hexdigest(), rows, "t")
+    return _store(
+        response, db, worker, tenant, session_id, "images", batch_id, digest.hexdigest(), rows, "t"
+    )
 
 
 @router.post(
@@ -232,7 +257,7 @@ def post_keyframe_images(
     operation_id="post_ranges",
     summary="Upload a batch of ranges to known stations",
     status_code=status.HTTP_202_ACCEPTED,
-    responses=problems(404, 409, 413, 422),
+    responses=problems(404, 409, 413, 422) | ACCEPTED,
 )
 def post_ranges(
     session_id: SessionId,
@@ -241,6 +266,7 @@ def post_ranges(
     tenant: Tenant,
     config: Config,
     worker: Workers,
+    response: Response,
 ) -> BatchAck:
     _too_many(len(batch.ranges), config.max_batch_items, "ranges")
     rows = [
@@ -248,7 +274,9 @@ def post_ranges(
         for r in batch.ranges
     ]
     digest = storage.body_digest(batch.model_dump(mode="json"))
-    return _store(db, worker, tenant, session_id, "ranges", batch.batch_id, digest, rows, "ranges")
+    return _store(
+        response, db, worker, tenant, session_id, "ranges", batch.batch_id, digest, rows, "ranges"
+    )
 
 
 @router.get(

@@ -6,6 +6,7 @@ import json
 import math
 import time
 from collections.abc import Iterator
+from datetime import UTC, datetime
 from typing import Any, Literal
 
 from fastapi import APIRouter, Query, Request, Response
@@ -40,6 +41,13 @@ from singlelink.factors.trajectory_io import format_tum
 router = APIRouter(prefix="/v1/sessions", tags=["estimates"])
 
 
+def rfc3339(unix_s: float | None) -> str | None:
+    """Unix epoch seconds as an RFC 3339 UTC timestamp with microseconds, or None."""
+    if unix_s is None:
+        return None
+    return datetime.fromtimestamp(unix_s, UTC).isoformat(timespec="microseconds")[:-6] + "Z"
+
+
 def estimate_meta(
     session_id: str,
     latest_log_seq: int,
@@ -54,6 +62,7 @@ def estimate_meta(
         "log_seq": log_seq or 0,
         "latest_log_seq": latest_log_seq,
         "computed_at": computed_at,
+        "computed_at_rfc3339": rfc3339(computed_at),
         "age_s": max(0.0, now - computed_at) if computed_at is not None else None,
     }
     return meta, json.loads(summary_json) if summary_json else {}
@@ -255,10 +264,14 @@ def get_trajectory(
     frame: Literal["world", "nav"] = Query("world", description="world: W; nav: the session's N."),
     format: Literal["json", "tum"] = Query("json", description="json, or TUM text for evo."),
     since: float | None = Query(
-        None, allow_inf_nan=False, description="Only keyframes at t >= since (s, client)."
+        None,
+        allow_inf_nan=False,
+        description="Only keyframes at t >= since (seconds, the vehicle's clock).",
     ),
     until: float | None = Query(
-        None, allow_inf_nan=False, description="Only keyframes at t <= until (s, client)."
+        None,
+        allow_inf_nan=False,
+        description="Only keyframes at t <= until (seconds, the vehicle's clock).",
     ),
     changed_after_seq: int | None = Query(
         None,

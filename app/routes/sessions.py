@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from fastapi import APIRouter, status
+from fastapi import APIRouter, Response, status
 from sqlalchemy import update
 
 from singlelink.app import models as m
@@ -42,9 +42,23 @@ def get_session(session_id: SessionId, db: DB, tenant: Tenant) -> SessionOut:
     operation_id="rebuild_session",
     summary="Drop the stored estimate and re-estimate the session from its log",
     status_code=status.HTTP_202_ACCEPTED,
-    responses=problems(404),
+    responses=problems(404)
+    | {
+        202: {
+            "description": "The estimate was dropped; the session is re-estimated. Location: "
+            "the session (its estimated_seq shows the progress).",
+            "headers": {
+                "Location": {
+                    "description": "/v1/sessions/{session_id}",
+                    "schema": {"type": "string"},
+                }
+            },
+        }
+    },
 )
-def rebuild_session(session_id: SessionId, db: DB, tenant: Tenant, worker: Workers) -> SessionOut:
+def rebuild_session(
+    session_id: SessionId, db: DB, tenant: Tenant, worker: Workers, response: Response
+) -> SessionOut:
     with db.write() as s:
         session = storage.get_session(s, tenant, session_id, lock=True)
         storage.delete_derived(s, session.session_id)
@@ -57,4 +71,5 @@ def rebuild_session(session_id: SessionId, db: DB, tenant: Tenant, worker: Worke
         s.refresh(session)
         out = session_out(session)
     worker.notify()
+    response.headers["Location"] = f"/v1/sessions/{out.session_id}"
     return out

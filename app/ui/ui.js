@@ -298,6 +298,7 @@
       trailDirty: false,
     };
     v.marker = el("g", { class: "vehicle", "data-testid": `vehicle-${id}`, "data-vehicle": id }, layers.vehicles);
+    el("circle", { class: "hit", r: 13 }, v.marker); // an easier target than the arrow
     v.heading = el("g", {}, v.marker);
     el("path", { class: "body", d: "M 11 0 L -7 7 L -3.5 0 L -7 -7 Z" }, v.heading);
     const label = el("text", { class: "label", x: 9, y: -9, transform: "scale(1 -1)" }, v.marker);
@@ -332,6 +333,7 @@
     if (!pose || !pose.vehicle_id) return;
     const v = vehicle(pose.vehicle_id);
     const old = v.pose;
+    if (old === pose) return; // a 304: the body (and its age_s) as received before
     if (old && old.session_id === pose.session_id && (pose.log_seq || 0) < (old.log_seq || 0)) return;
     v.pose = pose;
     v.receivedAt = Date.now();

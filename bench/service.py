@@ -8,6 +8,13 @@ Measures sustained ingest (measurements/s), POST and GET latency (p50/p99), the 
 
     python -m bench.service --write              # 10 and 100 vehicles, 60 s each
     python -m bench.service --vehicles 100 --workers process --api-workers 2 --append --write
+    python -m bench.service --vehicles 100 --read individual fleet sse --output \
+        bench/results/service_fleet_read.md --write   # the fleet backend's read paths
+
+``--read``: the backend reads every vehicle's pose once a second with one
+``GET /v1/vehicles/{id}/pose`` each (``individual``), with one ``GET /v1/poses`` (``fleet``), or
+follows the ``GET /v1/events/poses`` stream (``sse``); the lag is then from acknowledgement to
+the pose the backend sees.
 
 Every vehicle drives ``factors.simulation.two_station_drive`` (0.2 m keyframes at 2 m/s = 10 Hz,
 two stations, single link), one session per drive, drives back to back; vehicle starts are
@@ -27,6 +34,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -241,9 +249,20 @@ async def seed(base_url: str, states: list[VehicleState], seed_s: float) -> floa
     return time.monotonic() - started
 
 
+def _credit(state: VehicleState, pose: dict, credited: dict[str, int], stats: Stats) -> None:
+    """Lag samples of the vehicle's measured batches that this pose is the first to reflect."""
+    sid = pose["session_id"]
+    done = credited.get(sid, 0)
+    for seq, t_ack, measured in state.acked.get(sid, []):
+        if measured and done < seq <= pose["log_seq"] and pose["computed_at"]:
+            stats.lag_s.append(max(0.0, pose["computed_at"] - t_ack))
+    credited[sid] = max(done, pose["log_seq"])
+
+
 async def reader(
     client: Connection, state: VehicleState, t_end: float, t_measure: float, stats: Stats
 ) -> None:
+    """One vehicle's ``GET /v1/vehicles/{id}/pose`` once a second."""
     credited: dict[str, int] = {}
     await asyncio.sleep(np.random.default_rng(hash(state.vehicle_id) % 2**32).uniform(0, 1))
     while time.monotonic() < t_end:
@@ -258,13 +277,84 @@ async def reader(
             took = time.perf_counter() - sent
             if pose is not None and time.monotonic() > t_measure:
                 stats.get_ms.append(1000.0 * took)
-                sid = pose["session_id"]
-                done = credited.get(sid, 0)
-                for seq, t_ack, measured in state.acked.get(sid, []):
-                    if measured and done < seq <= pose["log_seq"] and pose["computed_at"]:
-                        stats.lag_s.append(max(0.0, pose["computed_at"] - t_ack))
-                credited[sid] = max(done, pose["log_seq"])
+                _credit(state, pose, credited, stats)
         await asyncio.sleep(max(0.0, next_at - time.monotonic()))
+
+
+async def fleet_reader(
+    client: Connection, states: list[VehicleState], t_end: float, t_measure: float, stats: Stats
+) -> None:
+    """The whole fleet's poses through ``GET /v1/poses`` once a second (every page)."""
+    by_id = {s.vehicle_id: s for s in states}
+    credited: dict[str, dict[str, int]] = {s.vehicle_id: {} for s in states}
+    while time.monotonic() < t_end:
+        next_at = time.monotonic() + 1.0
+        sent, cursor, poses = time.perf_counter(), None, []
+        try:
+            while True:
+                query = "?limit=1000" + (f"&cursor={cursor}" if cursor else "")
+                _, page = await client.request("GET", "/v1/poses" + query)
+                poses += page["poses"]
+                cursor = page.get("next_cursor")
+                if not cursor:
+                    break
+        except HttpError:
+            stats.get_errors += 1
+        if time.monotonic() > t_measure:
+            stats.get_ms.append(1000.0 * (time.perf_counter() - sent))
+            for pose in poses:
+                _credit(by_id[pose["vehicle_id"]], pose, credited[pose["vehicle_id"]], stats)
+        await asyncio.sleep(max(0.0, next_at - time.monotonic()))
+
+
+async def _sse_events(host: str, port: int, path: str) -> AsyncIterator[dict]:
+    """The ``data`` JSON of each event of a Server-Sent Events stream (chunked HTTP/1.1)."""
+    reader_, writer = await asyncio.open_connection(host, port)
+    head = f"GET {path} HTTP/1.1\r\nHost: {host}\r\nAuthorization: {KEY['Authorization']}\r\n"
+    writer.write((head + "Accept: text/event-stream\r\n\r\n").encode())
+    await writer.drain()
+    status = int((await reader_.readline()).split()[1])
+    while (await reader_.readline()) not in (b"\r\n", b""):
+        pass
+    if status != 200:
+        raise HttpError(f"{path}: {status}")
+    buffer, data = b"", []
+    try:
+        while True:
+            size = int((await reader_.readline()).strip() or b"0", 16)
+            if size == 0:
+                return
+            buffer += await reader_.readexactly(size)
+            await reader_.readexactly(2)  # the chunk's CRLF
+            *lines, buffer = buffer.split(b"\n")
+            for line in lines:
+                if line.startswith(b"data:"):
+                    data.append(line[5:].strip())
+                elif not line.strip() and data:
+                    yield json.loads(b"\n".join(data))
+                    data = []
+    finally:
+        writer.close()
+
+
+async def sse_reader(
+    base: tuple[str, int], states: list[VehicleState], t_end: float, t_measure: float, stats: Stats
+) -> None:
+    """The whole fleet's pose updates through the ``GET /v1/events/poses`` stream."""
+    by_id = {s.vehicle_id: s for s in states}
+    credited: dict[str, dict[str, int]] = {s.vehicle_id: {} for s in states}
+
+    async def consume() -> None:
+        async for pose in _sse_events(*base, "/v1/events/poses"):
+            stats.get_ms.append(0.0)  # events received (no request latency to measure)
+            if time.monotonic() > t_measure and pose.get("vehicle_id") in by_id:
+                vid = pose["vehicle_id"]
+                _credit(by_id[vid], pose, credited[vid], stats)
+
+    try:
+        await asyncio.wait_for(consume(), timeout=max(0.0, t_end - time.monotonic()))
+    except TimeoutError:
+        pass
 
 
 _DRIVES: list[list[replay.Batch]] = []
@@ -291,8 +381,10 @@ async def prepare(base_url: str, n: int, seed_s: float) -> tuple[list[VehicleSta
 
 
 async def run_load(
-    base_url: str, states: list[VehicleState], duration: float, warmup: float
+    base_url: str, states: list[VehicleState], duration: float, warmup: float, read: str
 ) -> Stats:
+    """The fleet's uploads, and its pose reads by ``read``: ``individual`` (one GET per vehicle
+    per second), ``fleet`` (``GET /v1/poses`` once a second) or ``sse`` (one event stream)."""
     stats = Stats()
     n = len(states)
     host, port = base_url.rsplit("//", 1)[1].split(":")
@@ -300,7 +392,12 @@ async def run_load(
     t_end, t_measure = t0 + duration, t0 + warmup
     conns = [Connection(host, int(port)) for _ in range(2 * n)]
     tasks = [vehicle(conns[i], s, i, t0, t_end, t_measure, stats) for i, s in enumerate(states)]
-    tasks += [reader(conns[n + i], s, t_end, t_measure, stats) for i, s in enumerate(states)]
+    if read == "individual":
+        tasks += [reader(conns[n + i], s, t_end, t_measure, stats) for i, s in enumerate(states)]
+    elif read == "fleet":
+        tasks.append(fleet_reader(conns[n], states, t_end, t_measure, stats))
+    else:
+        tasks.append(sse_reader((host, int(port)), states, t_end, t_measure, stats))
     await asyncio.gather(*tasks)
     for c in conns:
         c.close()
@@ -351,6 +448,7 @@ def bench(
     worker_threads: int = 1,
     worker_processes: int = 1,
     seed_s: float = 0.0,
+    read: str = "individual",
 ) -> dict:
     os.environ["BENCH_N"] = str(n)
     with tempfile.TemporaryDirectory(prefix="singlelink-bench-") as tmp:
@@ -392,7 +490,7 @@ def bench(
         load_before = os.getloadavg()[0]
         cpu0 = [_tree_cpu(p.pid) for p in procs]
         wall0, client0 = time.monotonic(), time.process_time()
-        stats = asyncio.run(run_load(base, states, duration, warmup))
+        stats = asyncio.run(run_load(base, states, duration, warmup, read))
         wall = time.monotonic() - wall0
         client_cpu = (time.process_time() - client0) / wall
         cpu = [_tree_cpu(p.pid) - c for p, c in zip(procs, cpu0, strict=True)]
@@ -426,6 +524,7 @@ def bench(
         "client_cpu": client_cpu,
         "seed_s": seed_s,
         "seeded_in_s": seeded_in,
+        "read": read,
     }
 
 
@@ -466,6 +565,14 @@ def main() -> None:
         default=str(ROOT / "bench" / "results" / "service.md"),
         help="file for --write",
     )
+    parser.add_argument(
+        "--read",
+        nargs="+",
+        choices=["individual", "fleet", "sse"],
+        default=["individual"],
+        help="how the fleet backend reads poses, one run each: GET /v1/vehicles/{id}/pose per "
+        "vehicle per second, GET /v1/poses once a second, or the /v1/events/poses stream",
+    )
     parser.add_argument("--append", action="store_true", help="add rows to an existing table")
     args = parser.parse_args()
     # the drives' N-frame geometry is fixed and their ranges are taken in N, so one world
@@ -481,7 +588,8 @@ def main() -> None:
         _STATIONS = simulation.two_station_drive(0, step_m=0.2).stations_w
         _DRIVES[:] = [_drive_batches(seed) for seed in range(8)]
     rows = []
-    for n in progress(args.vehicles, desc="fleet sizes"):
+    runs = [(n, read) for n in args.vehicles for read in args.read]
+    for n, read in progress(runs, desc="runs"):
         r = bench(
             n,
             args.duration,
@@ -492,6 +600,7 @@ def main() -> None:
             args.worker_threads,
             args.worker_processes,
             args.long_drive_s,
+            read,
         )
         print(r, flush=True)
         rows.append(r)
@@ -499,12 +608,12 @@ def main() -> None:
 
 
 HEADER = (
-    "| vehicles | drive | HTTP processes | estimation worker x threads | SQLite sync "
-    "| ingest (meas./s) "
-    "| POST p50 / p99 (ms) | GET /pose p50 / p99 (ms) | estimate lag p50 / p99 / max (s) "
+    "| vehicles | drive | pose reads | HTTP processes | estimation worker x threads "
+    "| SQLite sync | ingest (meas./s) "
+    "| POST p50 / p99 (ms) | GET p50 / p99 (ms) | estimate lag p50 / p99 / max (s) "
     "| sender behind p99 (s) | errors | CPU cores: server, worker, load generator "
     "| machine load before |\n"
-    "|---:|---|---:|---|---|---:|---|---|---|---:|---:|---|---:|\n"
+    "|---:|---|---|---:|---|---|---:|---|---|---|---:|---:|---|---:|\n"
 )
 
 
@@ -514,11 +623,14 @@ def _row(r: dict) -> str:
     workers = r["workers"] if procs == 1 else f"{procs} processes"
     seed_s = r.get("seed_s", 0.0)
     drive = f"{seed_s / 60:g} min in (seeded in {r['seeded_in_s']:.0f} s)" if seed_s else "short"
+    reads = {"individual": "GET /pose each", "fleet": "GET /v1/poses", "sse": "SSE stream"}
+    get = f"{r['get_p50']:.1f} / {r['get_p99']:.1f}" if r.get("read") != "sse" else "(events)"
     return (
-        f"| {r['vehicles']} | {drive} | {r['api_workers']} | {workers} x{r['worker_threads']} "
+        f"| {r['vehicles']} | {drive} | {reads[r.get('read', 'individual')]} "
+        f"| {r['api_workers']} | {workers} x{r['worker_threads']} "
         f"| {r['synchronous']} "
         f"| {r['ingest_per_s']:.0f} "
-        f"| {r['post_p50']:.1f} / {r['post_p99']:.1f} | {r['get_p50']:.1f} / {r['get_p99']:.1f} "
+        f"| {r['post_p50']:.1f} / {r['post_p99']:.1f} | {get} "
         f"| {r['lag_p50']:.2f} / {r['lag_p99']:.2f} / {r['lag_max']:.2f} "
         f"| {r['behind_p99']:.2f} | {r['errors']} | {cpu} | {r['load_before']:.1f} |\n"
     )
@@ -535,7 +647,7 @@ def write(rows: list[dict], args: argparse.Namespace) -> None:
         text += f"\nAlso: `{cmd}`\n"
     else:
         text = (
-            "# Service load: N vehicles, 10 Hz keyframes + ranges in 1 s batches, 1 Hz /pose\n\n"
+            "# Service load: N vehicles, 10 Hz keyframes + ranges in 1 s batches, poses read\n\n"
             f"Command: `{cmd}` (uvicorn on loopback, SQLite WAL; measured after a "
             f"{args.warmup:.0f} s ramp-up, over {args.duration - args.warmup:.0f} s; the load "
             "generator runs on the same 2 cores).\n\n" + HEADER + body + "<!-- rows -->\n"

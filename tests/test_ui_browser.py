@@ -209,7 +209,7 @@ def test_ui_shows_stations_and_vehicles(page: Any, service: dict[str, Any]) -> N
     assert float(ellipse.get_attribute("rx")) == pytest.approx(math.sqrt(5.991 * eig[0]), rel=1e-3)
     assert float(ellipse.get_attribute("ry")) == pytest.approx(math.sqrt(5.991 * eig[1]), rel=1e-3)
     page.wait_for_function(
-        "document.querySelector(`[data-testid='trajectory-car-1']`).dataset.points > 10"
+        "() => document.querySelector(`[data-testid='trajectory-car-1']`).dataset.points > 10"
     )
     trajectory = service["client"].get(f"/v1/sessions/{service['car1'].session_id}/trajectory")
     points = int(page.locator(tid("trajectory-car-1")).get_attribute("data-points"))
@@ -357,8 +357,12 @@ def test_event_stream_reader_and_one_fleet_request_for_100_vehicles(
     page.route("**/v1/events/poses", events)
     page.route("**/v1/sessions/*/trajectory*", trajectory)
     page.goto(service["url"] + "/ui?poll_ms=300")
-    page.wait_for_function("document.querySelectorAll('#layer-vehicles .vehicle').length >= 100")
-    page.wait_for_function("document.querySelector('[data-testid=mode]').dataset.mode === 'stream'")
+    page.wait_for_function(
+        "() => document.querySelectorAll('#layer-vehicles .vehicle').length >= 100"
+    )
+    page.wait_for_function(
+        "() => document.querySelector('[data-testid=mode]').dataset.mode === 'stream'"
+    )
     page.wait_for_function(
         "() => document.querySelector(`[data-testid='vehicle-v000']`)?.dataset.x >= 102"
     )
@@ -390,3 +394,59 @@ def test_api_key_field_is_stored(page: Any, service: dict[str, Any]) -> None:
     page.locator(tid("apply")).click()
     wait_vehicle(page, "car-1", "resolved")
     assert page.evaluate("localStorage.getItem('singlelink.apiKey')") == DEFAULT_DEV_KEY
+
+
+# ---------------------------------------------------------------- the README's Plaza picture
+
+
+@pytest.mark.skipif(
+    os.environ.get("SINGLELINK_UPDATE_SCREENSHOT") != "1",
+    reason="writes docs/img/ui-plaza.png; SINGLELINK_UPDATE_SCREENSHOT=1 to run",
+)
+def test_plaza_screenshot(browser: Any, tmp_path: Path) -> None:
+    """Plaza1 single-link (R = 30 m) replayed through the service as tests/test_service_plaza.py
+    does, and /ui photographed for the README."""
+    from singlelink.factors.datasets.plaza import load_plaza, single_link_mask
+    from tests.test_service_plaza import BATCH_S, ODO_SIGMAS, RADIUS, SIGMA_RANGE
+
+    data = load_plaza("Plaza1")
+    rows = [(t, str(b), r) for t, b, r in data.range_rows(single_link_mask(data, RADIUS))]
+    poses = data.dead_reckoning()
+    settings = Settings(data_dir=tmp_path / "db", worker_threads=1)
+    with BackgroundServer(settings, host=LOOPBACK) as server:
+        headers = {"X-API-Key": DEFAULT_DEV_KEY}
+        with httpx.Client(base_url=server.url, headers=headers, timeout=60.0) as client:
+            for sid, xy in sorted(data.beacons.items()):
+                body = {"x": float(xy[0]), "y": float(xy[1]), "coverage_radius": RADIUS}
+                body["range_sigma"] = SIGMA_RANGE
+                assert client.put(f"/v1/stations/{sid}", json=body).status_code == 200
+            options = {"estimate_scale": True, "lag_s": 120.0}
+            created = client.post("/v1/vehicles/plaza1/sessions", json={"options": options})
+            session_id = created.json()["session_id"]
+            cov = [[s * s if i == j else 0.0 for j, s in enumerate(ODO_SIGMAS)] for i in range(3)]
+            seq = 0
+            for b in replay.batches(data.times, poses, rows, BATCH_S):
+                for k in b.body.get("keyframes", []):
+                    k["covariance"] = cov
+                answer = client.post(f"/v1/sessions/{session_id}/{b.path}", json=b.body)
+                assert answer.status_code == 202, answer.text
+                seq = answer.json()["log_seq"]
+            deadline = time.monotonic() + 300.0
+            while client.get(f"/v1/sessions/{session_id}").json()["estimated_seq"] < seq:
+                assert time.monotonic() < deadline, "the estimate did not catch up"
+                time.sleep(0.2)
+            context = browser.new_context(viewport={"width": 1400, "height": 860})
+            page = context.new_page()
+            page.goto(server.url + "/ui")
+            page.locator(tid("vehicle-plaza1")).locator(".body").click()
+            page.locator('[data-testid^="anchor-row-"]').first.wait_for()
+            page.wait_for_function(
+                "() => document.querySelector(`[data-testid='trajectory-plaza1']`)"
+                ".dataset.points > 100"
+            )
+            page.wait_for_timeout(500)
+            shot = artefact_dir(tmp_path) / "ui-plaza.png"
+            page.screenshot(path=str(shot))
+            context.close()
+    (ROOT / "docs" / "img").mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(shot, ROOT / "docs" / "img" / "ui-plaza.png")

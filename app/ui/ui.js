@@ -116,6 +116,19 @@
     return body;
   }
 
+  /** Every item of a cursor-paginated list (``next_cursor``), page by page. */
+  async function getAll(url, key) {
+    const items = [];
+    let cursor = null;
+    do {
+      const sep = url.includes("?") ? "&" : "?";
+      const body = await getJSON(cursor ? `${url}${sep}cursor=${encodeURIComponent(cursor)}` : url);
+      items.push(...(body[key] || []));
+      cursor = body.next_cursor;
+    } while (cursor);
+    return items;
+  }
+
   function showError(text) {
     const node = $("error");
     node.textContent = text || "";
@@ -230,9 +243,9 @@
   }
 
   async function refreshStations() {
-    const body = await getJSON("v1/stations");
+    const stations = await getAll("v1/stations", "stations");
     const seen = new Set();
-    for (const s of body.stations) {
+    for (const s of stations) {
       seen.add(s.station_id);
       const old = state.stations.get(s.station_id);
       const rec = old || { station_id: s.station_id };
@@ -746,8 +759,8 @@
   }
 
   async function pollVehicles(generation) {
-    const body = await getJSON("v1/vehicles");
-    const ids = body.vehicles.filter((v) => v.sessions > 0).map((v) => v.vehicle_id);
+    const vehicles = await getAll("v1/vehicles", "vehicles");
+    const ids = vehicles.filter((v) => v.sessions > 0).map((v) => v.vehicle_id);
     let next = 0;
     const worker = async () => {
       while (next < ids.length && generation === state.generation) {

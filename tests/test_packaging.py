@@ -54,6 +54,8 @@ def test_the_wheel_holds_only_the_namespace(wheel: Path) -> None:
     for folder in FOLDERS:
         assert f"singlelink/{folder}/py.typed" in names
     assert "singlelink/app/migrations/script.py.mako" in names
+    ui = {f"singlelink/app/ui/{p.name}" for p in (ROOT / "app" / "ui").iterdir() if p.is_file()}
+    assert {"singlelink/app/ui/index.html", "singlelink/app/ui/ui.js"} <= ui <= set(names)
     assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names)
     sources = {
         "singlelink/" + p.relative_to(ROOT).as_posix()

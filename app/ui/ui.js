@@ -204,7 +204,10 @@
     for (const s of state.stations.values()) add(s.x, s.y, coverageOf(s));
     for (const v of state.vehicles.values()) {
       if (v.pose && v.pose.pose) add(v.pose.pose[0], v.pose.pose[1], 2);
-      for (const p of v.trail.values()) add(p[0], p[1]);
+      if (v.trailBounds) {
+        add(v.trailBounds[0], v.trailBounds[1]);
+        add(v.trailBounds[2], v.trailBounds[3]);
+      }
     }
     if (!isFinite(xmin)) return;
     const w = svg.clientWidth || 800;
@@ -309,6 +312,7 @@
       trailQueued: false,
       dirty: true,
       trailDirty: false,
+      trailBounds: null, // [xmin, ymin, xmax, ymax] of the trail
     };
     v.marker = el("g", { class: "vehicle", "data-testid": `vehicle-${id}`, "data-vehicle": id }, layers.vehicles);
     el("circle", { class: "hit", r: 13 }, v.marker); // an easier target than the arrow
@@ -434,10 +438,16 @@
   function drawTrail(v) {
     const times = [...v.trail.keys()].sort((a, b) => a - b);
     const parts = [];
+    const b = [Infinity, Infinity, -Infinity, -Infinity];
     for (let i = 0; i < times.length; i++) {
       const q = v.trail.get(times[i]);
       parts.push(`${i ? "L" : "M"}${q[0].toFixed(2)} ${q[1].toFixed(2)}`);
+      b[0] = Math.min(b[0], q[0]);
+      b[1] = Math.min(b[1], q[1]);
+      b[2] = Math.max(b[2], q[0]);
+      b[3] = Math.max(b[3], q[1]);
     }
+    v.trailBounds = times.length ? b : null;
     v.path.setAttribute("d", parts.join(""));
     v.path.dataset.points = String(times.length);
   }
@@ -704,6 +714,10 @@
     if (state.lastEventId !== null) extra["Last-Event-ID"] = state.lastEventId;
     const res = await fetch("v1/events/poses", { headers: headers(extra), cache: "no-store", signal: controller.signal });
     if (res.status === 404) return "missing";
+    if (res.status >= 400 && res.status < 500 && res.status !== 401 && state.lastEventId !== null) {
+      state.lastEventId = null; // an id the server does not take: start afresh from a snapshot
+      return "ended";
+    }
     if (!res.ok || !res.body) {
       if (res.status === 401) showError("API key rejected");
       throw new HttpError(res.status, res.statusText);
@@ -727,11 +741,17 @@
     );
     parser.lastEventId = state.lastEventId;
     const reader = res.body.pipeThrough(new TextDecoderStream()).getReader();
+    let first = true;
     try {
       for (;;) {
         const { value, done } = await reader.read();
         if (done || generation !== state.generation) break;
         parser.push(value);
+        if (first && state.lastEventId === null) {
+          // subscribed: one snapshot now covers what was stored before the stream began
+          pollFleet().catch((err) => console.warn("snapshot", err));
+        }
+        first = false;
       }
     } finally {
       reader.cancel().catch(() => {});

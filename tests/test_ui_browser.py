@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 import time
 from collections.abc import Iterator
@@ -284,8 +285,8 @@ def test_screenshot_and_no_request_leaves_the_host(
 
 def test_docs_render_offline(page: Any, service: dict[str, Any]) -> None:
     docs = httpx.get(service["url"] + "/docs")
-    if docs.status_code != 200 or "//cdn." in docs.text or "https://" in docs.text:
-        pytest.skip("/docs is not served offline by this version")
+    if docs.status_code != 200 or re.search(r"""src=["'](https?:)?//[^"']*swagger""", docs.text):
+        pytest.skip("/docs is not served offline by this version (Swagger UI from a CDN)")
     page.goto(service["url"] + "/docs")
     page.locator("#operations-vehicles-get_vehicle_pose").wait_for()
     hosts = {urlsplit(u).hostname for u in page.requests if not u.startswith("data:")}

@@ -15,13 +15,24 @@ import ipaddress
 from typing import Annotated
 
 from fastapi import Depends, Request
-from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.security import (
+    APIKeyHeader,
+    APIKeyQuery,
+    HTTPAuthorizationCredentials,
+    HTTPBearer,
+)
 
 from singlelink.app.errors import ProblemError
 from singlelink.app.settings import DEFAULT_DEV_KEY, Settings
 
 _bearer = HTTPBearer(auto_error=False, description="Authorization: Bearer <API key>")
 _api_key = APIKeyHeader(name="X-API-Key", auto_error=False, description="The API key")
+_api_key_query = APIKeyQuery(
+    name="api_key",
+    auto_error=False,
+    description="The API key in the query string, accepted on the event streams only (a "
+    "browser's EventSource cannot send headers). It ends up in access logs: prefer a header.",
+)
 
 
 class Unauthorized(ProblemError):
@@ -78,5 +89,25 @@ async def tenant(
 ) -> str:
     """The tenant of the request's API key."""
     key = bearer.credentials if bearer is not None else api_key
+    client = request.client.host if request.client is not None else None
+    return tenant_of_key(request.app.state.settings, key, client)
+
+
+def is_stream_path(path: str) -> bool:
+    """The event streams, the only operations that take the key as ``?api_key=``."""
+    if path == "/v1/events/poses":
+        return True
+    parts = path.split("/")
+    return len(parts) == 5 and parts[1:3] == ["v1", "vehicles"] and parts[4] == "events"
+
+
+async def stream_tenant(
+    request: Request,
+    bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+    api_key: Annotated[str | None, Depends(_api_key)],
+    api_key_query: Annotated[str | None, Depends(_api_key_query)],
+) -> str:
+    """The tenant of an event stream's key: a header, else ``?api_key=``."""
+    key = bearer.credentials if bearer is not None else api_key or api_key_query
     client = request.client.host if request.client is not None else None
     return tenant_of_key(request.app.state.settings, key, client)

@@ -73,11 +73,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         workers=args.workers,
         log_level=args.log_level,
         access_log=args.log_level in ACCESS_LOG_LEVELS,
+        # open event streams never end by themselves: a stop waits this long, then closes them
+        timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
     )
     return 0
 
 
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug", "trace")
+GRACEFUL_SHUTDOWN_S = 5  # seconds a stopping server waits for open requests (event streams)
 ACCESS_LOG_LEVELS = ("info", "debug", "trace")  # uvicorn logs each request at info
 
 

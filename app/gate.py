@@ -8,8 +8,9 @@ the validation rules (400/422 with details) before being told 401.
 from __future__ import annotations
 
 from typing import Any
+from urllib.parse import parse_qs
 
-from singlelink.app.auth import Unauthorized, key_of_headers, tenant_of_key
+from singlelink.app.auth import Unauthorized, is_stream_path, key_of_headers, tenant_of_key
 from singlelink.app.errors import problem_response
 from singlelink.app.settings import Settings
 
@@ -40,6 +41,9 @@ class RequestGate:
             return
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
         key = key_of_headers(headers.get("authorization"), headers.get("x-api-key"))
+        if key is None and scope["method"] == "GET" and is_stream_path(scope["path"]):
+            query = parse_qs(scope.get("query_string", b"").decode("latin-1"))
+            key = (query.get("api_key") or [None])[0] or None
         client = scope.get("client")
         try:
             tenant_of_key(self.settings, key, client[0] if client else None)

@@ -11,6 +11,7 @@ from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
 from singlelink.app import __version__
+from singlelink.app.broadcast import PoseBroadcaster
 from singlelink.app.db import Database
 from singlelink.app.errors import install_handlers
 from singlelink.app.gate import RequestGate
@@ -19,6 +20,7 @@ from singlelink.app.openapi_doc import problem_only
 from singlelink.app.routes import (
     batches,
     estimates,
+    events,
     health,
     poses,
     sessions,
@@ -35,6 +37,7 @@ TAGS = [
     {"name": "sessions", "description": "Sessions: one navigation frame N each."},
     {"name": "batches", "description": "Keyframe and range uploads (idempotent by batch_id)."},
     {"name": "estimates", "description": "Anchors, the N->W transform and trajectories."},
+    {"name": "events", "description": "Server-Sent Events: a pose per stored estimate."},
     {"name": "health", "description": "Liveness."},
 ]
 
@@ -61,11 +64,17 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True) 
         worker = Worker(db, settings)
         app.state.db = db
         app.state.worker = worker
+        broadcaster = PoseBroadcaster(
+            db, events.pose_json, settings.events_poll_s, settings.events_queue
+        )
+        app.state.events = broadcaster
+        broadcaster.start()
         if start_workers and settings.worker_threads > 0:
             worker.start(settings.worker_threads)
         try:
             yield
         finally:
+            await broadcaster.stop()
             worker.stop()
             db.dispose()
 
@@ -92,7 +101,7 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True) 
             expose_headers=CORS_EXPOSED_HEADERS,
             max_age=600,
         )
-    for module in (stations, vehicles, poses, sessions, batches, estimates, health):
+    for module in (stations, vehicles, poses, events, sessions, batches, estimates, health):
         app.include_router(module.router)
     app.include_router(ui_routes.router)  # /ui: the operator map, not in the schema
     fastapi_openapi = app.openapi

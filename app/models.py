@@ -8,6 +8,7 @@ Times are seconds on the client's clock; positions are metres (stations in W, ke
 from __future__ import annotations
 
 from sqlalchemy import (
+    BigInteger,
     Float,
     ForeignKey,
     Index,
@@ -142,6 +143,17 @@ class Estimate(Base):
     solve_ms: Mapped[float] = mapped_column(Float)
     status: Mapped[str] = mapped_column(String(16))
     summary_json: Mapped[str] = mapped_column(Text)
+    # the event number of this estimate (EventCounter): increases with every stored estimate
+    event_seq: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
+    __table_args__ = (Index("ix_estimates_event_seq", "event_seq"),)
+
+
+class EventCounter(Base):
+    """The last event number handed out (one row, ``estimates``); see migration 0005."""
+
+    __tablename__ = "event_counter"
+    name: Mapped[str] = mapped_column(String(32), primary_key=True)
+    value: Mapped[int] = mapped_column(BigInteger)
 
 
 class TrajectoryRow(Base):

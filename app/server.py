@@ -29,7 +29,12 @@ class BackgroundServer:
         self.port = port or free_port(host)
         self.app = create_app(settings)
         config = uvicorn.Config(
-            self.app, host=host, port=self.port, log_level="warning", access_log=False
+            self.app,
+            host=host,
+            port=self.port,
+            log_level="warning",
+            access_log=False,
+            timeout_graceful_shutdown=5,  # open event streams are closed after 5 s
         )
         self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, name="singlelink-uvicorn")

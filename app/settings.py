@@ -85,6 +85,23 @@ class Settings(BaseSettings):
         default=1.0, description="Range sigma when neither range nor station gives one, metres."
     )
 
+    events_poll_s: float = Field(
+        default=0.25,
+        gt=0,
+        le=60,
+        description="How often each API process looks for new estimates for its event streams, s.",
+    )
+    events_keepalive_s: float = Field(
+        default=15.0,
+        gt=0,
+        description="An event stream without events sends a ': keep-alive' comment this often, s.",
+    )
+    events_queue: int = Field(
+        default=1000,
+        ge=1,
+        description="Events waiting for one event-stream client at most; a client that falls "
+        "this far behind is disconnected (it resumes with Last-Event-ID).",
+    )
     cors_origins: Annotated[list[str], NoDecode] = Field(
         default=[],
         description="Origins allowed to call the API from a browser (CORS), comma-separated "

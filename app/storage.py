@@ -915,3 +915,81 @@ def claim_session(db: OrmSession, session_id: str, owner: str, now: float, lease
 
 def release_session(db: OrmSession, session_id: str, owner: str) -> None:
     db.connection().execute(_RELEASE, {"sid": session_id, "owner": owner})
+
+
+# ---------------------------------------------------------------- pose events
+
+_COUNTER = cast(Table, m.EventCounter.__table__)
+_TAKE_EVENTS = (
+    update(_COUNTER)
+    .where(_COUNTER.c.name == "estimates")
+    .values(value=_COUNTER.c.value + bindparam("n"))
+    .returning(_COUNTER.c.value)
+)
+_STAMP = (
+    update(_ESTIMATES)
+    .where(_ESTIMATES.c.session_id == bindparam("sid"))
+    .values(event_seq=bindparam("event"))
+)
+
+
+def stamp_events(db: OrmSession, session_ids: Sequence[str]) -> None:
+    """Number the estimates just stored for ``session_ids`` with the next event numbers, in
+    order. Call it last in the transaction: the counter row's lock is then held only until the
+    commit, and no other lock is taken after it (no deadlock with concurrent stores)."""
+    if not session_ids:
+        return
+    conn = db.connection()
+    last = int(conn.execute(_TAKE_EVENTS, {"n": len(session_ids)}).scalar_one())
+    first = last - len(session_ids) + 1
+    conn.execute(_STAMP, [{"sid": sid, "event": first + i} for i, sid in enumerate(session_ids)])
+
+
+@dataclass(frozen=True)
+class PoseEventRow:
+    """A stored estimate as a pose event: its number, whose it is, and the pose's fields."""
+
+    event_seq: int
+    tenant: str
+    vehicle_id: str
+    pose: PoseRow
+
+
+_EVENTS = select(
+    _ESTIMATES.c.event_seq,
+    _SESSIONS.c.tenant,
+    _SESSIONS.c.vehicle_id,
+    _SESSIONS.c.client_id,
+    _SESSIONS.c.log_seq,
+    _ESTIMATES.c.log_seq,
+    _ESTIMATES.c.computed_at,
+    _ESTIMATES.c.summary_json,
+).select_from(_ESTIMATES.join(_SESSIONS, _SESSIONS.c.session_id == _ESTIMATES.c.session_id))
+_LAST_EVENT = select(func.max(_ESTIMATES.c.event_seq))
+
+
+def last_event(db: OrmSession) -> int:
+    """The highest event number stored (0: none); one index lookup."""
+    return int(db.connection().execute(_LAST_EVENT).scalar() or 0)
+
+
+def pose_events(
+    db: OrmSession,
+    after: int,
+    limit: int,
+    tenant: str | None = None,
+    vehicle_id: str | None = None,
+) -> list[PoseEventRow]:
+    """Stored estimates numbered above ``after``, in number order, at most ``limit``: all
+    tenants' (the poller: an index range scan on ``ix_estimates_event_seq``, whose length is
+    the number of new estimates) or one tenant's, or one vehicle's (a resuming client). An
+    estimate replaced since is found once, under its new number."""
+    q = _EVENTS.where(_ESTIMATES.c.event_seq > after)
+    if tenant is not None:
+        q = q.where(_SESSIONS.c.tenant == tenant)
+    if vehicle_id is not None:
+        q = q.where(_SESSIONS.c.vehicle_id == vehicle_id)
+    q = q.order_by(_ESTIMATES.c.event_seq).limit(limit)
+    return [
+        PoseEventRow(int(r[0]), r[1], r[2], PoseRow(*r[3:])) for r in db.connection().execute(q)
+    ]

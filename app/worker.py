@@ -196,6 +196,7 @@ class Worker:
         # for the statements
         texts = [_texts(out) for _, out, _ in done]
         with self.db.write(durable=False) as s:
+            stamped = []
             for (session_id, out, log_seq), (summary, rows, ckpt) in zip(done, texts, strict=True):
                 stored = storage.store_estimate(
                     s, session_id, log_seq, out.status, summary, out.solve_ms
@@ -204,9 +205,11 @@ class Worker:
                     storage.store_rows(s, session_id, log_seq, rows, out.reset)
                     if ckpt is not None:
                         storage.store_checkpoint(s, session_id, *ckpt)
+                    stamped.append(session_id)
                 storage.release_session(s, session_id, owner)
             for session_id in unsolved or []:
                 storage.release_session(s, session_id, owner)
+            storage.stamp_events(s, stamped)  # last: the event counter's lock until the commit
         with self._cache_lock:
             for session_id in [d[0] for d in done] + list(unsolved or []):
                 self._held.pop(session_id, None)

@@ -85,6 +85,20 @@ class Settings(BaseSettings):
         default=1.0, description="Range sigma when neither range nor station gives one, metres."
     )
 
+    retention_days: float | None = Field(
+        default=None,
+        gt=0,
+        description="Delete sessions whose last batch (or, without one, creation) is older than "
+        "this many days, with all their data; unset: keep everything. Applied by the workers.",
+    )
+    retention_every_s: float = Field(
+        default=300.0, gt=0, description="How often a worker applies retention_days, s."
+    )
+    retention_chunk_rows: int = Field(
+        default=5000,
+        ge=1,
+        description="Rows deleted per transaction when retention deletes a session.",
+    )
     events_poll_s: float = Field(
         default=0.25,
         gt=0,

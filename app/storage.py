@@ -349,9 +349,10 @@ def validate_batch(
     rows: Sequence[dict[str, Any]],
     field: str,
 ) -> str:
-    """The checks that need no write lock (sessions and stations are never deleted, a
-    session's time range never changes): 404 unknown session, 422 time or station. Returns
-    the session's internal key (for :func:`append_batch`)."""
+    """The checks that need no write lock (a session's time range never changes; a session
+    deleted meanwhile is a 404 in :func:`append_batch`, a range to a station deleted meanwhile
+    is stored like one that came just before the delete): 404 unknown session, 422 time or
+    station. Returns the session's internal key (for :func:`append_batch`)."""
     session = get_session(db, tenant, session_id)
     if kind in ("features", "images") and session.rig_json is None:
         raise invalid(f"{kind} keyframes need a session created with a stereo rig", ["body", field])
@@ -402,7 +403,9 @@ def append_batch(
     or repeated inside the batch, are counted as duplicates and not stored.
     """
     conn = db.connection()
-    head = conn.execute(_HEAD, {"sid": session_id}).one()
+    head = conn.execute(_HEAD, {"sid": session_id}).first()
+    if head is None:  # deleted since the batch was validated
+        raise not_found("session")
     found = conn.execute(_FIND_BATCH, {"sid": session_id, "bid": batch_id}).first()
     if found is not None:
         record = BatchRecord(*found)
@@ -993,3 +996,93 @@ def pose_events(
     return [
         PoseEventRow(int(r[0]), r[1], r[2], PoseRow(*r[3:])) for r in db.connection().execute(q)
     ]
+
+
+# ---------------------------------------------------------------- deletes and retention
+
+_LOG_TABLES = tuple(
+    cast(Table, model.__table__) for model in (m.Keyframe, m.Frame, m.Range, m.TrajectoryRow)
+)
+# every table holding a session's rows, children first (foreign keys)
+_SESSION_TABLES = (*_LOG_TABLES, _BATCHES, _ESTIMATES, _CKPT)
+
+
+def delete_station(db: OrmSession, tenant: str, station_id: str) -> None:
+    """Forget a station (404 unknown): later ranges to it are refused like those to any
+    unknown station; stored estimates keep what they computed with it."""
+    station = get_station(db, tenant, station_id)
+    db.delete(station)
+
+
+def _delete_session_rows(db: OrmSession, session_id: str) -> None:
+    conn = db.connection()
+    for table in _SESSION_TABLES:
+        conn.execute(table.delete().where(table.c.session_id == session_id))
+    conn.execute(_SESSIONS.delete().where(_SESSIONS.c.session_id == session_id))
+
+
+def delete_session(db: OrmSession, tenant: str, session_id: str) -> str:
+    """Delete a session (404 unknown) with its log, batches, estimate, trajectory rows and
+    checkpoint, in this transaction. Returns its internal key."""
+    session = get_session(db, tenant, session_id, lock=True)
+    key = session.session_id
+    db.expunge(session)
+    _delete_session_rows(db, key)
+    return key
+
+
+def delete_vehicle(db: OrmSession, tenant: str, vehicle_id: str) -> list[str]:
+    """Delete a vehicle (404 unknown) and all its sessions. Returns their internal keys."""
+    vehicle = get_vehicle(db, tenant, vehicle_id)
+    keys = [s.session_id for s in list_sessions(db, tenant, vehicle_id)]
+    db.expunge_all()
+    for key in keys:
+        _delete_session_rows(db, key)
+    db.connection().execute(
+        _VEHICLES.delete().where(
+            _VEHICLES.c.tenant == vehicle.tenant, _VEHICLES.c.vehicle_id == vehicle_id
+        )
+    )
+    return keys
+
+
+_EXPIRED = (
+    select(_SESSIONS.c.session_id)
+    .where(
+        func.coalesce(_SESSIONS.c.last_batch_at, _SESSIONS.c.created_at) < bindparam("before"),
+        or_(_SESSIONS.c.lease_until.is_(None), _SESSIONS.c.lease_until < bindparam("now")),
+    )
+    .limit(bindparam("limit"))
+)
+
+
+def expired_sessions(db: OrmSession, before: float, now: float, limit: int) -> list[str]:
+    """Up to ``limit`` sessions (any tenant) whose last batch (or, without one, creation) is
+    older than ``before`` and that no worker holds."""
+    params = {"before": before, "now": now, "limit": limit}
+    return [sid for (sid,) in db.connection().execute(_EXPIRED, params)]
+
+
+def purge_chunk(db: OrmSession, session_id: str, rows: int) -> int:
+    """Delete at most about ``rows`` of a session's log or trajectory rows (the oldest by time,
+    one table at a time; rows sharing the cut's time go too), then, once none is left, its
+    batches, estimate, checkpoint and the session itself. Returns the rows deleted (0: the
+    session is gone). Each call is one short transaction of the caller's."""
+    conn = db.connection()
+    for table in _LOG_TABLES:
+        cut = conn.execute(
+            select(table.c.t)
+            .where(table.c.session_id == session_id)
+            .order_by(table.c.t)
+            .offset(rows - 1)
+            .limit(1)
+        ).scalar()
+        where = table.c.session_id == session_id
+        if cut is not None:
+            where = where & (table.c.t <= cut)
+        done = conn.execute(table.delete().where(where)).rowcount
+        if done:
+            return int(done)
+    gone = conn.execute(_BATCHES.delete().where(_BATCHES.c.session_id == session_id)).rowcount
+    _delete_session_rows(db, session_id)
+    return int(gone or 0)

@@ -91,6 +91,12 @@ class Worker:
         beater = threading.Thread(target=self._beat_loop, name="singlelink-heartbeat", daemon=True)
         beater.start()
         self._threads.append(beater)
+        if self.settings.retention_days is not None:
+            keeper = threading.Thread(
+                target=self._retention_loop, name="singlelink-retention", daemon=True
+            )
+            keeper.start()
+            self._threads.append(keeper)
 
     def stop(self, timeout: float = 30.0) -> None:
         self._stop.set()
@@ -117,6 +123,47 @@ class Worker:
                 self.beat()
             except Exception:  # keep beating: a missed beat only shortens the leases' margin
                 log.exception("worker heartbeat failed")
+
+    def _retention_loop(self) -> None:
+        while not self._stop.wait(self.settings.retention_every_s):
+            try:
+                self.apply_retention()
+            except Exception:  # try again at the next round
+                log.exception("retention pass failed")
+
+    def apply_retention(self, now: float | None = None, max_sessions: int = 100) -> int:
+        """Delete up to ``max_sessions`` sessions whose last batch is older than
+        ``retention_days`` (none when unset), each in chunks of ``retention_chunk_rows`` rows
+        (one short transaction each, so uploads never wait long for the write lock), under the
+        session's lease (no solver works on it meanwhile). Returns the sessions deleted."""
+        days = self.settings.retention_days
+        if days is None:
+            return 0
+        now = time.time() if now is None else now
+        owner = f"{self._prefix}:retention"
+        with self.db.read() as s:
+            expired = storage.expired_sessions(s, now - days * 86400.0, time.time(), max_sessions)
+        deleted = 0
+        for session_id in expired:
+            if self._stop.is_set():
+                break
+            with self.db.write(durable=False) as s:
+                if not storage.claim_session(s, session_id, owner, time.time(), 3600.0):
+                    continue
+            while True:
+                with self.db.write(durable=False) as s:
+                    if storage.purge_chunk(s, session_id, self.settings.retention_chunk_rows) == 0:
+                        break
+            self.forget(session_id)
+            deleted += 1
+        if deleted:
+            log.info("retention: deleted %d sessions older than %g days", deleted, days)
+        return deleted
+
+    def forget(self, session_id: str) -> None:
+        """Drop a deleted session's estimator state."""
+        with self._cache_lock:
+            self._cache.pop(session_id, None)
 
     def notify(self) -> None:
         """New data arrived: wake a waiting worker."""

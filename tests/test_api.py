@@ -107,7 +107,8 @@ def test_station_malformed_is_422(client, text: str) -> None:
 def test_station_bad_id_and_unknown(client) -> None:
     _problem(client.put("/v1/stations/bad%20id", json={"x": 0, "y": 0}), 422)
     _problem(client.get("/v1/stations/nope"), 404)
-    _problem(client.delete("/v1/stations/A"), 405)
+    _problem(client.delete("/v1/stations/A"), 404)  # DELETE exists: A does not
+    _problem(client.patch("/v1/stations/A", json={}), 405)
     _problem(client.get("/v1/no-such-route"), 404)
 
 

@@ -73,3 +73,18 @@ def rebuild_session(
     worker.notify()
     response.headers["Location"] = f"/v1/sessions/{out.session_id}"
     return out
+
+
+@router.delete(
+    "/{session_id}",
+    operation_id="delete_session",
+    summary="Delete a session: its log, batches, estimate, trajectory and checkpoint",
+    status_code=204,
+    response_class=Response,
+    responses=problems(404) | {204: {"description": "Deleted."}},
+)
+def delete_session(session_id: SessionId, db: DB, tenant: Tenant, worker: Workers) -> Response:
+    with db.write() as s:
+        key = storage.delete_session(s, tenant, session_id)
+    worker.forget(key)
+    return Response(status_code=204)

@@ -77,3 +77,17 @@ def list_stations(
         stations=[station_out(x) for x in page],
         next_cursor=link_next(request, response, next_cursor),
     )
+
+
+@router.delete(
+    "/{station_id}",
+    operation_id="delete_station",
+    summary="Forget a station: later ranges to it are refused; stored estimates stay as they are",
+    status_code=204,
+    response_class=Response,
+    responses=problems(404) | {204: {"description": "Deleted."}},
+)
+def delete_station(station_id: StationId, db: DB, tenant: Tenant) -> Response:
+    with db.write() as s:
+        storage.delete_station(s, tenant, station_id)
+    return Response(status_code=204)

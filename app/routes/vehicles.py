@@ -18,6 +18,7 @@ from singlelink.app.routes.deps import (
     Limit,
     Tenant,
     VehicleId,
+    Workers,
     conditional,
     link_next,
     not_modified,
@@ -75,6 +76,22 @@ def get_vehicle(vehicle_id: VehicleId, db: DB, tenant: Tenant) -> VehicleOut:
         v = storage.get_vehicle(s, tenant, vehicle_id)
         n = storage.session_count(s, tenant, vehicle_id)
     return VehicleOut(vehicle_id=v.vehicle_id, created_at=v.created_at, sessions=n)
+
+
+@router.delete(
+    "/{vehicle_id}",
+    operation_id="delete_vehicle",
+    summary="Delete a vehicle and all its sessions (their logs, estimates and trajectories)",
+    status_code=204,
+    response_class=Response,
+    responses=problems(404) | {204: {"description": "Deleted."}},
+)
+def delete_vehicle(vehicle_id: VehicleId, db: DB, tenant: Tenant, worker: Workers) -> Response:
+    with db.write() as s:
+        keys = storage.delete_vehicle(s, tenant, vehicle_id)
+    for key in keys:
+        worker.forget(key)
+    return Response(status_code=204)
 
 
 @router.post(

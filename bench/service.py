@@ -13,8 +13,8 @@ Measures sustained ingest (measurements/s), POST and GET latency (p50/p99), the 
 
 ``--read``: the backend reads every vehicle's pose once a second with one
 ``GET /v1/vehicles/{id}/pose`` each (``individual``), with one ``GET /v1/poses`` (``fleet``), or
-follows the ``GET /v1/events/poses`` stream (``sse``); the lag is then from acknowledgement to
-the pose the backend sees.
+follows the ``GET /v1/events/poses`` stream (``sse``). "Seen by the reader" is the lag from a
+batch's acknowledgement to the moment the reader holds a pose that reflects it.
 
 Every vehicle drives ``factors.simulation.two_station_drive`` (0.2 m keyframes at 2 m/s = 10 Hz,
 two stations, single link), one session per drive, drives back to back; vehicle starts are
@@ -119,6 +119,7 @@ class Stats:
     post_ms: list[float] = field(default_factory=list)
     get_ms: list[float] = field(default_factory=list)
     lag_s: list[float] = field(default_factory=list)
+    seen_s: list[float] = field(default_factory=list)  # ack -> the reader holding the pose
     measurements: int = 0
     post_errors: int = 0
     get_errors: int = 0
@@ -250,12 +251,15 @@ async def seed(base_url: str, states: list[VehicleState], seed_s: float) -> floa
 
 
 def _credit(state: VehicleState, pose: dict, credited: dict[str, int], stats: Stats) -> None:
-    """Lag samples of the vehicle's measured batches that this pose is the first to reflect."""
+    """Lag samples of the vehicle's measured batches that this pose is the first to reflect:
+    to the estimate's ``computed_at`` (server) and to now, when the reader holds the pose."""
     sid = pose["session_id"]
     done = credited.get(sid, 0)
+    now = time.time()
     for seq, t_ack, measured in state.acked.get(sid, []):
         if measured and done < seq <= pose["log_seq"] and pose["computed_at"]:
             stats.lag_s.append(max(0.0, pose["computed_at"] - t_ack))
+            stats.seen_s.append(max(0.0, now - t_ack))
     credited[sid] = max(done, pose["log_seq"])
 
 
@@ -515,6 +519,8 @@ def bench(
         "lag_p50": pct(stats.lag_s, 50),
         "lag_p99": pct(stats.lag_s, 99),
         "lag_max": max(stats.lag_s) if stats.lag_s else float("nan"),
+        "seen_p50": pct(stats.seen_s, 50),
+        "seen_p99": pct(stats.seen_s, 99),
         "behind_p99": pct(stats.behind_s, 99),
         "posts": len(stats.post_ms),
         "gets": len(stats.get_ms),
@@ -611,9 +617,10 @@ HEADER = (
     "| vehicles | drive | pose reads | HTTP processes | estimation worker x threads "
     "| SQLite sync | ingest (meas./s) "
     "| POST p50 / p99 (ms) | GET p50 / p99 (ms) | estimate lag p50 / p99 / max (s) "
+    "| seen by the reader p50 / p99 (s) "
     "| sender behind p99 (s) | errors | CPU cores: server, worker, load generator "
     "| machine load before |\n"
-    "|---:|---|---|---:|---|---|---:|---|---|---|---:|---:|---|---:|\n"
+    "|---:|---|---|---:|---|---|---:|---|---|---|---|---:|---:|---|---:|\n"
 )
 
 
@@ -632,6 +639,7 @@ def _row(r: dict) -> str:
         f"| {r['ingest_per_s']:.0f} "
         f"| {r['post_p50']:.1f} / {r['post_p99']:.1f} | {get} "
         f"| {r['lag_p50']:.2f} / {r['lag_p99']:.2f} / {r['lag_max']:.2f} "
+        f"| {r.get('seen_p50', float('nan')):.2f} / {r.get('seen_p99', float('nan')):.2f} "
         f"| {r['behind_p99']:.2f} | {r['errors']} | {cpu} | {r['load_before']:.1f} |\n"
     )
 

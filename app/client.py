@@ -199,6 +199,31 @@ class Client:
         """The vehicle's current world pose (its newest session)."""
         return self._get(PoseOut, f"/v1/vehicles/{vehicle_id}/pose")
 
+    def poses(self, vehicle_ids: Sequence[str] | None = None) -> list[PoseOut]:
+        """Every vehicle's current pose (``GET /v1/poses``, every page), or those of
+        ``vehicle_ids``."""
+        items = self._pages("/v1/poses", "poses", vehicle_id=list(vehicle_ids or []) or None)
+        return [PoseOut.model_validate(p) for p in items]
+
+    def pose_events(
+        self,
+        vehicle_id: str | None = None,
+        since: int | None = None,
+        timeout_s: float | None = None,
+    ) -> Iterator[tuple[int, PoseOut]]:
+        """``(event id, pose)`` of each estimate stored from now on (after event ``since``),
+        fleet-wide or for ``vehicle_id``, from the Server-Sent Events stream; the stream ends
+        after ``timeout_s`` seconds (the server's limit) or when the caller stops iterating."""
+        path = f"/v1/vehicles/{vehicle_id}/events" if vehicle_id else "/v1/events/poses"
+        params = {
+            k: v for k, v in {"since": since, "timeout_s": timeout_s}.items() if v is not None
+        }
+        with self.http.stream("GET", path, params=params, timeout=None) as response:
+            if response.status_code >= 400:
+                response.read()
+                raise ApiError(response.status_code, response.json())
+            yield from _sse_poses(response.iter_lines())
+
     def wait_estimated(
         self, session_id: str, log_seq: int, timeout_s: float = 60.0, poll_s: float = 0.05
     ) -> SessionOut:
@@ -215,3 +240,20 @@ class Client:
                     f"not {log_seq}, after {timeout_s:g} s"
                 )
             time.sleep(poll_s)
+
+
+def _sse_poses(lines: Iterator[str]) -> Iterator[tuple[int, PoseOut]]:
+    """Parse ``event: pose`` frames (``id:``, one or more ``data:`` lines, a blank line)."""
+    event_id, kind = 0, "message"
+    data: list[str] = []
+    for line in lines:
+        if not line:
+            if kind == "pose" and data:
+                yield event_id, PoseOut.model_validate_json("\n".join(data))
+            data, kind = [], "message"
+        elif line.startswith("id:"):
+            event_id = int(line[3:].strip())
+        elif line.startswith("event:"):
+            kind = line[6:].strip()
+        elif line.startswith("data:"):
+            data.append(line[5:].lstrip())

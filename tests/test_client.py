@@ -68,3 +68,24 @@ def test_wait_estimated_times_out_with_a_clear_message(api: Client) -> None:
     seq = api.post_keyframes(session_id, "kf", rows).log_seq
     with pytest.raises(TimeoutError, match="not 1"):
         api.wait_estimated(session_id, seq, timeout_s=0.1)  # workers are off in this app
+
+
+def test_fleet_poses_and_the_event_stream(api: Client) -> None:
+    drive = simulation.two_station_drive(6)
+    api.put_stations(drive.stations_w)
+    ids = []
+    for vehicle in ("car-a", "car-b"):
+        ids.append(replay.upload(api, vehicle, drive.times, drive.vo_n, drive.range_rows))
+    assert api.http.app.state.worker.drain() == 2  # type: ignore[attr-defined]
+    fleet = {p.vehicle_id: p for p in api.poses()}
+    assert set(fleet) == {"car-a", "car-b"}
+    assert fleet["car-a"] == api.vehicle_pose("car-a").model_copy(
+        update={"age_s": fleet["car-a"].age_s}
+    )
+    assert [p.vehicle_id for p in api.poses(["car-b"])] == ["car-b"]
+    events = list(api.pose_events(since=0, timeout_s=0))  # the catch-up only
+    assert sorted(p.vehicle_id for _, p in events) == ["car-a", "car-b"]
+    assert {(p.session_id, p.log_seq) for _, p in events} == set(ids)
+    only_b = list(api.pose_events("car-b", since=0, timeout_s=0))
+    assert [p.vehicle_id for _, p in only_b] == ["car-b"]
+    assert only_b[0][0] in {i for i, _ in events}

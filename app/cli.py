@@ -144,8 +144,18 @@ def _cmd_worker(args: argparse.Namespace) -> int:
         return _run_worker_processes(args.processes, args.threads)
     from singlelink.app.worker import Worker
 
+    metrics = None
+    if args.metrics_port is not None:
+        from prometheus_client import start_http_server
+
+        from singlelink.app.metrics import Metrics
+
+        metrics = Metrics()
     settings, db = _database()
-    worker = Worker(db, settings, shard=args.shard)
+    worker = Worker(db, settings, shard=args.shard, metrics=metrics)
+    if metrics is not None:
+        metrics.watch(db)
+        start_http_server(args.metrics_port, addr="127.0.0.1", registry=metrics.registry)
     worker.start(args.threads)
     shard = f", shard {args.shard[0]}/{args.shard[1]}" if args.shard else ""
     print(f"worker running with {args.threads} thread(s){shard}; Ctrl-C stops", flush=True)
@@ -456,6 +466,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--processes", type=int, default=1, help="worker processes, one shard of sessions each"
     )
     p.add_argument("--shard", type=_shard, default=None, help="i/n: only shard i of n")
+    p.add_argument(
+        "--metrics-port",
+        type=int,
+        default=None,
+        help="serve this process's Prometheus metrics on 127.0.0.1:PORT/metrics (one process)",
+    )
     p.set_defaults(func=_cmd_worker)
 
     p = sub.add_parser(

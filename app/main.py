@@ -16,12 +16,14 @@ from singlelink.app.db import Database
 from singlelink.app.errors import install_handlers
 from singlelink.app.gate import RequestGate
 from singlelink.app.limits import BodySizeLimit
+from singlelink.app.metrics import Metrics, RequestMetrics
 from singlelink.app.openapi_doc import problem_only
 from singlelink.app.routes import (
     batches,
     estimates,
     events,
     health,
+    metrics,
     poses,
     sessions,
     stations,
@@ -61,7 +63,8 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True) 
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.http_threads
         db = Database(resolve_database_url(settings), settings.sqlite_synchronous)
         db.migrate()
-        worker = Worker(db, settings)
+        app.state.metrics.watch(db)
+        worker = Worker(db, settings, metrics=app.state.metrics)
         app.state.db = db
         app.state.worker = worker
         broadcaster = PoseBroadcaster(
@@ -89,6 +92,7 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True) 
         lifespan=lifespan,
     )
     app.state.settings = settings
+    app.state.metrics = Metrics()
     install_handlers(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(RequestGate, settings=settings)  # 401/415 before the body
@@ -101,7 +105,18 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True) 
             expose_headers=CORS_EXPOSED_HEADERS,
             max_age=600,
         )
-    for module in (stations, vehicles, poses, events, sessions, batches, estimates, health):
+    app.add_middleware(RequestMetrics, metrics=app.state.metrics)  # every request, 401s too
+    for module in (
+        stations,
+        vehicles,
+        poses,
+        events,
+        sessions,
+        batches,
+        estimates,
+        health,
+        metrics,
+    ):
         app.include_router(module.router)
     app.include_router(ui_routes.router)  # /ui: the operator map, not in the schema
     fastapi_openapi = app.openapi

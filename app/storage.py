@@ -1086,3 +1086,16 @@ def purge_chunk(db: OrmSession, session_id: str, rows: int) -> int:
     gone = conn.execute(_BATCHES.delete().where(_BATCHES.c.session_id == session_id)).rowcount
     _delete_session_rows(db, session_id)
     return int(gone or 0)
+
+
+_RECEIVED = select(_BATCHES.c.received_at).where(
+    _BATCHES.c.session_id == bindparam("sid"),
+    _BATCHES.c.seq > bindparam("after"),
+    _BATCHES.c.seq <= bindparam("upto"),
+)
+
+
+def batches_received(db: OrmSession, session_id: str, after: int, upto: int) -> list[float]:
+    """When the batches ``after < seq <= upto`` of a session were stored (the estimate lag)."""
+    params = {"sid": session_id, "after": after, "upto": upto}
+    return [float(t) for (t,) in db.connection().execute(_RECEIVED, params)]

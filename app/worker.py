@@ -38,6 +38,7 @@ from singlelink.app.estimation import (
     fold_entries,
     stations_of,
 )
+from singlelink.app.metrics import Metrics
 from singlelink.app.settings import Settings
 
 log = logging.getLogger("singlelink.worker")
@@ -57,12 +58,18 @@ class Worker:
     """A pool of estimation threads over one database."""
 
     def __init__(
-        self, db: Database, settings: Settings, shard: tuple[int, int] | None = None
+        self,
+        db: Database,
+        settings: Settings,
+        shard: tuple[int, int] | None = None,
+        metrics: Metrics | None = None,
     ) -> None:
         if shard is not None and not 0 <= shard[0] < shard[1]:
             raise ValueError(f"shard must be (i, n) with 0 <= i < n, got {shard}")
         self.db = db
         self.settings = settings
+        self.metrics = metrics
+        self._estimated_before: dict[str, int] = {}  # session -> estimated_seq when read
         self.shard = shard if shard is not None and shard[1] > 1 else None
         self._wake = threading.Condition()
         self._pending = False
@@ -201,6 +208,14 @@ class Worker:
             )
         if not candidates:
             return 0
+        busy_from = time.perf_counter()
+        try:
+            return self._pass(owner, now, candidates)
+        finally:
+            if self.metrics is not None:
+                self.metrics.busy.inc(time.perf_counter() - busy_from)
+
+    def _pass(self, owner: str, now: float, candidates: list[str]) -> int:
         with self.db.write(durable=False) as s:
             claimed = [
                 sid
@@ -260,7 +275,22 @@ class Worker:
         with self._cache_lock:
             for session_id in [d[0] for d in done] + list(unsolved or []):
                 self._held.pop(session_id, None)
+            before = {sid: self._estimated_before.pop(sid, 0) for sid in stamped}
         self.solves += len(done)
+        if self.metrics is not None and stamped:
+            self._observe_lag(stamped, before, {sid: seq for sid, _, seq in done})
+
+    def _observe_lag(
+        self, stamped: list[str], before: dict[str, int], upto: dict[str, int]
+    ) -> None:
+        """Observe, for each batch that a just stored estimate is the first to include, the
+        seconds from the batch being stored to now."""
+        assert self.metrics is not None
+        now = time.time()
+        with self.db.read() as s:
+            for sid in stamped:
+                for received_at in storage.batches_received(s, sid, before[sid], upto[sid]):
+                    self.metrics.lag.observe(max(0.0, now - received_at))
 
     def drain(self, max_passes: int = 100) -> int:
         """Solve in the calling thread until no session is dirty (tests, CLI). Returns solves."""
@@ -296,6 +326,8 @@ class Worker:
             else:
                 checkpoint = None
             session_log = storage.load_log(s, session_id, after_seq=after, with_stations=False)
+        with self._cache_lock:
+            self._estimated_before[session_id] = head.estimated_seq
         started = time.perf_counter()
         if checkpoint is not None:
             estimator = self._resume(session_log, checkpoint, stations, sigmas)

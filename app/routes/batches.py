@@ -78,6 +78,9 @@ def _store(
     result = db.write_grouped(job)  # returns once committed: only then acknowledged
     if not result.replayed:
         worker.notify()
+        if worker.metrics is not None:
+            worker.metrics.batches.labels(kind).inc()
+            worker.metrics.rows.labels(kind).inc(result.batch.n_new)
     response.headers["Location"] = f"/v1/sessions/{session_id}/batches/{batch_id}"
     return _ack(session_id, result)
 

@@ -9,6 +9,7 @@ from typing import Any
 import anyio.to_thread
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
+from fastapi_offline import FastAPIOffline
 
 from singlelink.app import __version__
 from singlelink.app.broadcast import PoseBroadcaster
@@ -23,6 +24,7 @@ from singlelink.app.routes import (
     estimates,
     events,
     health,
+    index,
     metrics,
     poses,
     sessions,
@@ -43,6 +45,7 @@ TAGS = [
     {"name": "health", "description": "Liveness."},
 ]
 
+DOCS_ASSETS = "/docs-assets"
 CORS_REQUEST_HEADERS = [
     "Authorization",
     "X-API-Key",
@@ -81,7 +84,11 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True) 
             worker.stop()
             db.dispose()
 
-    app = FastAPI(
+    # /docs and /redoc with Swagger UI's and ReDoc's files from the fastapi-offline package,
+    # served by the app itself (no CDN); no online validator badge
+    app = FastAPIOffline(
+        static_url=DOCS_ASSETS,
+        swagger_ui_parameters={"validatorUrl": None},
         title="singlelink",
         version=__version__,
         summary="World poses of ground vehicles from stereo VO and one ranging link at a time.",
@@ -116,6 +123,7 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True) 
         estimates,
         health,
         metrics,
+        index,
     ):
         app.include_router(module.router)
     app.include_router(ui_routes.router)  # /ui: the operator map, not in the schema

@@ -275,7 +275,7 @@ class Worker:
         with self._cache_lock:
             for session_id in [d[0] for d in done] + list(unsolved or []):
                 self._held.pop(session_id, None)
-            before = {sid: self._estimated_before.pop(sid, 0) for sid in stamped}
+            before = {d[0]: self._estimated_before.pop(d[0], 0) for d in done}
         self.solves += len(done)
         if self.metrics is not None and stamped:
             self._observe_lag(stamped, before, {sid: seq for sid, _, seq in done})

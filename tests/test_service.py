@@ -48,7 +48,7 @@ def _estimate(client, sid: str) -> dict:
         "nav": client.get(f"/v1/sessions/{sid}/trajectory", params={"frame": "nav"}).json(),
     }
     for part in out.values():  # timing fields differ between runs; the numbers must not
-        for key in ("computed_at", "age_s", "session_id"):
+        for key in ("computed_at", "computed_at_rfc3339", "age_s", "session_id"):
             part.pop(key, None)
     return out
 

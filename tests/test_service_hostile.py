@@ -41,7 +41,7 @@ def _estimate(client, sid: str) -> tuple[dict, dict]:
     pose = client.get("/v1/vehicles/car/pose").json()
     traj = client.get(f"/v1/sessions/{sid}/trajectory").json()
     for part in (pose, traj):
-        for key in ("computed_at", "age_s", "log_seq", "latest_log_seq"):
+        for key in ("computed_at", "computed_at_rfc3339", "age_s", "log_seq", "latest_log_seq"):
             part.pop(key, None)
     return pose, traj
 

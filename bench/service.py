@@ -178,7 +178,7 @@ async def vehicle(
         else:
             windows = _window_batches(_DRIVES[(index + drive_no) % len(_DRIVES)])
             path = f"/v1/vehicles/{state.vehicle_id}/sessions"
-            _, created = await client.request("POST", path, {})
+            _, created = await client.request("POST", path, dict(_SESSION_BODY))
             session_id = created["session_id"]
             state.session_id = session_id
         state.acked[session_id] = []
@@ -224,7 +224,8 @@ async def seed(base_url: str, states: list[VehicleState], seed_s: float) -> floa
         early = drive.times < seed_s
         rows = [r for r in drive.range_rows if r[0] < seed_s]
         path = f"/v1/vehicles/{state.vehicle_id}/sessions"
-        _, created = await conn.request("POST", path, {"session_id": f"long-{i:04d}"})
+        body = {**_SESSION_BODY, "session_id": f"long-{i:04d}"}
+        _, created = await conn.request("POST", path, body)
         state.session_id = created["session_id"]
         for b in replay.batches(drive.times[early], drive.vo_n[early], rows, 60.0, "s"):
             await conn.request("POST", f"/v1/sessions/{state.session_id}/{b.path}", b.body)
@@ -409,6 +410,7 @@ async def run_load(
 
 
 _STATIONS: dict[str, tuple[float, float]] = {}
+_SESSION_BODY: dict = {}  # the sessions' options (--no-calibrate)
 _LONG: list[simulation.StreetGridDrive] = []  # long-drive mode: one street-grid drive per seed
 _RANGE_SIGMA = 0.3  # metres, the street-grid drives' range noise
 
@@ -531,6 +533,7 @@ def bench(
         "seed_s": seed_s,
         "seeded_in_s": seeded_in,
         "read": read,
+        "calibrate": "options" not in _SESSION_BODY,
     }
 
 
@@ -579,8 +582,16 @@ def main() -> None:
         help="how the fleet backend reads poses, one run each: GET /v1/vehicles/{id}/pose per "
         "vehicle per second, GET /v1/poses once a second, or the /v1/events/poses stream",
     )
+    parser.add_argument(
+        "--no-calibrate",
+        action="store_true",
+        help="sessions with calibrate_noise off (the resolving solve without the noise "
+        "calibration's restarts)",
+    )
     parser.add_argument("--append", action="store_true", help="add rows to an existing table")
     args = parser.parse_args()
+    if args.no_calibrate:
+        _SESSION_BODY["options"] = {"calibrate_noise": False}
     # the drives' N-frame geometry is fixed and their ranges are taken in N, so one world
     # placement of the two stations (seed 0's) is consistent with every drive
     if args.long_drive_s > 0:
@@ -630,6 +641,7 @@ def _row(r: dict) -> str:
     workers = r["workers"] if procs == 1 else f"{procs} processes"
     seed_s = r.get("seed_s", 0.0)
     drive = f"{seed_s / 60:g} min in (seeded in {r['seeded_in_s']:.0f} s)" if seed_s else "short"
+    drive += "" if r.get("calibrate", True) else ", calibration off"
     reads = {"individual": "GET /pose each", "fleet": "GET /v1/poses", "sse": "SSE stream"}
     get = f"{r['get_p50']:.1f} / {r['get_p99']:.1f}" if r.get("read") != "sse" else "(events)"
     return (

@@ -103,7 +103,7 @@ def create_app(settings: Settings | None = None, *, start_workers: bool = True) 
     install_handlers(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(RequestGate, settings=settings)  # 401/415 before the body
-    if settings.cors_origins:  # outermost: preflights carry no key, and 401s need CORS too
+    if settings.cors_origins:  # outside the gate: preflights carry no key, 401s need CORS too
         app.add_middleware(
             CORSMiddleware,
             allow_origins=settings.cors_origins,

@@ -392,7 +392,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--version", action="version", version=f"%(prog)s {_version()}", help="print the version"
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_solve(sub)
+    _add_service_commands(sub)
+    _add_maintenance_commands(sub)
+    return parser
 
+
+def _add_solve(sub: Any) -> None:
+    """``singlelink solve``: a drive from files."""
+    fmt = _HelpFormatter
     p = sub.add_parser(
         "solve",
         help="solve a drive from files: VO poses in N, ranges, stations -> world trajectory",
@@ -448,6 +456,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no summary line or status line")
     p.set_defaults(func=_cmd_solve)
 
+
+def _add_service_commands(sub: Any) -> None:
+    """``serve`` and ``worker``: the service's processes."""
+    fmt = _HelpFormatter
     p = sub.add_parser("serve", help="run the REST service (uvicorn)", formatter_class=fmt)
     p.add_argument("--host", default="127.0.0.1", help="address to listen on")
     p.add_argument("--port", type=int, default=8000, help="TCP port")
@@ -474,6 +486,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=_cmd_worker)
 
+
+def _add_maintenance_commands(sub: Any) -> None:
+    """``openapi``, ``migrate``, ``rebuild`` and ``demo``."""
+    fmt = _HelpFormatter
     p = sub.add_parser(
         "openapi", help="write (or --check) openapi/openapi.json", formatter_class=fmt
     )
@@ -505,7 +521,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=7, help="seed of the simulated drive")
     p.add_argument("--data-dir", default=None, help="SQLite directory (default: a temp dir)")
     p.set_defaults(func=_cmd_demo)
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -12,11 +12,13 @@ from __future__ import annotations
 import base64
 import binascii
 import json
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar
 from urllib.parse import urlencode
 
 from singlelink.app.errors import invalid
+
+T = TypeVar("T")
 
 PAGE_DEFAULT = 100
 PAGE_MAX = 1000
@@ -27,6 +29,15 @@ def encode_cursor(kind: str, key: Sequence[str | int | float]) -> str:
     """The cursor after the item with ``key`` in the list ``kind``."""
     text = json.dumps([kind, *key], separators=(",", ":"), allow_nan=False)
     return base64.urlsafe_b64encode(text.encode()).decode().rstrip("=")
+
+
+def split_page(
+    rows: Sequence[T], limit: int, kind: str, key: Callable[[T], Sequence[str | int | float]]
+) -> tuple[Sequence[T], str | None]:
+    """``(page, next cursor)`` of ``limit + 1`` rows fetched after the cursor: the first
+    ``limit`` rows, and the cursor after the last of them when a further row exists."""
+    page = rows[:limit]
+    return page, encode_cursor(kind, key(page[-1])) if len(rows) > limit else None
 
 
 def decode_cursor(kind: str, cursor: str | None, types: Sequence[type]) -> list[Any] | None:

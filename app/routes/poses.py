@@ -9,7 +9,7 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Request, Response
 
 from singlelink.app import storage
-from singlelink.app.cursors import PAGE_MAX, decode_cursor, encode_cursor
+from singlelink.app.cursors import PAGE_MAX, decode_cursor, split_page
 from singlelink.app.etags import weak_etag
 from singlelink.app.routes.deps import (
     DB,
@@ -60,9 +60,7 @@ def list_poses(
             s, tenant, after[0] if after else None, limit + 1, vehicle_id
         )
     now = time.time()
-    page = rows[:limit]
-    more = len(rows) > limit
-    next_cursor = encode_cursor(CURSOR_KIND, [page[-1][0]]) if more else None
+    page, next_cursor = split_page(rows, limit, CURSOR_KIND, lambda row: [row[0]])
     etag = weak_etag([(vid, *pose_identity(row)) for vid, row in page], next_cursor)
     unchanged = not_modified(response, if_none_match, etag)
     if unchanged is not None:

@@ -6,7 +6,7 @@ from fastapi import APIRouter, Request, Response
 
 from singlelink.app import models as m
 from singlelink.app import storage
-from singlelink.app.cursors import decode_cursor, encode_cursor
+from singlelink.app.cursors import decode_cursor, split_page
 from singlelink.app.routes.deps import (
     DB,
     DEFAULT_LIMIT,
@@ -71,8 +71,7 @@ def list_stations(
     after = decode_cursor(CURSOR_KIND, cursor, (str,))
     with db.read() as s:
         rows = storage.list_stations(s, tenant, after[0] if after else None, limit + 1)
-    page = rows[:limit]
-    next_cursor = encode_cursor(CURSOR_KIND, [page[-1].station_id]) if len(rows) > limit else None
+    page, next_cursor = split_page(rows, limit, CURSOR_KIND, lambda st: [st.station_id])
     return StationList(
         stations=[station_out(x) for x in page],
         next_cursor=link_next(request, response, next_cursor),

@@ -7,7 +7,7 @@ import time
 from fastapi import APIRouter, Request, Response, status
 
 from singlelink.app import storage
-from singlelink.app.cursors import decode_cursor, encode_cursor
+from singlelink.app.cursors import decode_cursor, split_page
 from singlelink.app.etags import Identity, estimate_identity, weak_etag
 from singlelink.app.routes.deps import (
     DB,
@@ -56,9 +56,7 @@ def list_vehicles(
     after = decode_cursor("vehicles", cursor, (str,))
     with db.read() as s:
         rows = storage.list_vehicles(s, tenant, after[0] if after else None, limit + 1)
-    page = rows[:limit]
-    more = len(rows) > limit
-    next_cursor = encode_cursor("vehicles", [page[-1][0].vehicle_id]) if more else None
+    page, next_cursor = split_page(rows, limit, "vehicles", lambda row: [row[0].vehicle_id])
     return VehicleList(
         vehicles=[
             VehicleOut(vehicle_id=v.vehicle_id, created_at=v.created_at, sessions=n)
@@ -143,11 +141,9 @@ def list_sessions(
         storage.get_vehicle(s, tenant, vehicle_id)
         key = (after[0], after[1]) if after else None
         rows = storage.list_sessions(s, tenant, vehicle_id, key, limit + 1)
-    page = rows[:limit]
-    next_cursor = None
-    if len(rows) > limit:
-        last = page[-1]
-        next_cursor = encode_cursor("sessions", [last.created_at, last.client_id])
+    page, next_cursor = split_page(
+        rows, limit, "sessions", lambda last: [last.created_at, last.client_id]
+    )
     return SessionList(
         sessions=[session_out(x) for x in page],
         next_cursor=link_next(request, response, next_cursor),

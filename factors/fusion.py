@@ -307,6 +307,19 @@ def _residuals(
     return res, res / sigmas, odo
 
 
+def component_groups(
+    motions: int, range_normalised: np.ndarray, robust: bool
+) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """The factors of a :func:`fuse` graph (``motions`` odometry factors, then the ranges) that
+    the VO and the range variance components are estimated from, gross outliers of the (M,)
+    ``range_normalised`` left out under ``robust``, and each group's consistency
+    (:func:`factors.noise_calibration.variance_components`)."""
+    m = len(range_normalised)
+    kept = np.flatnonzero(~gross_outliers(range_normalised)) if robust else np.arange(m)
+    groups = {"odometry": np.arange(motions), "ranges": motions + kept}
+    return groups, {"ranges": huber_consistency(HUBER_K) if robust else 1.0}
+
+
 def fuse(
     initial_poses_w: ArrayLike,
     motions: ArrayLike,
@@ -384,10 +397,7 @@ def fuse(
     found = None
     system = whitened_system(graph, result.values) if components or linearize else None
     if components and system is not None:
-        n_odo = len(mot)
-        kept = np.flatnonzero(~gross_outliers(res_n)) if robust else np.arange(len(res_n))
-        groups = {"odometry": range(n_odo), "ranges": n_odo + kept}
-        consistency = {"ranges": huber_consistency(HUBER_K) if robust else 1.0}
+        groups, consistency = component_groups(len(mot), res_n, robust)
         found = variance_components(system, None, groups, consistency)
     # the scale's sigma is always wanted: it says whether the data show a scale error at all
     want = covariances or estimate_scale

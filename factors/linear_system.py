@@ -13,6 +13,8 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse.linalg import splu
 
+from singlelink.factors.vectorized import build_system
+
 Solver = Callable[[np.ndarray], np.ndarray]
 
 
@@ -29,6 +31,8 @@ class WhitenedSystem:
         solve: ``x -> N^-1 x`` for the information matrix ``N = A^T A`` (x: (unknowns,) or
             (unknowns, n)).
         logdet: ``log det N`` (NaN when not computed).
+        trace: ``R -> tr(R N^-1 R^T)`` for sparse rows ``R`` (m, unknowns), the leverage of
+            those rows (None: not provided; ``solve`` column by column then).
     """
 
     a: sparse.csr_matrix
@@ -36,6 +40,7 @@ class WhitenedSystem:
     starts: np.ndarray
     solve: Solver
     logdet: float = float("nan")
+    trace: Callable[[sparse.csr_matrix], float] | None = None
 
     @property
     def unknowns(self) -> int:
@@ -51,7 +56,29 @@ def whitened_system(
     graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
 ) -> WhitenedSystem | None:
     """:class:`WhitenedSystem` of ``graph`` at ``values``; None when the information matrix is
-    singular (a direction no factor determines)."""
+    singular (a direction no factor determines).
+
+    Our range and odometry factors are linearised vectorised (:func:`factors.vectorized.
+    build_system`, as the optimiser does) when the graph keeps their Python objects and holds
+    every variable of ``values``; GTSAM linearises the rest, and everything otherwise. The two
+    give the same system (columns in key order, rows in factor order)."""
+    keys = sorted(int(k) for k in graph.keyVector())
+    vectorized = None
+    if len(keys) == values.size():
+        ordering = gtsam.Ordering()
+        for k in keys:
+            ordering.push_back(k)
+        vectorized = build_system(graph, values, ordering)
+    if vectorized is None:
+        return _gtsam_system(graph, values)
+    lin = vectorized.linearize(vectorized.initial_state())
+    order, starts = vectorized.graph_rows()
+    a, b = lin.jac[order], lin.rhs[order]
+    factor = spd_factor(sparse.csc_matrix(a.T @ a))
+    return None if factor is None else WhitenedSystem(a, b, starts, *factor)
+
+
+def _gtsam_system(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> WhitenedSystem | None:
     lin = graph.linearize(values)
     i, j, x = lin.sparseJacobian_()
     rows, cols = i.astype(np.int64) - 1, j.astype(np.int64) - 1
@@ -66,10 +93,13 @@ def whitened_system(
     return None if factor is None else WhitenedSystem(a, b, starts, *factor)
 
 
-def spd_factor(n: sparse.csc_matrix) -> tuple[Solver, float] | None:
-    """``(solver, log det n)`` of the symmetric positive definite ``n``: sparse LU without
-    pivoting, the dense columns (the bias and scale, tied to every range) eliminated last so
-    that the chain of poses keeps its band; None when ``n`` is singular."""
+def spd_factor(
+    n: sparse.csc_matrix,
+) -> tuple[Solver, float, Callable[[sparse.csr_matrix], float]] | None:
+    """``(solver, log det n, trace)`` of the symmetric positive definite ``n`` (``trace``:
+    ``R -> tr(R n^-1 R^T)``, :class:`WhitenedSystem`): sparse LU without pivoting, the dense
+    columns (the bias and scale, tied to every range) eliminated last so that the chain of
+    poses keeps its band; None when ``n`` is singular."""
     size = n.shape[0]
     dense = np.flatnonzero(np.diff(n.indptr) > max(64, size // 50))
     perm = np.concatenate([np.setdiff1d(np.arange(size), dense), dense])
@@ -85,5 +115,13 @@ def spd_factor(n: sparse.csc_matrix) -> tuple[Solver, float] | None:
     def solve(rhs: np.ndarray) -> np.ndarray:
         return lu.solve(rhs[perm])[inverse]
 
+    def trace(rows: sparse.csr_matrix) -> float:
+        # R^T laid out in the factor's order at once, and R's nonzeros read back from the
+        # solution: no dense copies of R and no permutations of the (unknowns, m) solution
+        c = sparse.coo_matrix(rows)
+        rhs = np.zeros((size, rows.shape[0]), order="F")
+        rhs[inverse[c.col], c.row] = c.data
+        return float(np.sum(c.data * lu.solve(rhs)[inverse[c.col], c.row]))
+
     # no pivoting: L has a unit diagonal and det n = prod diag(U)
-    return solve, float(np.sum(np.log(np.abs(lu.U.diagonal()))))
+    return solve, float(np.sum(np.log(np.abs(lu.U.diagonal())))), trace

@@ -32,7 +32,7 @@ import gtsam
 import numpy as np
 from scipy import sparse, stats
 
-from singlelink.factors.linear_system import WhitenedSystem, whitened_system
+from singlelink.factors.linear_system import WhitenedSystem, spd_factor, whitened_system
 
 MIN_REDUNDANCY = 10.0  # a group's redundancy below which its noise level is not estimated
 #: The given noise level counts as this many degrees of freedom of evidence: a short drive
@@ -46,6 +46,8 @@ _CHUNK = 256  # Jacobian rows solved at once for the leverages
 GROSS_OUTLIER_RISK = 1e-3  # see gross_outliers
 EXACT_ROWS = 2048  # a group's leverage is exact up to this many rows, estimated beyond
 PROBES = 64  # random probes of the leverage estimate
+#: re-solves of a solution's linearisation at most between two solves of the graph
+LINEAR_ITERATIONS = 20
 
 
 @dataclass(frozen=True)
@@ -92,8 +94,8 @@ def variance_components(
     largest = max(rows_of, key=lambda g: len(rows_of[g]))
     grouped = np.concatenate([*rows_of.values(), _NO_ROWS])
     rest = np.setdiff1d(np.arange(len(b)), grouped)
-    lev = {g: _leverage(a[r], system.solve) for g, r in rows_of.items() if g != largest}
-    lev[largest] = system.unknowns - sum(lev.values()) - _leverage(a[rest], system.solve)
+    lev = {g: _leverage(a[r], system) for g, r in rows_of.items() if g != largest}
+    lev[largest] = system.unknowns - sum(lev.values()) - _leverage(a[rest], system)
     out = {}
     for name, sel in rows_of.items():
         c = (consistency or {}).get(name, 1.0)
@@ -104,22 +106,24 @@ def variance_components(
 _NO_ROWS = np.zeros(0, dtype=np.int64)
 
 
-def _leverage(rows: sparse.csr_matrix, solve) -> float:
-    """``tr(A_g N^-1 A_g^T)`` for Jacobian rows ``A_g``: exactly (one solve per row, in
-    chunks) up to ``EXACT_ROWS`` rows, else by Hutchinson's estimator with ``PROBES`` fixed
-    random sign vectors, ``mean(z^T A_g N^-1 A_g^T z)``, so that the cost stays linear in the
-    drive (each solve is O(unknowns)); its relative error is ~sqrt(2 / (PROBES rows)), well
-    below 1 % for the thousands of rows it is used on."""
+def _leverage(rows: sparse.csr_matrix, system: WhitenedSystem) -> float:
+    """``tr(A_g N^-1 A_g^T)`` for Jacobian rows ``A_g``: exactly (``system.trace``, or one
+    solve per row, in chunks) up to ``EXACT_ROWS`` rows, else by Hutchinson's estimator with
+    ``PROBES`` fixed random sign vectors, ``mean(z^T A_g N^-1 A_g^T z)``, so that the cost
+    stays linear in the drive (each solve is O(unknowns)); its relative error is
+    ~sqrt(2 / (PROBES rows)), well below 1 % for the thousands of rows it is used on."""
     m = rows.shape[0]
     if m <= EXACT_ROWS:
+        if system.trace is not None:
+            return sum(system.trace(rows[lo : lo + _CHUNK]) for lo in range(0, m, _CHUNK))
         total = 0.0
         for lo in range(0, m, _CHUNK):
             block = rows[lo : lo + _CHUNK]
-            total += float(np.sum(block.toarray() * solve(block.T.toarray()).T))
+            total += float(block.multiply(system.solve(block.T.toarray()).T).sum())
         return total
     z = np.random.default_rng(0).choice([-1.0, 1.0], size=(m, PROBES))
     v = np.asarray(rows.T @ z)
-    return float(np.mean(np.sum(v * solve(v), axis=0)))
+    return float(np.mean(np.sum(v * system.solve(v), axis=0)))
 
 
 def gross_outliers(normalised: np.ndarray, risk: float = GROSS_OUTLIER_RISK) -> np.ndarray:
@@ -195,6 +199,19 @@ def restricted_log_likelihood(
     return float(-0.5 * fit - sum(prior_dof[g] / 4.0 * v * v for g, v in logs.items()))
 
 
+def resolved(system: WhitenedSystem, row_scale: np.ndarray) -> WhitenedSystem | None:
+    """``system`` with its rows multiplied by ``row_scale`` (sigmas divided by it) and solved
+    again: the linearised solution at the new levels, its ``b`` minus the whitened residuals
+    there; None when singular."""
+    a = sparse.csr_matrix(sparse.diags(row_scale) @ system.a)
+    b = row_scale * system.b
+    factor = spd_factor(sparse.csc_matrix(a.T @ a))
+    if factor is None:
+        return None
+    solve = factor[0]
+    return WhitenedSystem(a, b - a @ solve(a.T @ b), system.starts, *factor)
+
+
 def _posterior(total: float, c: VarianceComponent, prior_dof: float) -> float:
     """The total variance factor after one solve at ``total``: the residuals' estimate
     ``total sum |e_i|^2 / r_g`` (worth ``r_g`` degrees of freedom) and the given level 1 (worth
@@ -219,16 +236,47 @@ class Calibration:
         self.prior_dof = {"ranges": PRIOR_DOF, "odometry": vo_prior_dof}
         self.iterations = 0
 
-    def update(self, comps: dict[str, VarianceComponent], tolerance: float) -> bool:
+    def update(
+        self, comps: dict[str, VarianceComponent], tolerance: float, count: bool = True
+    ) -> bool:
         """Fold one solve's components in (with the prior on the total factors); True when both
-        settled within ``tolerance``."""
-        self.iterations += 1
+        settled within ``tolerance``. ``count``: a solve of the graph (not of its
+        linearisation, :meth:`settle_linear`)."""
+        self.iterations += int(count)
         new_r = _posterior(self.range_factor, comps["ranges"], self.prior_dof["ranges"])
         new_v = _posterior(self.vo_factor, comps["odometry"], self.prior_dof["odometry"])
         settled = abs(new_r / self.range_factor - 1.0) <= tolerance
         settled &= abs(new_v / self.vo_factor - 1.0) <= tolerance
         self.range_factor, self.vo_factor = new_r, new_v
         return bool(settled)
+
+    def settle_linear(
+        self,
+        system: WhitenedSystem,
+        weighted: Mapping[str, Iterable[int]],
+        groups: Mapping[str, Iterable[int]],
+        at: Mapping[str, float],
+        consistency: Mapping[str, float],
+        tolerance: float,
+    ) -> None:
+        """Iterate the factors on the linearisation ``system`` of a solution made at the total
+        factors ``at`` (its robust weights held), solving it again at each new level, until
+        they settle or ``LINEAR_ITERATIONS``: what the graph's own solves would do if it were
+        linear, at a fraction of their cost. ``weighted``: the factors each group's level
+        weights; ``groups``: those its residuals are estimated from (factor indices)."""
+        rows = {g: system.rows(idx) for g, idx in weighted.items()}
+        for _ in range(LINEAR_ITERATIONS):
+            scale = np.ones(len(system.b))
+            for g, r in rows.items():
+                scale[r] = 1.0 / math.sqrt(self.factor(g) / at[g])
+            moved = resolved(system, scale)
+            comps = None if moved is None else variance_components(moved, None, groups, consistency)
+            if comps is None or self.update(comps, tolerance, count=False):
+                return
+
+    def factor(self, group: str) -> float:
+        """The total variance factor of ``ranges`` or ``odometry``."""
+        return self.range_factor if group == "ranges" else self.vo_factor
 
     def estimate(
         self,

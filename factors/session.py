@@ -28,6 +28,7 @@ from singlelink.factors.fixed_lag import FixedLagConfig, FixedLagFusion
 from singlelink.factors.fusion import (
     BiasMode,
     FusionResult,
+    component_groups,
     dead_reckoning_covariances,
     fuse,
     odometry_sigmas,
@@ -417,7 +418,7 @@ def solve_session(
         "bias": mode,
         "bias_prior_sigma": bias_prior_sigma,
         "robust": robust,
-        "covariances": covariances,
+        "covariances": covariances and not calibrate_noise,  # calibration solves them last
         "estimate_scale": bool(estimate_scale),
         "scale_prior_sigma": scale_prior_sigma,
         "linearize": not calibrate_noise,  # for the fault tests (calibration linearises anyway)
@@ -438,7 +439,9 @@ def solve_session(
     noise = None
     if calibrate_noise:
         vo_prior = PRIOR_DOF if vo_stated else MODEL_PRIOR_DOF
-        fusion, noise = _calibrated(fusion, fuse_args, fuse_kwargs, vo_prior)
+        fusion, noise = _calibrated(
+            fusion, fuse_args, {**fuse_kwargs, "covariances": covariances}, vo_prior
+        )
     transform = alignment.transform
     faults = fusion_fault_tests(
         fusion, motions, association, stations_w, huber_k=HUBER_K if robust else None,
@@ -524,26 +527,49 @@ def _calibrated(
     sigmas ``VO_STARTS`` times looser while that raises the restricted likelihood: VO far too
     tight for the data is a fixed point the iteration cannot leave (its redundancy vanishes;
     the library's VO model on wheel odometry is ~10x too tight). A looser start whose VO level
-    falls back towards a level already calibrated is abandoned (the same fixed point)."""
-    best: tuple[FusionResult, NoiseEstimate | None, float] | None = None
+    falls back towards a level already calibrated is abandoned (the same fixed point).
+
+    The iterations solve without covariances; the solution kept is solved once more at its
+    levels with them (one LM step from where it stands), when they are wanted."""
+    best: tuple[FusionResult, NoiseEstimate | None, float, tuple[float, float]] | None = None
     solves = starts = 0
     for start in VO_STARTS:
         starts += 1
         found = None if best is None else best[1]
         calibrated = found is not None and found.vo_status == "calibrated"
         floor = found.vo_sigma_scale * start if found is not None and calibrated else None
-        fit, noise, score, used = _calibrated_from(
+        fit, noise, score, used, levels = _calibrated_from(
             fusion, fuse_args, fuse_kwargs, start, vo_prior_dof, floor
         )
         solves += used
         if best is not None and not score > best[2]:
             break
-        best = (fit, noise, score)
+        best = (fit, noise, score, levels)
         if noise is None:
             break
     assert best is not None
-    found = best[1]
-    return best[0], None if found is None else replace(found, iterations=solves, starts=starts)
+    fit, found, _, levels = best
+    if fuse_kwargs.get("covariances", True):
+        fit = _solve_at(fit, fuse_args, fuse_kwargs, levels)
+    return fit, None if found is None else replace(found, iterations=solves, starts=starts)
+
+
+def _solve_at(
+    fit: FusionResult,
+    fuse_args: tuple[Any, ...],
+    fuse_kwargs: Mapping[str, Any],
+    levels: tuple[float, float],
+    covariances: bool = True,
+) -> FusionResult:
+    """:func:`fuse` from ``fit`` with the range and VO sigmas times ``levels``, with the
+    variance components (and covariances when asked)."""
+    motions, motion_sigmas, association, stations_w, sigmas = fuse_args
+    rs, vs = levels
+    return fuse(
+        fit.poses, motions, motion_sigmas * vs, association, stations_w, sigmas * rs,
+        **{**fuse_kwargs, "components": True, "initial_bias": _first_bias(fit),
+           "covariances": covariances},
+    )  # fmt: skip
 
 
 def _calibrated_from(
@@ -553,28 +579,31 @@ def _calibrated_from(
     vo_start: float,
     vo_prior_dof: float,
     abandon_below: float | None = None,
-) -> tuple[FusionResult, NoiseEstimate | None, float, int]:
+) -> tuple[FusionResult, NoiseEstimate | None, float, int, tuple[float, float]]:
     """Iterated VCE from the VO sigmas times ``vo_start``: solve again from the last solution
-    with the range and VO sigmas scaled by the factors found, until they settle; the solution,
-    its levels, its :func:`restricted_log_likelihood` (-inf without the levels, or when the
-    VO variance factor falls below ``abandon_below``) and the solves made."""
+    (without covariances) with the range and VO sigmas scaled by the factors found, until they
+    settle; the solution, its levels, its :func:`restricted_log_likelihood` (-inf without the
+    levels, or when the VO variance factor falls below ``abandon_below``), the solves made and
+    the sigma scales (range, VO) it was solved at."""
     motions, motion_sigmas, association, stations_w, sigmas = fuse_args
     calibration = Calibration(vo_factor=vo_start**2, vo_prior_dof=vo_prior_dof)
     fit = fusion
     for _ in range(CALIBRATION_ITERATIONS):
-        rs, vs = np.sqrt(calibration.range_factor), np.sqrt(calibration.vo_factor)
-        fit = fuse(
-            fit.poses, motions, motion_sigmas * vs, association, stations_w, sigmas * rs,
-            **{**fuse_kwargs, "components": True, "initial_bias": _first_bias(fit)},
-        )  # fmt: skip
+        levels = (np.sqrt(calibration.range_factor), np.sqrt(calibration.vo_factor))
+        fit = _solve_at(fit, fuse_args, fuse_kwargs, levels, covariances=False)
         if fit.components is None or fit.system is None:  # no covariance: nothing to estimate
-            return fit, None, -np.inf, calibration.iterations + 1
+            return fit, None, -np.inf, calibration.iterations + 1, levels
         comps = fit.components
         settled = calibration.update(comps, CALIBRATION_TOLERANCE)
         if abandon_below is not None and calibration.vo_factor < abandon_below:
-            return fit, None, -np.inf, calibration.iterations
-        if settled or calibration.iterations == CALIBRATION_ITERATIONS:
+            return fit, None, -np.inf, calibration.iterations, levels
+        if not (settled or calibration.iterations == CALIBRATION_ITERATIONS):
+            _settle_linear(calibration, fit, len(motion_sigmas), levels, fuse_kwargs["robust"])
+            if abandon_below is not None and calibration.vo_factor < abandon_below:
+                return fit, None, -np.inf, calibration.iterations, levels
+        else:
             # the levels reported are those this solution was computed at
+            rs, vs = levels
             score = restricted_log_likelihood(
                 fit.system,
                 fit.error,
@@ -582,9 +611,26 @@ def _calibrated_from(
                 {"ranges": rs**2, "odometry": vs**2},
                 calibration.prior_dof,
             )
-            noise = calibration.estimate(comps, sigmas * rs, (rs, vs), settled)
-            return fit, noise, score, calibration.iterations
+            noise = calibration.estimate(comps, sigmas * rs, levels, settled)
+            return fit, noise, score, calibration.iterations, levels
     raise AssertionError("unreachable: the loop returns on its last iteration")
+
+
+def _settle_linear(
+    calibration: Calibration,
+    fit: FusionResult,
+    motions: int,
+    levels: tuple[float, float],
+    robust: bool,
+) -> None:
+    """Move ``calibration`` to where ``fit``'s linearisation (solved at sigma scales ``levels``,
+    range then VO) settles, so that the next solve of the graph starts near the fixed point."""
+    assert fit.system is not None
+    m = len(fit.range_normalised)
+    weighted = {"odometry": np.arange(motions), "ranges": motions + np.arange(m)}
+    groups, consistency = component_groups(motions, fit.range_normalised, robust)
+    at = {"ranges": levels[0] ** 2, "odometry": levels[1] ** 2}
+    calibration.settle_linear(fit.system, weighted, groups, at, consistency, CALIBRATION_TOLERANCE)
 
 
 def _first_bias(fit: FusionResult) -> float:

@@ -331,7 +331,27 @@ class VectorizedSystem:
         rest_cols = [layout.offset[k] + d for k in rest_keys for d in range(layout.dim[k])]
         self.rest_cols = np.array(rest_cols, dtype=int)
         self._rows = [b.n * (3 if isinstance(b, _OdometryBlock) else 1) for b in self.blocks]
+        self._rest_rows = sum(rest.at(i).dim() for i in range(rest.size()))
         self._start: _State | None = None
+        self.sources: list[np.ndarray] = []  # per block, then the rest: the graph's indices
+
+    def graph_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(order, starts)``: :meth:`linearize`'s rows taken in ``order`` follow the factors
+        of the graph this was built from, factor ``i`` on rows ``starts[i]:starts[i + 1]``."""
+        spans: dict[int, tuple[int, int]] = {}  # graph index -> (first row, rows)
+        start = 0
+        for block, sources in zip(self.blocks, self.sources, strict=False):
+            dim = 3 if isinstance(block, _OdometryBlock) else 1
+            for local, g in enumerate(sources):
+                spans[int(g)] = (start + local * dim, dim)
+            start += block.n * dim
+        for local, g in enumerate(self.sources[-1]):
+            spans[int(g)] = (start, self.rest.at(local).dim())
+            start += spans[int(g)][1]
+        ordered = [spans[g] for g in sorted(spans)]
+        order = [np.arange(first, first + n) for first, n in ordered]
+        starts = np.cumsum([0] + [n for _, n in ordered])
+        return np.concatenate([*order, np.zeros(0, dtype=np.int64)]), starts.astype(np.int64)
 
     def initial_state(self) -> _State:
         if self._start is None:
@@ -375,7 +395,7 @@ class VectorizedSystem:
             v = triplets[2]
             n_rest = len(self.rest_cols)
             is_b = j == n_rest
-            m_rest = int(i.max()) + 1 if len(i) else 0
+            m_rest = self._rest_rows  # all of them, also trailing rows that are all zero
             b_rest = np.zeros(m_rest)
             b_rest[i[is_b]] = v[is_b]
             a = ~is_b
@@ -502,6 +522,7 @@ def build_system(
     odometry: list[PlanarOdometryFactor] = []
     odo_noise: list[_Noise] = []
     rest = gtsam.NonlinearFactorGraph()
+    sources: tuple[list[int], list[int], list[int]] = ([], [], [])  # ranges, odometry, rest
     parsed: dict[int, tuple[Any, _Noise | None]] = {}
 
     def noise_of(model: gtsam.noiseModel.Base) -> _Noise | None:
@@ -518,11 +539,14 @@ def build_system(
         if type(f) is SingleRangeFactor and (n := noise_of(f.noise)) is not None:
             ranges.append(f)
             range_noise.append(n)
+            sources[0].append(i)
         elif type(f) is PlanarOdometryFactor and (n := noise_of(f.noise)) is not None:
             odometry.append(f)
             odo_noise.append(n)
+            sources[1].append(i)
         else:
             rest.add(f)
+            sources[2].append(i)
     if len(ranges) + len(odometry) < max(min_factors, 1):
         return None
     order = ordering if ordering is not None else graph.orderingCOLAMD()
@@ -538,10 +562,13 @@ def build_system(
         except RuntimeError:
             return None  # a variable we cannot retract in numpy (Pose3, Rot2, ...)
     layout = _Layout(initial, keys, pose_keys)
-    return VectorizedSystem(
+    system = VectorizedSystem(
         initial,
         layout,
         _RangeBlock(ranges, range_noise, layout) if ranges else None,
         _OdometryBlock(odometry, odo_noise, layout) if odometry else None,
         rest,
     )
+    kept = [np.array(src, dtype=np.int64) for src in sources[:2] if src]
+    system.sources = [*kept, np.array(sources[2], dtype=np.int64)]
+    return system

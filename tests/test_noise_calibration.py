@@ -12,6 +12,7 @@ from singlelink.factors import protection_levels, simulation, solve_session
 from singlelink.factors.fusion import odometry_factors, pose_key
 from singlelink.factors.linear_system import whitened_system
 from singlelink.factors.noise_calibration import (
+    resolved,
     restricted_log_likelihood,
     variance_components,
 )
@@ -53,6 +54,40 @@ def test_leverages_are_the_dense_trace_and_redundancies_add_up() -> None:
     total = comps["odometry"].redundancy + comps["fixes"].redundancy
     assert total == pytest.approx(a.shape[0] - a.shape[1], rel=1e-9)  # rows - unknowns
     assert comps["fixes"].omega == pytest.approx(float(b[rows:] @ b[rows:]), rel=1e-9)
+
+
+def _linear_graph(odometry_sigma: float, fix_sigma: float):
+    """A chain of 2-D points: between factors and point fixes, linear in the unknowns."""
+    rng = np.random.default_rng(3)
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    odo = gtsam.noiseModel.Isotropic.Sigma(2, odometry_sigma)
+    fix = gtsam.noiseModel.Isotropic.Sigma(2, fix_sigma)
+    for k in range(10):
+        values.insert(k, np.zeros(2))
+        graph.add(gtsam.PriorFactorPoint2(k, np.array([k, 0.0]) + rng.normal(0, 0.5, 2), fix))
+        if k:
+            step = np.array([1.0, 0.0]) + rng.normal(0, 0.1, 2)
+            graph.add(gtsam.BetweenFactorPoint2(k - 1, k, step, odo))
+    return graph, gtsam.GaussNewtonOptimizer(graph, values).optimize()
+
+
+def test_a_linearisation_solved_again_at_new_levels_is_the_new_solution() -> None:
+    """``resolved``, what the calibration iterates on between solves of the graph, is exact
+    for a linear graph: the system at the new sigmas and the residuals at its solution."""
+    graph, values = _linear_graph(0.1, 0.5)
+    system = whitened_system(graph, values)
+    assert system is not None
+    fixes = [i for i in range(graph.size()) if graph.at(i).size() == 1]
+    scale = np.full(len(system.b), 1.0 / 3.0)  # the between sigmas 3x looser: 0.3 m
+    scale[system.rows(fixes)] = 2.0  # the fixes' 2x tighter: 0.25 m
+    moved = resolved(system, scale)
+    graph2, values2 = _linear_graph(0.3, 0.25)
+    ref = whitened_system(graph2, values2)
+    assert moved is not None and ref is not None
+    np.testing.assert_allclose(moved.a.toarray(), ref.a.toarray(), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(moved.b, ref.b, rtol=1e-9, atol=1e-9)
+    assert moved.logdet == pytest.approx(ref.logdet, rel=1e-12)
 
 
 def test_huber_consistency() -> None:

@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 
 from singlelink import factors
-from singlelink.factors import PlanarOdometryFactor, PolarAnchorFactor, SingleRangeFactor
+from singlelink.factors import (
+    PlanarOdometryFactor,
+    PolarAnchorFactor,
+    SingleRangeFactor,
+    linear_system,
+)
 from singlelink.factors.se2 import expmap_compose, logmap_between
 from singlelink.factors.vectorized import MIN_FACTORS, FactorGraph, build_system
 
@@ -112,6 +117,23 @@ def test_linear_system_equals_gtsams(seed: int) -> None:
     np.testing.assert_allclose(h, h_ref, rtol=1e-9, atol=1e-8)
     np.testing.assert_allclose(g, g_ref, rtol=1e-9, atol=1e-8)
     assert system.error(state) == pytest.approx(graph.error(values), rel=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_whitened_system_is_gtsams_row_for_row(seed: int) -> None:
+    """The whitened system the variance components and fault tests use, built vectorised, is
+    GTSAM's linearisation in its own row (factor) and column (key) order, with its leverages."""
+    graph, values = _mixed_graph(seed)
+    ours = linear_system.whitened_system(graph, values)
+    ref = linear_system._gtsam_system(graph, values)
+    assert ours is not None and ref is not None and ours.trace is not None
+    np.testing.assert_array_equal(ours.starts, ref.starts)
+    np.testing.assert_allclose(ours.a.toarray(), ref.a.toarray(), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(ours.b, ref.b, rtol=1e-9, atol=1e-9)
+    assert ours.logdet == pytest.approx(ref.logdet, rel=1e-9)
+    rows = ours.a[ours.rows(range(5, 15))]
+    dense = rows.toarray() @ np.linalg.inv((ours.a.T @ ours.a).toarray()) @ rows.toarray().T
+    assert ours.trace(rows) == pytest.approx(np.trace(dense), rel=1e-8)
 
 
 @pytest.mark.parametrize("method", ["lm", "gn"])

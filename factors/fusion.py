@@ -332,11 +332,13 @@ def fuse(
     bias_prior_sigma: float = 10.0,
     robust: bool = True,
     covariances: bool = True,
-    initial_bias: float = 0.0,
+    initial_bias: float | Mapping[Hashable, float] = 0.0,
     estimate_scale: bool = False,
     scale_prior_sigma: float = 0.1,
     components: bool = False,
     linearize: bool = False,
+    initial_scale: float = 0.0,
+    max_iterations: int = 200,
 ) -> FusionResult:
     """Solve Eq. 17 in batch (Levenberg-Marquardt).
 
@@ -352,7 +354,8 @@ def fuse(
         bias_prior_sigma: zero-mean prior on each bias, metres.
         robust: Huber kernel on the ranges.
         covariances: compute per-pose marginal covariances (``gtsam.Marginals``).
-        initial_bias: initial value of every bias, metres.
+        initial_bias: initial value of every bias, metres, or of each (keyed as
+            ``FusionResult.bias``; 0.0 for a key missing).
         estimate_scale: estimate a range scale error ``k`` shared by the radio (a range reads
             ``(1 + k) d + b``); observable when the ranges span a spread of distances.
         scale_prior_sigma: zero-mean prior on ``k`` (dimensionless, 0.1 = 10 %).
@@ -360,6 +363,9 @@ def fuse(
             solution (:func:`factors.noise_calibration.variance_components`).
         linearize: keep the whitened linearisation at the solution (``FusionResult.system``,
             implied by ``components``).
+        initial_scale: initial value of ``k`` (with ``estimate_scale``).
+        max_iterations: LM iterations at most; 0 evaluates the initial state as the solution
+            (the covariances and components of a solution found before, unchanged).
     """
     init = np.asarray(initial_poses_w, dtype=float)
     mot = np.asarray(motions, dtype=float).reshape(-1, 3)
@@ -379,12 +385,13 @@ def fuse(
     values = gtsam.Values()
     if estimate_scale:
         graph.push_back(scale_prior(scale_prior_sigma))
-        values.insert(scale_key(), np.zeros(1))
+        values.insert(scale_key(), np.array([float(initial_scale)]))
     for k, p in enumerate(init):
         values.insert(pose_key(k), gtsam.Pose2(*p))
-    for slot in slots.values():
-        values.insert(bias_key(slot), np.array([initial_bias]))
-    result = optimize(graph, values, "lm", max_iterations=200)
+    for sid, slot in slots.items():
+        start = initial_bias.get(sid, 0.0) if isinstance(initial_bias, Mapping) else initial_bias
+        values.insert(bias_key(slot), np.array([float(start)]))
+    result = optimize(graph, values, "lm", max_iterations=max_iterations)
     poses = values_to_poses(result.values, k_count)
     biases = {slot: float(result.values.atVector(bias_key(slot))[0]) for slot in slots.values()}
     scale = float(result.values.atVector(scale_key())[0]) if estimate_scale else 0.0

@@ -421,7 +421,7 @@ def solve_session(
         "covariances": covariances and not calibrate_noise,  # calibration solves them last
         "estimate_scale": bool(estimate_scale),
         "scale_prior_sigma": scale_prior_sigma,
-        "linearize": not calibrate_noise,  # for the fault tests (calibration linearises anyway)
+        "linearize": True,  # for the fault tests and the calibration's first iterations
     }
     starts = _initial_trajectories(
         initialization, initial_poses_w, alignment.transform, t, p, fuse_args, fuse_kwargs
@@ -538,8 +538,10 @@ def _calibrated(
         found = None if best is None else best[1]
         calibrated = found is not None and found.vo_status == "calibrated"
         floor = found.vo_sigma_scale * start if found is not None and calibrated else None
+        # each start iterates first on the linearisation of the best solution so far
+        origin, at = (fusion, (1.0, 1.0)) if best is None else (best[0], best[3])
         fit, noise, score, used, levels = _calibrated_from(
-            fusion, fuse_args, fuse_kwargs, start, vo_prior_dof, floor
+            origin, at, fuse_args, fuse_kwargs, start, vo_prior_dof, floor
         )
         solves += used
         if best is not None and not score > best[2]:
@@ -550,7 +552,7 @@ def _calibrated(
     assert best is not None
     fit, found, _, levels = best
     if fuse_kwargs.get("covariances", True):
-        fit = _solve_at(fit, fuse_args, fuse_kwargs, levels)
+        fit = _solve_at(fit, fuse_args, fuse_kwargs, levels, evaluate=True)
     return fit, None if found is None else replace(found, iterations=solves, starts=starts)
 
 
@@ -560,35 +562,50 @@ def _solve_at(
     fuse_kwargs: Mapping[str, Any],
     levels: tuple[float, float],
     covariances: bool = True,
+    evaluate: bool = False,
 ) -> FusionResult:
     """:func:`fuse` from ``fit`` with the range and VO sigmas times ``levels``, with the
-    variance components (and covariances when asked)."""
+    variance components (and covariances when asked); ``evaluate``: at ``fit`` itself, not
+    moved (the covariances of a solution found without them)."""
     motions, motion_sigmas, association, stations_w, sigmas = fuse_args
     rs, vs = levels
+    extra = {
+        "components": True,
+        "initial_bias": fit.bias,
+        "covariances": covariances or evaluate,
+        "max_iterations": 0 if evaluate else 200,
+    }
+    if fuse_kwargs.get("estimate_scale"):
+        extra["initial_scale"] = fit.scale
     return fuse(
         fit.poses, motions, motion_sigmas * vs, association, stations_w, sigmas * rs,
-        **{**fuse_kwargs, "components": True, "initial_bias": _first_bias(fit),
-           "covariances": covariances},
+        **{**fuse_kwargs, **extra},
     )  # fmt: skip
 
 
 def _calibrated_from(
-    fusion: FusionResult,
+    origin: FusionResult,
+    at: tuple[float, float],
     fuse_args: tuple[Any, ...],
     fuse_kwargs: Mapping[str, Any],
     vo_start: float,
     vo_prior_dof: float,
     abandon_below: float | None = None,
 ) -> tuple[FusionResult, NoiseEstimate | None, float, int, tuple[float, float]]:
-    """Iterated VCE from the VO sigmas times ``vo_start``: solve again from the last solution
-    (without covariances) with the range and VO sigmas scaled by the factors found, until they
-    settle; the solution, its levels, its :func:`restricted_log_likelihood` (-inf without the
-    levels, or when the VO variance factor falls below ``abandon_below``), the solves made and
-    the sigma scales (range, VO) it was solved at."""
+    """Iterated VCE from the VO sigmas times ``vo_start``, first on the linearisation of
+    ``origin`` (a solution at sigma scales ``at``, range then VO), then solving the graph
+    again (without covariances) at the levels found, until they settle in a solve; the
+    solution, its levels, its :func:`restricted_log_likelihood` (-inf without the levels, or
+    when the VO variance factor falls below ``abandon_below``), the solves made and the sigma
+    scales (range, VO) it was solved at."""
     motions, motion_sigmas, association, stations_w, sigmas = fuse_args
     calibration = Calibration(vo_factor=vo_start**2, vo_prior_dof=vo_prior_dof)
-    fit = fusion
+    fit, levels, robust = origin, at, fuse_kwargs["robust"]
     for _ in range(CALIBRATION_ITERATIONS):
+        if fit.system is not None:
+            _settle_linear(calibration, fit, len(motion_sigmas), levels, robust)
+            if abandon_below is not None and calibration.vo_factor < abandon_below:
+                return fit, None, -np.inf, calibration.iterations, levels
         levels = (np.sqrt(calibration.range_factor), np.sqrt(calibration.vo_factor))
         fit = _solve_at(fit, fuse_args, fuse_kwargs, levels, covariances=False)
         if fit.components is None or fit.system is None:  # no covariance: nothing to estimate
@@ -597,11 +614,7 @@ def _calibrated_from(
         settled = calibration.update(comps, CALIBRATION_TOLERANCE)
         if abandon_below is not None and calibration.vo_factor < abandon_below:
             return fit, None, -np.inf, calibration.iterations, levels
-        if not (settled or calibration.iterations == CALIBRATION_ITERATIONS):
-            _settle_linear(calibration, fit, len(motion_sigmas), levels, fuse_kwargs["robust"])
-            if abandon_below is not None and calibration.vo_factor < abandon_below:
-                return fit, None, -np.inf, calibration.iterations, levels
-        else:
+        if settled or calibration.iterations == CALIBRATION_ITERATIONS:
             # the levels reported are those this solution was computed at
             rs, vs = levels
             score = restricted_log_likelihood(

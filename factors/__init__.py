@@ -35,6 +35,15 @@ from singlelink.factors.polar_anchor import PolarAnchorFactor
 from singlelink.factors.session import SessionResult, solve_session
 from singlelink.factors.single_range import SingleRangeFactor
 from singlelink.factors.solve_files import FileSolution, solve_files
+from singlelink.factors.station_survey import (
+    StationEstimate,
+    StationMap,
+    StationObservations,
+    StationSurvey,
+    session_observations,
+    survey_station,
+    survey_stations,
+)
 from singlelink.factors.trilateration import trilaterate
 from singlelink.factors.vectorized import FactorGraph
 
@@ -60,6 +69,13 @@ __all__ = [
     "SessionResult",
     "FileSolution",
     "solve_files",
+    "StationEstimate",
+    "StationMap",
+    "StationObservations",
+    "StationSurvey",
+    "session_observations",
+    "survey_station",
+    "survey_stations",
     "align_frames",
     "associate_ranges",
     "check_integrity",

@@ -181,3 +181,10 @@ def test_bad_arguments():
         sim.street_grid_drive(60.0, blocks=0)
     with pytest.raises(ValueError):
         sim.street_grid_drive(60.0, turn_radius_m=60.0)
+
+
+def test_a_drive_that_hears_no_station_has_no_ranges():
+    """1 s from mid-street (50 m from every corner): the dead zone, not an error."""
+    drive = sim.street_grid_drive(1.0, 0)
+    assert len(drive.times) == 2 and len(drive.range_rows) == 0
+    assert len(drive.stations_w) == 81

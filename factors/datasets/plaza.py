@@ -77,6 +77,24 @@ class PlazaData:
         x = np.interp(tt, self.times, self.gt_xy[:, 0])
         return np.column_stack([x, np.interp(tt, self.times, self.gt_xy[:, 1])])
 
+    def segment(self, start: int, stop: int) -> PlazaData:
+        """Poses ``start .. stop - 1`` and the ranges within their time span: a part of the
+        drive as a session of its own (its VO starts again at its first pose)."""
+        if not 0 <= start < stop - 1 < len(self.times):
+            raise ValueError(f"segment {start}:{stop} of {len(self.times)} poses")
+        t0, t1 = self.times[start], self.times[stop - 1]
+        m = (self.range_times >= t0) & (self.range_times <= t1)
+        return PlazaData(
+            self.name,
+            self.times[start:stop],
+            self.gt_xy[start:stop],
+            self.motions[start : stop - 1],
+            self.range_times[m],
+            self.range_beacons[m],
+            self.ranges[m],
+            self.beacons,
+        )
+
     def head(self, count: int) -> PlazaData:
         """The first ``count`` poses and the ranges within their time span."""
         m = self.range_times <= self.times[count - 1]

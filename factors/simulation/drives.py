@@ -570,7 +570,8 @@ def street_grid_drive(
     by_station = linked[np.argsort(link[linked], kind="stable")]
     stations, starts = np.unique(link[by_station], return_index=True)
     rho = np.full(n_kf, np.nan)
-    for j, on in zip(stations, np.split(by_station, starts[1:]), strict=True):
+    groups = np.split(by_station, starts[1:]) if len(stations) else []  # none: no station heard
+    for j, on in zip(stations, groups, strict=True):
         idx, r = ranges(
             truth_n[on],
             st_n[j],

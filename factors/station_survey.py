@@ -1,0 +1,461 @@
+"""Stations located in W, and their radios calibrated, by the sessions that hear them.
+
+The paper takes every station's world coordinates as known and every radio as erring alike. A
+resolved session turns that around: its world poses (with their covariance) and its ranges to a
+station measure the station in W, the anchor problem of Eq. 7-12 with the roles swapped (the
+vehicle positions known, the station unknown). Over many sessions, per station ``j``:
+
+    rho_i = (1 + k_j) |x_i + delta_s - p_j| + b_j + e_i,     e_i ~ N(0, f_j sigma_i^2),
+
+``x_i`` the session's world position at the range time, ``delta_s ~ N(0, C_s)`` the error the
+positions of session ``s`` share near the station (its transform and drift: a translation common
+to the pass, with ``C_s`` the poses' own covariance there), ``p_j`` the station, ``b_j`` its range
+offset and ``k_j`` its scale error (zero-mean priors bound both), ``f_j`` the variance factor of
+its ranges (estimated from the residuals). A Huber kernel bounds NLOS ranges. The ``delta_s``
+are eliminated per session (Schur complement), so a solve is O(ranges + sessions).
+
+Like the anchor search, a station is ``ok`` only when it is determined: no second minimum (the
+mirror image across a straight pass) within :func:`factors.anchor.mirror_threshold` of the best,
+and its position's largest sigma below ``max_sigma``. A survey (coordinates with a covariance) is
+then checked against the fleet's data alone: ``d^2 = (p_fleet - p_survey)^T (C_fleet +
+C_survey)^-1 (p_fleet - p_survey)`` beyond the chi-square bound of ``false_alarm`` flags it,
+and the data's estimate is used; a consistent survey is fused with it.
+
+Sessions used as evidence must not have used the station they measure (the poses would be
+pulled towards its survey): solve them with the trusted stations only (:func:`trusted_stations`)
+and take the evidence for the others (:func:`session_observations`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Hashable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy import stats
+
+from singlelink.factors.anchor import mirror_threshold
+from singlelink.factors.association import associate_ranges
+from singlelink.factors.robust import Kernel
+from singlelink.factors.session import SessionResult
+from singlelink.factors.station_solver import Problem, Solution
+
+SurveyStatus = Literal["ok", "ambiguous", "not_observable", "insufficient_data"]
+#: ranges of one session kept per station, evenly spaced (bounds a session's weight and cost)
+MAX_RANGES_PER_SESSION = 200
+MIN_RANGES = 6  # fewer ranges to a station than this: insufficient data
+_DISTINCT_M = 1.0  # minima closer than this (metres) are one
+_DISTINCT_SIGMAS = 3.0  # ... or closer than this many sigmas of the best one's position
+
+
+@dataclass(frozen=True)
+class StationSurvey:
+    """What the operator states about a station: ``position_w`` (2,) metres in W, or None
+    (unsurveyed); ``covariance_w`` (2, 2) m² of a rough survey, or None for coordinates taken
+    as exact (as the paper does)."""
+
+    position_w: np.ndarray | None = None
+    covariance_w: np.ndarray | None = None
+
+    @property
+    def rough(self) -> bool:
+        """Surveyed with a stated uncertainty, or not at all: the fleet's data decide."""
+        return self.position_w is None or self.covariance_w is not None
+
+
+@dataclass(frozen=True)
+class StationObservations:
+    """One session's ranges to one station, with where the vehicle was (W).
+
+    Attributes:
+        station_id, session_id: whose.
+        positions_w: (M, 2) the vehicle's (antenna's) world positions at the range times, m.
+        common_covariance_w: (2, 2) m², the error those positions share (their mean marginal
+            covariance).
+        ranges: (M,) measured ranges, m; ``sigmas`` (M,) their stated sigmas, m.
+    """
+
+    station_id: Hashable
+    session_id: Hashable
+    positions_w: np.ndarray
+    common_covariance_w: np.ndarray
+    ranges: np.ndarray
+    sigmas: np.ndarray
+
+
+@dataclass(frozen=True)
+class StationEstimate:
+    """A station as the fleet's sessions locate it (module docstring).
+
+    Attributes:
+        station_id: which.
+        status: ``ok``, ``ambiguous`` (a second minimum, e.g. the mirror image, not rejected),
+            ``not_observable`` (position sigma above ``max_sigma``) or ``insufficient_data``.
+        position_w, covariance_w: what sessions should use, (2,) m and (2, 2) m² in W: the
+            fleet's estimate fused with a consistent survey, the fleet's alone when the survey
+            is flagged or absent, the survey when the data do not determine the station
+            (NaN when there is none).
+        source: ``fleet``, ``fleet+survey``, ``survey`` or ``none``.
+        fleet_position_w, fleet_covariance_w: the data's estimate alone (NaN unless ``ok``).
+        offset, offset_sigma: the range offset ``b``, metres; ``scale``, ``scale_sigma``: ``k``.
+        sigma: the ranges' noise, metres (median stated sigma times ``sqrt(f)``);
+            ``sigma_scale`` is ``sqrt(f)``.
+        sessions, ranges: how many of each support it.
+        survey_distance: metres between the fleet's estimate and the survey (NaN without one);
+            ``survey_d2`` its squared Mahalanobis distance; ``flagged``: beyond the bound.
+        candidates: (n, 2) the distinct minima found, best first; ``message``: why, in words.
+    """
+
+    station_id: Hashable
+    status: SurveyStatus
+    position_w: np.ndarray
+    covariance_w: np.ndarray
+    source: str
+    fleet_position_w: np.ndarray
+    fleet_covariance_w: np.ndarray
+    offset: float = float("nan")
+    offset_sigma: float = float("nan")
+    scale: float = float("nan")
+    scale_sigma: float = float("nan")
+    sigma: float = float("nan")
+    sigma_scale: float = float("nan")
+    sessions: int = 0
+    ranges: int = 0
+    survey_distance: float = float("nan")
+    survey_d2: float = float("nan")
+    flagged: bool = False
+    candidates: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    message: str = ""
+
+    @property
+    def usable(self) -> bool:
+        """Sessions can use it (a position with a covariance)."""
+        return bool(np.all(np.isfinite(self.position_w)))
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for k in self.__dataclass_fields__:
+            v = getattr(self, k)
+            out[k] = v.tolist() if isinstance(v, np.ndarray) else v
+        out["station_id"] = str(self.station_id)
+        return out
+
+
+def session_observations(
+    session_id: Hashable,
+    times: ArrayLike,
+    result: SessionResult,
+    ranges: Iterable[Sequence[object]],
+    *,
+    stations: Iterable[Hashable] | None = None,
+    default_sigma: float = 1.0,
+    time_tolerance: float = 0.02,
+    max_gap: float = 2.0,
+    max_ranges: int = MAX_RANGES_PER_SESSION,
+) -> dict[Hashable, StationObservations]:
+    """A resolved session's evidence about each station it heard (``stations``: only these).
+
+    Args:
+        session_id: names the session (its positions share one error, ``delta_s``).
+        times: (K,) the session's keyframe times, s (those ``result`` was solved on).
+        result: its :func:`factors.solve_session` result; must be ``resolved``.
+        ranges: ``(t, station_id, range_m[, sigma_m])`` rows, those to unsurveyed stations
+            included (the session rejected them as unknown; here they are the evidence).
+        default_sigma: metres, for rows without a sigma.
+        max_ranges: at most this many ranges per station, evenly spaced in time.
+
+    Raises:
+        ValueError: an unresolved ``result``, or keyframes that do not match it.
+    """
+    if result.status != "resolved":
+        raise ValueError(f"session {session_id!r} is {result.status}: it measures no station")
+    t = np.asarray(times, dtype=float)
+    if len(t) != len(result.world_poses):
+        raise ValueError(f"{len(t)} times for {len(result.world_poses)} world poses")
+    assoc = associate_ranges(
+        t, result.world_poses, ranges, tolerance=time_tolerance, max_gap=max_gap
+    )
+    wanted = None if stations is None else set(stations)
+    positions = assoc.positions(result.world_poses)
+    sig = np.where(np.isnan(assoc.sigmas), default_sigma, assoc.sigmas)
+    ids = assoc.station_ids
+    out: dict[Hashable, StationObservations] = {}
+    for sid in dict.fromkeys(ids):
+        if wanted is not None and sid not in wanted:
+            continue
+        idx = np.flatnonzero([s == sid for s in ids])
+        if len(idx) > max_ranges:
+            idx = idx[np.linspace(0, len(idx) - 1, max_ranges).round().astype(int)]
+        cov = result.world_covariances[assoc.keyframe[idx]][:, :2, :2]
+        if not np.all(np.isfinite(cov)):
+            continue  # no covariance: the evidence cannot be weighed
+        out[sid] = StationObservations(
+            sid, session_id, positions[idx], cov.mean(axis=0), assoc.ranges[idx], sig[idx]
+        )
+    return out
+
+
+def survey_station(
+    observations: Sequence[StationObservations],
+    survey: StationSurvey | None = None,
+    *,
+    max_sigma: float = 2.0,
+    false_alarm: float = 1e-3,
+    mirror_risk: float = 1e-3,
+    robust: bool = True,
+) -> StationEstimate:
+    """Locate one station in W from every session's observations of it (module docstring).
+
+    Args:
+        observations: the sessions' :class:`StationObservations` of this one station.
+        survey: what the operator stated (None: nothing).
+        max_sigma: metres; a larger largest position sigma is ``not_observable``.
+        false_alarm: the probability of flagging a survey that is right.
+        mirror_risk: as in :func:`factors.estimate_anchor`.
+        robust: Huber kernel on the ranges.
+
+    Raises:
+        ValueError: observations of several stations, or non-finite values.
+    """
+    obs = [o for o in observations if len(o.ranges)]
+    sid = obs[0].station_id if obs else None
+    if any(o.station_id != sid for o in obs):
+        raise ValueError("survey_station: observations of more than one station")
+    problem = Problem.of(obs, Kernel.parse("huber" if robust else None))
+    nan2, nan22 = np.full(2, np.nan), np.full((2, 2), np.nan)
+    base = StationEstimate(
+        sid,
+        "insufficient_data",
+        nan2,
+        nan22,
+        "none",
+        nan2,
+        nan22,
+        sessions=len(obs),
+        ranges=problem.m,
+    )
+    if problem.m < MIN_RANGES:
+        est = replace(base, message=f"{problem.m} ranges (< {MIN_RANGES})")
+        return _with_survey(est, survey, false_alarm)
+    minima = sorted((problem.solve(start) for start in problem.starts()), key=lambda s: s.cost)
+    distinct = _distinct(minima)
+    best = distinct[0]
+    cands = np.array([s.theta[:2] for s in distinct])
+    est = replace(base, candidates=cands)
+    if best.covariance is None:
+        return _with_survey(
+            replace(est, status="not_observable", message="singular"), survey, false_alarm
+        )
+    threshold = mirror_threshold(mirror_risk)
+    if len(distinct) > 1 and 2.0 * (distinct[1].cost - best.cost) < threshold:
+        gap = 2.0 * (distinct[1].cost - best.cost)
+        msg = (
+            f"a second minimum {np.linalg.norm(cands[1] - cands[0]):.1f} m away, "
+            f"delta chi2 {gap:.2f} < {threshold:.2f}"
+        )
+        return _with_survey(replace(est, status="ambiguous", message=msg), survey, false_alarm)
+    f = problem.variance_factor(best)
+    cov = best.covariance * max(f, 1.0)  # never tighter than the stated sigmas give
+    pos_cov = cov[:2, :2]
+    worst = float(np.sqrt(np.linalg.eigvalsh(pos_cov)[-1]))
+    est = replace(
+        est,
+        fleet_position_w=best.theta[:2].copy(),
+        fleet_covariance_w=pos_cov,
+        offset=float(best.theta[2]),
+        offset_sigma=float(np.sqrt(cov[2, 2])),
+        scale=float(best.theta[3]),
+        scale_sigma=float(np.sqrt(cov[3, 3])),
+        sigma=float(np.median(problem.sigma) * np.sqrt(f)),
+        sigma_scale=float(np.sqrt(f)),
+    )
+    if worst > max_sigma:
+        msg = f"position sigma {worst:.2f} m > {max_sigma:.2f} m"
+        est = replace(est, status="not_observable", message=msg)
+        return _with_survey(est, survey, false_alarm)
+    est = replace(
+        est,
+        status="ok",
+        position_w=est.fleet_position_w,
+        covariance_w=pos_cov,
+        source="fleet",
+        message=f"located from {len(obs)} sessions",
+    )
+    return _with_survey(est, survey, false_alarm)
+
+
+def survey_stations(
+    observations: Iterable[StationObservations],
+    surveys: Mapping[Hashable, StationSurvey] | None = None,
+    **kwargs: Any,
+) -> dict[Hashable, StationEstimate]:
+    """:func:`survey_station` of every station observed or surveyed (``kwargs`` passed on): the
+    fleet's station map."""
+    by_station: dict[Hashable, list[StationObservations]] = {}
+    for o in observations:
+        by_station.setdefault(o.station_id, []).append(o)
+    surveys = dict(surveys or {})
+    ids = list(dict.fromkeys([*by_station, *surveys]))
+    return {
+        s: _named(survey_station(by_station.get(s, []), surveys.get(s), **kwargs), s) for s in ids
+    }
+
+
+def trusted_stations(
+    surveys: Mapping[Hashable, StationSurvey],
+    estimates: Mapping[Hashable, StationEstimate] | None = None,
+    *,
+    max_sigma: float = 0.5,
+) -> dict[Hashable, np.ndarray]:
+    """Station id -> (2,) world coordinates a session can take as known: exact surveys, and
+    stations the fleet located (alone or with a consistent survey) to a largest sigma of
+    ``max_sigma`` metres. The rest (unsurveyed, rough, flagged or poorly located) are left out
+    of the sessions' solves; their ranges become evidence (:func:`session_observations`)."""
+    out: dict[Hashable, np.ndarray] = {}
+    for sid, sv in surveys.items():
+        if sv.position_w is not None and sv.covariance_w is None:
+            out[sid] = np.asarray(sv.position_w, dtype=float)
+    for sid, est in (estimates or {}).items():
+        if sid in out or est.status != "ok" or not est.usable:
+            continue
+        if float(np.sqrt(np.linalg.eigvalsh(est.covariance_w)[-1])) <= max_sigma:
+            out[sid] = est.position_w.copy()
+    return out
+
+
+def correct_ranges(
+    ranges: Iterable[Sequence[object]],
+    estimates: Mapping[Hashable, StationEstimate],
+    default_sigma: float = 1.0,
+) -> list[tuple[Any, ...]]:
+    """Ranges ``(t, station_id, range_m[, sigma_m])`` corrected by their station's range model:
+    ``(rho - b) / (1 + k)``, the sigma ``sqrt(sigma^2 + sigma_b^2) / (1 + k)`` (``sigma`` the
+    station's calibrated noise when the row gives none, else ``default_sigma``); rows of
+    stations without an ``ok`` estimate are returned unchanged."""
+    out: list[tuple[Any, ...]] = []
+    for row in ranges:
+        t, sid, rho = row[0], row[1], float(row[2])  # type: ignore[arg-type]
+        given = float(row[3]) if len(row) > 3 and row[3] is not None else float("nan")  # type: ignore[arg-type]
+        est = estimates.get(sid)
+        if est is None or est.status != "ok":
+            out.append(tuple(row))
+            continue
+        sigma = (
+            given
+            if np.isfinite(given)
+            else (est.sigma if np.isfinite(est.sigma) else default_sigma)
+        )
+        gain = 1.0 + est.scale
+        out.append(
+            (t, sid, (rho - est.offset) / gain, float(np.hypot(sigma, est.offset_sigma)) / gain)
+        )
+    return out
+
+
+class StationMap:
+    """A fleet's station map: the operator's surveys, the sessions' evidence, the estimates.
+
+    The loop a fleet runs: solve each session with :meth:`known` (exact surveys and stations
+    the fleet has located), give it to :meth:`add_session` (its ranges to every other station it
+    heard become evidence), and :meth:`update` now and then (a new ``version`` of
+    ``estimates``). Evidence is kept per station at most ``MAX_RANGES_PER_SESSION`` ranges a
+    session; a station once trusted is used, not measured further.
+
+    Args:
+        surveys: station id -> :class:`StationSurvey` (a station not listed is unsurveyed).
+        max_sigma: metres; a located station is trusted from this largest position sigma.
+        kwargs: passed to :func:`survey_station`.
+    """
+
+    def __init__(
+        self,
+        surveys: Mapping[Hashable, StationSurvey] | None = None,
+        *,
+        max_sigma: float = 0.5,
+        **kwargs: Any,
+    ) -> None:
+        self.surveys = dict(surveys or {})
+        self.max_sigma = max_sigma
+        self.kwargs = kwargs
+        self.evidence: list[StationObservations] = []
+        self.estimates: dict[Hashable, StationEstimate] = {}
+        self.version = 0
+
+    def known(self) -> dict[Hashable, np.ndarray]:
+        """Station id -> (2,) world coordinates sessions should take as known now."""
+        return trusted_stations(self.surveys, self.estimates, max_sigma=self.max_sigma)
+
+    def add_session(
+        self,
+        session_id: Hashable,
+        times: ArrayLike,
+        result: SessionResult,
+        ranges: Iterable[Sequence[object]],
+        **kwargs: Any,
+    ) -> dict[Hashable, StationObservations]:
+        """Keep a resolved session's evidence about the stations it did not take as known
+        (``kwargs``: :func:`session_observations`); an unresolved one gives none."""
+        if result.status != "resolved":
+            return {}
+        rows = list(ranges)
+        known = self.known()
+        heard = {r[1] for r in rows} - set(known)
+        found = session_observations(session_id, times, result, rows, stations=heard, **kwargs)
+        self.evidence.extend(found.values())
+        return found
+
+    def update(self) -> dict[Hashable, StationEstimate]:
+        """Survey every station again from all evidence: the next version of the map."""
+        self.estimates = survey_stations(self.evidence, self.surveys, **self.kwargs)
+        self.version += 1
+        return self.estimates
+
+
+def _distinct(minima: list[Solution]) -> list[Solution]:
+    """The minima (best first) that are not the same one: further than ``_DISTINCT_M`` and than
+    ``_DISTINCT_SIGMAS`` of the best one's position covariance from every one kept."""
+    best_cov = minima[0].covariance
+    info = None if best_cov is None else np.linalg.inv(best_cov[:2, :2])
+    out: list[Solution] = []
+    for s in minima:
+        apart = True
+        for o in out:
+            diff = s.theta[:2] - o.theta[:2]
+            far = info is None or float(diff @ info @ diff) > _DISTINCT_SIGMAS**2
+            apart &= bool(np.linalg.norm(diff) > _DISTINCT_M and far)
+        if apart:
+            out.append(s)
+    return out
+
+
+def _with_survey(
+    est: StationEstimate, survey: StationSurvey | None, false_alarm: float
+) -> StationEstimate:
+    """The fleet's estimate checked against and fused with the survey (module docstring)."""
+    if survey is None or survey.position_w is None:
+        return est
+    ps = np.asarray(survey.position_w, dtype=float).reshape(2)
+    exact = survey.covariance_w is None
+    cs = np.zeros((2, 2)) if exact else np.asarray(survey.covariance_w, dtype=float).reshape(2, 2)
+    if est.status != "ok":
+        source = "survey"
+        return replace(est, position_w=ps, covariance_w=cs, source=source)
+    diff = est.fleet_position_w - ps
+    d2 = float(diff @ np.linalg.solve(est.fleet_covariance_w + cs, diff))
+    flagged = d2 > float(stats.chi2.isf(false_alarm, 2))
+    est = replace(est, survey_distance=float(np.linalg.norm(diff)), survey_d2=d2, flagged=flagged)
+    if flagged:
+        msg = f"{est.message}; the survey is {est.survey_distance:.2f} m off (d2 {d2:.1f})"
+        return replace(est, message=msg)
+    if exact:
+        return replace(est, position_w=ps, covariance_w=cs, source="survey")
+    info_f, info_s = np.linalg.inv(est.fleet_covariance_w), np.linalg.inv(cs)
+    cov = np.linalg.inv(info_f + info_s)
+    pos = cov @ (info_f @ est.fleet_position_w + info_s @ ps)
+    return replace(est, position_w=pos, covariance_w=cov, source="fleet+survey")
+
+
+def _named(est: StationEstimate, sid: Hashable) -> StationEstimate:
+    return est if est.station_id == sid else replace(est, station_id=sid)

@@ -1,0 +1,179 @@
+"""The fleet's station survey: an unsurveyed station becomes usable after one resolved session,
+a survey 5 m off is flagged while the fleet's estimate holds the truth in its 95 % ellipse, a
+straight pass is never a confident answer, and the stated covariance is right over many fleets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from singlelink.factors import simulation, solve_session
+from singlelink.factors.station_survey import (
+    StationObservations,
+    StationSurvey,
+    correct_ranges,
+    session_observations,
+    survey_station,
+    survey_stations,
+    trusted_stations,
+)
+
+CHI2_95 = float(stats.chi2.ppf(0.95, 2))
+STATION = "s_02_03"  # turned at and driven past from two sides in the drive below
+
+
+@pytest.fixture(scope="module")
+def grid():
+    """A 10 min street-grid drive (seed 1); the station under test left out of its solve."""
+    drive = simulation.street_grid_drive(600.0, 1, sigma=0.3)
+    known = {k: v for k, v in drive.stations_w.items() if k != STATION}
+    result = solve_session(drive.times, drive.vo_n, drive.range_rows, known, sigma_range=0.3)
+    assert result.status == "resolved"
+    return drive, result
+
+
+def _d2(estimate, truth) -> float:
+    err = estimate.fleet_position_w - np.asarray(truth, dtype=float)
+    return float(err @ np.linalg.solve(estimate.fleet_covariance_w, err))
+
+
+def test_an_unsurveyed_station_is_usable_after_one_resolved_session(grid) -> None:
+    drive, result = grid
+    obs = session_observations("v1", drive.times, result, drive.range_rows, stations=[STATION])
+    est = survey_stations(obs.values(), {STATION: StationSurvey()})[STATION]
+    assert est.status == "ok" and est.source == "fleet" and est.sessions == 1
+    assert _d2(est, drive.stations_w[STATION]) < CHI2_95
+    trusted = trusted_stations({STATION: StationSurvey()}, {STATION: est})
+    np.testing.assert_array_equal(trusted[STATION], est.position_w)
+    # the next vehicle's session takes it as known: its ranges are used, not rejected
+    later = simulation.street_grid_drive(600.0, 6, sigma=0.3)  # another route past it
+    before = {k: v for k, v in later.stations_w.items() if k != STATION}
+    again = solve_session(
+        later.times, later.vo_n, later.range_rows, before | trusted, sigma_range=0.3
+    )
+    alone = solve_session(later.times, later.vo_n, later.range_rows, before, sigma_range=0.3)
+    assert again.status == alone.status == "resolved" and STATION in again.anchors
+    unknown = f"unknown station {STATION!r}"
+    assert sum(why == unknown for _, why in alone.rejected) == 22
+    assert not any(why == unknown for _, why in again.rejected)
+
+
+def test_a_survey_5_m_off_is_flagged_and_the_fleet_holds_the_truth(grid) -> None:
+    drive, result = grid
+    truth = np.asarray(drive.stations_w[STATION], dtype=float)
+    survey = StationSurvey(truth + np.array([3.0, 4.0]), np.eye(2))  # stated: 1 m sigma
+    obs = session_observations("v1", drive.times, result, drive.range_rows, stations=[STATION])
+    est = survey_station(list(obs.values()), survey)
+    assert est.status == "ok" and est.flagged
+    assert est.survey_distance == pytest.approx(5.0, abs=1.0)
+    assert est.source == "fleet" and _d2(est, truth) < CHI2_95
+    np.testing.assert_array_equal(est.position_w, est.fleet_position_w)
+    assert STATION in trusted_stations({STATION: survey}, {STATION: est})  # the data's answer
+
+
+def test_a_consistent_rough_survey_is_fused(grid) -> None:
+    drive, result = grid
+    truth = np.asarray(drive.stations_w[STATION], dtype=float)
+    survey = StationSurvey(truth + np.array([0.3, -0.2]), 0.25 * np.eye(2))
+    obs = session_observations("v1", drive.times, result, drive.range_rows, stations=[STATION])
+    est = survey_station(list(obs.values()), survey)
+    assert est.status == "ok" and not est.flagged and est.source == "fleet+survey"
+    fused, fleet = np.linalg.eigvalsh(est.covariance_w), np.linalg.eigvalsh(est.fleet_covariance_w)
+    assert np.all(fused < fleet) and np.all(fused < 0.25)
+
+
+def _pass(rng, station, curved: bool, n: int = 40):
+    """Positions of one pass by ``station`` (W): a straight street 8 m from it, or an L-turn."""
+    s = np.linspace(-25.0, 25.0, n)
+    if curved:
+        xy = np.where(
+            s[:, None] < 0, np.column_stack([s, np.zeros(n)]), np.column_stack([np.zeros(n), s])
+        )
+        xy = xy + np.array([-6.0, -6.0])
+    else:
+        xy = np.column_stack([s, np.full(n, -8.0)])
+    angle = rng.uniform(0, 2 * np.pi)
+    rot = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    return station + xy @ rot.T
+
+
+def _fleet(rng, station, sessions: int, curved: bool, offset=0.0, scale=0.0, sigma=0.3):
+    """Observations by ``sessions`` vehicles whose world positions share an error each."""
+    out = []
+    for s in range(sessions):
+        common = np.diag(rng.uniform(0.05, 0.4, 2) ** 2)
+        true_xy = _pass(rng, station, curved)
+        reported = true_xy - rng.multivariate_normal(np.zeros(2), common)
+        dist = np.hypot(*(true_xy - station).T)
+        rho = (1.0 + scale) * dist + offset + rng.normal(0.0, sigma, len(dist))
+        sig = np.full(len(dist), sigma)
+        out.append(StationObservations("st", s, reported, common, rho, sig))
+    return out
+
+
+def test_a_straight_pass_is_never_a_confident_answer() -> None:
+    """One straight pass leaves the mirror image across the street: never ``ok``."""
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        station = rng.uniform(-100, 100, 2)
+        est = survey_station(_fleet(rng, station, 1, curved=False))
+        assert est.status in ("ambiguous", "not_observable")
+        assert not est.usable
+
+
+def test_the_stated_covariance_holds_over_many_fleets() -> None:
+    """400 stations, each heard by 1-4 vehicles on turning passes, radios with offsets and
+    scale errors: the truth inside the 95 % ellipse 93-97 % of the time (fixed seed)."""
+    rng = np.random.default_rng(7)
+    inside, ok = 0, 0
+    for _ in range(400):
+        station = rng.uniform(-100, 100, 2)
+        fleet = _fleet(
+            rng,
+            station,
+            int(rng.integers(1, 5)),
+            curved=True,
+            offset=rng.normal(0, 0.5),
+            scale=rng.normal(0, 0.03),
+        )
+        est = survey_station(fleet)
+        if est.status == "ok":
+            ok += 1
+            inside += _d2(est, station) < CHI2_95
+    assert ok >= 380
+    assert 0.93 <= inside / ok <= 0.97
+
+
+def test_the_range_model_is_recovered() -> None:
+    rng = np.random.default_rng(11)
+    station = np.array([40.0, -20.0])
+    est = survey_station(_fleet(rng, station, 12, curved=True, offset=0.8, scale=0.07))
+    assert est.status == "ok" and est.sessions == 12
+    assert abs(est.offset - 0.8) < 3.0 * est.offset_sigma
+    assert abs(est.scale - 0.07) < 3.0 * est.scale_sigma
+    assert est.sigma == pytest.approx(0.3, rel=0.1)
+
+
+def test_ranges_are_corrected_by_their_station_model() -> None:
+    rng = np.random.default_rng(11)
+    est = survey_station(_fleet(rng, np.array([40.0, -20.0]), 12, curved=True, offset=0.8))
+    rows = correct_ranges(
+        [(1.0, "st", 10.0, 0.2), (2.0, "st", 12.0), (3.0, "other", 5.0)], {"st": est}
+    )
+    gain = 1.0 + est.scale
+    assert rows[0] == pytest.approx(
+        (1.0, "st", (10.0 - est.offset) / gain, np.hypot(0.2, est.offset_sigma) / gain)
+    )
+    assert rows[1][3] == pytest.approx(np.hypot(est.sigma, est.offset_sigma) / gain)
+    assert rows[2] == (3.0, "other", 5.0)
+
+
+def test_bad_evidence_is_refused() -> None:
+    bad = StationObservations(
+        "st", 0, np.array([[0.0, np.nan]] * 6), np.eye(2), np.ones(6), np.ones(6)
+    )
+    with pytest.raises(ValueError, match="non-finite"):
+        survey_station([bad])
+    few = survey_station(_fleet(np.random.default_rng(0), np.zeros(2), 1, True)[:1][:0])
+    assert few.status == "insufficient_data" and not few.usable

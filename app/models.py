@@ -26,11 +26,15 @@ class Base(DeclarativeBase):
 
 
 class Station(Base):
+    """A station as the operator states it: world coordinates (x, y metres in W; both null:
+    unsurveyed), and for a rough survey their 2x2 covariance (JSON, m^2; null: exact)."""
+
     __tablename__ = "stations"
     tenant: Mapped[str] = mapped_column(String(64), primary_key=True)
     station_id: Mapped[str] = mapped_column(String(128), primary_key=True)
-    x: Mapped[float] = mapped_column(Float)
-    y: Mapped[float] = mapped_column(Float)
+    x: Mapped[float | None] = mapped_column(Float, nullable=True)
+    y: Mapped[float | None] = mapped_column(Float, nullable=True)
+    covariance_json: Mapped[str | None] = mapped_column(Text, nullable=True)
     coverage_radius: Mapped[float | None] = mapped_column(Float, nullable=True)
     range_sigma: Mapped[float | None] = mapped_column(Float, nullable=True)
     updated_at: Mapped[float] = mapped_column(Float)
@@ -61,6 +65,8 @@ class Session(Base):
     dirty_since: Mapped[float | None] = mapped_column(Float, nullable=True)
     lease_owner: Mapped[str | None] = mapped_column(String(128), nullable=True)
     lease_until: Mapped[float | None] = mapped_column(Float, nullable=True)
+    # the log entry up to which the fleet station survey took the session's evidence
+    surveyed_seq: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     __table_args__ = (
         Index("ix_sessions_vehicle", "tenant", "vehicle_id", "created_at"),
         Index("ix_sessions_dirty", "estimated_seq", "log_seq"),
@@ -189,6 +195,37 @@ class Checkpoint(Base):
     log_seq: Mapped[int] = mapped_column(Integer)
     created_at: Mapped[float] = mapped_column(Float)
     state_json: Mapped[str] = mapped_column(Text)
+
+
+class StationEvidence(Base):
+    """What one resolved session measured of one station it did not take as known (derived
+    state, :mod:`app.station_map`): its world positions at the range times, their common
+    covariance, the ranges and their sigmas, as JSON (``StationObservations``)."""
+
+    __tablename__ = "station_evidence"
+    session_id: Mapped[str] = mapped_column(
+        ForeignKey("sessions.session_id", ondelete="CASCADE"), primary_key=True
+    )
+    station_id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    tenant: Mapped[str] = mapped_column(String(64))
+    evidence_json: Mapped[str] = mapped_column(Text)
+    created_at: Mapped[float] = mapped_column(Float)
+    __table_args__ = (Index("ix_station_evidence_station", "tenant", "station_id", "created_at"),)
+
+
+class StationEstimate(Base):
+    """The fleet's estimate of a station from its evidence and survey (derived state, JSON of
+    ``StationEstimate``; null until first computed), numbered by ``version``. ``dirty_since``:
+    set when its evidence or survey changed since (the survey job computes it again)."""
+
+    __tablename__ = "station_estimates"
+    tenant: Mapped[str] = mapped_column(String(64), primary_key=True)
+    station_id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    version: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    estimate_json: Mapped[str | None] = mapped_column(Text, nullable=True)
+    computed_at: Mapped[float | None] = mapped_column(Float, nullable=True)
+    dirty_since: Mapped[float | None] = mapped_column(Float, nullable=True)
+    __table_args__ = (Index("ix_station_estimates_dirty", "dirty_since"),)
 
 
 class WorkerBeat(Base):

@@ -11,19 +11,34 @@ session is resolved, from its latest checkpoint plus the entries after it
 Sessions with a stereo rig run the built-in front end (:mod:`app.vo_adapter`) on their frames;
 its tracker state is not checkpointed, so those sessions rebuild from their whole log, and a
 frame older than one already tracked re-tracks every frame in time order.
+
+For the fleet's station survey, :func:`session_evidence` solves a quiet session's whole log
+once more with world covariances and returns what it measures of the stations it did not take
+as known (:mod:`app.station_map`).
 """
 
 from __future__ import annotations
 
 import json
 from collections import deque
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from collections.abc import Callable, Collection, Mapping
+from dataclasses import dataclass, field, replace
 from typing import Any
 
+from singlelink.app.station_map import trusted_map
 from singlelink.app.storage import SessionLog
 from singlelink.app.vo_adapter import FrameRow, VoStream
-from singlelink.factors import KeyframeRow, OnlineConfig, OnlineSession, RangeInput, TrajectoryRow
+from singlelink.factors import (
+    KeyframeRow,
+    OnlineConfig,
+    OnlineSession,
+    RangeInput,
+    StationObservations,
+    TrajectoryRow,
+    session_observations,
+    solve_session,
+)
+from singlelink.factors.online import MAX_GAP_S, TIME_TOLERANCE_S
 
 CHECKPOINT_FORMAT = 1  # of the service's checkpoint wrapper around OnlineSession's
 MAX_LISTED = 20  # quarantined log entries listed in an estimate (all are counted)
@@ -86,10 +101,13 @@ def frame_row(f: Any) -> FrameRow:
 
 def stations_of(
     stations: Mapping[str, Any],
+    estimates: Mapping[str, Any] | None = None,
 ) -> tuple[dict[str, tuple[float, float]], dict[str, float]]:
-    """Station world coordinates (m, W) and configured range sigmas (m) from station records
-    (``SessionLog.stations``)."""
-    xy = {sid: (float(s.x), float(s.y)) for sid, s in sorted(stations.items())}
+    """The station map a session uses: world coordinates (m, W) of the stations it takes as
+    known (:func:`app.station_map.trusted_map`: exact surveys, and stations the fleet located,
+    from ``estimates``, the ``station_estimates`` records by id), and the configured range
+    sigmas (m), from station records (``SessionLog.stations``)."""
+    xy = trusted_map(stations, estimates)
     sig = {sid: float(s.range_sigma) for sid, s in stations.items() if s.range_sigma}
     return xy, sig
 
@@ -111,7 +129,7 @@ def online_config(options: Mapping[str, Any], default_sigma: float) -> OnlineCon
 
 def estimate_log(log: SessionLog, default_sigma: float = 1.0) -> EstimateOutput:
     """Rebuild a session's estimate from its whole log, from scratch. Deterministic."""
-    stations, sigmas = stations_of(log.stations)
+    stations, sigmas = stations_of(log.stations, log.station_estimates)
     entries = entries_of(log)
 
     def fresh() -> SessionEstimator:
@@ -320,6 +338,70 @@ def _empty_summary(message: str) -> dict[str, Any]:
         },
         "current": {"t": None, "pose": None, "covariance": None, "pose_n": None, "ambiguity": None},
     }
+
+
+def session_evidence(
+    log: SessionLog,
+    stations_w: Mapping[str, tuple[float, float]],
+    station_sigmas: Mapping[str, float],
+    default_sigma: float,
+    wanted: Collection[str],
+) -> dict[str, StationObservations] | None:
+    """What a session's whole log measures of the ``wanted`` stations (those it heard and did
+    not take as known), for the fleet's station survey; None when the log, solved with
+    ``stations_w`` as known, is not resolved.
+
+    The log is screened as the session's estimator screens it (physical bounds, the time span;
+    the front end tracks a rig session's frames) and solved once as a whole with the session's
+    options and world covariances (:func:`factors.solve_session`); the ranges to each wanted
+    station become its :func:`factors.session_observations` (ranges without a sigma take the
+    station's configured one, else ``default_sigma``). Deterministic: a function of the log and
+    ``stations_w``. Exceptions of the estimator propagate.
+    """
+    config = replace(online_config(log.options, default_sigma), solver="batch")
+    online = OnlineSession(stations_w, config, station_sigmas)  # batch: add() does not solve
+    entries = entries_of(log)
+    keyframes = [k for e in entries for k in e.keyframes]
+    frames = sorted((f for e in entries for f in e.frames), key=lambda f: f[0])
+    if frames and log.rig is not None:
+        keyframes += VoStream(log.rig).feed(frames)
+    online.add(keyframes, [r for e in entries for r in e.ranges])
+    if len(online.times) < 2 or not online.rows:
+        return None
+    result = solve_session(
+        online.times,
+        online.poses,
+        online.rows,
+        online.stations,
+        sigma_range=config.default_sigma,
+        estimate_bias=config.estimate_bias,
+        estimate_scale=config.estimate_scale,
+        calibrate_noise=config.calibrate_noise,
+        robust=config.robust,
+        odometry_sigmas_n=online.motion_sigmas(),
+        vo_fraction=config.vo_fraction,
+        covariances=True,
+        time_tolerance=TIME_TOLERANCE_S,
+        max_gap=MAX_GAP_S,
+    )
+    if result.status != "resolved":
+        return None
+    # the estimator keeps only known stations' sigmas: give the wanted stations theirs
+    rows = [
+        r if len(r) > 3 or r[1] not in station_sigmas else (*r, float(station_sigmas[r[1]]))
+        for r in online.rows
+    ]
+    found = session_observations(
+        log.session_id,
+        online.times,
+        result,
+        rows,
+        stations=set(wanted) - set(online.stations),
+        default_sigma=config.default_sigma,
+        time_tolerance=TIME_TOLERANCE_S,
+        max_gap=MAX_GAP_S,
+    )
+    return {str(sid): obs for sid, obs in found.items()}
 
 
 def failed_output(message: str) -> EstimateOutput:

@@ -14,11 +14,11 @@ import time
 import uuid
 import zlib
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import SimpleNamespace
 from typing import Any, cast
 
-from sqlalchemy import Table, bindparam, func, insert, or_, select, tuple_, update
+from sqlalchemy import Table, bindparam, case, func, insert, or_, select, tuple_, update
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session as OrmSession
@@ -42,16 +42,22 @@ def _insert_new(db: OrmSession, table: Table, keys: Sequence[str]) -> Any:
     return q.on_conflict_do_nothing(index_elements=list(keys))
 
 
-_STATION_FIELDS = ("x", "y", "coverage_radius", "range_sigma")
+_STATION_FIELDS = ("x", "y", "covariance_json", "coverage_radius", "range_sigma")
 
 
 def put_station(db: OrmSession, tenant: str, station_id: str, fields: dict[str, Any]) -> m.Station:
-    """Create or replace a station (one upsert: concurrent puts of a new id never collide)."""
+    """Create or replace a station (one upsert: concurrent puts of a new id never collide).
+    ``fields``: the stations table's columns (``x`` and ``y`` None: unsurveyed;
+    ``covariance_json``: a rough survey's). The fleet's estimate of it, if any, is marked out of
+    date (the survey job checks the new survey against the evidence)."""
     row = {name: fields.get(name) for name in _STATION_FIELDS}
-    row.update(tenant=tenant, station_id=station_id, updated_at=time.time())
+    now = time.time()
+    row.update(tenant=tenant, station_id=station_id, updated_at=now)
     table = cast(Table, m.Station.__table__)
     query = _upsert(db, table, ("tenant", "station_id"), (*_STATION_FIELDS, "updated_at"))
-    db.connection().execute(query, row)
+    conn = db.connection()
+    conn.execute(query, row)
+    conn.execute(_MARK_STATION_DIRTY, {"b_tenant": tenant, "sid": station_id, "now": now})
     station = db.get(m.Station, (tenant, station_id), populate_existing=True)
     assert station is not None
     return station
@@ -79,6 +85,19 @@ def list_stations(
 
 def stations_by_id(db: OrmSession, tenant: str) -> dict[str, m.Station]:
     return {s.station_id: s for s in list_stations(db, tenant)}
+
+
+def station_estimates(
+    db: OrmSession, tenant: str, station_ids: Sequence[str]
+) -> dict[str, m.StationEstimate]:
+    """The fleet's stored estimates of these stations (those that have one), by id."""
+    if not station_ids:
+        return {}
+    q = select(m.StationEstimate).where(
+        m.StationEstimate.tenant == tenant,
+        m.StationEstimate.station_id.in_(list(station_ids)),
+    )
+    return {e.station_id: e for e in db.scalars(q)}
 
 
 def get_vehicle(db: OrmSession, tenant: str, vehicle_id: str) -> m.Vehicle:
@@ -465,6 +484,8 @@ class SessionLog:
     frames: list[Any]
     ranges: list[Any]
     stations: dict[str, Any]  # station id -> record with the stations table's columns
+    # station id -> record with the station_estimates table's columns (the fleet's estimates)
+    station_estimates: dict[str, Any] = field(default_factory=dict)
 
 
 def _log_rows(table: Any) -> Any:
@@ -490,8 +511,19 @@ _LOG_HEAD = select(
     _SESSIONS.c.options_json,
     _SESSIONS.c.rig_json,
 ).where(_SESSIONS.c.session_id == bindparam("sid"))
+_STATION_ESTIMATES = cast(Table, m.StationEstimate.__table__)
+_EVIDENCE = cast(Table, m.StationEvidence.__table__)
+_TENANT_ESTIMATES = select(_STATION_ESTIMATES).where(
+    _STATION_ESTIMATES.c.tenant == bindparam("tenant"),
+    _STATION_ESTIMATES.c.estimate_json.is_not(None),
+)
+_OF_TENANT = _STATION_ESTIMATES.c.tenant == bindparam("tenant")
 _STATION_VERSION = select(
-    func.count(), func.max(_STATION_TABLE.c.updated_at), func.sum(_STATION_TABLE.c.updated_at)
+    func.count(),
+    func.max(_STATION_TABLE.c.updated_at),
+    func.sum(_STATION_TABLE.c.updated_at),
+    select(func.count()).select_from(_STATION_ESTIMATES).where(_OF_TENANT).scalar_subquery(),
+    select(func.sum(_STATION_ESTIMATES.c.version)).where(_OF_TENANT).scalar_subquery(),
 ).where(_STATION_TABLE.c.tenant == bindparam("tenant"))
 
 
@@ -506,13 +538,21 @@ def log_head(db: OrmSession, session_id: str) -> Any:
 
 def station_version(db: OrmSession, tenant: str) -> tuple[Any, ...]:
     """A value that changes whenever the tenant's station table does (stations are put, never
-    edited otherwise: each put sets ``updated_at``), so readers can cache the map."""
+    edited otherwise: each put sets ``updated_at``) or the fleet's estimates do (each new one
+    raises its station's ``version``), so readers can cache the map."""
     return tuple(db.connection().execute(_STATION_VERSION, {"tenant": tenant}).one())
 
 
 def tenant_stations(db: OrmSession, tenant: str) -> dict[str, Any]:
     """Station id -> record with the stations table's columns, for one tenant."""
     rows = db.connection().execute(_TENANT_STATIONS, {"tenant": tenant}).mappings()
+    return {r.station_id: SimpleNamespace(**r) for r in rows}
+
+
+def tenant_station_estimates(db: OrmSession, tenant: str) -> dict[str, Any]:
+    """Station id -> record with the station_estimates table's columns, for one tenant's
+    computed estimates (the fleet's station map)."""
+    rows = db.connection().execute(_TENANT_ESTIMATES, {"tenant": tenant}).mappings()
     return {r.station_id: SimpleNamespace(**r) for r in rows}
 
 
@@ -524,7 +564,8 @@ def load_log(
     with_stations: bool = True,
 ) -> SessionLog:
     """The log entries ``after_seq < seq <= upto_seq`` (default: all) of a session, and (unless
-    not ``with_stations``: then ``stations`` is empty) its tenant's stations."""
+    not ``with_stations``: then ``stations`` and ``station_estimates`` are empty) its tenant's
+    stations and the fleet's estimates of them."""
     session = log_head(db, session_id)
     seq = session.log_seq if upto_seq is None else min(upto_seq, session.log_seq)
 
@@ -546,6 +587,7 @@ def load_log(
         frames=rows(m.Frame),
         ranges=rows(m.Range),
         stations=tenant_stations(db, session.tenant) if with_stations else {},
+        station_estimates=tenant_station_estimates(db, session.tenant) if with_stations else {},
     )
 
 
@@ -1004,26 +1046,40 @@ _LOG_TABLES = tuple(
     cast(Table, model.__table__) for model in (m.Keyframe, m.Frame, m.Range, m.TrajectoryRow)
 )
 # every table holding a session's rows, children first (foreign keys)
-_SESSION_TABLES = (*_LOG_TABLES, _BATCHES, _ESTIMATES, _CKPT)
+_SESSION_TABLES = (*_LOG_TABLES, _BATCHES, _ESTIMATES, _CKPT, _EVIDENCE)
 
 
 def delete_station(db: OrmSession, tenant: str, station_id: str) -> None:
-    """Forget a station (404 unknown): later ranges to it are refused like those to any
-    unknown station; stored estimates keep what they computed with it."""
+    """Forget a station (404 unknown) with the sessions' evidence about it and the fleet's
+    estimate: later ranges to it are refused like those to any unknown station; stored
+    session estimates keep what they computed with it."""
     station = get_station(db, tenant, station_id)
     db.delete(station)
+    drop_station_survey(db, tenant, station_id)
+
+
+def drop_station_survey(db: OrmSession, tenant: str, station_id: str) -> None:
+    """Delete the sessions' evidence about a station and the fleet's estimate of it."""
+    conn = db.connection()
+    for table in (_EVIDENCE, _STATION_ESTIMATES):
+        conn.execute(
+            table.delete().where(table.c.tenant == tenant, table.c.station_id == station_id)
+        )
 
 
 def _delete_session_rows(db: OrmSession, session_id: str) -> None:
     conn = db.connection()
+    # the stations it gave evidence about are estimated again without it
+    conn.execute(_MARK_HEARD_DIRTY, {"sid": session_id, "now": time.time()})
     for table in _SESSION_TABLES:
         conn.execute(table.delete().where(table.c.session_id == session_id))
     conn.execute(_SESSIONS.delete().where(_SESSIONS.c.session_id == session_id))
 
 
 def delete_session(db: OrmSession, tenant: str, session_id: str) -> str:
-    """Delete a session (404 unknown) with its log, batches, estimate, trajectory rows and
-    checkpoint, in this transaction. Returns its internal key."""
+    """Delete a session (404 unknown) with its log, batches, estimate, trajectory rows,
+    checkpoint and station evidence (the stations it measured are marked for the survey job
+    to estimate again), in this transaction. Returns its internal key."""
     session = get_session(db, tenant, session_id, lock=True)
     key = session.session_id
     db.expunge(session)
@@ -1066,8 +1122,8 @@ def expired_sessions(db: OrmSession, before: float, now: float, limit: int) -> l
 def purge_chunk(db: OrmSession, session_id: str, rows: int) -> int:
     """Delete at most about ``rows`` of a session's log or trajectory rows (the oldest by time,
     one table at a time; rows sharing the cut's time go too), then, once none is left, its
-    batches, estimate, checkpoint and the session itself. Returns the rows deleted (0: the
-    session is gone). Each call is one short transaction of the caller's."""
+    batches, estimate, checkpoint, station evidence and the session itself. Returns the rows
+    deleted (0: the session is gone). Each call is one short transaction of the caller's."""
     conn = db.connection()
     for table in _LOG_TABLES:
         cut = conn.execute(
@@ -1099,3 +1155,180 @@ def batches_received(db: OrmSession, session_id: str, after: int, upto: int) -> 
     """When the batches ``after < seq <= upto`` of a session were stored (the estimate lag)."""
     params = {"sid": session_id, "after": after, "upto": upto}
     return [float(t) for (t,) in db.connection().execute(_RECEIVED, params)]
+
+
+# ---------------------------------------------------------------- the fleet's station survey
+
+_MARK_STATION_DIRTY = (
+    update(_STATION_ESTIMATES)
+    .where(
+        _STATION_ESTIMATES.c.tenant == bindparam("b_tenant"),
+        _STATION_ESTIMATES.c.station_id == bindparam("sid"),
+    )
+    .values(dirty_since=bindparam("now"))
+)
+_MARK_HEARD_DIRTY = (
+    update(_STATION_ESTIMATES)
+    .where(
+        tuple_(_STATION_ESTIMATES.c.tenant, _STATION_ESTIMATES.c.station_id).in_(
+            select(_EVIDENCE.c.tenant, _EVIDENCE.c.station_id).where(
+                _EVIDENCE.c.session_id == bindparam("sid")
+            )
+        )
+    )
+    .values(dirty_since=bindparam("now"))
+)
+_QUIET_SINCE = func.coalesce(_SESSIONS.c.last_batch_at, _SESSIONS.c.created_at)
+_UNSURVEYED = (
+    select(
+        _SESSIONS.c.session_id,
+        _SESSIONS.c.log_seq,
+        _ESTIMATES.c.log_seq,
+        _ESTIMATES.c.status,
+    )
+    .select_from(_SESSIONS.outerjoin(_ESTIMATES, _ESTIMATES.c.session_id == _SESSIONS.c.session_id))
+    .where(_SESSIONS.c.surveyed_seq < _SESSIONS.c.log_seq, _QUIET_SINCE < bindparam("before"))
+    .order_by(_QUIET_SINCE, _SESSIONS.c.session_id)
+    .limit(bindparam("limit"))
+)
+
+
+@dataclass(frozen=True)
+class SurveyCandidate:
+    """A session with log entries its station evidence does not reflect: its internal key,
+    newest log entry, and its stored estimate's log entry and status (None: none yet)."""
+
+    session_id: str
+    log_seq: int
+    estimate_seq: int | None
+    status: str | None
+
+
+def unsurveyed_sessions(db: OrmSession, before: float, limit: int) -> list[SurveyCandidate]:
+    """Up to ``limit`` sessions (any tenant) with log entries after ``surveyed_seq`` whose last
+    batch (or, without one, creation) is older than ``before``, longest quiet first."""
+    params = {"before": before, "limit": limit}
+    return [SurveyCandidate(*row) for row in db.connection().execute(_UNSURVEYED, params)]
+
+
+def evidence_stations(db: OrmSession, session_id: str) -> set[str]:
+    """The stations a session has given evidence about."""
+    q = select(_EVIDENCE.c.station_id).where(_EVIDENCE.c.session_id == session_id)
+    return {sid for (sid,) in db.connection().execute(q)}
+
+
+def store_evidence(
+    db: OrmSession,
+    session_id: str,
+    log_seq: int,
+    evidence: dict[str, str] | None,
+) -> bool:
+    """Record that a session's evidence reflects its log up to ``log_seq`` and, unless
+    ``evidence`` is None (keep what is stored), replace its evidence rows by ``evidence``
+    (station id -> :func:`app.station_map.evidence_json`; stations deleted meanwhile are left
+    out). The fleet's estimates of the stations whose evidence changed are marked out of date
+    (created, not yet computed, for a station heard for the first time). Returns False, storing
+    nothing, when the session is gone or its evidence already reflects ``log_seq``."""
+    conn = db.connection()
+    head = conn.execute(
+        select(_SESSIONS.c.tenant, _SESSIONS.c.surveyed_seq)
+        .where(_SESSIONS.c.session_id == session_id)
+        .with_for_update()
+    ).first()
+    if head is None or head.surveyed_seq >= log_seq:
+        return False
+    tenant, now = head.tenant, time.time()
+    if evidence is not None:
+        old = evidence_stations(db, session_id)
+        existing = set(
+            db.scalars(
+                select(m.Station.station_id).where(
+                    m.Station.tenant == tenant, m.Station.station_id.in_(list(evidence))
+                )
+            )
+        )
+        rows = [
+            {
+                "session_id": session_id,
+                "station_id": sid,
+                "tenant": tenant,
+                "evidence_json": text,
+                "created_at": now,
+            }
+            for sid, text in sorted(evidence.items())
+            if sid in existing
+        ]
+        conn.execute(_EVIDENCE.delete().where(_EVIDENCE.c.session_id == session_id))
+        if rows:
+            conn.execute(insert(_EVIDENCE), rows)
+        changed = sorted(old | {r["station_id"] for r in rows})
+        if changed:
+            queue = _upsert(db, _STATION_ESTIMATES, ("tenant", "station_id"), ("dirty_since",))
+            conn.execute(
+                queue,
+                [
+                    {"tenant": tenant, "station_id": sid, "version": 0, "dirty_since": now}
+                    for sid in changed
+                ],
+            )
+    conn.execute(
+        update(_SESSIONS).where(_SESSIONS.c.session_id == session_id).values(surveyed_seq=log_seq)
+    )
+    return True
+
+
+_DIRTY_STATIONS = (
+    select(
+        _STATION_ESTIMATES.c.tenant,
+        _STATION_ESTIMATES.c.station_id,
+        _STATION_ESTIMATES.c.dirty_since,
+    )
+    .where(_STATION_ESTIMATES.c.dirty_since.is_not(None))
+    .order_by(_STATION_ESTIMATES.c.dirty_since)
+    .limit(bindparam("limit"))
+)
+
+
+def dirty_stations(db: OrmSession, limit: int) -> list[tuple[str, str, float]]:
+    """Up to ``limit`` ``(tenant, station id, dirty_since)`` of stations (any tenant) whose
+    evidence or survey changed since the fleet's estimate, longest waiting first."""
+    rows = db.connection().execute(_DIRTY_STATIONS, {"limit": limit})
+    return [(str(t), str(sid), float(since)) for t, sid, since in rows]
+
+
+def station_evidence(db: OrmSession, tenant: str, station_id: str, limit: int) -> list[str]:
+    """The evidence JSON of the ``limit`` sessions that measured a station most recently."""
+    q = (
+        select(_EVIDENCE.c.evidence_json)
+        .where(_EVIDENCE.c.tenant == tenant, _EVIDENCE.c.station_id == station_id)
+        .order_by(_EVIDENCE.c.created_at.desc(), _EVIDENCE.c.session_id)
+        .limit(limit)
+    )
+    return [text for (text,) in db.connection().execute(q)]
+
+
+def store_station_estimate(
+    db: OrmSession, tenant: str, station_id: str, estimate_json: str, dirty_since: float
+) -> int | None:
+    """Store the fleet's new estimate of a station (its ``version`` one higher), computed from
+    what was stored when it was marked at ``dirty_since``: the mark is cleared unless it was
+    set again meanwhile (then the station is estimated once more). Returns the new version,
+    or None when the station is gone."""
+    e = _STATION_ESTIMATES.c
+    key = (e.tenant == tenant) & (e.station_id == station_id)
+    conn = db.connection()
+    version = conn.execute(select(e.version).where(key).with_for_update()).scalar()
+    if version is None:
+        return None
+    still = case((e.dirty_since == dirty_since, None), else_=e.dirty_since)
+    conn.execute(
+        update(_STATION_ESTIMATES)
+        .where(key)
+        .values(
+            version=int(version) + 1,
+            estimate_json=estimate_json,
+            computed_at=time.time(),
+            dirty_since=still,
+        )
+    )
+    return int(version) + 1

@@ -99,6 +99,18 @@ class Settings(BaseSettings):
         ge=1,
         description="Rows deleted per transaction when retention deletes a session.",
     )
+    survey_quiet_s: float = Field(
+        default=30.0,
+        ge=0,
+        description="A resolved session's ranges to stations it did not take as known become "
+        "the fleet's evidence about them once no batch came for this long, s.",
+    )
+    survey_every_s: float = Field(
+        default=30.0,
+        gt=0,
+        description="How often a worker takes quiet sessions' evidence and estimates the "
+        "stations whose evidence or survey changed (the fleet's station map), s.",
+    )
     events_poll_s: float = Field(
         default=0.25,
         gt=0,

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
+import numpy as np
 from pydantic import (
     AfterValidator,
     BaseModel,
@@ -70,9 +71,73 @@ class _Body(BaseModel):
 # ---------------------------------------------------------------- stations and vehicles
 
 
+# a rough survey's 2x2 covariance, m^2: sigmas from 1 mm to the coordinates' bound
+SURVEY_MIN_VARIANCE = 1.0e-6
+SURVEY_MAX_VARIANCE = b.MAX_COORDINATE_M**2
+
+
+def survey_covariance_problem(value: Any) -> str | None:
+    """Why a rough survey's 2x2 covariance (m^2) is unusable, or None: it must be finite,
+    symmetric and positive definite with eigenvalues in [SURVEY_MIN_VARIANCE,
+    SURVEY_MAX_VARIANCE]."""
+    try:
+        c = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        return "covariance must be a finite 2x2 matrix"
+    if c.shape != (2, 2) or not np.isfinite(c).all():
+        return "covariance must be a finite 2x2 matrix"
+    scale = float(np.max(np.abs(c)))
+    if np.max(np.abs(c - c.T)) > b.SYMMETRY_TOLERANCE * max(scale, 1e-300):
+        return "covariance must be symmetric"
+    eig = np.linalg.eigvalsh(c)
+    if eig[0] < SURVEY_MIN_VARIANCE or eig[-1] > SURVEY_MAX_VARIANCE:
+        hint = "; give none for exact coordinates" if 0.0 < eig[0] < SURVEY_MIN_VARIANCE else ""
+        return (
+            "covariance must be positive definite with eigenvalues in "
+            f"[{SURVEY_MIN_VARIANCE:g}, {SURVEY_MAX_VARIANCE:g}] m^2 (got {eig[0]:.3g} .. "
+            f"{eig[-1]:.3g}){hint}"
+        )
+    return None
+
+
+def _check_survey_covariance(value: list[list[float]]) -> list[list[float]]:
+    problem = survey_covariance_problem(value)
+    if problem is not None:
+        raise ValueError(problem)
+    return value
+
+
+SurveyVariance = Annotated[
+    float, Field(allow_inf_nan=False, ge=-SURVEY_MAX_VARIANCE, le=SURVEY_MAX_VARIANCE)
+]
+Matrix2 = Annotated[
+    list[Annotated[list[SurveyVariance], Field(min_length=2, max_length=2)]],
+    Field(min_length=2, max_length=2),
+    AfterValidator(_check_survey_covariance),
+]
+
+
 class StationIn(_Body):
-    x: Coordinate = Field(description="Station x in W, metres (|x| <= 1e7).")
-    y: Coordinate = Field(description="Station y in W, metres (|y| <= 1e7).")
+    """A station as surveyed: coordinates taken as exact (``x``, ``y``), a rough survey (the
+    coordinates with their ``covariance``), or none (unsurveyed: ``x`` and ``y`` absent or
+    null). Sessions take as known the exact surveys and the stations the fleet's sessions have
+    located (see ``fleet`` and ``used_as`` of the station); the ranges to the others are stored
+    and become the fleet's evidence about them."""
+
+    x: Coordinate | None = Field(
+        default=None,
+        description="Station x in W, metres (|x| <= 1e7); absent or null, with y: unsurveyed.",
+    )
+    y: Coordinate | None = Field(
+        default=None,
+        description="Station y in W, metres (|y| <= 1e7); absent or null, with x: unsurveyed.",
+    )
+    covariance: Matrix2 | None = Field(
+        default=None,
+        description="A rough survey: the 2x2 covariance of (x, y) in W, m^2, symmetric positive "
+        "definite (eigenvalues 1e-6 to 1e14). Sessions do not use a rough survey until the "
+        "fleet's data confirm or correct it. Absent or null: x and y are exact.",
+    )
     coverage_radius: Finite | None = Field(
         default=None,
         gt=0,
@@ -83,10 +148,104 @@ class StationIn(_Body):
         default=None, description="Standard deviation of its ranges, metres (1e-3 to 1e4)."
     )
 
+    @model_validator(mode="after")
+    def _coordinates_together(self) -> StationIn:
+        if (self.x is None) != (self.y is None):
+            raise ValueError(
+                "x and y must be given together (both absent or null: an unsurveyed station)"
+            )
+        if self.covariance is not None and self.x is None:
+            raise ValueError("a covariance needs the coordinates it is of (x and y)")
+        return self
+
+
+SurveyStatus = Literal["ok", "ambiguous", "not_observable", "insufficient_data"]
+EstimateSource = Literal["fleet", "fleet+survey", "survey", "none"]
+UseSource = Literal["survey", "fleet", "fleet+survey"]
+
+
+class StationFleetOut(BaseModel):
+    """The fleet's estimate of a station from the resolved sessions that heard it without
+    taking it as known (their world positions and ranges), checked against its survey."""
+
+    version: int = Field(description="Number of this estimate; each new one is one higher.")
+    computed_at: float = Field(description="When it was computed: " + SERVER_CLOCK + ".")
+    status: SurveyStatus = Field(
+        description="ok: located; ambiguous: a second minimum (e.g. the mirror image across a "
+        "straight pass) is not rejected; not_observable: the position's largest sigma is over "
+        "2 m; insufficient_data: fewer than 6 ranges."
+    )
+    x: float | None = Field(
+        description="Position x in W, metres, that the estimate gives for the station: the "
+        "fleet's fused with a consistent rough survey, the fleet's alone when there is no "
+        "survey or it is flagged, the survey when the data do not locate it; null: none."
+    )
+    y: float | None = Field(description="Position y in W, metres (see x); null: none.")
+    covariance: list[list[float]] | None = Field(
+        description="2x2 covariance of (x, y) in W, m^2; null: none."
+    )
+    source: EstimateSource = Field(description="Where x, y come from.")
+    fleet_x: float | None = Field(
+        description="The data's position x alone, W metres (null unless ok)."
+    )
+    fleet_y: float | None = Field(
+        description="The data's position y alone, W metres (null unless ok)."
+    )
+    fleet_covariance: list[list[float]] | None = Field(
+        description="2x2 covariance of the data's position, W m^2 (null unless ok)."
+    )
+    offset: float | None = Field(description="The station's range offset b, metres.")
+    offset_sigma: float | None = Field(description="1-sigma of the offset, metres.")
+    scale: float | None = Field(
+        description="The station's range scale error k (ranges read (1 + k) x distance + b), "
+        "dimensionless."
+    )
+    scale_sigma: float | None = Field(description="1-sigma of the scale error.")
+    sigma: float | None = Field(description="The noise of its ranges, metres.")
+    sessions: int = Field(description="Sessions whose ranges the estimate uses.")
+    ranges: int = Field(description="Ranges the estimate uses.")
+    survey_distance: float | None = Field(
+        description="Distance from the data's position to the survey, metres (null without a "
+        "survey, or unless ok)."
+    )
+    survey_d2: float | None = Field(
+        description="Squared Mahalanobis distance of that difference (covariances of both)."
+    )
+    flagged: bool = Field(
+        description="The survey is inconsistent with the data (beyond the chi-square bound at "
+        "a false-alarm rate of 1e-3): the data's position is used."
+    )
+    candidates: list[list[float]] = Field(
+        description="The distinct minima found, best first: (x, y) in W, metres."
+    )
+    message: str = Field(description="Why this status, in words.")
+
+
+class StationUse(BaseModel):
+    """The coordinates sessions take for a station now."""
+
+    x: float = Field(description="x in W, metres.")
+    y: float = Field(description="y in W, metres.")
+    source: UseSource = Field(
+        description="survey: the exact survey; fleet: the fleet's data (no survey, or a rough "
+        "one they flagged); fleet+survey: the data fused with a consistent rough survey."
+    )
+
 
 class StationOut(StationIn):
     station_id: str = Field(description="The station's identifier.")
     updated_at: float = Field(description="Last change: " + SERVER_CLOCK + ".")
+    surveyed: bool = Field(description="It has coordinates (exact or rough).")
+    fleet: StationFleetOut | None = Field(
+        default=None,
+        description="The fleet's estimate of it; null before the sessions' evidence about it "
+        "was first evaluated (an exactly surveyed station is never measured).",
+    )
+    used_as: StationUse | None = Field(
+        default=None,
+        description="What sessions take as its coordinates now; null: they do not use it (its "
+        "ranges are rejected as to an unknown station and become the fleet's evidence).",
+    )
 
 
 class StationList(BaseModel):

@@ -1,10 +1,13 @@
 """DELETE of stations, sessions and vehicles (tenant-scoped, 204/404), and the retention
-policy: a deleted session's rows are gone from every table."""
+policy: a deleted session's rows are gone from every table, its station evidence included (the
+stations it measured are estimated again without it), and a deleted station's evidence and
+fleet estimate go with it."""
 
 from __future__ import annotations
 
 import time
 
+import numpy as np
 import pytest
 from sqlalchemy import text
 
@@ -20,7 +23,9 @@ TABLES = (
     "estimates",
     "trajectory_rows",
     "checkpoints",
+    "station_evidence",
 )
+UNSURVEYED = "U"  # put without coordinates: the sessions' ranges to it become evidence
 
 
 @pytest.fixture(scope="module")
@@ -42,14 +47,39 @@ def _rows(client, key: str) -> dict[str, int]:
 
 def _upload(client, drive, vehicle: str, sid: str) -> None:
     replay.put_stations(client, drive.stations_w)
+    assert client.put(f"/v1/stations/{UNSURVEYED}", json={}).status_code == 200
+    # ranges to the unsurveyed station, 15 m off the drive's middle, every other keyframe
+    where = drive.truth_w[len(drive.truth_w) // 2, :2] + np.array([15.0, 0.0])
+    heard = [
+        (float(t), UNSURVEYED, float(np.hypot(*(p[:2] - where))))
+        for t, p in zip(drive.times[::2], drive.truth_w[::2], strict=True)
+    ]
     client.post(f"/v1/vehicles/{vehicle}/sessions", json={"session_id": sid})
-    for b in replay.batches(drive.times, drive.vo_n, drive.range_rows):
+    for b in replay.batches(drive.times, drive.vo_n, [*drive.range_rows, *heard]):
         assert client.post(f"/v1/sessions/{sid}/{b.path}", json=b.body).status_code == 202
+
+
+def _estimate(client) -> None:
+    """Estimate the sessions, then take their station evidence (the fleet's survey job)."""
+    client.app.state.worker.drain()
+    client.app.state.worker.survey_once(quiet_s=0.0)
+
+
+def _survey_rows(client, station_id: str) -> dict[str, int]:
+    with client.app.state.db.read() as s:
+        return {
+            t: int(
+                s.execute(
+                    text(f"SELECT COUNT(*) FROM {t} WHERE station_id = :s"), {"s": station_id}
+                ).scalar()
+            )
+            for t in ("station_evidence", "station_estimates")
+        }
 
 
 def test_delete_a_station(client, drive) -> None:
     _upload(client, drive, "car", "s1")
-    client.app.state.worker.drain()
+    _estimate(client)
     before = client.get("/v1/sessions/s1/estimate")
     assert before.json()["status"] == "resolved"
     station = next(iter(drive.stations_w))
@@ -75,11 +105,17 @@ def test_delete_a_station(client, drive) -> None:
     client.app.state.worker.drain()
     est = client.get("/v1/sessions/s1/estimate").json()
     assert est["log_seq"] == est["latest_log_seq"] and est["quarantined_count"] == 0
+    # the sessions' evidence about a station and the fleet's estimate of it go with it
+    assert _survey_rows(client, UNSURVEYED) == {"station_evidence": 1, "station_estimates": 1}
+    assert client.delete(f"/v1/stations/{UNSURVEYED}").status_code == 204
+    assert _survey_rows(client, UNSURVEYED) == {"station_evidence": 0, "station_estimates": 0}
 
 
 def test_delete_a_session(client, drive) -> None:
     _upload(client, drive, "car", "old")
-    client.app.state.worker.drain()
+    _estimate(client)
+    measured = client.get(f"/v1/stations/{UNSURVEYED}").json()["fleet"]
+    assert measured["sessions"] == 1 and measured["version"] == 1
     client.post("/v1/vehicles/car/sessions", json={"session_id": "new"})
     key = "default/old"  # the internal key: tenant/client id
     counts = _rows(client, key)
@@ -89,6 +125,10 @@ def test_delete_a_session(client, drive) -> None:
     assert client.get("/v1/vehicles/car/pose").json()["session_id"] == "old"
     assert client.delete("/v1/sessions/old").status_code == 204
     assert _rows(client, key) == dict.fromkeys(TABLES, 0)
+    # the station it measured is estimated again, without it
+    assert client.app.state.worker.survey_once(quiet_s=0.0).stations == 1
+    measured = client.get(f"/v1/stations/{UNSURVEYED}").json()["fleet"]
+    assert measured["sessions"] == 0 and measured["version"] == 2
     assert client.get("/v1/sessions/old").status_code == 404
     assert client.delete("/v1/sessions/old").status_code == 404
     assert client.get("/v1/vehicles/car/pose").status_code == 404
@@ -105,7 +145,8 @@ def test_delete_a_vehicle(client, drive) -> None:
     _upload(client, drive, "car", "a")
     client.post("/v1/vehicles/car/sessions", json={"session_id": "b"})
     client.post("/v1/vehicles/bus/sessions", json={"session_id": "c"})
-    client.app.state.worker.drain()
+    _estimate(client)
+    assert _rows(client, "default/a")["station_evidence"] == 1
     assert client.delete("/v1/vehicles/car").status_code == 204
     for key in ("default/a", "default/b"):
         assert _rows(client, key) == dict.fromkeys(TABLES, 0)
@@ -142,7 +183,8 @@ def test_retention_deletes_old_sessions_in_chunks(make_client, drive) -> None:
     _upload(client, drive, "car", "old")
     _upload(client, drive, "car", "recent")
     client.post("/v1/vehicles/bus/sessions", json={"session_id": "empty"})  # no batch at all
-    client.app.state.worker.drain()
+    _estimate(client)
+    assert _rows(client, "default/old")["station_evidence"] == 1
     _age(client, "default/old", 2.5)
     _age(client, "default/recent", 1.5)
     _age(client, "default/empty", 3.0)

@@ -14,7 +14,7 @@ into the fleet's estimates (``station_estimates`` rows, :func:`factors.survey_st
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+from collections.abc import Hashable, Mapping
 from typing import Any, Literal, cast
 
 import numpy as np
@@ -159,6 +159,8 @@ def estimate_from_json(text: str) -> StationEstimate:
         value = d.get(key)
         return float("nan") if value is None else float(value)
 
+    fields: dict[str, Any] = {k: array(k, shape) for k, shape in _ESTIMATE_ARRAYS.items()}
+    fields |= {k: number(k) for k in _ESTIMATE_FLOATS}
     return StationEstimate(
         station_id=str(d.get("station_id")),
         status=d["status"],
@@ -167,8 +169,7 @@ def estimate_from_json(text: str) -> StationEstimate:
         ranges=int(d.get("ranges") or 0),
         flagged=bool(d.get("flagged")),
         message=str(d.get("message") or ""),
-        **{k: array(k, shape) for k, shape in _ESTIMATE_ARRAYS.items()},
-        **{k: number(k) for k in _ESTIMATE_FLOATS},
+        **fields,
     )
 
 
@@ -196,10 +197,13 @@ def trusted_map(
     """Station id -> (x, y) metres in W that sessions take as known, by id: the exact surveys,
     and the stations the fleet located to ``TRUSTED_SIGMA_M`` (:func:`trusted_stations`).
     ``stations``: station records; ``estimates``: ``station_estimates`` records by id."""
-    surveys = {sid: survey_of(s) for sid, s in stations.items()}
-    fleet = {sid: e for sid, e in parsed_estimates(estimates or {}).items() if sid in surveys}
+    surveys: dict[Hashable, StationSurvey] = {sid: survey_of(s) for sid, s in stations.items()}
+    fleet: dict[Hashable, StationEstimate] = {
+        sid: e for sid, e in parsed_estimates(estimates or {}).items() if sid in surveys
+    }
     known = trusted_stations(surveys, fleet, max_sigma=TRUSTED_SIGMA_M)
-    return {str(sid): (float(xy[0]), float(xy[1])) for sid, xy in sorted(known.items())}
+    xy = {str(sid): (float(p[0]), float(p[1])) for sid, p in known.items()}
+    return dict(sorted(xy.items()))
 
 
 def station_use(
@@ -208,8 +212,11 @@ def station_use(
     """``(x, y, source)`` of what sessions take for one station now (source ``survey``,
     ``fleet`` or ``fleet+survey``), or None when they do not take it as known."""
     survey = survey_of(station)
-    fleet = {station.station_id: estimate} if estimate is not None else {}
-    known = trusted_stations({station.station_id: survey}, fleet, max_sigma=TRUSTED_SIGMA_M)
+    surveys: dict[Hashable, StationSurvey] = {station.station_id: survey}
+    fleet: dict[Hashable, StationEstimate] = {}
+    if estimate is not None:
+        fleet[station.station_id] = estimate
+    known = trusted_stations(surveys, fleet, max_sigma=TRUSTED_SIGMA_M)
     xy = known.get(station.station_id)
     if xy is None:
         return None

@@ -172,8 +172,9 @@ class StationFleetOut(BaseModel):
     computed_at: float = Field(description="When it was computed: " + SERVER_CLOCK + ".")
     status: SurveyStatus = Field(
         description="ok: located; ambiguous: a second minimum (e.g. the mirror image across a "
-        "straight pass) is not rejected; not_observable: the position's largest sigma is over "
-        "2 m; insufficient_data: fewer than 6 ranges."
+        "straight pass) is not rejected; not_observable: the data do not determine it (a "
+        "singular problem, or the position's largest sigma over 2 m); insufficient_data: "
+        "fewer than 6 ranges."
     )
     x: float | None = Field(
         description="Position x in W, metres, that the estimate gives for the station: the "
@@ -238,8 +239,9 @@ class StationOut(StationIn):
     surveyed: bool = Field(description="It has coordinates (exact or rough).")
     fleet: StationFleetOut | None = Field(
         default=None,
-        description="The fleet's estimate of it; null before the sessions' evidence about it "
-        "was first evaluated (an exactly surveyed station is never measured).",
+        description="The fleet's estimate of it; null until the workers first evaluated "
+        "evidence about it (sessions give none about a station they take as known, so an "
+        "exactly surveyed station has none).",
     )
     used_as: StationUse | None = Field(
         default=None,

@@ -5,8 +5,8 @@ fault tests (:mod:`factors.fault_detection`) are computed from.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -33,6 +33,7 @@ class WhitenedSystem:
         logdet: ``log det N`` (NaN when not computed).
         trace: ``R -> tr(R N^-1 R^T)`` for sparse rows ``R`` (m, unknowns), the leverage of
             those rows (None: not provided; ``solve`` column by column then).
+        columns: GTSAM key -> its first column (keys in sorted order; empty when not known).
     """
 
     a: sparse.csr_matrix
@@ -41,6 +42,7 @@ class WhitenedSystem:
     solve: Solver
     logdet: float = float("nan")
     trace: Callable[[sparse.csr_matrix], float] | None = None
+    columns: Mapping[int, int] = field(default_factory=dict)
 
     @property
     def unknowns(self) -> int:
@@ -75,7 +77,9 @@ def whitened_system(
     order, starts = vectorized.graph_rows()
     a, b = lin.jac[order], lin.rhs[order]
     factor = spd_factor(sparse.csc_matrix(a.T @ a))
-    return None if factor is None else WhitenedSystem(a, b, starts, *factor)
+    if factor is None:
+        return None
+    return WhitenedSystem(a, b, starts, *factor, columns=dict(vectorized.layout.offset))
 
 
 def _gtsam_system(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> WhitenedSystem | None:
@@ -90,7 +94,12 @@ def _gtsam_system(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> Wh
     b = np.zeros(int(starts[-1]))
     b[rows[rhs]] = x[rhs]
     factor = spd_factor(sparse.csc_matrix(a.T @ a))
-    return None if factor is None else WhitenedSystem(a, b, starts, *factor)
+    if factor is None:
+        return None
+    ordered = sorted(int(k) for k in graph.keyVector())
+    sizes = values.dims()
+    first = np.cumsum([0] + [int(sizes[k]) for k in ordered])[:-1].tolist()
+    return WhitenedSystem(a, b, starts, *factor, columns=dict(zip(ordered, first, strict=True)))
 
 
 def spd_factor(

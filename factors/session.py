@@ -34,6 +34,7 @@ from singlelink.factors.fusion import (
     odometry_sigmas,
 )
 from singlelink.factors.integrity import IntegrityReport, check_integrity
+from singlelink.factors.linear_system import WhitenedSystem
 from singlelink.factors.noise_calibration import (
     MODEL_PRIOR_DOF,
     PRIOR_DOF,
@@ -121,6 +122,10 @@ class SessionResult:
         rejected: ``(range row index, reason)`` for ranges not used.
         noise: the range and VO noise levels estimated from the residuals
             (:class:`factors.noise_calibration.NoiseEstimate`), or ``None`` when not calibrated.
+        association: the ranges the fusion holds (its factors ``K - 1 + i``), and ``system``
+            its whitened linearisation at the solution: what the evidence about a station the
+            session used is computed from without it (:mod:`factors.station_survey`). None
+            unless resolved; not in :meth:`to_dict`.
     """
 
     status: SessionStatus
@@ -140,6 +145,8 @@ class SessionResult:
     alignment: Alignment | None = None
     rejected: tuple[tuple[int, str], ...] = ()
     noise: NoiseEstimate | None = None
+    association: RangeAssociation | None = None
+    system: WhitenedSystem | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-serialisable form (lists, floats, str; NaN stays NaN → use a JSON encoder
@@ -486,6 +493,8 @@ def solve_session(
         alignment=alignment,
         rejected=rejected,
         noise=noise,
+        association=association,
+        system=fusion.system,
     )
 
 

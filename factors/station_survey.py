@@ -21,9 +21,11 @@ then checked against the fleet's data alone: ``d^2 = (p_fleet - p_survey)^T (C_f
 C_survey)^-1 (p_fleet - p_survey)`` beyond the chi-square bound of ``false_alarm`` flags it,
 and the data's estimate is used; a consistent survey is fused with it.
 
-Sessions used as evidence must not have used the station they measure (the poses would be
-pulled towards its survey): solve them with the trusted stations only (:func:`trusted_stations`)
-and take the evidence for the others (:func:`session_observations`).
+A session's poses lean towards the stations it used, so its evidence about one of them is taken
+from its fusion without that station's ranges (a linear downdate of the solution, Woodbury):
+every session measures every station it heard, whether it used it or not. Sessions take as
+known the exact surveys and the stations the fleet located well enough
+(:func:`trusted_stations`); :class:`StationMap` runs that loop.
 """
 
 from __future__ import annotations
@@ -38,7 +40,9 @@ from scipy import stats
 
 from singlelink.factors.anchor import mirror_threshold
 from singlelink.factors.association import associate_ranges
+from singlelink.factors.fusion import pose_key
 from singlelink.factors.robust import Kernel
+from singlelink.factors.se2 import expmap_compose
 from singlelink.factors.session import SessionResult
 from singlelink.factors.station_solver import Problem, Solution
 
@@ -154,6 +158,7 @@ def session_observations(
     time_tolerance: float = 0.02,
     max_gap: float = 2.0,
     max_ranges: int = MAX_RANGES_PER_SESSION,
+    radio: bool = True,
 ) -> dict[Hashable, StationObservations]:
     """A resolved session's evidence about each station it heard (``stations``: only these).
 
@@ -165,6 +170,9 @@ def session_observations(
             included (the session rejected them as unknown; here they are the evidence).
         default_sigma: metres, for rows without a sigma.
         max_ranges: at most this many ranges per station, evenly spaced in time.
+        radio: remove the session's shared range bias and scale (``result.bias["shared"]``,
+            ``result.scale``: the vehicle's radio) first, so that a station's offset and scale
+            are its own.
 
     Raises:
         ValueError: an unresolved ``result``, or keyframes that do not match it.
@@ -180,6 +188,13 @@ def session_observations(
     wanted = None if stations is None else set(stations)
     positions = assoc.positions(result.world_poses)
     sig = np.where(np.isnan(assoc.sigmas), default_sigma, assoc.sigmas)
+    # the vehicle's radio as the session found it (a shared bias and scale): what is left is
+    # the station's own
+    gain = 1.0 + (result.scale if np.isfinite(result.scale) else 0.0)
+    radio_bias = float(result.bias.get("shared", 0.0)) if radio else 0.0
+    gain = gain if radio else 1.0
+    rho = (assoc.ranges - radio_bias) / gain
+    sig = sig / gain
     ids = assoc.station_ids
     out: dict[Hashable, StationObservations] = {}
     for sid in dict.fromkeys(ids):
@@ -188,13 +203,50 @@ def session_observations(
         idx = np.flatnonzero([s == sid for s in ids])
         if len(idx) > max_ranges:
             idx = idx[np.linspace(0, len(idx) - 1, max_ranges).round().astype(int)]
-        cov = result.world_covariances[assoc.keyframe[idx]][:, :2, :2]
+        kf = assoc.keyframe[idx]
+        cov = result.world_covariances[kf][:, :2, :2]
+        xy = positions[idx]
+        left_out = _without_station(result, sid, kf)
+        if left_out is not None:  # the session used the station: its poses without it
+            poses, extra = left_out
+            xy = assoc.select(np.isin(np.arange(len(ids)), idx)).positions(poses)
+            cov = cov + extra
         if not np.all(np.isfinite(cov)):
             continue  # no covariance: the evidence cannot be weighed
-        out[sid] = StationObservations(
-            sid, session_id, positions[idx], cov.mean(axis=0), assoc.ranges[idx], sig[idx]
-        )
+        out[sid] = StationObservations(sid, session_id, xy, cov.mean(axis=0), rho[idx], sig[idx])
     return out
+
+
+def _without_station(
+    result: SessionResult, station_id: Hashable, keyframes: np.ndarray
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The session's (K, 3) world poses as its fusion gives them without ``station_id``'s
+    ranges, and the (n, 2, 2) world position covariance that adds at ``keyframes`` (n,): a
+    linear downdate of its whitened system ``A dx = b`` (Woodbury: ``dx = -Y (I - H)^-1 b_j``,
+    ``Y = N^-1 A_j^T``, ``H = A_j Y``, the covariance grows by ``Y (I - H)^-1 Y^T``). None when
+    the session did not use the station (its poses owe it nothing) or has no system."""
+    assoc, system = result.association, result.system
+    if assoc is None or system is None or not system.columns:
+        return None
+    used = np.flatnonzero([s == station_id for s in assoc.station_ids])
+    if not len(used):
+        return None
+    rows = system.rows(len(result.world_poses) - 1 + used)
+    a_j = system.a[rows]
+    y = np.atleast_2d(system.solve(a_j.T.toarray()))  # (unknowns, m)
+    try:
+        inv = np.linalg.inv(np.eye(len(rows)) - a_j @ y)
+    except np.linalg.LinAlgError:
+        return None  # the station alone fixes part of the trajectory: nothing left without it
+    delta = -y @ (inv @ system.b[rows])
+    cols = np.array([system.columns[pose_key(k)] for k in range(len(result.world_poses))])
+    steps = delta[cols[:, None] + np.arange(3)]
+    poses = expmap_compose(result.world_poses, steps)
+    yk = y[cols[keyframes][:, None] + np.arange(2)]  # (n, 2, m): the positions' rows
+    grow = np.einsum("nim,mk,njk->nij", yk, inv, yk)
+    c, s = np.cos(result.world_poses[keyframes, 2]), np.sin(result.world_poses[keyframes, 2])
+    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], 1)  # (n, 2, 2) body -> W
+    return poses, rot @ grow @ np.transpose(rot, (0, 2, 1))
 
 
 def survey_station(
@@ -330,10 +382,17 @@ def correct_ranges(
     estimates: Mapping[Hashable, StationEstimate],
     default_sigma: float = 1.0,
 ) -> list[tuple[Any, ...]]:
-    """Ranges ``(t, station_id, range_m[, sigma_m])`` corrected by their station's range model:
-    ``(rho - b) / (1 + k)``, the sigma ``sqrt(sigma^2 + sigma_b^2) / (1 + k)`` (``sigma`` the
-    station's calibrated noise when the row gives none, else ``default_sigma``); rows of
-    stations without an ``ok`` estimate are returned unchanged."""
+    """Ranges ``(t, station_id, range_m[, sigma_m])`` for a session that takes the stations of
+    ``estimates`` as known: corrected by their station's range model, ``(rho - b) / (1 + k)``,
+    with the sigma ``sqrt(sigma^2 + sigma_b^2 + lambda_max(C_p)) / (1 + k)`` (``sigma`` the
+    row's, else the station's calibrated noise, else ``default_sigma``; ``C_p`` the station's
+    position covariance when it comes from the fleet: its uncertainty along any line of sight).
+    Rows of stations without an ``ok`` estimate are returned unchanged.
+
+    The position term weighs a station the fleet located against surveyed ones; it treats the
+    station's error as independent from range to range, which it is not (a session near it
+    cannot average it away), so the session's covariance stays optimistic by up to that term.
+    """
     out: list[tuple[Any, ...]] = []
     for row in ranges:
         t, sid, rho = row[0], row[1], float(row[2])  # type: ignore[arg-type]
@@ -342,15 +401,14 @@ def correct_ranges(
         if est is None or est.status != "ok":
             out.append(tuple(row))
             continue
-        sigma = (
-            given
-            if np.isfinite(given)
-            else (est.sigma if np.isfinite(est.sigma) else default_sigma)
-        )
+        sigma = given if np.isfinite(given) else est.sigma
+        sigma = sigma if np.isfinite(sigma) else default_sigma
+        located = est.source in ("fleet", "fleet+survey") and est.usable
+        spread = float(np.linalg.eigvalsh(est.covariance_w)[-1]) if located else 0.0
         gain = 1.0 + est.scale
-        out.append(
-            (t, sid, (rho - est.offset) / gain, float(np.hypot(sigma, est.offset_sigma)) / gain)
-        )
+        total = float(np.sqrt(sigma**2 + est.offset_sigma**2 + spread))
+        # a corrected range stays a range (a reading at the station, offset out, is not < 0)
+        out.append((t, sid, max((rho - est.offset) / gain, 0.0), total / gain))
     return out
 
 
@@ -361,7 +419,8 @@ class StationMap:
     the fleet has located), give it to :meth:`add_session` (its ranges to every other station it
     heard become evidence), and :meth:`update` now and then (a new ``version`` of
     ``estimates``). Evidence is kept per station at most ``MAX_RANGES_PER_SESSION`` ranges a
-    session; a station once trusted is used, not measured further.
+    session, from every station heard but the exact surveys (a station the session used is
+    measured from its poses without it).
 
     Args:
         surveys: station id -> :class:`StationSurvey` (a station not listed is unsurveyed).
@@ -400,11 +459,18 @@ class StationMap:
         if result.status != "resolved":
             return {}
         rows = list(ranges)
-        known = self.known()
-        heard = {r[1] for r in rows} - set(known)
+        exact = {s for s, sv in self.surveys.items() if not sv.rough}
+        heard = {r[1] for r in rows} - exact
         found = session_observations(session_id, times, result, rows, stations=heard, **kwargs)
         self.evidence.extend(found.values())
         return found
+
+    def session_ranges(self, ranges: Iterable[Sequence[object]]) -> list[tuple[Any, ...]]:
+        """A session's raw ranges as it should solve them with :meth:`known`: those to the
+        stations the fleet calibrated corrected (:func:`correct_ranges`)."""
+        known = self.known()
+        used = {s: e for s, e in self.estimates.items() if s in known}
+        return correct_ranges(ranges, used)
 
     def update(self) -> dict[Hashable, StationEstimate]:
         """Survey every station again from all evidence: the next version of the map."""

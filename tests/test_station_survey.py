@@ -177,3 +177,22 @@ def test_bad_evidence_is_refused() -> None:
         survey_station([bad])
     few = survey_station(_fleet(np.random.default_rng(0), np.zeros(2), 1, True)[:1][:0])
     assert few.status == "insufficient_data" and not few.usable
+
+
+def test_a_station_the_session_used_is_measured_from_its_poses_without_it(grid) -> None:
+    """The evidence about a station a session used comes from its fusion without that
+    station (a linear downdate): the same as solving the session again without it."""
+    drive, without = grid  # the fixture's session did not use STATION
+    with_it = solve_session(
+        drive.times, drive.vo_n, drive.range_rows, drive.stations_w, sigma_range=0.3
+    )
+    assert with_it.status == "resolved"
+    used = session_observations("v", drive.times, with_it, drive.range_rows, stations=[STATION])
+    ref = session_observations("v", drive.times, without, drive.range_rows, stations=[STATION])
+    a, b = used[STATION], ref[STATION]
+    moved = np.abs(a.positions_w - b.positions_w).max()
+    pulled = np.abs(
+        with_it.world_poses[:, :2] - without.world_poses[:, :2]
+    ).max()  # what using it did to the poses
+    assert moved < 0.05 and moved < 0.2 * pulled  # measured: 0.020 m against 0.261 m
+    np.testing.assert_allclose(a.common_covariance_w, b.common_covariance_w, rtol=0.15)

@@ -109,10 +109,14 @@ class Client:
 
     # ---------------------------------------------------------------- stations
 
-    def put_station(self, station_id: str, x: float, y: float, **fields: Any) -> StationOut:
-        """Create or replace a station at ``(x, y)`` metres in W; ``fields``: the optional
-        station fields (``range_sigma``, ``coverage_radius``, ...)."""
-        body = {"x": float(x), "y": float(y), **fields}
+    def put_station(
+        self, station_id: str, x: float | None = None, y: float | None = None, **fields: Any
+    ) -> StationOut:
+        """Create or replace a station at ``(x, y)`` metres in W, or unsurveyed (no
+        coordinates: the fleet locates it); ``fields``: the optional station fields
+        (``covariance`` of a rough survey, m², ``range_sigma``, ``coverage_radius``, ...)."""
+        xy = {} if x is None and y is None else {"x": x, "y": y}
+        body = {**xy, **fields}
         return StationOut.model_validate(
             self.request("PUT", f"/v1/stations/{station_id}", json=body).json()
         )

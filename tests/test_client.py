@@ -52,6 +52,17 @@ def test_batches_are_typed_and_retries_are_applied_once(api: Client) -> None:
     assert api.batch(session_id, "kf-1").log_seq == 1
 
 
+def test_unsurveyed_and_rough_stations_through_the_client(api: Client) -> None:
+    unsurveyed = api.put_station("U")
+    assert not unsurveyed.surveyed and unsurveyed.x is None and unsurveyed.used_as is None
+    rough = api.put_station("R", 10.0, 5.0, covariance=[[0.25, 0.0], [0.0, 0.25]])
+    assert rough.surveyed and rough.covariance == [[0.25, 0.0], [0.0, 0.25]]
+    assert rough.used_as is None  # a rough survey waits for the fleet to confirm it
+    with pytest.raises(ApiError) as err:
+        api.put_station("X", 1.0)  # x without y
+    assert err.value.status == 422
+
+
 def test_errors_raise_with_the_problem(api: Client) -> None:
     with pytest.raises(ApiError) as missing:
         api.vehicle_pose("nobody")

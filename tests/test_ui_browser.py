@@ -397,6 +397,22 @@ def test_api_key_field_is_stored(page: Any, service: dict[str, Any]) -> None:
     assert page.evaluate("localStorage.getItem('singlelink.apiKey')") == DEFAULT_DEV_KEY
 
 
+def test_an_unsurveyed_station_is_listed_not_drawn(page: Any, service: dict[str, Any]) -> None:
+    client = service["client"]
+    assert client.put("/v1/stations/U", json={}).status_code == 200
+    try:
+        page.goto(service["url"] + "/ui")
+        row = page.locator(tid("station-row-U"))
+        row.wait_for()
+        assert "unsurveyed" in row.inner_text()
+        assert page.locator(tid("station-U")).get_attribute("data-source") == "unsurveyed"
+        assert not page.locator(tid("station-U")).is_visible()
+        assert page.locator(tid("station-A")).is_visible()
+        assert not page.console_errors  # type: ignore[attr-defined]
+    finally:
+        assert client.delete("/v1/stations/U").status_code == 204
+
+
 # ---------------------------------------------------------------- the README's Plaza picture
 
 

@@ -201,7 +201,7 @@
       ymin = Math.min(ymin, y - r);
       ymax = Math.max(ymax, y + r);
     };
-    for (const s of state.stations.values()) add(s.x, s.y, coverageOf(s));
+    for (const s of state.stations.values()) if (s.placed) add(s.px, s.py, coverageOf(s));
     for (const v of state.vehicles.values()) {
       if (v.pose && v.pose.pose) add(v.pose.pose[0], v.pose.pose[1], 2);
       if (v.trailBounds) {
@@ -223,7 +223,7 @@
   function applyView() {
     world.setAttribute("transform", worldTransform());
     for (const s of state.stations.values()) {
-      if (s.mark) s.mark.setAttribute("transform", markerTransform(s.x, s.y));
+      if (s.mark) s.mark.setAttribute("transform", markerTransform(s.px, s.py));
     }
     for (const v of state.vehicles.values()) placeMarker(v);
     for (const node of layers.anchors.children) {
@@ -253,6 +253,7 @@
       const old = state.stations.get(s.station_id);
       const rec = old || { station_id: s.station_id };
       Object.assign(rec, s);
+      placeStation(rec);
       if (!old) {
         rec.circle = el("circle", { class: "coverage", "data-testid": `coverage-${s.station_id}` }, layers.coverage);
         rec.mark = el("g", { class: "station", "data-testid": `station-${s.station_id}` }, layers.stations);
@@ -278,21 +279,39 @@
     if (state.view.auto) fit();
   }
 
+  // Where a station is drawn: where sessions take it (its survey, or the fleet's estimate of
+  // it), else its survey, else the fleet's estimate; an unsurveyed station not yet located has
+  // no place and is listed only.
+  function placeStation(rec) {
+    const fleet = rec.fleet && rec.fleet.x !== null && rec.fleet.x !== undefined ? rec.fleet : null;
+    let where = null;
+    if (rec.used_as) where = [rec.used_as.x, rec.used_as.y, rec.used_as.source];
+    else if (rec.x !== null && rec.x !== undefined) where = [rec.x, rec.y, "survey"];
+    else if (fleet) where = [fleet.x, fleet.y, `fleet, ${fleet.status}`];
+    rec.placed = where !== null;
+    rec.px = where ? where[0] : 0;
+    rec.py = where ? where[1] : 0;
+    rec.source = where ? where[2] : "unsurveyed";
+  }
+
   function drawStation(rec) {
     const r = coverageOf(rec);
-    rec.circle.setAttribute("cx", rec.x);
-    rec.circle.setAttribute("cy", rec.y);
+    rec.mark.style.display = rec.placed ? "" : "none";
+    rec.circle.style.display = rec.placed ? "" : "none";
+    rec.mark.dataset.source = rec.source;
+    rec.circle.setAttribute("cx", rec.px);
+    rec.circle.setAttribute("cy", rec.py);
     rec.circle.setAttribute("r", r);
     rec.circle.dataset.radius = String(r);
     rec.circle.dataset.default = String(rec.coverage_radius === null || rec.coverage_radius === undefined);
-    rec.mark.dataset.x = String(rec.x);
-    rec.mark.dataset.y = String(rec.y);
-    rec.mark.setAttribute("transform", markerTransform(rec.x, rec.y));
-    rec.mark.querySelector("title").textContent = `${rec.station_id}: (${fmt(rec.x)}, ${fmt(rec.y)}) m, coverage ${fmt(r, 1)} m`;
+    rec.mark.dataset.x = String(rec.px);
+    rec.mark.dataset.y = String(rec.py);
+    rec.mark.setAttribute("transform", markerTransform(rec.px, rec.py));
+    rec.mark.querySelector("title").textContent = `${rec.station_id}: (${fmt(rec.px)}, ${fmt(rec.py)}) m (${rec.source}), coverage ${fmt(r, 1)} m`;
     rec.row.replaceChildren(
       html("td", {}, rec.station_id),
-      html("td", {}, fmt(rec.x)),
-      html("td", {}, fmt(rec.y)),
+      html("td", {}, rec.placed ? fmt(rec.px) : "unsurveyed"),
+      html("td", {}, rec.placed ? fmt(rec.py) : "—"),
       html("td", {}, rec.coverage_radius === null || rec.coverage_radius === undefined ? `${fmt(r, 1)} (default)` : fmt(r, 1)),
     );
   }
@@ -623,7 +642,7 @@
         const xw = c * pn[0] - s * pn[1] + tf.translation[0];
         const yw = s * pn[0] + c * pn[1] + tf.translation[1];
         const station = state.stations.get(a.station_id);
-        if (station) delta = Math.hypot(xw - station.x, yw - station.y);
+        if (station && station.placed) delta = Math.hypot(xw - station.px, yw - station.py);
         const mark = el("g", { class: "anchor-mark", "data-testid": `anchor-mark-${a.station_id}`, "data-x": xw, "data-y": yw }, layers.anchors);
         el("path", { d: "M -6 -6 L 6 6 M -6 6 L 6 -6" }, mark);
         el("title", {}, mark).textContent = `anchor of ${a.station_id} mapped to W`;

@@ -25,7 +25,7 @@ from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from singlelink.app.station_map import trusted_map
+from singlelink.app.station_map import located_sigmas, trusted_map
 from singlelink.app.storage import SessionLog
 from singlelink.app.vo_adapter import FrameRow, VoStream
 from singlelink.factors import (
@@ -102,14 +102,18 @@ def frame_row(f: Any) -> FrameRow:
 def stations_of(
     stations: Mapping[str, Any],
     estimates: Mapping[str, Any] | None = None,
+    default_sigma: float = 1.0,
 ) -> tuple[dict[str, tuple[float, float]], dict[str, float]]:
     """The station map a session uses: world coordinates (m, W) of the stations it takes as
     known (:func:`app.station_map.trusted_map`: exact surveys, and stations the fleet located,
-    from ``estimates``, the ``station_estimates`` records by id), and the configured range
-    sigmas (m), from station records (``SessionLog.stations``)."""
+    from ``estimates``, the ``station_estimates`` records by id), and the range sigmas (m) for
+    ranges that give none, from station records (``SessionLog.stations``): the configured
+    one, and for a station the fleet located, that (or the calibrated noise, else
+    ``default_sigma``) with the estimate's position and offset uncertainty added
+    (:func:`app.station_map.located_sigmas`)."""
     xy = trusted_map(stations, estimates)
     sig = {sid: float(s.range_sigma) for sid, s in stations.items() if s.range_sigma}
-    return xy, sig
+    return xy, located_sigmas(xy, stations, estimates, sig, default_sigma)
 
 
 def online_config(options: Mapping[str, Any], default_sigma: float) -> OnlineConfig:
@@ -129,7 +133,7 @@ def online_config(options: Mapping[str, Any], default_sigma: float) -> OnlineCon
 
 def estimate_log(log: SessionLog, default_sigma: float = 1.0) -> EstimateOutput:
     """Rebuild a session's estimate from its whole log, from scratch. Deterministic."""
-    stations, sigmas = stations_of(log.stations, log.station_estimates)
+    stations, sigmas = stations_of(log.stations, log.station_estimates, default_sigma)
     entries = entries_of(log)
 
     def fresh() -> SessionEstimator:
@@ -343,13 +347,13 @@ def _empty_summary(message: str) -> dict[str, Any]:
 def session_evidence(
     log: SessionLog,
     stations_w: Mapping[str, tuple[float, float]],
-    station_sigmas: Mapping[str, float],
     default_sigma: float,
     wanted: Collection[str],
 ) -> dict[str, StationObservations] | None:
-    """What a session's whole log measures of the ``wanted`` stations (those it heard and did
-    not take as known), for the fleet's station survey; None when the log, solved with
-    ``stations_w`` as known, is not resolved.
+    """What a session's whole log measures of the ``wanted`` stations (those it heard, but
+    the exact surveys), for the fleet's station survey; None when the log, solved with
+    ``stations_w`` as known, is not resolved. A wanted station it took as known is measured
+    from its poses without that station's ranges (a downdate of the solve).
 
     The log is screened as the session's estimator screens it (physical bounds, the time span;
     the front end tracks a rig session's frames) and solved once as a whole with the session's
@@ -359,7 +363,11 @@ def session_evidence(
     ``stations_w``. Exceptions of the estimator propagate.
     """
     config = replace(online_config(log.options, default_sigma), solver="batch")
-    online = OnlineSession(stations_w, config, station_sigmas)  # batch: add() does not solve
+    # a range's sigma is the radio's: the station's configured one, for the solve and for the
+    # evidence (not what a located station's own uncertainty adds in the sessions' solves:
+    # the evidence about it is taken without it); else ``default_sigma``
+    configured = {sid: float(st.range_sigma) for sid, st in log.stations.items() if st.range_sigma}
+    online = OnlineSession(stations_w, config, configured)  # batch: add() does not solve
     entries = entries_of(log)
     keyframes = [k for e in entries for k in e.keyframes]
     frames = sorted((f for e in entries for f in e.frames), key=lambda f: f[0])
@@ -386,17 +394,15 @@ def session_evidence(
     )
     if result.status != "resolved":
         return None
-    # the estimator keeps only known stations' sigmas: give the wanted stations theirs
     rows = [
-        r if len(r) > 3 or r[1] not in station_sigmas else (*r, float(station_sigmas[r[1]]))
-        for r in online.rows
+        r if len(r) > 3 or r[1] not in configured else (*r, configured[r[1]]) for r in online.rows
     ]
     found = session_observations(
         log.session_id,
         online.times,
         result,
         rows,
-        stations=set(wanted) - set(online.stations),
+        stations=set(wanted),
         default_sigma=config.default_sigma,
         time_tolerance=TIME_TOLERANCE_S,
         max_gap=MAX_GAP_S,

@@ -24,6 +24,7 @@ from singlelink.factors.station_survey import (
     StationEstimate,
     StationObservations,
     StationSurvey,
+    station_range_sigma,
     trusted_stations,
 )
 
@@ -223,3 +224,28 @@ def station_use(
     exact = survey.position_w is not None and survey.covariance_w is None
     source = "survey" if exact or estimate is None else estimate.source
     return float(xy[0]), float(xy[1]), cast(UseSource, source)
+
+
+def located_sigmas(
+    known: Mapping[str, tuple[float, float]],
+    stations: Mapping[str, Any],
+    estimates: Mapping[str, Any] | None,
+    configured: Mapping[str, float],
+    default_sigma: float,
+) -> dict[str, float]:
+    """Station id -> the sigma (m) of its ranges that give none: ``configured`` (the stations'
+    ``range_sigma``), and for each station in ``known`` whose position the fleet found, that
+    (else the estimate's calibrated noise, else ``default_sigma``) with the estimate's
+    uncertainty added (:func:`factors.station_survey.station_range_sigma`)."""
+    out = dict(configured)
+    fleet = parsed_estimates(estimates or {})
+    for sid in known:
+        est = fleet.get(sid)
+        use = None if est is None or sid not in stations else station_use(stations[sid], est)
+        if est is None or use is None or use[2] == "survey":
+            continue
+        base = configured.get(sid)
+        if base is None:
+            base = est.sigma if np.isfinite(est.sigma) else default_sigma
+        out[sid] = station_range_sigma(est, float(base))
+    return out

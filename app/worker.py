@@ -296,30 +296,28 @@ class Worker:
 
     def _session_evidence(self, session_id: str) -> tuple[int, dict[str, str] | None] | None:
         """``(log seq, station id -> evidence JSON)`` of a session's whole log (empty: it
-        measures no station it did not take as known; None in place of the dict: the solve
-        failed, the stored evidence is kept); None when the session is gone.
+        heard no station but exact surveys; None in place of the dict: the solve failed, the
+        stored evidence is kept); None when the session is gone.
 
-        The session is solved with the stations sessions take as known now, less those the
-        fleet located from evidence it has already given: evidence must not come from a solve
-        that used the station it measures (the station's estimate rests on this very
-        evidence). Exact surveys are always known."""
+        The session is solved with the stations sessions take as known now; it measures every
+        station it heard but the exact surveys, one it took as known from its poses without
+        that station's ranges (:func:`factors.session_observations`), so that no evidence
+        rests on the station it measures."""
         try:
             with self.db.read() as s:
                 session_log = storage.load_log(s, session_id)
-                own = storage.evidence_stations(s, session_id)
         except ProblemError:
             return None  # deleted meanwhile
-        stations, sigmas = stations_of(session_log.stations, session_log.station_estimates)
+        known, _ = stations_of(
+            session_log.stations, session_log.station_estimates, self.settings.default_range_sigma
+        )
         exact = {k for k, st in session_log.stations.items() if not survey_of(st).rough}
-        known = {k: v for k, v in stations.items() if k not in own or k in exact}
         heard = {r.station_id for r in session_log.ranges}
-        wanted = (heard & set(session_log.stations)) - set(known)
+        wanted = (heard & set(session_log.stations)) - exact
         if not wanted:
             return session_log.log_seq, {}
         try:
-            found = session_evidence(
-                session_log, known, sigmas, self.settings.default_range_sigma, wanted
-            )
+            found = session_evidence(session_log, known, self.settings.default_range_sigma, wanted)
         except Exception:  # the same log would fail again: keep what is stored
             log.exception("station evidence of session %s failed", session_id)
             return session_log.log_seq, None
@@ -562,7 +560,9 @@ class Worker:
         if cached is not None and cached[0] == version:
             return cached[1]
         maps = stations_of(
-            storage.tenant_stations(s, tenant), storage.tenant_station_estimates(s, tenant)
+            storage.tenant_stations(s, tenant),
+            storage.tenant_station_estimates(s, tenant),
+            self.settings.default_range_sigma,
         )
         if cached is not None and cached[1] == maps:
             maps = cached[1]  # a new estimate that changes no coordinates: the same objects

@@ -402,14 +402,21 @@ def correct_ranges(
             out.append(tuple(row))
             continue
         sigma = given if np.isfinite(given) else est.sigma
-        sigma = sigma if np.isfinite(sigma) else default_sigma
-        located = est.source in ("fleet", "fleet+survey") and est.usable
-        spread = float(np.linalg.eigvalsh(est.covariance_w)[-1]) if located else 0.0
         gain = 1.0 + est.scale
-        total = float(np.sqrt(sigma**2 + est.offset_sigma**2 + spread))
+        total = station_range_sigma(est, sigma if np.isfinite(sigma) else default_sigma)
         # a corrected range stays a range (a reading at the station, offset out, is not < 0)
         out.append((t, sid, max((rho - est.offset) / gain, 0.0), total / gain))
     return out
+
+
+def station_range_sigma(estimate: StationEstimate, sigma: float) -> float:
+    """metres: a range's ``sigma`` with what the station's estimate adds to it, its offset's
+    sigma and, for a position the fleet found, its largest position variance (the station's
+    uncertainty along any line of sight): ``sqrt(sigma^2 + sigma_b^2 + lambda_max(C_p))``."""
+    located = estimate.source in ("fleet", "fleet+survey") and estimate.usable
+    spread = float(np.linalg.eigvalsh(estimate.covariance_w)[-1]) if located else 0.0
+    offset = estimate.offset_sigma if np.isfinite(estimate.offset_sigma) else 0.0
+    return float(np.sqrt(sigma**2 + offset**2 + spread))
 
 
 class StationMap:

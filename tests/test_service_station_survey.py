@@ -97,17 +97,21 @@ def test_an_unsurveyed_station_becomes_usable_after_one_resolved_session(client,
     mine = [a for a in anchors if a["station_id"] == STATION]
     assert len(mine) == 1 and mine[0]["ranges"] == sum(r[1] == STATION for r in later.range_rows)
 
-    # the job again: the second session measures no station it did not know; then nothing
-    versions = _versions(client)
+    # the job again: the second session measures the station it used, from its poses
+    # without it; then nothing
     done = worker.survey_once(quiet_s=0.0)
-    assert (done.sessions, done.with_evidence, done.stations) == (1, 0, 0)
-    assert _rows(client, "station_evidence", session_id="default/two") == 0
+    assert (done.sessions, done.with_evidence, done.stations) == (1, 1, 1)
+    assert _rows(client, "station_evidence", session_id="default/two") == 1
+    both = client.get(f"/v1/stations/{STATION}").json()["fleet"]
+    assert both["version"] == 2 and both["sessions"] == 2 and both["status"] == "ok"
+    assert _d2(both, first.stations_w[STATION]) < CHI2_95
+    versions = _versions(client)
     done = worker.survey_once(quiet_s=0.0)
     assert (done.sessions, done.with_evidence, done.stations) == (0, 0, 0)
     assert _versions(client) == versions
 
     # the first session goes on: surveyed again, it still measures the station it located
-    # (its solve does not take that station as known: it would confirm itself)
+    # (from its poses without it: the station's estimate does not confirm itself)
     t, pose = float(first.times[-1]) + 0.5, first.vo_n[-1]
     kf = {"t": t, "x": float(pose[0]), "y": float(pose[1]), "phi": float(pose[2])}
     r = client.post("/v1/sessions/one/keyframes", json={"batch_id": "more", "keyframes": [kf]})
@@ -116,8 +120,8 @@ def test_an_unsurveyed_station_becomes_usable_after_one_resolved_session(client,
     done = worker.survey_once(quiet_s=0.0)
     assert (done.sessions, done.with_evidence, done.stations) == (1, 1, 1)
     again = client.get(f"/v1/stations/{STATION}").json()
-    assert again["fleet"]["version"] == 2 and again["fleet"]["status"] == "ok"
-    assert again["fleet"]["ranges"] == heard and again["used_as"] is not None
+    assert again["fleet"]["version"] == 3 and again["fleet"]["status"] == "ok"
+    assert again["fleet"]["ranges"] == both["ranges"] and again["used_as"] is not None
 
 
 def test_a_station_surveyed_5_m_off_is_flagged(client, first) -> None:

@@ -162,11 +162,20 @@ def test_ranges_are_corrected_by_their_station_model() -> None:
         [(1.0, "st", 10.0, 0.2), (2.0, "st", 12.0), (3.0, "other", 5.0)], {"st": est}
     )
     gain = 1.0 + est.scale
-    assert rows[0] == pytest.approx(
-        (1.0, "st", (10.0 - est.offset) / gain, np.hypot(0.2, est.offset_sigma) / gain)
-    )
-    assert rows[1][3] == pytest.approx(np.hypot(est.sigma, est.offset_sigma) / gain)
+    spread = np.linalg.eigvalsh(est.covariance_w)[-1]  # the position the fleet found
+    assert est.source == "fleet" and spread > 0
+    sigma = np.sqrt(0.2**2 + est.offset_sigma**2 + spread) / gain
+    assert rows[0] == pytest.approx((1.0, "st", (10.0 - est.offset) / gain, sigma))
+    expected = np.sqrt(est.sigma**2 + est.offset_sigma**2 + spread) / gain
+    assert rows[1][3] == pytest.approx(expected)
     assert rows[2] == (3.0, "other", 5.0)
+    # a station taken from an exact survey adds only its range model's uncertainty
+    surveyed = survey_station(
+        _fleet(rng, np.array([40.0, -20.0]), 12, curved=True), StationSurvey(np.array([40, -20]))
+    )
+    assert surveyed.source == "survey"
+    row = correct_ranges([(1.0, "st", 10.0, 0.2)], {"st": surveyed})[0]
+    assert row[3] == pytest.approx(np.hypot(0.2, surveyed.offset_sigma) / (1 + surveyed.scale))
 
 
 def test_bad_evidence_is_refused() -> None:

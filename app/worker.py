@@ -637,16 +637,6 @@ def _survey(station_id: str, obs: list[StationObservations], station: Any) -> St
         est = survey_station(obs, survey_of(station))
     except Exception as exc:  # the same evidence would fail again: store why
         log.exception("survey of station %s failed", station_id)
-        nan2, nan22 = np.full(2, np.nan), np.full((2, 2), np.nan)
-        est = StationEstimate(
-            station_id,
-            "insufficient_data",
-            nan2,
-            nan22,
-            "none",
-            nan2,
-            nan22,
-            sessions=len(obs),
-            message=f"survey failed: {type(exc).__name__}: {exc}",
-        )
+        why = f"survey failed: {type(exc).__name__}: {exc}"
+        est = StationEstimate.unlocated(station_id, len(obs), message=why)
     return replace(est, station_id=station_id)

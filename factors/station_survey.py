@@ -133,6 +133,25 @@ class StationEstimate:
     candidates: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     message: str = ""
 
+    @classmethod
+    def unlocated(
+        cls, station_id: Hashable, sessions: int = 0, ranges: int = 0, message: str = ""
+    ) -> StationEstimate:
+        """An ``insufficient_data`` estimate with no position (NaN), from this evidence."""
+        nan2, nan22 = np.full(2, np.nan), np.full((2, 2), np.nan)
+        return cls(
+            station_id,
+            "insufficient_data",
+            nan2,
+            nan22,
+            "none",
+            nan2,
+            nan22,
+            sessions=sessions,
+            ranges=ranges,
+            message=message,
+        )
+
     @property
     def usable(self) -> bool:
         """Sessions can use it (a position with a covariance)."""
@@ -276,18 +295,7 @@ def survey_station(
     if any(o.station_id != sid for o in obs):
         raise ValueError("survey_station: observations of more than one station")
     problem = Problem.of(obs, Kernel.parse("huber" if robust else None))
-    nan2, nan22 = np.full(2, np.nan), np.full((2, 2), np.nan)
-    base = StationEstimate(
-        sid,
-        "insufficient_data",
-        nan2,
-        nan22,
-        "none",
-        nan2,
-        nan22,
-        sessions=len(obs),
-        ranges=problem.m,
-    )
+    base = StationEstimate.unlocated(sid, len(obs), problem.m)
     if problem.m < MIN_RANGES:
         est = replace(base, message=f"{problem.m} ranges (< {MIN_RANGES})")
         return _with_survey(est, survey, false_alarm)

@@ -3,7 +3,8 @@
 ``factors.solve_session`` on street-grid drives (``factors.simulation.street_grid_drive``, seed 0,
 2 Hz keyframes, range sigma 0.3 m given as 1.0 m) with ``calibrate_noise`` on and off, run
 alternately (the host's speed drifts), ``covariances=False``, coarse start. Reports wall time,
-the ratio on / off, the solves calibration took, the range sigma found and ATE. Writes
+the ratio on / off, the solves calibration took, the range sigma found and ATE; and the
+service's resolving solve of a 40 s two-station drive. Writes
 ``bench/results/calibration_cost.md``.
 
     python -m bench.calibration_cost [--durations 600,1800,3600,7200] [--write]
@@ -29,6 +30,41 @@ def _solve(drive: simulation.StreetGridDrive, calibrate: bool) -> tuple[float, o
         covariances=False, initialization="coarse", calibrate_noise=calibrate,
     )  # fmt: skip
     return time.perf_counter() - t0, res
+
+
+def _short_drive(repeats: int = 5) -> list[str]:
+    """The service's resolving solve on a 40 s two-station drive (``two_station_drive``, seeds
+    0-2, ranges with their own sigmas, covariances off as the fixed-lag sessions solve), on and
+    off alternated, the fastest of ``repeats`` each."""
+    out = [
+        "The resolving solve of a service session (a 40 s two-station drive, "
+        "`simulation.two_station_drive(seed, step_m=0.2)`, the ranges' own sigmas, "
+        "`covariances=False`; on and off alternated, the fastest of 5):",
+        "",
+        "| seed | keyframes / ranges | off s | on s | on / off | solves (VO starts) |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    for seed in range(3):
+        d = simulation.two_station_drive(seed, step_m=0.2)
+        rows = [(*r, g) for r, g in zip(d.range_rows, d.range_sigmas, strict=True)]
+        best = {False: np.inf, True: np.inf}
+        res = None
+        for _ in range(repeats):
+            for calibrate in (False, True):
+                t0 = time.perf_counter()
+                res = solve_session(
+                    d.times, d.vo_n, rows, d.stations_w, sigma_range=1.0, covariances=False,
+                    calibrate_noise=calibrate,
+                )  # fmt: skip
+                best[calibrate] = min(best[calibrate], time.perf_counter() - t0)
+        n = res.noise if res is not None else None
+        out.append(
+            f"| {seed} | {len(d.times)} / {len(rows)} | {best[False]:.3f} | {best[True]:.3f} "
+            f"| {best[True] / best[False]:.2f} | "
+            f"{f'{n.iterations} ({n.starts})' if n else 'n/a'} |"
+        )
+        print(out[-1], flush=True)
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -67,6 +103,7 @@ def main(argv: list[str] | None = None) -> None:
             f"| {n.vo_sigma_scale if n else float('nan'):.2f} | {ate[0]:.3f} / {ate[1]:.3f} |"
         )
         print(lines[-1], flush=True)
+    lines += ["", *_short_drive()]
     lines += [
         "",
         "The calibration's own work per solve is one sparse factorisation and solves for the "

@@ -209,9 +209,7 @@ def resolved(system: WhitenedSystem, row_scale: np.ndarray) -> WhitenedSystem | 
     if factor is None:
         return None
     solve = factor[0]
-    return WhitenedSystem(
-        a, b - a @ solve(a.T @ b), system.starts, *factor, columns=system.columns
-    )
+    return WhitenedSystem(a, b - a @ solve(a.T @ b), system.starts, *factor, columns=system.columns)
 
 
 def _posterior(total: float, c: VarianceComponent, prior_dof: float) -> float:

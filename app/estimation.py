@@ -36,7 +36,6 @@ from singlelink.factors import (
     StationObservations,
     TrajectoryRow,
     session_observations,
-    solve_session,
 )
 from singlelink.factors.online import MAX_GAP_S, TIME_TOLERANCE_S
 
@@ -374,34 +373,14 @@ def session_evidence(
     if frames and log.rig is not None:
         keyframes += VoStream(log.rig).feed(frames)
     online.add(keyframes, [r for e in entries for r in e.ranges])
-    if len(online.times) < 2 or not online.rows:
+    result = online.whole_solve(covariances=True)
+    if result is None or result.status != "resolved":
         return None
-    result = solve_session(
-        online.times,
-        online.poses,
-        online.rows,
-        online.stations,
-        sigma_range=config.default_sigma,
-        estimate_bias=config.estimate_bias,
-        estimate_scale=config.estimate_scale,
-        calibrate_noise=config.calibrate_noise,
-        robust=config.robust,
-        odometry_sigmas_n=online.motion_sigmas(),
-        vo_fraction=config.vo_fraction,
-        covariances=True,
-        time_tolerance=TIME_TOLERANCE_S,
-        max_gap=MAX_GAP_S,
-    )
-    if result.status != "resolved":
-        return None
-    rows = [
-        r if len(r) > 3 or r[1] not in configured else (*r, configured[r[1]]) for r in online.rows
-    ]
     found = session_observations(
         log.session_id,
         online.times,
         result,
-        rows,
+        online.rows,  # with the configured sigmas where a row gives none
         stations=set(wanted),
         default_sigma=config.default_sigma,
         time_tolerance=TIME_TOLERANCE_S,

@@ -315,14 +315,14 @@ class OnlineSession:
         ``solve_session`` then uses the model of ``vo_fraction``)."""
         return self.sigmas[1:] if len(self.poses) > 1 else np.empty((0, 3))
 
-    def _solve(self) -> None:
-        self._needs_solve = False
-        self.solved_at_ranges = len(self.rows)
-        self._tried = dict(self.range_counts)
+    def whole_solve(self, covariances: bool | None = None) -> SessionResult | None:
+        """:func:`factors.solve_session` of everything held (the unresolved phase's keyframes
+        and ranges, or the whole drive with the batch solver) with this session's options;
+        ``covariances`` default: with the batch solver. None before two keyframes and a
+        range."""
         if len(self.times) < 2 or not self.rows:
-            self.result = None
-            return
-        self.result = solve_session(
+            return None
+        return solve_session(
             self.times,
             self.poses,
             self.rows,
@@ -334,12 +334,18 @@ class OnlineSession:
             robust=self.config.robust,
             odometry_sigmas_n=self.motion_sigmas(),
             vo_fraction=self.config.vo_fraction,
-            covariances=self.config.solver == "batch",
+            covariances=self.config.solver == "batch" if covariances is None else covariances,
             time_tolerance=TIME_TOLERANCE_S,
             max_gap=MAX_GAP_S,
             anchor_cache=self._anchor_cache,
         )
-        if self.config.solver == "batch":
+
+    def _solve(self) -> None:
+        self._needs_solve = False
+        self.solved_at_ranges = len(self.rows)
+        self._tried = dict(self.range_counts)
+        self.result = self.whole_solve()
+        if self.result is not None and self.config.solver == "batch":
             self._batch_rows()
 
     def _batch_rows(self) -> None:

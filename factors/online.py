@@ -344,7 +344,10 @@ class OnlineSession:
         self._needs_solve = False
         self.solved_at_ranges = len(self.rows)
         self._tried = dict(self.range_counts)
-        self.result = self.whole_solve()
+        result = self.whole_solve()
+        # the solve's linear system (for downdates, O(drive) with its factor) is not kept:
+        # a worker holds thousands of sessions
+        self.result = None if result is None else replace(result, system=None)
         if self.result is not None and self.config.solver == "batch":
             self._batch_rows()
 

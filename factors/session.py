@@ -538,8 +538,8 @@ def _calibrated(
     the library's VO model on wheel odometry is ~10x too tight). A looser start whose VO level
     falls back towards a level already calibrated is abandoned (the same fixed point).
 
-    The iterations solve without covariances; the solution kept is solved once more at its
-    levels with them (one LM step from where it stands), when they are wanted."""
+    The iterations solve without covariances; when they are wanted, they are evaluated at
+    the solution kept, which does not move (``fuse(max_iterations=0)``)."""
     best: tuple[FusionResult, NoiseEstimate | None, float, tuple[float, float]] | None = None
     solves = starts = 0
     for start in VO_STARTS:

@@ -72,11 +72,13 @@ class RangeAssociation:
     def times(self) -> np.ndarray:
         return np.array([r.t for r in self.rows], dtype=float)
 
-    def positions(self, poses: ArrayLike) -> np.ndarray:
+    def positions(self, poses: ArrayLike, index: ArrayLike | None = None) -> np.ndarray:
         """(M, 2) positions of the vehicle at the range times, from keyframe poses (K, 3)
-        ``(x, y, phi)`` in any frame (the lever arm is applied in each keyframe's body frame)."""
-        p = np.asarray(poses, dtype=float)[self.keyframe]
-        lever = np.column_stack([self.offset_body, np.zeros(len(p))])
+        ``(x, y, phi)`` in any frame (the lever arm is applied in each keyframe's body frame);
+        only those of the ranges ``index`` (n,) when given."""
+        i = slice(None) if index is None else np.asarray(index, dtype=int)
+        p = np.asarray(poses, dtype=float)[self.keyframe[i]]
+        lever = np.column_stack([self.offset_body[i], np.zeros(len(p))])
         return compose(p, lever)[:, :2]
 
     def select(self, mask: ArrayLike) -> RangeAssociation:

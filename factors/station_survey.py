@@ -22,7 +22,8 @@ C_survey)^-1 (p_fleet - p_survey)`` beyond the chi-square bound of ``false_alarm
 and the data's estimate is used; a consistent survey is fused with it.
 
 A session's poses lean towards the stations it used, so its evidence about one of them is taken
-from its fusion without that station's ranges (a linear downdate of the solution, Woodbury):
+from its fusion without that station's ranges (a linear downdate of the solution, local to
+where the station was heard: :mod:`factors.session_downdate`):
 every session measures every station it heard, whether it used it or not. Sessions take as
 known the exact surveys and the stations the fleet located well enough
 (:func:`trusted_stations`); :class:`StationMap` runs that loop.
@@ -40,10 +41,9 @@ from scipy import stats
 
 from singlelink.factors.anchor import mirror_threshold
 from singlelink.factors.association import associate_ranges
-from singlelink.factors.fusion import pose_key
 from singlelink.factors.robust import Kernel
-from singlelink.factors.se2 import expmap_compose
 from singlelink.factors.session import SessionResult
+from singlelink.factors.session_downdate import DOWNDATE_MARGIN, StationDowndate
 from singlelink.factors.station_solver import Problem, Solution
 
 SurveyStatus = Literal["ok", "ambiguous", "not_observable", "insufficient_data"]
@@ -178,6 +178,7 @@ def session_observations(
     max_gap: float = 2.0,
     max_ranges: int = MAX_RANGES_PER_SESSION,
     radio: bool = True,
+    margin: int = DOWNDATE_MARGIN,
 ) -> dict[Hashable, StationObservations]:
     """A resolved session's evidence about each station it heard (``stations``: only these).
 
@@ -192,6 +193,8 @@ def session_observations(
         radio: remove the session's shared range bias and scale (``result.bias["shared"]``,
             ``result.scale``: the vehicle's radio) first, so that a station's offset and scale
             are its own.
+        margin: keyframes either side of a station's ranges that its downdate moves
+            (:class:`factors.session_downdate.StationDowndate`).
 
     Raises:
         ValueError: an unresolved ``result``, or keyframes that do not match it.
@@ -214,58 +217,28 @@ def session_observations(
     gain = gain if radio else 1.0
     rho = (assoc.ranges - radio_bias) / gain
     sig = sig / gain
-    ids = assoc.station_ids
+    rows_of: dict[Hashable, list[int]] = {}
+    for i, sid in enumerate(assoc.station_ids):
+        if wanted is None or sid in wanted:
+            rows_of.setdefault(sid, []).append(i)
+    downdate = StationDowndate(result, margin=margin)
     out: dict[Hashable, StationObservations] = {}
-    for sid in dict.fromkeys(ids):
-        if wanted is not None and sid not in wanted:
-            continue
-        idx = np.flatnonzero([s == sid for s in ids])
+    for sid, rows in rows_of.items():
+        idx = np.asarray(rows)
         if len(idx) > max_ranges:
             idx = idx[np.linspace(0, len(idx) - 1, max_ranges).round().astype(int)]
         kf = assoc.keyframe[idx]
         cov = result.world_covariances[kf][:, :2, :2]
         xy = positions[idx]
-        left_out = _without_station(result, sid, kf)
+        left_out = downdate.without(sid, kf)
         if left_out is not None:  # the session used the station: its poses without it
             poses, extra = left_out
-            xy = assoc.select(np.isin(np.arange(len(ids)), idx)).positions(poses)
+            xy = assoc.positions(poses, idx)
             cov = cov + extra
         if not np.all(np.isfinite(cov)):
             continue  # no covariance: the evidence cannot be weighed
         out[sid] = StationObservations(sid, session_id, xy, cov.mean(axis=0), rho[idx], sig[idx])
     return out
-
-
-def _without_station(
-    result: SessionResult, station_id: Hashable, keyframes: np.ndarray
-) -> tuple[np.ndarray, np.ndarray] | None:
-    """The session's (K, 3) world poses as its fusion gives them without ``station_id``'s
-    ranges, and the (n, 2, 2) world position covariance that adds at ``keyframes`` (n,): a
-    linear downdate of its whitened system ``A dx = b`` (Woodbury: ``dx = -Y (I - H)^-1 b_j``,
-    ``Y = N^-1 A_j^T``, ``H = A_j Y``, the covariance grows by ``Y (I - H)^-1 Y^T``). None when
-    the session did not use the station (its poses owe it nothing) or has no system."""
-    assoc, system = result.association, result.system
-    if assoc is None or system is None or not system.columns:
-        return None
-    used = np.flatnonzero([s == station_id for s in assoc.station_ids])
-    if not len(used):
-        return None
-    rows = system.rows(len(result.world_poses) - 1 + used)
-    a_j = system.a[rows]
-    y = np.atleast_2d(system.solve(a_j.T.toarray()))  # (unknowns, m)
-    try:
-        inv = np.linalg.inv(np.eye(len(rows)) - a_j @ y)
-    except np.linalg.LinAlgError:
-        return None  # the station alone fixes part of the trajectory: nothing left without it
-    delta = -y @ (inv @ system.b[rows])
-    cols = np.array([system.columns[pose_key(k)] for k in range(len(result.world_poses))])
-    steps = delta[cols[:, None] + np.arange(3)]
-    poses = expmap_compose(result.world_poses, steps)
-    yk = y[cols[keyframes][:, None] + np.arange(2)]  # (n, 2, m): the positions' rows
-    grow = np.einsum("nim,mk,njk->nij", yk, inv, yk)
-    c, s = np.cos(result.world_poses[keyframes, 2]), np.sin(result.world_poses[keyframes, 2])
-    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], 1)  # (n, 2, 2) body -> W
-    return poses, rot @ grow @ np.transpose(rot, (0, 2, 1))
 
 
 def survey_station(

@@ -205,3 +205,29 @@ def test_a_station_the_session_used_is_measured_from_its_poses_without_it(grid) 
     ).max()  # what using it did to the poses
     assert moved < 0.05 and moved < 0.2 * pulled  # measured: 0.020 m against 0.261 m
     np.testing.assert_allclose(a.common_covariance_w, b.common_covariance_w, rtol=0.15)
+
+
+def test_the_windowed_downdate_is_the_exact_one_where_the_window_ends() -> None:
+    """On a drive longer than the downdate's window, the evidence from the windowed downdate
+    (the rest of the trajectory held) matches the exact one (the whole system) to centimetres;
+    a window that covers the drive is the exact one."""
+    drive = simulation.street_grid_drive(900.0, 0, sigma=0.3)
+    res = solve_session(
+        drive.times,
+        drive.vo_n,
+        drive.range_rows,
+        drive.stations_w,
+        sigma_range=0.3,
+        covariances=True,
+    )
+    exact = session_observations("v", drive.times, res, drive.range_rows, margin=10**6)
+    windowed = session_observations("v", drive.times, res, drive.range_rows)
+    assert set(windowed) == set(exact) and len(exact) > 10
+    moved = max(np.abs(windowed[s].positions_w - exact[s].positions_w).max() for s in exact)
+    assert 0.0 < moved < 0.03
+    for s in exact:
+        np.testing.assert_allclose(
+            windowed[s].common_covariance_w, exact[s].common_covariance_w, rtol=0.05, atol=1e-4
+        )  # m^2: a centimetre squared
+    with pytest.raises(ValueError, match="margin"):
+        session_observations("v", drive.times, res, drive.range_rows, margin=0)

@@ -3,9 +3,9 @@
 Per session (the worker's survey job, once a session is quiet): ``factors.solve_session`` with
 world covariances, then ``factors.session_observations`` of every station it heard (those it
 used measured by a downdate of the solve, local to where each was heard), on street-grid
-drives of 10 min to 2 h (``factors.simulation.street_grid_drive``, seed 0, range sigma 0.3 m). Per station (the
-re-estimation): ``factors.survey_station`` over 10 to 100 sessions' evidence of one station,
-200 ranges each. Writes ``bench/results/survey_cost.md``.
+drives of 10 min to 2 h (``factors.simulation.street_grid_drive``, seed 0, range sigma 0.3 m).
+Per station (the re-estimation): ``factors.survey_station`` over 10 to 100 sessions' evidence
+of one station, 200 ranges each. Writes ``bench/results/survey_cost.md``.
 
     python -m bench.survey_cost [--durations 600,1800,3600,7200] [--write]
 """

@@ -13,9 +13,10 @@ the solution. That is O(window x station's ranges) per station, linear in the dr
 that covers the whole session is the exact downdate, the bias and scale included.
 
 Holding the rest fixed makes the covariance growth a lower bound (the poses outside could give
-a little); ``margin`` trades that against cost: on street-grid drives of 30 and 60 min, 300 keyframes
-move the evidence by at most 1.6 cm and its sigma by 0.7 mm from the exact downdate, at a
-cost per keyframe that stays 0.11-0.13 ms from 15 min to 2 h (``bench/results/survey_cost.md``).
+a little); ``margin`` trades that against cost: on street-grid drives of 30 and 60 min, 300
+keyframes move the evidence by at most 1.6 cm and its sigma by 0.7 mm from the exact downdate,
+at a cost per keyframe that stays 0.09-0.12 ms from 10 min to 2 h
+(``bench/results/survey_cost.md``).
 """
 
 from __future__ import annotations

@@ -25,7 +25,7 @@ from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from singlelink.app.station_map import located_sigmas, trusted_map
+from singlelink.app.station_map import located_models, located_sigmas, trusted_map
 from singlelink.app.storage import SessionLog
 from singlelink.app.vo_adapter import FrameRow, VoStream
 from singlelink.factors import (
@@ -33,10 +33,12 @@ from singlelink.factors import (
     OnlineConfig,
     OnlineSession,
     RangeInput,
+    RangeModel,
     StationObservations,
     TrajectoryRow,
     session_observations,
 )
+from singlelink.factors.bounds import range_problem
 from singlelink.factors.online import MAX_GAP_S, TIME_TOLERANCE_S
 
 CHECKPOINT_FORMAT = 1  # of the service's checkpoint wrapper around OnlineSession's
@@ -102,17 +104,22 @@ def stations_of(
     stations: Mapping[str, Any],
     estimates: Mapping[str, Any] | None = None,
     default_sigma: float = 1.0,
-) -> tuple[dict[str, tuple[float, float]], dict[str, float]]:
+) -> tuple[dict[str, tuple[float, float]], dict[str, float], dict[str, RangeModel]]:
     """The station map a session uses: world coordinates (m, W) of the stations it takes as
     known (:func:`app.station_map.trusted_map`: exact surveys, and stations the fleet located,
-    from ``estimates``, the ``station_estimates`` records by id), and the range sigmas (m) for
+    from ``estimates``, the ``station_estimates`` records by id); the range sigmas (m) for
     ranges that give none, from station records (``SessionLog.stations``): the configured
-    one, and for a station the fleet located, that (or the calibrated noise, else
-    ``default_sigma``) with the estimate's position and offset uncertainty added
-    (:func:`app.station_map.located_sigmas`)."""
+    one, else for a station whose radio the fleet calibrated the noise it found
+    (:func:`app.station_map.located_sigmas`); and the range models of those stations, their
+    radios' offset and scale, and the estimate's position and offset uncertainty added to the
+    sigma (:func:`app.station_map.located_models`)."""
     xy = trusted_map(stations, estimates)
     sig = {sid: float(s.range_sigma) for sid, s in stations.items() if s.range_sigma}
-    return xy, located_sigmas(xy, stations, estimates, sig, default_sigma)
+    return (
+        xy,
+        located_sigmas(xy, estimates, sig, default_sigma),
+        located_models(xy, estimates),
+    )
 
 
 def online_config(options: Mapping[str, Any], default_sigma: float) -> OnlineConfig:
@@ -132,14 +139,20 @@ def online_config(options: Mapping[str, Any], default_sigma: float) -> OnlineCon
 
 def estimate_log(log: SessionLog, default_sigma: float = 1.0) -> EstimateOutput:
     """Rebuild a session's estimate from its whole log, from scratch. Deterministic."""
-    stations, sigmas = stations_of(log.stations, log.station_estimates, default_sigma)
+    stations, sigmas, models = stations_of(log.stations, log.station_estimates, default_sigma)
     entries = entries_of(log)
 
     def fresh() -> SessionEstimator:
         return SessionEstimator(log.options, default_sigma, log.rig)
 
     estimator = fold_entries(
-        fresh(), entries, stations, sigmas, lambda seq: [e for e in entries if e.seq <= seq], fresh
+        fresh(),
+        entries,
+        stations,
+        sigmas,
+        lambda seq: [e for e in entries if e.seq <= seq],
+        fresh,
+        range_models=models,
     )
     estimator.applied_seq = log.log_seq
     return estimator.output()
@@ -152,19 +165,24 @@ def fold_entries(
     station_sigmas: Mapping[str, float],
     entries_upto: Callable[[int], list[Entry]],
     fresh: Callable[[], SessionEstimator],
+    *,
+    range_models: Mapping[str, RangeModel] | None = None,
 ) -> SessionEstimator:
     """Fold ``entries`` (in ``seq`` order) into ``estimator`` and return it, or the estimator
     that replaces it: a log entry whose fold raises is quarantined (the session goes on without
     it, and its estimate says so). A failed fold may have changed the estimator's state, so it
     is replaced by ``fresh()`` folded with every entry up to that one except the quarantined;
-    the outcome depends only on the log, as every estimate must."""
+    the outcome depends only on the log, as every estimate must. ``range_models``: see
+    :meth:`SessionEstimator.fold`."""
     pending = deque(entries)
     while pending:
         entry = pending.popleft()
         if entry.seq in estimator.quarantined:
             continue
         try:
-            estimator.fold(entry, stations_w, station_sigmas, entries_upto)
+            estimator.fold(
+                entry, stations_w, station_sigmas, entries_upto, range_models=range_models
+            )
         except Exception as exc:  # noqa: BLE001 - any failure of one entry is quarantined
             quarantined = {**estimator.quarantined, entry.seq: f"{type(exc).__name__}: {exc}"}
             estimator = fresh()
@@ -211,6 +229,7 @@ class SessionEstimator:
         state: Mapping[str, Any],
         stations_w: Mapping[str, tuple[float, float]],
         station_sigmas: Mapping[str, float],
+        range_models: Mapping[str, RangeModel] | None = None,
     ) -> SessionEstimator:
         """Resume at log entry ``seq`` from a stored checkpoint (sessions without a rig).
 
@@ -221,7 +240,7 @@ class SessionEstimator:
             raise ValueError(f"checkpoint format {state.get('format')!r} is not supported")
         estimator = cls(options, default_sigma)
         estimator.online = OnlineSession.from_checkpoint(
-            state["session"], stations_w, station_sigmas
+            state["session"], stations_w, station_sigmas, range_models
         )
         estimator.applied_seq = int(seq)
         estimator.quarantined = {int(k): str(v) for k, v in state.get("quarantined", {}).items()}
@@ -237,24 +256,27 @@ class SessionEstimator:
         stations_w: Mapping[str, tuple[float, float]],
         station_sigmas: Mapping[str, float],
         entries_upto: Callable[[int], list[Entry]] | None = None,
+        *,
+        range_models: Mapping[str, RangeModel] | None = None,
     ) -> None:
         """Apply one log entry (entries must come in increasing ``seq``). ``entries_upto(seq)``
         returns every entry up to that one (needed to re-track when a frame arrives older than
-        one already tracked)."""
+        one already tracked). ``range_models``: the stations the fleet calibrated, whose
+        ranges are corrected as they are added (:class:`factors.OnlineSession`)."""
         if entry.seq <= self.applied_seq:
             raise ValueError(f"entry {entry.seq} already applied (at {self.applied_seq})")
         if self.online is None:
             config = online_config(self.options, self.default_sigma)
-            self.online = OnlineSession(stations_w, config, station_sigmas)
+            self.online = OnlineSession(stations_w, config, station_sigmas, range_models)
         elif stations_w is not self._stations_seen:  # the same map for every entry of a pass
-            self.online.set_stations(stations_w, station_sigmas)
+            self.online.set_stations(stations_w, station_sigmas, range_models)
         self._stations_seen = stations_w
         keyframes = list(entry.keyframes)
         frames = sorted(entry.frames, key=lambda f: f[0])
         if frames and self.rig is not None:
             if self.vo is not None and frames[0][0] <= self.vo.last_t:
                 assert entries_upto is not None, "re-tracking needs the log"
-                self._retrack(entries_upto(entry.seq), stations_w, station_sigmas)
+                self._retrack(entries_upto(entry.seq), stations_w, station_sigmas, range_models)
                 self.applied_seq = entry.seq
                 return
             self.vo = self.vo or VoStream(self.rig)
@@ -268,13 +290,14 @@ class SessionEstimator:
         entries: list[Entry],
         stations_w: Mapping[str, tuple[float, float]],
         station_sigmas: Mapping[str, float],
+        range_models: Mapping[str, RangeModel] | None = None,
     ) -> None:
         """Run the front end on every frame in time order and estimate everything anew."""
         self.vo = VoStream(self.rig or {})
         frames = sorted((f for e in entries for f in e.frames), key=lambda f: f[0])
         keyframes = [k for e in entries for k in e.keyframes] + self.vo.feed(frames)
         config = online_config(self.options, self.default_sigma)
-        self.online = OnlineSession(stations_w, config, station_sigmas)
+        self.online = OnlineSession(stations_w, config, station_sigmas, range_models)
         self.online.add(keyframes, [r for e in entries for r in e.ranges])
         self._reset = True
 
@@ -348,31 +371,35 @@ def session_evidence(
     stations_w: Mapping[str, tuple[float, float]],
     default_sigma: float,
     wanted: Collection[str],
+    range_models: Mapping[str, RangeModel] | None = None,
 ) -> dict[str, StationObservations] | None:
-    """What a session's whole log measures of the ``wanted`` stations (those it heard, but
-    the exact surveys), for the fleet's station survey; None when the log, solved with
+    """What a session's whole log measures of the ``wanted`` stations (those it heard), for
+    the fleet's station survey; None when the log, solved with
     ``stations_w`` as known, is not resolved. A wanted station it took as known is measured
     from its poses without that station's ranges (a downdate of the solve).
 
     The log is screened as the session's estimator screens it (physical bounds, the time span;
     the front end tracks a rig session's frames) and solved once as a whole with the session's
-    options and world covariances (:func:`factors.solve_session`); the ranges to each wanted
-    station become its :func:`factors.session_observations` (ranges without a sigma take the
-    station's configured one, else ``default_sigma``). Deterministic: a function of the log and
-    ``stations_w``. Exceptions of the estimator propagate.
+    options and world covariances (:func:`factors.solve_session`), the ranges to the stations
+    of ``range_models`` corrected as the sessions correct them; the ranges to each wanted
+    station, as measured (the evidence calibrates the station's radio), become its
+    :func:`factors.session_observations` (ranges without a sigma take the station's configured
+    one, else ``default_sigma``). Deterministic: a function of the log, ``stations_w`` and
+    ``range_models``. Exceptions of the estimator propagate.
     """
     config = replace(online_config(log.options, default_sigma), solver="batch")
     # a range's sigma is the radio's: the station's configured one, for the solve and for the
     # evidence (not what a located station's own uncertainty adds in the sessions' solves:
     # the evidence about it is taken without it); else ``default_sigma``
     configured = {sid: float(st.range_sigma) for sid, st in log.stations.items() if st.range_sigma}
-    online = OnlineSession(stations_w, config, configured)  # batch: add() does not solve
+    online = OnlineSession(stations_w, config, configured, range_models)  # batch: no solve
     entries = entries_of(log)
     keyframes = [k for e in entries for k in e.keyframes]
     frames = sorted((f for e in entries for f in e.frames), key=lambda f: f[0])
     if frames and log.rig is not None:
         keyframes += VoStream(log.rig).feed(frames)
-    online.add(keyframes, [r for e in entries for r in e.ranges])
+    ranges = [r for e in entries for r in e.ranges]
+    online.add(keyframes, ranges)
     result = online.whole_solve(covariances=True)
     if result is None or result.status != "resolved":
         return None
@@ -380,13 +407,29 @@ def session_evidence(
         log.session_id,
         online.times,
         result,
-        online.rows,  # with the configured sigmas where a row gives none
+        _measured(ranges, configured, set(wanted)),
         stations=set(wanted),
         default_sigma=config.default_sigma,
         time_tolerance=TIME_TOLERANCE_S,
         max_gap=MAX_GAP_S,
     )
     return {str(sid): obs for sid, obs in found.items()}
+
+
+def _measured(
+    ranges: list[RangeInput], configured: Mapping[str, float], wanted: set[str]
+) -> list[tuple[Any, ...]]:
+    """The usable ranges to the ``wanted`` stations as measured, with the station's
+    configured sigma where a row gives none (the physical bounds screen them as a session
+    does: :func:`factors.bounds.range_problem`)."""
+    out: list[tuple[Any, ...]] = []
+    for r in ranges:
+        sid, sigma = str(r[1]), (r[3] if len(r) > 3 else None)
+        if sid not in wanted or range_problem(r[0], r[2], sigma) is not None:
+            continue
+        sigma = sigma or configured.get(sid)
+        out.append((float(r[0]), sid, float(r[2])) + ((float(sigma),) if sigma else ()))
+    return out
 
 
 def failed_output(message: str) -> EstimateOutput:

@@ -165,8 +165,9 @@ UseSource = Literal["survey", "fleet", "fleet+survey"]
 
 
 class StationFleetOut(BaseModel):
-    """The fleet's estimate of a station from the resolved sessions that heard it without
-    taking it as known (their world positions and ranges), checked against its survey."""
+    """The fleet's estimate of a station from the resolved sessions that heard it (their world
+    positions, without the station where they used it, and their ranges), checked against its
+    survey: its position and radio, or for an exact survey its radio."""
 
     version: int = Field(description="Number of this estimate; each new one is one higher.")
     computed_at: float = Field(description="When it was computed: " + SERVER_CLOCK + ".")
@@ -214,7 +215,14 @@ class StationFleetOut(BaseModel):
     )
     flagged: bool = Field(
         description="The survey is inconsistent with the data (beyond the chi-square bound at "
-        "a false-alarm rate of 1e-3): the data's position is used."
+        "a false-alarm rate of 1e-3): the data's position is used for a rough survey; an exact "
+        "one is used as stated, but its radio is not calibrated."
+    )
+    calibrated: bool = Field(
+        description="Sessions that use the station correct its ranges by this offset and "
+        "scale, and add the estimate's uncertainty to their sigma: the fleet located it, or it "
+        "is surveyed exactly (its radio then found with the position held there) and the data "
+        "do not flag the survey."
     )
     candidates: list[list[float]] = Field(
         description="The distinct minima found, best first: (x, y) in W, metres."

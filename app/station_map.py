@@ -6,9 +6,11 @@ coordinates taken as exact (``x``, ``y``), a rough survey (coordinates with a 2x
 m^2 in W) or none (unsurveyed). Sessions take as known (:func:`trusted_map`) the exact surveys
 and the stations the fleet located to a largest position sigma of ``TRUSTED_SIGMA_M`` (status
 ``ok``; a flagged survey is replaced by the fleet's position); the others' ranges are rejected
-by the sessions as to an unknown station and become evidence (``station_evidence`` rows, one
-:class:`factors.station_survey.StationObservations` each) that the worker's survey job turns
-into the fleet's estimates (``station_estimates`` rows, :func:`factors.survey_station`).
+by the sessions as to an unknown station. Every station's ranges become evidence
+(``station_evidence`` rows, one :class:`factors.station_survey.StationObservations` each) that
+the worker's survey job turns into the fleet's estimates (``station_estimates`` rows,
+:func:`factors.survey_station`); sessions correct the ranges of the stations whose radio it
+calibrated (:func:`located_models`).
 """
 
 from __future__ import annotations
@@ -20,11 +22,11 @@ from typing import Any, Literal, cast
 import numpy as np
 
 from singlelink.factors.jsonsafe import jsonable
+from singlelink.factors.range_model import RangeModel
 from singlelink.factors.station_survey import (
     StationEstimate,
     StationObservations,
     StationSurvey,
-    station_range_sigma,
     trusted_stations,
 )
 
@@ -169,6 +171,8 @@ def estimate_from_json(text: str) -> StationEstimate:
         sessions=int(d.get("sessions") or 0),
         ranges=int(d.get("ranges") or 0),
         flagged=bool(d.get("flagged")),
+        # estimates stored before radios were calibrated: those the fleet located were
+        calibrated=bool(d.get("calibrated", d["status"] == "ok")),
         message=str(d.get("message") or ""),
         **fields,
     )
@@ -226,26 +230,41 @@ def station_use(
     return float(xy[0]), float(xy[1]), cast(UseSource, source)
 
 
+def _calibrated(
+    known: Mapping[str, tuple[float, float]], estimates: Mapping[str, Any] | None
+) -> dict[str, StationEstimate]:
+    """The fleet's estimates of the stations in ``known`` whose radio it calibrated (located,
+    or surveyed exactly: :attr:`factors.StationEstimate.calibrated`)."""
+    fleet = parsed_estimates(estimates or {})
+    return {sid: fleet[sid] for sid in known if sid in fleet and fleet[sid].calibrated}
+
+
 def located_sigmas(
     known: Mapping[str, tuple[float, float]],
-    stations: Mapping[str, Any],
     estimates: Mapping[str, Any] | None,
     configured: Mapping[str, float],
     default_sigma: float,
 ) -> dict[str, float]:
     """Station id -> the sigma (m) of its ranges that give none: ``configured`` (the stations'
-    ``range_sigma``), and for each station in ``known`` whose position the fleet found, that
-    (else the estimate's calibrated noise, else ``default_sigma``) with the estimate's
-    uncertainty added (:func:`factors.station_survey.station_range_sigma`)."""
+    ``range_sigma``), else for a station in ``known`` whose radio the fleet calibrated, the
+    noise it found (else ``default_sigma``). What the fleet's estimate adds to it is its range
+    model's (:func:`located_models`)."""
     out = dict(configured)
-    fleet = parsed_estimates(estimates or {})
-    for sid in known:
-        est = fleet.get(sid)
-        use = None if est is None or sid not in stations else station_use(stations[sid], est)
-        if est is None or use is None or use[2] == "survey":
-            continue
-        base = configured.get(sid)
-        if base is None:
-            base = est.sigma if np.isfinite(est.sigma) else default_sigma
-        out[sid] = station_range_sigma(est, float(base))
+    for sid, est in _calibrated(known, estimates).items():
+        if sid not in out:
+            out[sid] = float(est.sigma) if np.isfinite(est.sigma) else float(default_sigma)
+    return out
+
+
+def located_models(
+    known: Mapping[str, tuple[float, float]], estimates: Mapping[str, Any] | None
+) -> dict[str, RangeModel]:
+    """Station id -> the range model sessions correct its ranges by, for each station in
+    ``known`` whose radio the fleet calibrated: the radio's offset and scale, and the
+    estimate's uncertainty added to the sigma (:meth:`factors.StationEstimate.range_model`)."""
+    out: dict[str, RangeModel] = {}
+    for sid, est in _calibrated(known, estimates).items():
+        model = est.range_model()
+        if model is not None:
+            out[sid] = model
     return out

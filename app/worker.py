@@ -13,10 +13,11 @@ state stays in one process's memory, and any session another shard has left wait
 The fleet's station map (:mod:`app.station_map`) is kept by a periodic job of the workers
 (:meth:`Worker.survey_once`, every ``survey_every_s``), never in a request: a resolved session
 quiet for ``survey_quiet_s`` is solved once more as a whole, with world covariances, and its
-ranges to the stations it did not take as known become ``station_evidence``; each station whose
-evidence or survey changed is then estimated from the evidence of its newest
-``MAX_EVIDENCE_SESSIONS`` sessions (``station_estimates``). Sessions take the stations it
-locates as known from their next pass (the station map's version changes).
+ranges to every station it heard become ``station_evidence``; each station whose evidence or
+survey changed is then estimated from the evidence of its newest ``MAX_EVIDENCE_SESSIONS``
+sessions (``station_estimates``: position and radio, or for an exact survey its radio).
+Sessions take the stations it locates as known, and correct the ranges of every station whose
+radio it calibrated, from their next pass (the station map's version changes).
 """
 
 from __future__ import annotations
@@ -58,10 +59,10 @@ from singlelink.app.station_map import (
     evidence_json,
     survey_of,
 )
-from singlelink.factors import StationEstimate, StationObservations, survey_station
+from singlelink.factors import RangeModel, StationEstimate, StationObservations, survey_station
 
 log = logging.getLogger("singlelink.worker")
-StationMap = tuple[dict[str, tuple[float, float]], dict[str, float]]
+StationMap = tuple[dict[str, tuple[float, float]], dict[str, float], dict[str, RangeModel]]
 PASS_SESSIONS = 64  # sessions leased per pass
 STORE_EVERY_S = 0.2  # store the estimates solved so far at least this often within a pass
 SURVEY_SESSIONS = 8  # sessions surveyed per survey pass at most (one whole-log solve each)
@@ -296,28 +297,30 @@ class Worker:
 
     def _session_evidence(self, session_id: str) -> tuple[int, dict[str, str] | None] | None:
         """``(log seq, station id -> evidence JSON)`` of a session's whole log (empty: it
-        heard no station but exact surveys; None in place of the dict: the solve failed, the
-        stored evidence is kept); None when the session is gone.
+        heard no station; None in place of the dict: the solve failed, the stored evidence is
+        kept); None when the session is gone.
 
         The session is solved with the stations sessions take as known now; it measures every
-        station it heard but the exact surveys, one it took as known from its poses without
-        that station's ranges (:func:`factors.session_observations`), so that no evidence
-        rests on the station it measures."""
+        station it heard (an exact survey's radio, the others' position and radio), one it
+        took as known from its poses without that station's ranges
+        (:func:`factors.session_observations`), so that no evidence rests on the station it
+        measures."""
         try:
             with self.db.read() as s:
                 session_log = storage.load_log(s, session_id)
         except ProblemError:
             return None  # deleted meanwhile
-        known, _ = stations_of(
+        known, _, models = stations_of(
             session_log.stations, session_log.station_estimates, self.settings.default_range_sigma
         )
-        exact = {k for k, st in session_log.stations.items() if not survey_of(st).rough}
         heard = {r.station_id for r in session_log.ranges}
-        wanted = (heard & set(session_log.stations)) - exact
+        wanted = heard & set(session_log.stations)
         if not wanted:
             return session_log.log_seq, {}
         try:
-            found = session_evidence(session_log, known, self.settings.default_range_sigma, wanted)
+            found = session_evidence(
+                session_log, known, self.settings.default_range_sigma, wanted, models
+            )
         except Exception:  # the same log would fail again: keep what is stored
             log.exception("station evidence of session %s failed", session_id)
             return session_log.log_seq, None
@@ -498,7 +501,7 @@ class Worker:
             head = storage.log_head(s, session_id)
             if head.tenant not in maps:
                 maps[head.tenant] = self._stations(s, head.tenant)
-            stations, sigmas = maps[head.tenant]
+            stations, sigmas, models = maps[head.tenant]
             if estimator is not None and estimator.applied_seq > head.estimated_seq:
                 estimator = None  # the stored estimate was reset (rebuild) or not stored
             checkpoint = None
@@ -514,7 +517,7 @@ class Worker:
             self._estimated_before[session_id] = head.estimated_seq
         started = time.perf_counter()
         if checkpoint is not None:
-            estimator = self._resume(session_log, checkpoint, stations, sigmas)
+            estimator = self._resume(session_log, checkpoint, maps[head.tenant])
             if estimator is None:  # unusable checkpoint: the whole log
                 with self.db.read() as s:
                     session_log = storage.load_log(s, session_id, with_stations=False)
@@ -532,7 +535,13 @@ class Worker:
 
             entries = entries_of(session_log)
             estimator = fold_entries(
-                estimator or fresh(), entries, stations, sigmas, entries_upto, fresh
+                estimator or fresh(),
+                entries,
+                stations,
+                sigmas,
+                entries_upto,
+                fresh,
+                range_models=models,
             )
             estimator.applied_seq = session_log.log_seq
             out = estimator.output()
@@ -574,8 +583,7 @@ class Worker:
         self,
         session_log: storage.SessionLog,
         checkpoint: tuple[int, str],
-        stations: dict[str, tuple[float, float]],
-        sigmas: dict[str, float],
+        station_map: StationMap,
     ) -> SessionEstimator | None:
         """An estimator from the stored checkpoint, or None (logged) when it cannot be read (a
         checkpoint of another version, or damaged): then the session is refolded from its log."""
@@ -585,8 +593,7 @@ class Worker:
                 self.settings.default_range_sigma,
                 checkpoint[0],
                 json.loads(checkpoint[1]),
-                stations,
-                sigmas,
+                *station_map,
             )
         except Exception:
             log.warning(

@@ -32,6 +32,7 @@ from singlelink.factors.online import (
 from singlelink.factors.optimize import OptimizeResult, SlowPathWarning, optimize
 from singlelink.factors.planar_odometry import PlanarOdometryFactor
 from singlelink.factors.polar_anchor import PolarAnchorFactor
+from singlelink.factors.range_model import RangeModel
 from singlelink.factors.session import SessionResult, solve_session
 from singlelink.factors.single_range import SingleRangeFactor
 from singlelink.factors.solve_files import FileSolution, solve_files
@@ -74,6 +75,7 @@ __all__ = [
     "StationObservations",
     "StationSurvey",
     "session_observations",
+    "RangeModel",
     "survey_station",
     "survey_stations",
     "align_frames",

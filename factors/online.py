@@ -40,6 +40,7 @@ from singlelink.factors.bounds import (
 from singlelink.factors.fixed_lag import DEFAULT_LAG_S, FixedLagConfig, FixedLagFusion
 from singlelink.factors.integrity import protection_levels
 from singlelink.factors.jsonsafe import jsonable
+from singlelink.factors.range_model import RangeModel
 from singlelink.factors.range_monitor import DEFAULT_RISK
 from singlelink.factors.session import AnchorCache, SessionResult, solve_session
 
@@ -135,6 +136,9 @@ class OnlineSession:
         stations_w: station id -> (2,) world coordinates, metres.
         config: :class:`OnlineConfig`.
         station_sigmas: station id -> range sigma, metres, for ranges that give none.
+        range_models: station id -> its radio's :class:`factors.RangeModel` (a station the
+            fleet calibrated, :meth:`factors.StationEstimate.range_model`): its ranges are
+            corrected by it as they are added.
     """
 
     def __init__(
@@ -142,9 +146,10 @@ class OnlineSession:
         stations_w: Mapping[str, ArrayLike],
         config: OnlineConfig | None = None,
         station_sigmas: Mapping[str, float] | None = None,
+        range_models: Mapping[str, RangeModel] | None = None,
     ) -> None:
         self.config = config or OnlineConfig()
-        self.set_stations(stations_w, station_sigmas)
+        self.set_stations(stations_w, station_sigmas, range_models)
         self.n_keyframes = 0
         self.range_counts: dict[str, int] = {}
         self.span: tuple[float, float] | None = None  # (first, newest) keyframe time used
@@ -176,10 +181,14 @@ class OnlineSession:
         self.last_range_t: float | None = None  # the newest range to a known station, s
 
     def set_stations(
-        self, stations_w: Mapping[str, ArrayLike], station_sigmas: Mapping[str, float] | None
+        self,
+        stations_w: Mapping[str, ArrayLike],
+        station_sigmas: Mapping[str, float] | None,
+        range_models: Mapping[str, RangeModel] | None = None,
     ) -> None:
-        """Station coordinates (m, W) and range sigmas (m); a station added later is used from
-        the next batch on (once resolved, a range to a station unknown at resolution is not)."""
+        """Station coordinates (m, W), range sigmas (m) and range models; a station added later
+        is used from the next batch on (once resolved, a range to a station unknown at
+        resolution is not). Ranges already added keep the model they were corrected by."""
         sigmas = dict(station_sigmas or {})
         self.stations, self.bad_stations = {}, {}
         for k, v in stations_w.items():
@@ -190,6 +199,9 @@ class OnlineSession:
             else:  # its ranges are then "to an unknown station": not used
                 self.bad_stations[str(k)] = why
         self.station_sigmas = {str(k): float(v) for k, v in sigmas.items() if k in self.stations}
+        self.range_models = {
+            str(k): m for k, m in (range_models or {}).items() if str(k) in self.stations
+        }
 
     @property
     def status(self) -> str:
@@ -274,6 +286,9 @@ class OnlineSession:
     def _row(self, r: Sequence[Any]) -> tuple[Any, ...]:
         t, sid, rng, sigma = r[0], str(r[1]), r[2], (r[3] if len(r) > 3 else None)
         sigma = sigma or self.station_sigmas.get(sid)
+        model = self.range_models.get(sid)
+        if model is not None:  # the station's radio as the fleet calibrated it
+            rng, sigma = model.correct(float(rng), float(sigma or self.config.default_sigma))
         return (float(t), sid, float(rng)) + ((float(sigma),) if sigma else ())
 
     def _add_unresolved(self, new: Sequence[KeyframeRow], rows: list[tuple[Any, ...]]) -> bool:
@@ -645,6 +660,7 @@ class OnlineSession:
         state: Mapping[str, Any],
         stations_w: Mapping[str, ArrayLike],
         station_sigmas: Mapping[str, float] | None = None,
+        range_models: Mapping[str, RangeModel] | None = None,
     ) -> OnlineSession:
         """Resume from :meth:`checkpoint` (its config is the session's); the window's rows are
         reported by the next :meth:`drain_rows`.
@@ -654,7 +670,7 @@ class OnlineSession:
         """
         if state.get("version") != CHECKPOINT_VERSION:
             raise ValueError(f"checkpoint version {state.get('version')!r} is not supported")
-        session = cls(stations_w, OnlineConfig(**state["config"]), station_sigmas)
+        session = cls(stations_w, OnlineConfig(**state["config"]), station_sigmas, range_models)
         session.n_keyframes = int(state["n_keyframes"])
         session.range_counts = {str(k): int(v) for k, v in state["range_counts"].items()}
         last = state.get("last_range_t")  # absent in checkpoints of earlier releases

@@ -21,6 +21,8 @@ OFFSET_PRIOR_SIGMA = 2.0
 #: zero-mean prior on a station's range scale error (0.1 = 10 %; the Plaza radios read ~7 % long)
 SCALE_PRIOR_SIGMA = 0.1
 HYPOTHESES = 8  # initial azimuths about the positions' centre
+#: 1/m^2: a known position's prior (0.1 mm), with which only the radio is estimated
+_KNOWN_INFO = 1e8
 
 
 @dataclass(frozen=True)
@@ -40,6 +42,7 @@ class Problem:
     session: np.ndarray  # (M,) index into the sessions
     info: np.ndarray  # (S, 2, 2) inverse of each session's common covariance
     kernel: Kernel
+    known: np.ndarray | None = None  # (2,) the station's position held (an exact survey)
 
     @property
     def m(self) -> int:
@@ -80,6 +83,8 @@ class Problem:
     def cost(self, theta: np.ndarray, delta: np.ndarray) -> float:
         e, _, _ = self.residuals(theta, delta)
         priors = (theta[2] / OFFSET_PRIOR_SIGMA) ** 2 + (theta[3] / SCALE_PRIOR_SIGMA) ** 2
+        if self.known is not None:
+            priors += _KNOWN_INFO * float(np.sum((theta[:2] - self.known) ** 2))
         deltas = np.einsum("si,sij,sj->", delta, self.info, delta)
         return float(np.sum(self.kernel.loss(e)) + 0.5 * (priors + deltas))
 
@@ -99,6 +104,9 @@ class Problem:
         g_g = -(jg * (w * e)[:, None]).sum(axis=0) - np.array(
             [0.0, 0.0, theta[2] / OFFSET_PRIOR_SIGMA**2, theta[3] / SCALE_PRIOR_SIGMA**2]
         )
+        if self.known is not None:
+            h_gg[:2, :2] += _KNOWN_INFO * np.eye(2)
+            g_g[:2] -= _KNOWN_INFO * (theta[:2] - self.known)
         h_ss = self.info.copy()
         np.add.at(h_ss, self.session, np.einsum("mi,mj->mij", jl * w[:, None], jl))
         h_gs = np.zeros((s, 4, 2))
@@ -148,6 +156,7 @@ class Problem:
 
     def variance_factor(self, sol: Solution) -> float:
         """The ranges' variance factor: robust chi2 over the redundancy (ranges minus the
-        station's four parameters), divided by the kernel's consistency."""
+        station's four parameters, two with its position known), divided by the kernel's
+        consistency."""
         c = huber_consistency(HUBER_K) if self.kernel.name == "huber" else 1.0
-        return float(sol.chi2 / max(self.m - 4, 1) / c)
+        return float(sol.chi2 / max(self.m - (2 if self.known is not None else 4), 1) / c)

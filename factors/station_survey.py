@@ -21,6 +21,10 @@ then checked against the fleet's data alone: ``d^2 = (p_fleet - p_survey)^T (C_f
 C_survey)^-1 (p_fleet - p_survey)`` beyond the chi-square bound of ``false_alarm`` flags it,
 and the data's estimate is used; a consistent survey is fused with it.
 
+A station surveyed exactly is located by the data all the same (a survey they contradict is
+flagged), and its radio is calibrated with the position held at the survey: every station's
+ranges are corrected by its own offset and scale once the fleet has heard it.
+
 A session's poses lean towards the stations it used, so its evidence about one of them is taken
 from its fusion without that station's ranges (a linear downdate of the solution, local to
 where the station was heard: :mod:`factors.session_downdate`):
@@ -41,6 +45,7 @@ from scipy import stats
 
 from singlelink.factors.anchor import mirror_threshold
 from singlelink.factors.association import associate_ranges
+from singlelink.factors.range_model import RangeModel
 from singlelink.factors.robust import Kernel
 from singlelink.factors.session import SessionResult
 from singlelink.factors.session_downdate import DOWNDATE_MARGIN, StationDowndate
@@ -109,6 +114,10 @@ class StationEstimate:
         sessions, ranges: how many of each support it.
         survey_distance: metres between the fleet's estimate and the survey (NaN without one);
             ``survey_d2`` its squared Mahalanobis distance; ``flagged``: beyond the bound.
+        calibrated: the offset, scale and noise describe the station's radio for sessions
+            that use it (:meth:`range_model`): a station the fleet located (``ok``), or one
+            surveyed exactly whose data do not flag the survey (then found with the position
+            held at the survey, whatever ``status`` the data alone give it).
         candidates: (n, 2) the distinct minima found, best first; ``message``: why, in words.
     """
 
@@ -130,6 +139,7 @@ class StationEstimate:
     survey_distance: float = float("nan")
     survey_d2: float = float("nan")
     flagged: bool = False
+    calibrated: bool = False
     candidates: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     message: str = ""
 
@@ -156,6 +166,14 @@ class StationEstimate:
     def usable(self) -> bool:
         """Sessions can use it (a position with a covariance)."""
         return bool(np.all(np.isfinite(self.position_w)))
+
+    def range_model(self) -> RangeModel | None:
+        """The station's radio as sessions that use it should correct its ranges (offset,
+        scale, and the estimate's uncertainty: :func:`station_range_sigma`), or None when the
+        fleet did not calibrate it (:attr:`calibrated`)."""
+        if not (self.calibrated and np.isfinite(self.offset) and np.isfinite(self.scale)):
+            return None
+        return RangeModel(self.offset, self.scale, station_range_sigma(self, 0.0))
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
@@ -250,7 +268,9 @@ def survey_station(
     mirror_risk: float = 1e-3,
     robust: bool = True,
 ) -> StationEstimate:
-    """Locate one station in W from every session's observations of it (module docstring).
+    """Locate one station in W from every session's observations of it, and calibrate its
+    radio (module docstring); for an exact survey the data do not flag, the radio is found with
+    the station held there.
 
     Args:
         observations: the sessions' :class:`StationObservations` of this one station.
@@ -268,19 +288,25 @@ def survey_station(
     if any(o.station_id != sid for o in obs):
         raise ValueError("survey_station: observations of more than one station")
     problem = Problem.of(obs, Kernel.parse("huber" if robust else None))
-    base = StationEstimate.unlocated(sid, len(obs), problem.m)
+    est = _located(
+        problem, StationEstimate.unlocated(sid, len(obs), problem.m), max_sigma, mirror_risk
+    )
+    return _radio_at_survey(_with_survey(est, survey, false_alarm), problem, survey)
+
+
+def _located(
+    problem: Problem, base: StationEstimate, max_sigma: float, mirror_risk: float
+) -> StationEstimate:
+    """The station located from the data alone (the survey not used): :func:`survey_station`."""
     if problem.m < MIN_RANGES:
-        est = replace(base, message=f"{problem.m} ranges (< {MIN_RANGES})")
-        return _with_survey(est, survey, false_alarm)
+        return replace(base, message=f"{problem.m} ranges (< {MIN_RANGES})")
     minima = sorted((problem.solve(start) for start in problem.starts()), key=lambda s: s.cost)
     distinct = _distinct(minima)
     best = distinct[0]
     cands = np.array([s.theta[:2] for s in distinct])
     est = replace(base, candidates=cands)
     if best.covariance is None:
-        return _with_survey(
-            replace(est, status="not_observable", message="singular"), survey, false_alarm
-        )
+        return replace(est, status="not_observable", message="singular")
     threshold = mirror_threshold(mirror_risk)
     if len(distinct) > 1 and 2.0 * (distinct[1].cost - best.cost) < threshold:
         gap = 2.0 * (distinct[1].cost - best.cost)
@@ -288,7 +314,7 @@ def survey_station(
             f"a second minimum {np.linalg.norm(cands[1] - cands[0]):.1f} m away, "
             f"delta chi2 {gap:.2f} < {threshold:.2f}"
         )
-        return _with_survey(replace(est, status="ambiguous", message=msg), survey, false_alarm)
+        return replace(est, status="ambiguous", message=msg)
     f = problem.variance_factor(best)
     cov = best.covariance * max(f, 1.0)  # never tighter than the stated sigmas give
     pos_cov = cov[:2, :2]
@@ -306,17 +332,16 @@ def survey_station(
     )
     if worst > max_sigma:
         msg = f"position sigma {worst:.2f} m > {max_sigma:.2f} m"
-        est = replace(est, status="not_observable", message=msg)
-        return _with_survey(est, survey, false_alarm)
-    est = replace(
+        return replace(est, status="not_observable", message=msg)
+    return replace(
         est,
         status="ok",
+        calibrated=True,
         position_w=est.fleet_position_w,
         covariance_w=pos_cov,
         source="fleet",
-        message=f"located from {len(obs)} sessions",
+        message=f"located from {est.sessions} sessions",
     )
-    return _with_survey(est, survey, false_alarm)
 
 
 def survey_stations(
@@ -364,29 +389,26 @@ def correct_ranges(
     default_sigma: float = 1.0,
 ) -> list[tuple[Any, ...]]:
     """Ranges ``(t, station_id, range_m[, sigma_m])`` for a session that takes the stations of
-    ``estimates`` as known: corrected by their station's range model, ``(rho - b) / (1 + k)``,
-    with the sigma ``sqrt(sigma^2 + sigma_b^2 + lambda_max(C_p)) / (1 + k)`` (``sigma`` the
-    row's, else the station's calibrated noise, else ``default_sigma``; ``C_p`` the station's
-    position covariance when it comes from the fleet: its uncertainty along any line of sight).
-    Rows of stations without an ``ok`` estimate are returned unchanged.
+    ``estimates`` as known, corrected by their station's :meth:`StationEstimate.range_model`
+    (:mod:`factors.range_model`); the sigma is the row's, else the station's calibrated noise,
+    else ``default_sigma``, with the model's uncertainty added. Rows of stations without an
+    ``ok`` estimate are returned unchanged.
 
     The position term weighs a station the fleet located against surveyed ones; it treats the
     station's error as independent from range to range, which it is not (a session near it
     cannot average it away), so the session's covariance stays optimistic by up to that term.
     """
+    models = {sid: est.range_model() for sid, est in estimates.items()}
     out: list[tuple[Any, ...]] = []
     for row in ranges:
         t, sid, rho = row[0], row[1], float(row[2])  # type: ignore[arg-type]
         given = float(row[3]) if len(row) > 3 and row[3] is not None else float("nan")  # type: ignore[arg-type]
-        est = estimates.get(sid)
-        if est is None or est.status != "ok":
+        model = models.get(sid)
+        if model is None:
             out.append(tuple(row))
             continue
-        sigma = given if np.isfinite(given) else est.sigma
-        gain = 1.0 + est.scale
-        total = station_range_sigma(est, sigma if np.isfinite(sigma) else default_sigma)
-        # a corrected range stays a range (a reading at the station, offset out, is not < 0)
-        out.append((t, sid, max((rho - est.offset) / gain, 0.0), total / gain))
+        sigma = given if np.isfinite(given) else estimates[sid].sigma
+        out.append((t, sid, *model.correct(rho, sigma if np.isfinite(sigma) else default_sigma)))
     return out
 
 
@@ -407,12 +429,15 @@ class StationMap:
     the fleet has located), give it to :meth:`add_session` (its ranges to every other station it
     heard become evidence), and :meth:`update` now and then (a new ``version`` of
     ``estimates``). Evidence is kept per station at most ``MAX_RANGES_PER_SESSION`` ranges a
-    session, from every station heard but the exact surveys (a station the session used is
-    measured from its poses without it).
+    session, from every station heard (a station the session used is measured from its poses
+    without it); the sessions' ranges are corrected by each calibrated station's radio
+    (:meth:`session_ranges`).
 
     Args:
         surveys: station id -> :class:`StationSurvey` (a station not listed is unsurveyed).
         max_sigma: metres; a located station is trusted from this largest position sigma.
+        calibrate_surveyed: calibrate the radios of the exactly surveyed stations too (False:
+            they are neither measured nor corrected, as the paper takes them).
         kwargs: passed to :func:`survey_station`.
     """
 
@@ -421,10 +446,12 @@ class StationMap:
         surveys: Mapping[Hashable, StationSurvey] | None = None,
         *,
         max_sigma: float = 0.5,
+        calibrate_surveyed: bool = True,
         **kwargs: Any,
     ) -> None:
         self.surveys = dict(surveys or {})
         self.max_sigma = max_sigma
+        self.calibrate_surveyed = calibrate_surveyed
         self.kwargs = kwargs
         self.evidence: list[StationObservations] = []
         self.estimates: dict[Hashable, StationEstimate] = {}
@@ -442,13 +469,15 @@ class StationMap:
         ranges: Iterable[Sequence[object]],
         **kwargs: Any,
     ) -> dict[Hashable, StationObservations]:
-        """Keep a resolved session's evidence about the stations it did not take as known
-        (``kwargs``: :func:`session_observations`); an unresolved one gives none."""
+        """Keep a resolved session's evidence about the stations it heard (``kwargs``:
+        :func:`session_observations`; ``ranges`` as measured, uncorrected); an unresolved one
+        gives none."""
         if result.status != "resolved":
             return {}
         rows = list(ranges)
-        exact = {s for s, sv in self.surveys.items() if not sv.rough}
-        heard = {r[1] for r in rows} - exact
+        heard = {r[1] for r in rows}
+        if not self.calibrate_surveyed:
+            heard -= {s for s, sv in self.surveys.items() if not sv.rough}
         found = session_observations(session_id, times, result, rows, stations=heard, **kwargs)
         self.evidence.extend(found.values())
         return found
@@ -509,6 +538,37 @@ def _with_survey(
     cov = np.linalg.inv(info_f + info_s)
     pos = cov @ (info_f @ est.fleet_position_w + info_s @ ps)
     return replace(est, position_w=pos, covariance_w=cov, source="fleet+survey")
+
+
+def _radio_at_survey(
+    est: StationEstimate, problem: Problem, survey: StationSurvey | None
+) -> StationEstimate:
+    """For an exact survey the data do not flag: the radio (offset, scale, noise) found with
+    the station held at the survey, which the data determine whether or not they locate the
+    station (a straight pass does not)."""
+    exact = survey is not None and survey.position_w is not None and survey.covariance_w is None
+    if exact and est.flagged:  # sessions take the survey, which the data contradict
+        return replace(est, calibrated=False)
+    if not exact or problem.m < MIN_RANGES:
+        return est
+    assert survey is not None and survey.position_w is not None
+    at = np.asarray(survey.position_w, dtype=float).reshape(2)
+    held = replace(problem, known=at)
+    sol = held.solve(at)
+    if sol.covariance is None:
+        return est
+    f = held.variance_factor(sol)
+    cov = sol.covariance * max(f, 1.0)
+    return replace(
+        est,
+        calibrated=True,
+        offset=float(sol.theta[2]),
+        offset_sigma=float(np.sqrt(cov[2, 2])),
+        scale=float(sol.theta[3]),
+        scale_sigma=float(np.sqrt(cov[3, 3])),
+        sigma=float(np.median(problem.sigma) * np.sqrt(f)),
+        sigma_scale=float(np.sqrt(f)),
+    )
 
 
 def _named(est: StationEstimate, sid: Hashable) -> StationEstimate:

@@ -74,19 +74,27 @@ def test_an_unsurveyed_station_becomes_usable_after_one_resolved_session(client,
     worker = client.app.state.worker
     assert worker.survey_once().sessions == 0  # its last batch is not 30 s old yet
     done = worker.survey_once(quiet_s=0.0)
-    assert (done.sessions, done.with_evidence, done.stations) == (1, 1, 1)
+    heard_by_first = {r[1] for r in first.range_rows}
+    assert (done.sessions, done.with_evidence, done.stations) == (1, 1, len(heard_by_first))
 
     got = client.get(f"/v1/stations/{STATION}").json()
     fleet = got["fleet"]
+    assert fleet["calibrated"]
     assert fleet["status"] == "ok" and fleet["source"] == "fleet" and not fleet["flagged"]
     assert fleet["version"] == 1 and fleet["sessions"] == 1 and fleet["ranges"] == heard
     assert _d2(fleet, first.stations_w[STATION]) < CHI2_95
     assert np.sqrt(np.linalg.eigvalsh(np.array(fleet["covariance"]))[-1]) <= 0.5
     assert got["used_as"] == {"x": fleet["x"], "y": fleet["y"], "source": "fleet"}
     assert not got["surveyed"] and got["x"] is None
-    exact = client.get("/v1/stations/s_00_00").json()
-    assert exact["fleet"] is None  # an exact survey is used, never measured
+    # an exact survey is used as stated; the fleet calibrates its radio
+    other = sorted(heard_by_first - {STATION})[0]
+    exact = client.get(f"/v1/stations/{other}").json()
     assert exact["used_as"] == {"x": exact["x"], "y": exact["y"], "source": "survey"}
+    radio = exact["fleet"]
+    assert radio["calibrated"] and radio["source"] == "survey" and not radio["flagged"]
+    assert (radio["x"], radio["y"]) == (exact["x"], exact["y"])
+    assert abs(radio["offset"]) < 3 * radio["offset_sigma"]  # the drive's radios are unbiased
+    assert client.get("/v1/stations/s_08_08").json()["fleet"] is None  # never heard
 
     # the next vehicle's session passes it too, and takes it as known: its ranges are used
     later = simulation.street_grid_drive(600.0, 6, sigma=0.3)
@@ -96,12 +104,22 @@ def test_an_unsurveyed_station_becomes_usable_after_one_resolved_session(client,
     anchors = client.get("/v1/sessions/two/anchors").json()["anchors"]
     mine = [a for a in anchors if a["station_id"] == STATION]
     assert len(mine) == 1 and mine[0]["ranges"] == sum(r[1] == STATION for r in later.range_rows)
+    # ... corrected by the station's radio as the fleet calibrated it (offset, scale, and the
+    # estimate's uncertainty on the sigma)
+    model = worker._cache["default/two"].online.range_models[STATION]
+    assert (model.offset, model.scale) == pytest.approx((fleet["offset"], fleet["scale"]))
+    assert model.extra_sigma >= fleet["offset_sigma"] > 0
 
-    # the job again: the second session measures the station it used, from its poses
-    # without it; then nothing
+    # the job again: the second session measures the stations it used, from its poses
+    # without each; then nothing
     done = worker.survey_once(quiet_s=0.0)
-    assert (done.sessions, done.with_evidence, done.stations) == (1, 1, 1)
-    assert _rows(client, "station_evidence", session_id="default/two") == 1
+    heard_by_later = {r[1] for r in later.range_rows}
+    assert (done.sessions, done.with_evidence) == (1, 1)
+    assert (
+        done.stations
+        == len(heard_by_later)
+        == _rows(client, "station_evidence", session_id="default/two")
+    )
     both = client.get(f"/v1/stations/{STATION}").json()["fleet"]
     assert both["version"] == 2 and both["sessions"] == 2 and both["status"] == "ok"
     assert _d2(both, first.stations_w[STATION]) < CHI2_95
@@ -118,7 +136,7 @@ def test_an_unsurveyed_station_becomes_usable_after_one_resolved_session(client,
     assert r.status_code == 202
     worker.drain()
     done = worker.survey_once(quiet_s=0.0)
-    assert (done.sessions, done.with_evidence, done.stations) == (1, 1, 1)
+    assert (done.sessions, done.with_evidence, done.stations) == (1, 1, len(heard_by_first))
     again = client.get(f"/v1/stations/{STATION}").json()
     assert again["fleet"]["version"] == 3 and again["fleet"]["status"] == "ok"
     assert again["fleet"]["ranges"] == both["ranges"] and again["used_as"] is not None
@@ -203,14 +221,15 @@ def test_deletes_take_the_evidence_and_the_estimates(client, first) -> None:
     _replay(client, "car-1", "one", first)
     worker = client.app.state.worker
     worker.survey_once(quiet_s=0.0)
-    assert _rows(client, "station_evidence", session_id="default/one") == 1
+    heard = len({r[1] for r in first.range_rows})
+    assert _rows(client, "station_evidence", session_id="default/one") == heard
     assert client.get(f"/v1/stations/{STATION}").json()["used_as"] is not None
 
     # the session goes, with its evidence: the station is estimated again, without it
     assert client.delete("/v1/sessions/one").status_code == 204
     assert _rows(client, "station_evidence", session_id="default/one") == 0
     done = worker.survey_once(quiet_s=0.0)
-    assert (done.sessions, done.stations) == (0, 1)
+    assert (done.sessions, done.stations) == (0, heard)
     got = client.get(f"/v1/stations/{STATION}").json()
     assert got["fleet"]["status"] == "insufficient_data" and got["fleet"]["version"] == 2
     assert got["fleet"]["sessions"] == 0 and got["used_as"] is None

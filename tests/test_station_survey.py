@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from singlelink.factors import simulation, solve_session
+from singlelink.factors import OnlineConfig, OnlineSession, RangeModel, simulation, solve_session
 from singlelink.factors.station_survey import (
     StationObservations,
     StationSurvey,
@@ -231,3 +231,62 @@ def test_the_windowed_downdate_is_the_exact_one_where_the_window_ends() -> None:
         )  # m^2: a centimetre squared
     with pytest.raises(ValueError, match="margin"):
         session_observations("v", drive.times, res, drive.range_rows, margin=0)
+
+
+def test_a_session_corrects_the_ranges_of_a_calibrated_station() -> None:
+    """An online session corrects a calibrated station's ranges by its range model as they
+    are added (the station's sigma, else the default, with the model's uncertainty), and
+    leaves the other stations' ranges as measured."""
+    model = RangeModel(offset=0.8, scale=0.03, extra_sigma=0.2)
+    stations = {"st": (0.0, 0.0), "plain": (5.0, 0.0), "bare": (9.0, 0.0)}
+    online = OnlineSession(
+        stations, OnlineConfig(default_sigma=0.5), {"st": 0.3}, {"st": model, "bare": model}
+    )
+    online.add([], [(1.0, "st", 10.0, None), (2.0, "st", 12.0, 0.1), (3.0, "plain", 5.0, None)])
+    online.add([], [(4.0, "bare", 0.5, None)])
+    expected = [
+        (1.0, "st", 9.2 / 1.03, np.hypot(0.3, 0.2) / 1.03),
+        (2.0, "st", 11.2 / 1.03, np.hypot(0.1, 0.2) / 1.03),
+        (3.0, "plain", 5.0),
+        (4.0, "bare", 0.0, np.hypot(0.5, 0.2) / 1.03),  # a range stays >= 0
+    ]
+    assert [r[1] for r in online.rows] == [e[1] for e in expected]
+    for row, want in zip(online.rows, expected, strict=True):
+        assert len(row) == len(want)
+        assert [row[0], *row[2:]] == pytest.approx([want[0], *want[2:]], rel=1e-12)
+    assert RangeModel().correct(7.0, 0.4) == (7.0, 0.4)
+    for bad in ({"scale": -1.0}, {"offset": np.nan}, {"extra_sigma": -0.1}):
+        with pytest.raises(ValueError, match="range model"):
+            RangeModel(**bad)
+
+
+def test_an_exactly_surveyed_station_has_its_radio_calibrated() -> None:
+    """With the position held at an exact survey, the radio's offset and scale are found even
+    where the data alone do not locate the station (straight passes), their stated sigmas hold
+    over many fleets, and a survey the data contradict gets no range model."""
+    rng = np.random.default_rng(12)
+    station = np.array([40.0, -20.0])
+    straight = _fleet(rng, station, 1, curved=False, offset=0.8, scale=0.03)
+    alone = survey_station(straight)
+    est = survey_station(straight, StationSurvey(station))
+    assert alone.range_model() is None and est.calibrated and est.source == "survey"
+    model = est.range_model()
+    assert model is not None and model.offset == est.offset and model.scale == est.scale
+    assert abs(est.offset - 0.8) < 3.0 * est.offset_sigma and est.offset_sigma < 0.3
+    assert abs(est.scale - 0.03) < 3.0 * est.scale_sigma and est.scale_sigma < 0.03
+    assert model.extra_sigma == pytest.approx(est.offset_sigma)  # the position is exact
+    off = survey_station(
+        straight + _fleet(rng, station, 4, curved=True), StationSurvey(station + [3.0, 4.0])
+    )
+    assert off.flagged and not off.calibrated and off.range_model() is None
+    inside = []
+    for _ in range(200):
+        station = rng.uniform(-100, 100, 2)
+        truth = rng.normal(0, 0.5), rng.normal(0, 0.03)
+        fleet = _fleet(rng, station, int(rng.integers(1, 4)), bool(rng.integers(2)), *truth)
+        got = survey_station(fleet, StationSurvey(station))
+        if not got.calibrated:  # a right survey flagged (1e-3 false alarms, and the data's
+            continue  # own estimate a little optimistic)
+        inside.append(abs(got.offset - truth[0]) < 1.96 * got.offset_sigma)
+        inside.append(abs(got.scale - truth[1]) < 1.96 * got.scale_sigma)
+    assert len(inside) >= 2 * 195 and 0.93 <= np.mean(inside) <= 0.97

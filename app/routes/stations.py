@@ -74,6 +74,7 @@ def fleet_out(row: m.StationEstimate, est: StationEstimate) -> StationFleetOut:
         survey_distance=_number(est.survey_distance),
         survey_d2=_number(est.survey_d2),
         flagged=bool(est.flagged),
+        calibrated=bool(est.calibrated),
         candidates=[[float(v) for v in c] for c in est.candidates.tolist()],
         message=est.message,
     )

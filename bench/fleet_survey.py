@@ -3,22 +3,26 @@ radios calibrated, by the sessions that hear them (``factors.station_survey.Stat
 
 Every session is solved with ``factors.solve_session`` and the library defaults (nothing about
 the noise given) on the stations the map takes as known (exact surveys, and stations the fleet
-located to a largest sigma of 0.5 m); its ranges to every other station it heard are evidence,
+located to a largest sigma of 0.5 m), their ranges corrected by the radio of every station the
+fleet calibrated (exact surveys included); its ranges to every station it heard are evidence,
 and the map is surveyed again after each session. The reference is the same sessions solved
-with every station surveyed exactly.
+with every station surveyed exactly and no radio calibrated (the paper's assumption).
 
 - Plaza1 (real): the drive split into ``--segments`` successive sessions (single link at
   ``--radius``), two of the four beacons unsurveyed. After each segment: each unsurveyed
   beacon's status, error against its true coordinates and largest sigma; each segment's ATE
-  beside the reference's. The range offset and scale found for each, beside a fit against GT.
+  beside the reference's, and beside that of the segments with every beacon surveyed and
+  their radios calibrated by the fleet. The range offset and scale found for each, beside a
+  fit against GT.
 - Simulated fleets: ``--vehicles`` vehicles, 10 min each on the 8 x 8-block street grid
   (``factors.simulation.street_grid_drive``, 81 stations at the corners, range sigma 0.3 m),
   every station's radio with its own offset (uniform +-0.5 m) and scale error (0-4 %).
   (a) half the stations unsurveyed (fixed seed); (b) every station surveyed, 20 of them
-  roughly (stated sigma 0.5 m), 10 of those with survey errors of 2-5 m injected. Reported: the
-  error of the stations the fleet located by the number of sessions that heard them, the
-  offsets and scales recovered, the ATE of the last third of the vehicles against the
-  reference, and the stations flagged.
+  roughly (stated sigma 0.5 m), 10 of those with survey errors of 2-5 m injected; (c) every
+  station surveyed exactly. Reported: the error of the stations the fleet located by the
+  number of sessions that heard them, the offsets and scales recovered, the ATE of the last
+  third of the vehicles against the reference (in (a) also with the surveyed stations' radios
+  left uncalibrated), and the stations flagged.
 
     python -m bench.fleet_survey [--vehicles 24] [--segments 4] [--radius 30] [--write]
 """
@@ -80,14 +84,16 @@ def plaza(segments: int, radius: float) -> list[str]:
     unsurveyed = [ids[i] for i in PLAZA_UNSURVEYED]
     surveys = {b: StationSurvey(data.beacons[b]) for b in ids if b not in unsurveyed}
     fleet = StationMap(surveys)
+    every = StationMap({b: StationSurvey(data.beacons[b]) for b in ids})  # radios calibrated
     edges = np.linspace(0, len(data.times), segments + 1).astype(int)
     lines = [
         f"### Plaza1, R = {radius:g} m, {segments} segments, beacons {unsurveyed} unsurveyed",
         "",
         "| segment | poses | stations known | ATE m (fleet map) | ATE m (all surveyed) | "
+        "ATE m (all surveyed, radios calibrated by the fleet) | "
         + " | ".join(f"beacon {b}: status, error m, sigma m" for b in unsurveyed)
         + " |",
-        "|---|---:|---|---:|---:|" + "---|" * len(unsurveyed),
+        "|---|---:|---|---:|---:|---:|" + "---|" * len(unsurveyed),
     ]
     for i in progress(range(segments), desc="Plaza1 segments"):
         seg = data.segment(edges[i], edges[i + 1])
@@ -95,7 +101,10 @@ def plaza(segments: int, radius: float) -> list[str]:
         known = fleet.known()
         res = _solve(seg.times, seg.dead_reckoning(), fleet.session_ranges(rows), known)
         ref = _solve(seg.times, seg.dead_reckoning(), rows, data.beacons)
+        cal = _solve(seg.times, seg.dead_reckoning(), every.session_ranges(rows), every.known())
         fleet.add_session(f"segment {i + 1}", seg.times, res, rows)
+        every.add_session(f"segment {i + 1}", seg.times, cal, rows)
+        every.update()
         est = fleet.update()
         cells = []
         for b in unsurveyed:
@@ -107,7 +116,7 @@ def plaza(segments: int, radius: float) -> list[str]:
             cells.append(f"{e.status}, {err:.2f}, {_largest_sigma(e.fleet_covariance_w):.2f}")
         lines.append(
             f"| {i + 1} | {len(seg.times)} | {sorted(known)} | {_ate(res, seg.gt_xy):.3f} | "
-            f"{_ate(ref, seg.gt_xy):.3f} | " + " | ".join(cells) + " |"
+            f"{_ate(ref, seg.gt_xy):.3f} | {_ate(cal, seg.gt_xy):.3f} | " + " | ".join(cells) + " |"
         )
     lines += [
         "",
@@ -152,10 +161,10 @@ def _fleet_drives(n: int, radios: dict[str, tuple[float, float]]):
     return out
 
 
-def _run_fleet(drives, surveys, stations_w, max_sigma: float = 0.5):
+def _run_fleet(drives, surveys, max_sigma: float = 0.5, calibrate_surveyed: bool = True):
     """Each vehicle in turn through a :class:`StationMap`; per vehicle its ATE, status and
     radio model (the session's shared bias and scale)."""
-    fleet = StationMap(surveys, max_sigma=max_sigma)
+    fleet = StationMap(surveys, max_sigma=max_sigma, calibrate_surveyed=calibrate_surveyed)
     records = []
     for v, (d, rows) in enumerate(progress(drives, desc="vehicles")):
         res = _solve(d.times, d.vo_n, fleet.session_ranges(rows), fleet.known())
@@ -218,15 +227,15 @@ def _radio_recovery(fleet: StationMap, radios, which: set[str], records) -> str:
     )
 
 
-def _ate_line(records, reference) -> str:
+def _ate_line(records, reference, label: str = "") -> str:
     third = len(records) // 3
     later = [r["ate"] for r in records[-third:]]
     ref = reference[-third:]
     ok = [i for i, a in enumerate(later) if np.isfinite(a) and np.isfinite(ref[i])]
     ratio = np.mean([later[i] for i in ok]) / np.mean([ref[i] for i in ok]) if ok else np.nan
     return (
-        f"ATE of the last {third} vehicles: {np.mean([later[i] for i in ok]):.3f} m against "
-        f"{np.mean([ref[i] for i in ok]):.3f} m all surveyed (ratio {ratio:.2f}; "
+        f"ATE of the last {third} vehicles{label}: {np.mean([later[i] for i in ok]):.3f} m "
+        f"against {np.mean([ref[i] for i in ok]):.3f} m all surveyed (ratio {ratio:.2f}; "
         f"{len(ok)} of {third} resolved in both)"
     )
 
@@ -246,7 +255,8 @@ def simulated(vehicles: int) -> list[str]:
     # (a) half the stations unsurveyed
     unsurveyed = set(gen.choice(ids, len(ids) // 2, replace=False).tolist())
     surveys = {s: StationSurvey(stations_w[s]) for s in ids if s not in unsurveyed}
-    fleet, records = _run_fleet(drives, surveys, stations_w)
+    fleet, records = _run_fleet(drives, surveys)
+    _, uncalibrated = _run_fleet(drives, surveys, calibrate_surveyed=False)
     located = sum(
         fleet.estimates.get(s) is not None and fleet.estimates[s].status == "ok" for s in unsurveyed
     )
@@ -260,7 +270,10 @@ def simulated(vehicles: int) -> list[str]:
         "",
         _radio_recovery(fleet, radios, unsurveyed, records) + ".",
         "",
-        _ate_line(records, reference) + ".",
+        _ate_line(records, reference)
+        + "; "
+        + _ate_line(uncalibrated, reference, ", the surveyed stations' radios not calibrated")
+        + ".",
         "",
     ]
     # (b) rough surveys, some of them wrong by 2-5 m
@@ -278,7 +291,7 @@ def simulated(vehicles: int) -> list[str]:
         else:
             off = gen.normal(0.0, ROUGH_SIGMA, 2)
         surveys[s] = StationSurvey(stations_w[s] + off, ROUGH_SIGMA**2 * np.eye(2))
-    fleet, records = _run_fleet(drives, surveys, stations_w)
+    fleet, records = _run_fleet(drives, surveys)
     lines += [
         f"### (b) 20 stations surveyed roughly (stated sigma {ROUGH_SIGMA:g} m), 10 of them "
         "2-5 m off",
@@ -303,6 +316,14 @@ def simulated(vehicles: int) -> list[str]:
             f"{'yes' if e.flagged else 'no'} | {use} |"
         )
     lines += ["", _ate_line(records, reference) + ".", ""]
+    # (c) every station surveyed exactly: the fleet calibrates their radios
+    _, records = _run_fleet(drives, {s: StationSurvey(stations_w[s]) for s in ids})
+    lines += [
+        "### (c) every station surveyed exactly, the fleet calibrating their radios",
+        "",
+        _ate_line(records, reference) + ".",
+        "",
+    ]
     return lines
 
 

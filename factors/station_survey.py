@@ -453,9 +453,10 @@ class StationMap:
         self.max_sigma = max_sigma
         self.calibrate_surveyed = calibrate_surveyed
         self.kwargs = kwargs
-        self.evidence: list[StationObservations] = []
+        self.evidence: dict[Hashable, list[StationObservations]] = {}  # by station
         self.estimates: dict[Hashable, StationEstimate] = {}
         self.version = 0
+        self._changed: set[Hashable] = set(self.surveys)  # to be surveyed by the next update
 
     def known(self) -> dict[Hashable, np.ndarray]:
         """Station id -> (2,) world coordinates sessions should take as known now."""
@@ -479,7 +480,9 @@ class StationMap:
         if not self.calibrate_surveyed:
             heard -= {s for s, sv in self.surveys.items() if not sv.rough}
         found = session_observations(session_id, times, result, rows, stations=heard, **kwargs)
-        self.evidence.extend(found.values())
+        for sid, obs in found.items():
+            self.evidence.setdefault(sid, []).append(obs)
+        self._changed |= set(found)
         return found
 
     def session_ranges(self, ranges: Iterable[Sequence[object]]) -> list[tuple[Any, ...]]:
@@ -490,8 +493,13 @@ class StationMap:
         return correct_ranges(ranges, used)
 
     def update(self) -> dict[Hashable, StationEstimate]:
-        """Survey every station again from all evidence: the next version of the map."""
-        self.estimates = survey_stations(self.evidence, self.surveys, **self.kwargs)
+        """Survey again, from all their evidence, the stations that gained evidence since the
+        last update (every surveyed one the first time): the next version of the map. Its
+        cost is that of those stations' evidence, not of the whole map's."""
+        for sid in self._changed:
+            est = survey_station(self.evidence.get(sid, []), self.surveys.get(sid), **self.kwargs)
+            self.estimates[sid] = _named(est, sid)
+        self._changed = set()
         self.version += 1
         return self.estimates
 

@@ -17,6 +17,7 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    text,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
@@ -71,6 +72,14 @@ class Session(Base):
         Index("ix_sessions_vehicle", "tenant", "vehicle_id", "created_at"),
         Index("ix_sessions_dirty", "estimated_seq", "log_seq"),
         Index("ux_sessions_tenant_client", "tenant", "client_id", unique=True),
+        # the survey job's candidates (storage.unsurveyed_sessions): only the sessions with
+        # log entries their evidence does not reflect, by how long they have been quiet
+        Index(
+            "ix_sessions_unsurveyed",
+            text("coalesce(last_batch_at, created_at)"),
+            postgresql_where=text("surveyed_seq < log_seq"),
+            sqlite_where=text("surveyed_seq < log_seq"),
+        ),
     )
 
 

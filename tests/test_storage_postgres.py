@@ -110,6 +110,41 @@ def test_migrations_build_the_model_schema(backend, tmp_path, request) -> None:
     db.dispose()
 
 
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_the_survey_job_finds_its_sessions_by_index(backend, tmp_path, request) -> None:
+    """The survey job's query is answered from the partial index of the sessions waiting for
+    it, not by reading every session of the fleet (table scans ruled out on PostgreSQL, whose
+    planner would scan a table this small), and returns the waiting ones, quietest first."""
+    from sqlalchemy import text
+
+    if backend == "sqlite":
+        url = f"sqlite:///{tmp_path / 'm.db'}"
+    else:
+        url = resolve_database_url(Settings(database_url=request.getfixturevalue("postgres_url")))
+    db = Database(url)
+    db.migrate()
+    query = storage._UNSURVEYED.params(before=100.0, limit=8)
+    compiled = storage._UNSURVEYED.compile(db.engine)
+    params = compiled.construct_params({"before": 100.0, "limit": 8})
+    if compiled.positiontup is not None:  # SQLite's "?" parameters
+        params = tuple(params[k] for k in compiled.positiontup)
+    explain = "EXPLAIN " if backend == "postgresql" else "EXPLAIN QUERY PLAN "
+    with db.engine.connect() as conn:
+        rows = [
+            {"session_id": f"t/s{i}", "client_id": f"s{i}", "tenant": "t", "vehicle_id": "v",
+             "created_at": 10.0 - i, "log_seq": 3, "surveyed_seq": 3 if i == 0 else i}
+            for i in range(4)
+        ]  # fmt: skip
+        conn.execute(storage._SESSIONS.insert(), rows)
+        if backend == "postgresql":
+            conn.execute(text("SET enable_seqscan = off"))
+        plan = "\n".join(str(r[-1]) for r in conn.exec_driver_sql(explain + str(compiled), params))
+        found = [r.session_id for r in conn.execute(query)]
+    assert "ix_sessions_unsurveyed" in plan, plan
+    assert found == ["t/s2", "t/s1"]  # s0 is surveyed up to its log, s3 has nothing new
+    db.dispose()
+
+
 def test_racing_first_creates_and_long_ids_on_postgres(make_client, postgres_url) -> None:
     c = _pg_client(make_client, postgres_url)
     long_id = "s" * 128  # the API's limit; the first schema's columns held 64

@@ -3,15 +3,26 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
 from typing import Any
 
 from fastapi import FastAPI, Request
+from fastapi import routing as fastapi_routing
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from sqlalchemy import exc as sa_exc
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
+
+
+def _flat_routes(routes: list[Any]) -> Iterator[Any]:
+    """Every route of the app, those of included routers too: recent FastAPI releases keep an
+    included router as one route of its own (``iter_route_contexts`` lists its routes);
+    earlier ones copy its routes into the app's router."""
+    flatten = getattr(fastapi_routing, "iter_route_contexts", None)
+    return iter(flatten(routes) if flatten is not None else routes)
+
 
 PROBLEM_JSON = "application/problem+json"
 RETRY_AFTER_S = 2  # what a 503 asks the client to wait, seconds
@@ -97,7 +108,7 @@ def _clean_validation_errors(raw: list[Any]) -> list[dict[str, Any]]:
 def allowed_methods(request: Request) -> list[str]:
     """The methods of every route whose path matches the request's."""
     methods: set[str] = set()
-    for route in request.app.router.routes:
+    for route in _flat_routes(request.app.router.routes):
         match, _ = route.matches(request.scope)
         if match != Match.NONE:
             methods |= set(getattr(route, "methods", None) or ())

@@ -108,7 +108,10 @@ def test_station_bad_id_and_unknown(client) -> None:
     _problem(client.put("/v1/stations/bad%20id", json={"x": 0, "y": 0}), 422)
     _problem(client.get("/v1/stations/nope"), 404)
     _problem(client.delete("/v1/stations/A"), 404)  # DELETE exists: A does not
-    _problem(client.patch("/v1/stations/A", json={}), 405)
+    patch = client.patch("/v1/stations/A", json={})
+    _problem(patch, 405)
+    assert patch.headers["allow"] == "DELETE, GET, PUT"  # every method of the path
+    assert client.post("/healthz").headers["allow"] == "GET"
     _problem(client.get("/v1/no-such-route"), 404)
 
 

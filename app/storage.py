@@ -1000,16 +1000,31 @@ class PoseEventRow:
     pose: PoseRow
 
 
-_EVENTS = select(
-    _ESTIMATES.c.event_seq,
-    _SESSIONS.c.tenant,
-    _SESSIONS.c.vehicle_id,
-    _SESSIONS.c.client_id,
-    _SESSIONS.c.log_seq,
-    _ESTIMATES.c.log_seq,
-    _ESTIMATES.c.computed_at,
-    _ESTIMATES.c.summary_json,
-).select_from(_ESTIMATES.join(_SESSIONS, _SESSIONS.c.session_id == _ESTIMATES.c.session_id))
+_NEWER = _SESSIONS.alias("newer")
+# the session a vehicle's pose is read from (latest_session's order): an index seek on
+# ix_sessions_vehicle per event
+_NEWEST_OF_VEHICLE = (
+    select(_NEWER.c.session_id)
+    .where(_NEWER.c.tenant == _SESSIONS.c.tenant, _NEWER.c.vehicle_id == _SESSIONS.c.vehicle_id)
+    .order_by(_NEWER.c.created_at.desc(), _NEWER.c.client_id.desc())
+    .limit(1)
+    .correlate(_SESSIONS)
+    .scalar_subquery()
+)
+_EVENTS = (
+    select(
+        _ESTIMATES.c.event_seq,
+        _SESSIONS.c.tenant,
+        _SESSIONS.c.vehicle_id,
+        _SESSIONS.c.client_id,
+        _SESSIONS.c.log_seq,
+        _ESTIMATES.c.log_seq,
+        _ESTIMATES.c.computed_at,
+        _ESTIMATES.c.summary_json,
+    )
+    .select_from(_ESTIMATES.join(_SESSIONS, _SESSIONS.c.session_id == _ESTIMATES.c.session_id))
+    .where(_SESSIONS.c.session_id == _NEWEST_OF_VEHICLE)
+)
 _LAST_EVENT = select(func.max(_ESTIMATES.c.event_seq))
 
 
@@ -1028,7 +1043,9 @@ def pose_events(
     """Stored estimates numbered above ``after``, in number order, at most ``limit``: all
     tenants' (the poller: an index range scan on ``ix_estimates_event_seq``, whose length is
     the number of new estimates) or one tenant's, or one vehicle's (a resuming client). An
-    estimate replaced since is found once, under its new number."""
+    estimate replaced since is found once, under its new number. Only the estimates of each
+    vehicle's newest session are its pose (as ``GET /pose`` reads it): an older session
+    estimated again later is not an event."""
     q = _EVENTS.where(_ESTIMATES.c.event_seq > after)
     if tenant is not None:
         q = q.where(_SESSIONS.c.tenant == tenant)

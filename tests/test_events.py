@@ -203,3 +203,31 @@ def test_one_poll_for_all_clients_and_slow_clients_are_dropped(tmp_path) -> None
 
     asyncio.run(scenario())
     db.dispose()
+
+
+def test_an_older_session_estimated_later_is_not_the_vehicle_pose(tmp_path) -> None:
+    """A vehicle's pose is its newest session's: an estimate of an older session stored after
+    the newer one began is not streamed (it would move the vehicle back), the newer one's is."""
+    db = Database(f"sqlite:///{tmp_path / 'e.db'}")
+    db.migrate()
+    with db.write() as s:
+        storage.create_session(s, "t", "a", "old", None, None, None, {})
+    old, new = storage.session_key("t", "old"), storage.session_key("t", "new")
+    _store(db, old, 1)
+    with db.write() as s:
+        storage.create_session(s, "t", "a", "new", None, None, None, {})
+    _store(db, old, 2)  # the older session's log, estimated late
+    _store(db, new, 1)
+
+    async def scenario() -> list[tuple[int, str]]:
+        events = PoseBroadcaster(db, pose_json, poll_s=60.0, queue_size=10)
+        sub = events.subscribe("t", "a", 0)
+        await events.poll_once()
+        got = [sub.queue.get_nowait() for _ in range(sub.queue.qsize())]
+        await events.stop()
+        return [(e.event_id, json.loads(e.data)["session_id"]) for e in got]
+
+    assert asyncio.run(scenario()) == [(3, "new")]
+    with db.read() as s:  # a resuming client reads the same
+        assert [e.pose.session_id for e in storage.pose_events(s, 0, 10, "t", "a")] == ["new"]
+    db.dispose()

@@ -33,6 +33,8 @@ from singlelink.factors.session import SessionResult
 
 #: keyframes either side of a station's ranges whose poses the downdate moves
 DOWNDATE_MARGIN = 300
+# a leverage within this of 1: the station's ranges alone determine part of the solution
+_ALONE = 1e-6
 
 
 class StationDowndate:
@@ -61,16 +63,22 @@ class StationDowndate:
             self._rows_of.setdefault(sid, []).append(i)
         self._a: sparse.csc_matrix | None = None  # column-sliceable copy, made when needed
 
+    def used(self, station_id: Hashable) -> bool:
+        """Whether the session's fusion used the station's ranges (its poses lean on it)."""
+        assoc = self.result.association
+        return assoc is not None and any(s == station_id for s in dict.fromkeys(assoc.station_ids))
+
     def without(
         self, station_id: Hashable, keyframes: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray] | None:
         """The session's (K, 3) world poses without ``station_id``'s ranges, and the (n, 2, 2)
         m² that adds to the world position covariance at ``keyframes`` (n,). None when the
-        session did not use the station (its poses owe it nothing), has no system, or the
-        station alone fixes part of the trajectory (nothing is left without it)."""
+        session did not use the station (see :meth:`used`), has no system, or the station
+        alone fixes part of the trajectory: fewer than two other stations are left (two fix
+        N -> W; the held poses outside a window would hide that), or a leverage of 1."""
         system = self._system
         used = self._rows_of.get(station_id) if system is not None else None
-        if system is None or not used:
+        if system is None or not used or len(self._rows_of) - 1 < 2:
             return None
         kf = np.asarray(keyframes, dtype=int)
         range_rows = np.asarray(used)
@@ -140,8 +148,12 @@ def _downdate(
     """``(dx, Y, (I - H)^-1)`` of removing rows ``a_j`` (m, unknowns), ``b_j`` (m,) (module
     docstring); None when ``I - H`` is singular."""
     y = np.atleast_2d(solve(a_j.T.toarray()))  # (unknowns, m)
+    h = a_j @ y
+    h = 0.5 * (h + h.T)
+    if np.linalg.eigvalsh(h)[-1] > 1.0 - _ALONE:  # the rows alone determine a direction
+        return None
     try:
-        inv = np.linalg.inv(np.eye(a_j.shape[0]) - a_j @ y)
+        inv = np.linalg.inv(np.eye(a_j.shape[0]) - h)
     except np.linalg.LinAlgError:
         return None
     return -y @ (inv @ b_j), y, inv

@@ -49,12 +49,21 @@ from singlelink.factors.range_model import RangeModel
 from singlelink.factors.robust import Kernel
 from singlelink.factors.session import SessionResult
 from singlelink.factors.session_downdate import DOWNDATE_MARGIN, StationDowndate
-from singlelink.factors.station_solver import Problem, Solution
+from singlelink.factors.station_solver import (
+    SCALE_PRIOR_SIGMA,
+    Problem,
+    Solution,
+)
 
 SurveyStatus = Literal["ok", "ambiguous", "not_observable", "insufficient_data"]
 #: ranges of one session kept per station, evenly spaced (bounds a session's weight and cost)
 MAX_RANGES_PER_SESSION = 200
 MIN_RANGES = 6  # fewer ranges to a station than this: insufficient data
+#: metres: a session whose positions near a station share a larger error does not measure it
+MAX_COMMON_SIGMA_M = 10.0
+#: an exact survey's radio is calibrated once its offset is known to this fraction of the
+#: ranges' noise and its scale to this fraction of the prior's sigma
+RADIO_DETERMINED = 0.5
 _DISTINCT_M = 1.0  # minima closer than this (metres) are one
 _DISTINCT_SIGMAS = 3.0  # ... or closer than this many sigmas of the best one's position
 
@@ -116,8 +125,10 @@ class StationEstimate:
             ``survey_d2`` its squared Mahalanobis distance; ``flagged``: beyond the bound.
         calibrated: the offset, scale and noise describe the station's radio for sessions
             that use it (:meth:`range_model`): a station the fleet located (``ok``), or one
-            surveyed exactly whose data do not flag the survey (then found with the position
-            held at the survey, whatever ``status`` the data alone give it).
+            surveyed exactly whose data do not flag the survey and determine its radio (found
+            with the position held at the survey, whatever ``status`` the data alone give it;
+            the offset's sigma at most ``RADIO_DETERMINED`` of the ranges' noise, the scale's
+            of its prior's).
         candidates: (n, 2) the distinct minima found, best first; ``message``: why, in words.
     """
 
@@ -248,15 +259,27 @@ def session_observations(
         kf = assoc.keyframe[idx]
         cov = result.world_covariances[kf][:, :2, :2]
         xy = positions[idx]
-        left_out = downdate.without(sid, kf)
-        if left_out is not None:  # the session used the station: its poses without it
+        if downdate.used(sid):  # the session used the station: its poses without it
+            left_out = downdate.without(sid, kf)
+            if left_out is None:
+                continue  # its poses rest on this station: they do not measure it
             poses, extra = left_out
             xy = assoc.positions(poses, idx)
             cov = cov + extra
-        if not np.all(np.isfinite(cov)):
-            continue  # no covariance: the evidence cannot be weighed
-        out[sid] = StationObservations(sid, session_id, xy, cov.mean(axis=0), rho[idx], sig[idx])
+        common = cov.mean(axis=0) if len(cov) else np.full((2, 2), np.nan)
+        if not _measures(common):
+            continue  # no covariance, or poses that do not locate anything
+        out[sid] = StationObservations(sid, session_id, xy, common, rho[idx], sig[idx])
     return out
+
+
+def _measures(common: np.ndarray) -> bool:
+    """Whether positions with this (2, 2) common covariance (m^2) are a measurement: finite,
+    positive definite, and a largest sigma within ``MAX_COMMON_SIGMA_M``."""
+    if not np.all(np.isfinite(common)):
+        return False
+    eig = np.linalg.eigvalsh(0.5 * (common + common.T))
+    return bool(eig[0] > 0.0 and eig[-1] <= MAX_COMMON_SIGMA_M**2)
 
 
 def survey_station(
@@ -552,8 +575,9 @@ def _radio_at_survey(
     est: StationEstimate, problem: Problem, survey: StationSurvey | None
 ) -> StationEstimate:
     """For an exact survey the data do not flag: the radio (offset, scale, noise) found with
-    the station held at the survey, which the data determine whether or not they locate the
-    station (a straight pass does not)."""
+    the station held at the survey, which the data may determine whether or not they locate
+    the station (a straight pass does not); ``calibrated`` when they do: the offset's sigma at
+    most ``RADIO_DETERMINED`` of the ranges' noise, the scale's of its prior's."""
     exact = survey is not None and survey.position_w is not None and survey.covariance_w is None
     if exact and est.flagged:  # sessions take the survey, which the data contradict
         return replace(est, calibrated=False)
@@ -564,17 +588,24 @@ def _radio_at_survey(
     held = replace(problem, known=at)
     sol = held.solve(at)
     if sol.covariance is None:
-        return est
+        return replace(est, calibrated=False)
     f = held.variance_factor(sol)
     cov = sol.covariance * max(f, 1.0)
+    noise = float(np.median(problem.sigma) * np.sqrt(f))
+    # the offset's sigma is added to every range's (it is one error common to them all, so
+    # the sessions' weights drop): only once it is small beside the noise
+    determined = (
+        np.sqrt(cov[2, 2]) <= RADIO_DETERMINED * noise
+        and np.sqrt(cov[3, 3]) <= RADIO_DETERMINED * SCALE_PRIOR_SIGMA
+    )
     return replace(
         est,
-        calibrated=True,
+        calibrated=bool(determined),
         offset=float(sol.theta[2]),
         offset_sigma=float(np.sqrt(cov[2, 2])),
         scale=float(sol.theta[3]),
         scale_sigma=float(np.sqrt(cov[3, 3])),
-        sigma=float(np.median(problem.sigma) * np.sqrt(f)),
+        sigma=noise,
         sigma_scale=float(np.sqrt(f)),
     )
 

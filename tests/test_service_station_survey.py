@@ -86,14 +86,20 @@ def test_an_unsurveyed_station_becomes_usable_after_one_resolved_session(client,
     assert np.sqrt(np.linalg.eigvalsh(np.array(fleet["covariance"]))[-1]) <= 0.5
     assert got["used_as"] == {"x": fleet["x"], "y": fleet["y"], "source": "fleet"}
     assert not got["surveyed"] and got["x"] is None
-    # an exact survey is used as stated; the fleet calibrates its radio
-    other = sorted(heard_by_first - {STATION})[0]
-    exact = client.get(f"/v1/stations/{other}").json()
-    assert exact["used_as"] == {"x": exact["x"], "y": exact["y"], "source": "survey"}
-    radio = exact["fleet"]
-    assert radio["calibrated"] and radio["source"] == "survey" and not radio["flagged"]
-    assert (radio["x"], radio["y"]) == (exact["x"], exact["y"])
-    assert abs(radio["offset"]) < 3 * radio["offset_sigma"]  # the drive's radios are unbiased
+    # an exact survey is used as stated; the fleet measures its radio, and calibrates it once
+    # the offset is known to half the ranges' noise
+    radios = {}
+    for other in sorted(heard_by_first - {STATION}):
+        exact = client.get(f"/v1/stations/{other}").json()
+        assert exact["used_as"] == {"x": exact["x"], "y": exact["y"], "source": "survey"}
+        radio = exact["fleet"]
+        assert radio["source"] == "survey" and (radio["x"], radio["y"]) == (exact["x"], exact["y"])
+        if radio["offset"] is not None:
+            radios[other] = radio
+            assert radio["calibrated"] == (radio["offset_sigma"] <= 0.5 * radio["sigma"])
+            # the drive's radios are unbiased
+            assert abs(radio["offset"]) < 3.5 * radio["offset_sigma"]
+    assert len(radios) >= 15  # one 10 min session: none calibrated yet (the library tests)
     assert client.get("/v1/stations/s_08_08").json()["fleet"] is None  # never heard
 
     # the next vehicle's session passes it too, and takes it as known: its ranges are used

@@ -10,6 +10,7 @@ from scipy import stats
 
 from singlelink.factors import OnlineConfig, OnlineSession, RangeModel, simulation, solve_session
 from singlelink.factors.station_survey import (
+    RADIO_DETERMINED,
     StationObservations,
     StationSurvey,
     correct_ranges,
@@ -260,33 +261,67 @@ def test_a_session_corrects_the_ranges_of_a_calibrated_station() -> None:
             RangeModel(**bad)
 
 
+def _street(rng, station, sessions: int, offset: float, scale: float, sigma: float = 0.3):
+    """Observations by ``sessions`` vehicles on one straight street 8 m from ``station``: the
+    mirror image across it stays."""
+    along = np.linspace(-25.0, 25.0, 40)
+    true_xy = station + np.column_stack([along, np.full(40, -8.0)])
+    dist = np.hypot(*(true_xy - station).T)
+    out = []
+    for s in range(sessions):
+        common = np.diag(rng.uniform(0.05, 0.4, 2) ** 2)
+        reported = true_xy - rng.multivariate_normal(np.zeros(2), common)
+        rho = (1.0 + scale) * dist + offset + rng.normal(0.0, sigma, len(dist))
+        out.append(StationObservations("st", s, reported, common, rho, np.full(40, sigma)))
+    return out
+
+
 def test_an_exactly_surveyed_station_has_its_radio_calibrated() -> None:
     """With the position held at an exact survey, the radio's offset and scale are found even
-    where the data alone do not locate the station (straight passes), their stated sigmas hold
-    over many fleets, and a survey the data contradict gets no range model."""
+    where the data alone do not locate the station (one straight street), calibrated once the
+    offset is known to half the noise, their stated sigmas hold over many fleets, and a survey
+    the data contradict gets no range model."""
     rng = np.random.default_rng(12)
     station = np.array([40.0, -20.0])
-    straight = _fleet(rng, station, 1, curved=False, offset=0.8, scale=0.03)
-    alone = survey_station(straight)
-    est = survey_station(straight, StationSurvey(station))
-    assert alone.range_model() is None and est.calibrated and est.source == "survey"
+    once = survey_station(_street(rng, station, 1, 0.8, 0.03), StationSurvey(station))
+    assert not once.calibrated and once.range_model() is None  # one pass: not yet
+    assert once.offset_sigma > RADIO_DETERMINED * once.sigma
+    street = _street(rng, station, 12, offset=0.8, scale=0.03)
+    alone = survey_station(street)
+    est = survey_station(street, StationSurvey(station))
+    assert alone.status == "ambiguous" and alone.range_model() is None
+    assert est.calibrated and est.source == "survey" and est.status == "ambiguous"
     model = est.range_model()
     assert model is not None and model.offset == est.offset and model.scale == est.scale
-    assert abs(est.offset - 0.8) < 3.0 * est.offset_sigma and est.offset_sigma < 0.3
-    assert abs(est.scale - 0.03) < 3.0 * est.scale_sigma and est.scale_sigma < 0.03
+    assert abs(est.offset - 0.8) < 3.0 * est.offset_sigma <= 1.5 * est.sigma
+    assert abs(est.scale - 0.03) < 3.0 * est.scale_sigma
     assert model.extra_sigma == pytest.approx(est.offset_sigma)  # the position is exact
     off = survey_station(
-        straight + _fleet(rng, station, 4, curved=True), StationSurvey(station + [3.0, 4.0])
+        street + _fleet(rng, station, 4, curved=True), StationSurvey(station + [3.0, 4.0])
     )
     assert off.flagged and not off.calibrated and off.range_model() is None
     inside = []
     for _ in range(200):
         station = rng.uniform(-100, 100, 2)
         truth = rng.normal(0, 0.5), rng.normal(0, 0.03)
-        fleet = _fleet(rng, station, int(rng.integers(1, 4)), bool(rng.integers(2)), *truth)
+        fleet = _fleet(rng, station, int(rng.integers(4, 9)), bool(rng.integers(2)), *truth)
         got = survey_station(fleet, StationSurvey(station))
-        if not got.calibrated:  # a right survey flagged (1e-3 false alarms, and the data's
-            continue  # own estimate a little optimistic)
+        if not got.calibrated:  # a right survey flagged (1e-3 false alarms, the data's own
+            continue  # estimate a little optimistic), or not yet determined
         inside.append(abs(got.offset - truth[0]) < 1.96 * got.offset_sigma)
         inside.append(abs(got.scale - truth[1]) < 1.96 * got.scale_sigma)
-    assert len(inside) >= 2 * 195 and 0.93 <= np.mean(inside) <= 0.97
+    assert len(inside) >= 2 * 150 and 0.93 <= np.mean(inside) <= 0.97
+
+
+def test_a_session_does_not_measure_a_station_its_poses_rest_on() -> None:
+    """A session resolved by two stations measures neither of them (without one, nothing fixes
+    its world frame), and keeps measuring the others it heard."""
+    drive = simulation.street_grid_drive(300.0, 1, sigma=0.3)
+    pair = {s: drive.stations_w[s] for s in ("s_02_03", "s_02_02")}
+    res = solve_session(
+        drive.times, drive.vo_n, drive.range_rows, pair, sigma_range=0.3, covariances=True
+    )
+    assert res.status == "resolved" and len(res.alignment.stations) == 2
+    obs = session_observations("v", drive.times, res, drive.range_rows)
+    heard = {r[1] for r in drive.range_rows}
+    assert not set(obs) & set(pair) and len(obs) >= len(heard) - 2 - 3

@@ -44,6 +44,7 @@ RESULTS = Path(__file__).resolve().parent / "results" / "fleet_survey.md"
 PLAZA_UNSURVEYED = (2, 3)  # positions in the sorted beacon ids
 GRID_DURATION_S = 600.0
 ROUGH_SIGMA = 0.5  # metres: the sigma a rough survey states
+CHI2_2_95 = 5.991464547107979  # chi2.ppf(0.95, 2)
 
 
 def _largest_sigma(cov: np.ndarray) -> float:
@@ -202,6 +203,20 @@ def _errors_by_sessions(fleet: StationMap, stations_w, which: set[str]) -> list[
     return out
 
 
+def _coverage(fleet: StationMap, stations_w, which: set[str]) -> str:
+    """How often the located stations' 95 % ellipses hold the truth."""
+    d2 = []
+    for sid, e in fleet.estimates.items():
+        if sid in which and e.status == "ok":
+            err = e.fleet_position_w - stations_w[sid]
+            d2.append(float(err @ np.linalg.solve(e.fleet_covariance_w, err)))
+    inside = int(np.sum(np.array(d2) <= CHI2_2_95))
+    return (
+        f"The fleet's 95 % ellipse holds the truth for {inside} of the {len(d2)} located "
+        f"stations ({inside / max(len(d2), 1):.0%})"
+    )
+
+
 def _radio_recovery(fleet: StationMap, radios, which: set[str], records) -> str:
     """A station's offset and scale are its own, on top of the vehicles' radio (each session's
     shared bias and scale, removed from the evidence): compared with what was injected less
@@ -267,6 +282,8 @@ def simulated(vehicles: int) -> list[str]:
         f"Heard: {heard} unsurveyed stations; located (ok): {located}.",
         "",
         *_errors_by_sessions(fleet, stations_w, unsurveyed),
+        "",
+        _coverage(fleet, stations_w, unsurveyed) + ".",
         "",
         _radio_recovery(fleet, radios, unsurveyed, records) + ".",
         "",

@@ -50,6 +50,7 @@ from singlelink.factors.robust import Kernel
 from singlelink.factors.session import SessionResult
 from singlelink.factors.session_downdate import DOWNDATE_MARGIN, StationDowndate
 from singlelink.factors.station_solver import (
+    OFFSET_PRIOR_SIGMA,
     SCALE_PRIOR_SIGMA,
     Problem,
     Solution,
@@ -61,8 +62,8 @@ MAX_RANGES_PER_SESSION = 200
 MIN_RANGES = 6  # fewer ranges to a station than this: insufficient data
 #: metres: a session whose positions near a station share a larger error does not measure it
 MAX_COMMON_SIGMA_M = 10.0
-#: an exact survey's radio is calibrated once its offset is known to this fraction of the
-#: ranges' noise and its scale to this fraction of the prior's sigma
+#: an exact survey's radio is calibrated once the data know its offset and scale to this
+#: fraction of their priors' sigmas
 RADIO_DETERMINED = 0.5
 _DISTINCT_M = 1.0  # minima closer than this (metres) are one
 _DISTINCT_SIGMAS = 3.0  # ... or closer than this many sigmas of the best one's position
@@ -127,8 +128,7 @@ class StationEstimate:
             that use it (:meth:`range_model`): a station the fleet located (``ok``), or one
             surveyed exactly whose data do not flag the survey and determine its radio (found
             with the position held at the survey, whatever ``status`` the data alone give it;
-            the offset's sigma at most ``RADIO_DETERMINED`` of the ranges' noise, the scale's
-            of its prior's).
+            both sigmas at most ``RADIO_DETERMINED`` of their priors').
         candidates: (n, 2) the distinct minima found, best first; ``message``: why, in words.
     """
 
@@ -179,12 +179,17 @@ class StationEstimate:
         return bool(np.all(np.isfinite(self.position_w)))
 
     def range_model(self) -> RangeModel | None:
-        """The station's radio as sessions that use it should correct its ranges (offset,
-        scale, and the estimate's uncertainty: :func:`station_range_sigma`), or None when the
-        fleet did not calibrate it (:attr:`calibrated`)."""
+        """The station's radio as sessions that use it should correct its ranges (offset and
+        scale, and for a position the fleet found the estimate's uncertainty:
+        :func:`station_range_sigma`), or None when the fleet did not calibrate it
+        (:attr:`calibrated`). An exact survey adds nothing to the sigma: what is left of its
+        offset is one error common to all its ranges, not noise (added to each range it would
+        only weaken the station in every session; uncalibrated, its ranges carry their whole
+        offset unmodelled, as the paper takes them)."""
         if not (self.calibrated and np.isfinite(self.offset) and np.isfinite(self.scale)):
             return None
-        return RangeModel(self.offset, self.scale, station_range_sigma(self, 0.0))
+        extra = 0.0 if self.source == "survey" else station_range_sigma(self, 0.0)
+        return RangeModel(self.offset, self.scale, extra)
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
@@ -576,8 +581,8 @@ def _radio_at_survey(
 ) -> StationEstimate:
     """For an exact survey the data do not flag: the radio (offset, scale, noise) found with
     the station held at the survey, which the data may determine whether or not they locate
-    the station (a straight pass does not); ``calibrated`` when they do: the offset's sigma at
-    most ``RADIO_DETERMINED`` of the ranges' noise, the scale's of its prior's."""
+    the station (a straight pass does not); ``calibrated`` when they do: both sigmas at most
+    ``RADIO_DETERMINED`` of their priors'."""
     exact = survey is not None and survey.position_w is not None and survey.covariance_w is None
     if exact and est.flagged:  # sessions take the survey, which the data contradict
         return replace(est, calibrated=False)
@@ -592,10 +597,8 @@ def _radio_at_survey(
     f = held.variance_factor(sol)
     cov = sol.covariance * max(f, 1.0)
     noise = float(np.median(problem.sigma) * np.sqrt(f))
-    # the offset's sigma is added to every range's (it is one error common to them all, so
-    # the sessions' weights drop): only once it is small beside the noise
     determined = (
-        np.sqrt(cov[2, 2]) <= RADIO_DETERMINED * noise
+        np.sqrt(cov[2, 2]) <= RADIO_DETERMINED * OFFSET_PRIOR_SIGMA
         and np.sqrt(cov[3, 3]) <= RADIO_DETERMINED * SCALE_PRIOR_SIGMA
     )
     return replace(

@@ -87,7 +87,7 @@ def test_an_unsurveyed_station_becomes_usable_after_one_resolved_session(client,
     assert got["used_as"] == {"x": fleet["x"], "y": fleet["y"], "source": "fleet"}
     assert not got["surveyed"] and got["x"] is None
     # an exact survey is used as stated; the fleet measures its radio, and calibrates it once
-    # the offset is known to half the ranges' noise
+    # the data halve the priors' sigmas (2 m offset, 10 % scale)
     radios = {}
     for other in sorted(heard_by_first - {STATION}):
         exact = client.get(f"/v1/stations/{other}").json()
@@ -96,10 +96,11 @@ def test_an_unsurveyed_station_becomes_usable_after_one_resolved_session(client,
         assert radio["source"] == "survey" and (radio["x"], radio["y"]) == (exact["x"], exact["y"])
         if radio["offset"] is not None:
             radios[other] = radio
-            assert radio["calibrated"] == (radio["offset_sigma"] <= 0.5 * radio["sigma"])
+            determined = radio["offset_sigma"] <= 1.0 and radio["scale_sigma"] <= 0.05
+            assert radio["calibrated"] == determined
             # the drive's radios are unbiased
             assert abs(radio["offset"]) < 3.5 * radio["offset_sigma"]
-    assert len(radios) >= 15  # one 10 min session: none calibrated yet (the library tests)
+    assert len(radios) >= 15 and any(r["calibrated"] for r in radios.values())
     assert client.get("/v1/stations/s_08_08").json()["fleet"] is None  # never heard
 
     # the next vehicle's session passes it too, and takes it as known: its ranges are used

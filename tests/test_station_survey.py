@@ -9,6 +9,7 @@ import pytest
 from scipy import stats
 
 from singlelink.factors import OnlineConfig, OnlineSession, RangeModel, simulation, solve_session
+from singlelink.factors.station_solver import SCALE_PRIOR_SIGMA
 from singlelink.factors.station_survey import (
     RADIO_DETERMINED,
     StationObservations,
@@ -170,13 +171,14 @@ def test_ranges_are_corrected_by_their_station_model() -> None:
     expected = np.sqrt(est.sigma**2 + est.offset_sigma**2 + spread) / gain
     assert rows[1][3] == pytest.approx(expected)
     assert rows[2] == (3.0, "other", 5.0)
-    # a station taken from an exact survey adds only its range model's uncertainty
+    # a station taken from an exact survey: its radio corrected, nothing added to the sigma
     surveyed = survey_station(
         _fleet(rng, np.array([40.0, -20.0]), 12, curved=True), StationSurvey(np.array([40, -20]))
     )
-    assert surveyed.source == "survey"
+    assert surveyed.source == "survey" and surveyed.calibrated
     row = correct_ranges([(1.0, "st", 10.0, 0.2)], {"st": surveyed})[0]
-    assert row[3] == pytest.approx(np.hypot(0.2, surveyed.offset_sigma) / (1 + surveyed.scale))
+    gain = 1 + surveyed.scale
+    assert row[2:] == pytest.approx(((10.0 - surveyed.offset) / gain, 0.2 / gain))
 
 
 def test_bad_evidence_is_refused() -> None:
@@ -279,13 +281,18 @@ def _street(rng, station, sessions: int, offset: float, scale: float, sigma: flo
 def test_an_exactly_surveyed_station_has_its_radio_calibrated() -> None:
     """With the position held at an exact survey, the radio's offset and scale are found even
     where the data alone do not locate the station (one straight street), calibrated once the
-    offset is known to half the noise, their stated sigmas hold over many fleets, and a survey
+    data halve their priors' sigmas, their stated sigmas hold over many fleets, and a survey
     the data contradict gets no range model."""
     rng = np.random.default_rng(12)
     station = np.array([40.0, -20.0])
-    once = survey_station(_street(rng, station, 1, 0.8, 0.03), StationSurvey(station))
-    assert not once.calibrated and once.range_model() is None  # one pass: not yet
-    assert once.offset_sigma > RADIO_DETERMINED * once.sigma
+    # ranges all from 20 m: the offset and the scale cannot be told apart, not calibrated
+    arc = np.linspace(0.0, np.pi / 2, 40)
+    around = station + 20.0 * np.column_stack([np.cos(arc), np.sin(arc)])
+    rho = 1.03 * 20.0 + 0.8 + rng.normal(0.0, 0.3, 40)
+    circling = StationObservations("st", 0, around, 0.01 * np.eye(2), rho, np.full(40, 0.3))
+    blind = survey_station([circling] * 1, StationSurvey(station))
+    assert not blind.calibrated and blind.range_model() is None
+    assert blind.scale_sigma > RADIO_DETERMINED * SCALE_PRIOR_SIGMA
     street = _street(rng, station, 12, offset=0.8, scale=0.03)
     alone = survey_station(street)
     est = survey_station(street, StationSurvey(station))
@@ -293,9 +300,9 @@ def test_an_exactly_surveyed_station_has_its_radio_calibrated() -> None:
     assert est.calibrated and est.source == "survey" and est.status == "ambiguous"
     model = est.range_model()
     assert model is not None and model.offset == est.offset and model.scale == est.scale
-    assert abs(est.offset - 0.8) < 3.0 * est.offset_sigma <= 1.5 * est.sigma
+    assert abs(est.offset - 0.8) < 3.0 * est.offset_sigma < 0.5
     assert abs(est.scale - 0.03) < 3.0 * est.scale_sigma
-    assert model.extra_sigma == pytest.approx(est.offset_sigma)  # the position is exact
+    assert model.extra_sigma == 0.0  # the position is exact; the offset left is not noise
     off = survey_station(
         street + _fleet(rng, station, 4, curved=True), StationSurvey(station + [3.0, 4.0])
     )

@@ -43,7 +43,7 @@ from singlelink.app.estimation import (
 )
 from singlelink.app.metrics import Metrics
 from singlelink.app.settings import Settings
-from singlelink.app.survey_job import SURVEY_SESSIONS, SURVEY_STATIONS, SurveyJob, SurveyPass
+from singlelink.app.survey_job import SurveyJob
 from singlelink.factors import RangeModel
 
 log = logging.getLogger("singlelink.worker")
@@ -89,6 +89,7 @@ class Worker:
         # tenant -> (station table version, its map)
         self._station_maps: dict[str, tuple[tuple[Any, ...], StationMap]] = {}
         self.survey = SurveyJob(db, settings, self.shard, metrics, self._stop)
+        self.survey_once = self.survey.once  # one bounded pass of the fleet's station survey
 
     def owner(self, index: int) -> str:
         return f"{self._prefix}:{index}"
@@ -177,18 +178,6 @@ class Worker:
         if deleted:
             log.info("retention: deleted %d sessions older than %g days", deleted, days)
         return deleted
-
-    # ------------------------------------------------------------ the fleet's station map
-
-    def survey_once(
-        self,
-        now: float | None = None,
-        quiet_s: float | None = None,
-        max_sessions: int = SURVEY_SESSIONS,
-        max_stations: int = SURVEY_STATIONS,
-    ) -> SurveyPass:
-        """One bounded pass of the fleet's station survey (:meth:`SurveyJob.once`)."""
-        return self.survey.once(now, quiet_s, max_sessions, max_stations)
 
     def forget(self, session_id: str) -> None:
         """Drop a deleted session's estimator state."""

@@ -86,19 +86,27 @@ def _varchar_length_only(change) -> bool:
     )
 
 
-@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
-def test_migrations_build_the_model_schema(backend, tmp_path, request) -> None:
-    from alembic.autogenerate import compare_metadata
-    from alembic.migration import MigrationContext
-
-    from singlelink.app.models import Base
-
+def _migrated(backend: str, tmp_path, request) -> Database:
+    """A database of ``backend`` (a file, or the throwaway cluster) at the newest migration."""
     if backend == "sqlite":
         url = f"sqlite:///{tmp_path / 'm.db'}"
     else:
         url = resolve_database_url(Settings(database_url=request.getfixturevalue("postgres_url")))
     db = Database(url)
     db.migrate()
+    return db
+
+
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+# the survey job's expression index (migration 0007) cannot be reflected, so not compared
+@pytest.mark.filterwarnings("ignore:.*expression-based index")
+def test_migrations_build_the_model_schema(backend, tmp_path, request) -> None:
+    from alembic.autogenerate import compare_metadata
+    from alembic.migration import MigrationContext
+
+    from singlelink.app.models import Base
+
+    db = _migrated(backend, tmp_path, request)
     db.migrate()  # idempotent
     with db.engine.connect() as conn:
         diff = compare_metadata(MigrationContext.configure(conn), Base.metadata)
@@ -117,12 +125,7 @@ def test_the_survey_job_finds_its_sessions_by_index(backend, tmp_path, request) 
     planner would scan a table this small), and returns the waiting ones, quietest first."""
     from sqlalchemy import text
 
-    if backend == "sqlite":
-        url = f"sqlite:///{tmp_path / 'm.db'}"
-    else:
-        url = resolve_database_url(Settings(database_url=request.getfixturevalue("postgres_url")))
-    db = Database(url)
-    db.migrate()
+    db = _migrated(backend, tmp_path, request)
     query = storage._UNSURVEYED.params(before=100.0, limit=8)
     compiled = storage._UNSURVEYED.compile(db.engine)
     params = compiled.construct_params({"before": 100.0, "limit": 8})

@@ -5,7 +5,9 @@ world covariances, then ``factors.session_observations`` of every station it hea
 used measured by a downdate of the solve, local to where each was heard), on street-grid
 drives of 10 min to 2 h (``factors.simulation.street_grid_drive``, seed 0, range sigma 0.3 m).
 Per station (the re-estimation): ``factors.survey_station`` over 10 to 100 sessions' evidence
-of one station, 200 ranges each. Writes ``bench/results/survey_cost.md``.
+of one station, 200 ranges each, unsurveyed (located from 8 starts) and surveyed exactly
+(checked from the survey, its radio found with the position held). Writes
+``bench/results/survey_cost.md``.
 
     python -m bench.survey_cost [--durations 600,1800,3600,7200] [--write]
 """
@@ -21,6 +23,7 @@ from bench.cli import bench_parser, progress, write_result
 from singlelink.factors import simulation, solve_session
 from singlelink.factors.station_survey import (
     StationObservations,
+    StationSurvey,
     session_observations,
     survey_station,
 )
@@ -54,9 +57,13 @@ def _per_station(sessions: int) -> str:
         obs.append(StationObservations("st", s, xy, 0.04 * np.eye(2), rho, np.full(200, 0.3)))
     t0 = time.perf_counter()
     est = survey_station(obs)
-    dt = time.perf_counter() - t0
-    per = dt / sessions * 1e3
-    return f"| {sessions} | {sessions * 200} | {est.status} | {dt * 1e3:.0f} | {per:.2f} |"
+    t1 = time.perf_counter()
+    exact = survey_station(obs, StationSurvey(station))
+    t2 = time.perf_counter()
+    return (
+        f"| {sessions} | {sessions * 200} | {est.status} | {(t1 - t0) * 1e3:.0f} | "
+        f"{(t1 - t0) / sessions * 1e3:.2f} | {exact.calibrated} | {(t2 - t1) * 1e3:.0f} |"
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -77,8 +84,9 @@ def main(argv: list[str] | None = None) -> None:
         print(lines[-1], flush=True)
     lines += [
         "",
-        "| sessions | ranges | status | survey_station ms | ms per session |",
-        "|---:|---:|---|---:|---:|",
+        "| sessions | ranges | status | survey_station ms | ms per session | "
+        "exact survey: calibrated | its survey_station ms |",
+        "|---:|---:|---|---:|---:|---|---:|",
     ]
     for n in (10, 30, 100):
         lines.append(_per_station(n))

@@ -21,9 +21,10 @@ then checked against the fleet's data alone: ``d^2 = (p_fleet - p_survey)^T (C_f
 C_survey)^-1 (p_fleet - p_survey)`` beyond the chi-square bound of ``false_alarm`` flags it,
 and the data's estimate is used; a consistent survey is fused with it.
 
-A station surveyed exactly is located by the data all the same (a survey they contradict is
-flagged), and its radio is calibrated with the position held at the survey: every station's
-ranges are corrected by its own offset and scale once the fleet has heard it.
+A station surveyed exactly is located by the data all the same, from the survey (the data's
+minimum nearest it; a survey they contradict is flagged), and its radio is calibrated with the
+position held at the survey: every station's ranges are corrected by its own offset and scale
+once the fleet has heard it enough.
 
 A session's poses lean towards the stations it used, so its evidence about one of them is taken
 from its fusion without that station's ranges (a linear downdate of the solution, local to
@@ -111,7 +112,9 @@ class StationEstimate:
     Attributes:
         station_id: which.
         status: ``ok``, ``ambiguous`` (a second minimum, e.g. the mirror image, not rejected),
-            ``not_observable`` (position sigma above ``max_sigma``) or ``insufficient_data``.
+            ``not_observable`` (position sigma above ``max_sigma``) or ``insufficient_data``;
+            for an exact survey, that of the data's minimum nearest the survey (the one the
+            check compares with it; other minima are not searched).
         position_w, covariance_w: what sessions should use, (2,) m and (2, 2) m² in W: the
             fleet's estimate fused with a consistent survey, the fleet's alone when the survey
             is flagged or absent, the survey when the data do not determine the station
@@ -316,19 +319,27 @@ def survey_station(
     if any(o.station_id != sid for o in obs):
         raise ValueError("survey_station: observations of more than one station")
     problem = Problem.of(obs, Kernel.parse("huber" if robust else None))
-    est = _located(
-        problem, StationEstimate.unlocated(sid, len(obs), problem.m), max_sigma, mirror_risk
-    )
+    base = StationEstimate.unlocated(sid, len(obs), problem.m)
+    exact = survey is not None and survey.position_w is not None and survey.covariance_w is None
+    # an exact survey is used as stated: the data's minimum nearest it is what checks it
+    starts = [np.asarray(survey.position_w, dtype=float)] if exact and survey else None
+    est = _located(problem, base, max_sigma, mirror_risk, starts)
     return _radio_at_survey(_with_survey(est, survey, false_alarm), problem, survey)
 
 
 def _located(
-    problem: Problem, base: StationEstimate, max_sigma: float, mirror_risk: float
+    problem: Problem,
+    base: StationEstimate,
+    max_sigma: float,
+    mirror_risk: float,
+    starts: list[np.ndarray] | None = None,
 ) -> StationEstimate:
-    """The station located from the data alone (the survey not used): :func:`survey_station`."""
+    """The station located from the data alone (the survey not used): :func:`survey_station`;
+    from ``starts`` (default: ``Problem.starts``, about the positions)."""
     if problem.m < MIN_RANGES:
         return replace(base, message=f"{problem.m} ranges (< {MIN_RANGES})")
-    minima = sorted((problem.solve(start) for start in problem.starts()), key=lambda s: s.cost)
+    tried = problem.starts() if starts is None else starts
+    minima = sorted((problem.solve(start) for start in tried), key=lambda s: s.cost)
     distinct = _distinct(minima)
     best = distinct[0]
     cands = np.array([s.theta[:2] for s in distinct])

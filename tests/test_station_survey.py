@@ -297,7 +297,8 @@ def test_an_exactly_surveyed_station_has_its_radio_calibrated() -> None:
     alone = survey_station(street)
     est = survey_station(street, StationSurvey(station))
     assert alone.status == "ambiguous" and alone.range_model() is None
-    assert est.calibrated and est.source == "survey" and est.status == "ambiguous"
+    # checked from the survey: the data's minimum nearest it (the mirror is not searched)
+    assert est.calibrated and est.source == "survey" and est.status == "ok"
     model = est.range_model()
     assert model is not None and model.offset == est.offset and model.scale == est.scale
     assert abs(est.offset - 0.8) < 3.0 * est.offset_sigma < 0.5

@@ -51,6 +51,7 @@ class StationDowndate:
             raise ValueError(f"margin must be at least 1 keyframe, got {margin}")
         self.result, self.margin = result, int(margin)
         assoc, system = result.association, result.system
+        self._used = set() if assoc is None else set(assoc.station_ids)
         self._system: WhitenedSystem | None = None
         if assoc is None or system is None or not system.columns:
             return
@@ -65,8 +66,7 @@ class StationDowndate:
 
     def used(self, station_id: Hashable) -> bool:
         """Whether the session's fusion used the station's ranges (its poses lean on it)."""
-        assoc = self.result.association
-        return assoc is not None and any(s == station_id for s in dict.fromkeys(assoc.station_ids))
+        return station_id in self._used
 
     def without(
         self, station_id: Hashable, keyframes: np.ndarray

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from sqlalchemy import text
 
-from singlelink.app import replay
+from singlelink.app import replay, storage
+from singlelink.app.estimation import stations_of
 from singlelink.factors import simulation
 
 STATION = "s_02_03"  # turned at and driven past from two sides in the first drive
@@ -44,6 +45,12 @@ def _d2(fleet: dict, truth) -> float:
     """Squared Mahalanobis distance of the truth from the fleet's own position."""
     err = np.array([fleet["fleet_x"], fleet["fleet_y"]]) - np.asarray(truth, dtype=float)
     return float(err @ np.linalg.solve(np.array(fleet["fleet_covariance"]), err))
+
+
+def _tenant_map(client) -> tuple[dict, dict]:
+    """The default tenant's station records and fleet estimates, as the worker reads them."""
+    with client.app.state.db.read() as s:
+        return storage.tenant_stations(s, "default"), storage.tenant_station_estimates(s, "default")
 
 
 def _versions(client) -> dict[str, int | None]:
@@ -101,6 +108,17 @@ def test_an_unsurveyed_station_becomes_usable_after_one_resolved_session(client,
             # the drive's radios are unbiased
             assert abs(radio["offset"]) < 3.5 * radio["offset_sigma"]
     assert len(radios) >= 15 and any(r["calibrated"] for r in radios.values())
+    # sessions correct the calibrated ones' ranges (offset and scale; nothing added to an
+    # exact survey's sigma), and only those
+    _, _, models = stations_of(*_tenant_map(client))
+    calibrated = {sid for sid, r in radios.items() if r["calibrated"]}
+    assert set(models) == calibrated | {STATION}
+    for sid in calibrated:
+        assert (models[sid].offset, models[sid].scale, models[sid].extra_sigma) == (
+            pytest.approx(radios[sid]["offset"]),
+            pytest.approx(radios[sid]["scale"]),
+            0.0,
+        )
     assert client.get("/v1/stations/s_08_08").json()["fleet"] is None  # never heard
 
     # the next vehicle's session passes it too, and takes it as known: its ranges are used

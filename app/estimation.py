@@ -3,10 +3,12 @@ JSON-able summaries, trajectory rows and checkpoints out.
 
 A :class:`SessionEstimator` folds a session's log entries (batches) in log-sequence order into
 one :class:`factors.OnlineSession` (the estimation logic, phases and costs are documented
-there). Its output after entry S is a pure function of entries 1..S, so a session's estimate
-can be rebuilt from its log exactly (:func:`estimate_log` does that from scratch) or, once the
-session is resolved, from its latest checkpoint plus the entries after it
-(:meth:`SessionEstimator.from_checkpoint`), at a cost independent of the drive's length.
+there). Its output after entry S is a pure function of entries 1..S and of the station map
+they were folded with (coordinates, sigmas and the fleet's range models, :func:`stations_of`),
+so a session's estimate can be rebuilt from its log exactly (:func:`estimate_log` does that
+from scratch, with today's map) or, once the session is resolved, from its latest checkpoint
+plus the entries after it (:meth:`SessionEstimator.from_checkpoint`), at a cost independent of
+the drive's length.
 
 Sessions with a stereo rig run the built-in front end (:mod:`app.vo_adapter`) on their frames;
 its tracker state is not checkpointed, so those sessions rebuild from their whole log, and a

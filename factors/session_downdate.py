@@ -86,6 +86,8 @@ class StationDowndate:
         grow = np.zeros((len(kf), 2, 2))
         for lo, hi in self._windows(np.concatenate([self._keyframe[range_rows], kf])):
             inside = (self._keyframe[range_rows] >= lo) & (self._keyframe[range_rows] <= hi)
+            if not inside.any():  # keyframes asked about where the station was not used
+                continue
             rows = system.rows(self._k - 1 + range_rows[inside])
             local = self._window_system(lo, hi)
             if local is None:

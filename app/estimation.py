@@ -27,7 +27,12 @@ from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from singlelink.app.station_map import located_models, located_sigmas, trusted_map
+from singlelink.app.station_map import (
+    located_models,
+    located_sigmas,
+    parsed_estimates,
+    trusted_map,
+)
 from singlelink.app.storage import SessionLog
 from singlelink.app.vo_adapter import FrameRow, VoStream
 from singlelink.factors import (
@@ -115,13 +120,10 @@ def stations_of(
     (:func:`app.station_map.located_sigmas`); and the range models of those stations, their
     radios' offset and scale, and the estimate's position and offset uncertainty added to the
     sigma (:func:`app.station_map.located_models`)."""
-    xy = trusted_map(stations, estimates)
+    fleet = parsed_estimates(estimates or {})  # each estimate's JSON read once
+    xy = trusted_map(stations, fleet)
     sig = {sid: float(s.range_sigma) for sid, s in stations.items() if s.range_sigma}
-    return (
-        xy,
-        located_sigmas(xy, estimates, sig, default_sigma),
-        located_models(xy, estimates),
-    )
+    return xy, located_sigmas(xy, fleet, sig, default_sigma), located_models(xy, fleet)
 
 
 def online_config(options: Mapping[str, Any], default_sigma: float) -> OnlineConfig:

@@ -207,7 +207,7 @@ class Checkpoint(Base):
 
 
 class StationEvidence(Base):
-    """What one resolved session measured of one station it did not take as known (derived
+    """What one resolved session measured of one station it heard (derived
     state, :mod:`app.station_map`): its world positions at the range times, their common
     covariance, the ranges and their sigmas, as JSON (``StationObservations``)."""
 

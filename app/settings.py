@@ -102,8 +102,8 @@ class Settings(BaseSettings):
     survey_quiet_s: float = Field(
         default=30.0,
         ge=0,
-        description="A resolved session's ranges to stations it did not take as known become "
-        "the fleet's evidence about them once no batch came for this long, s.",
+        description="A resolved session's ranges become the fleet's evidence about the "
+        "stations it heard once no batch came for this long, s.",
     )
     survey_every_s: float = Field(
         default=30.0,

@@ -197,16 +197,14 @@ def parsed_estimates(records: Mapping[str, Any]) -> dict[str, StationEstimate]:
 
 
 def trusted_map(
-    stations: Mapping[str, Any], estimates: Mapping[str, Any] | None = None
+    stations: Mapping[str, Any], fleet: Mapping[str, StationEstimate]
 ) -> dict[str, tuple[float, float]]:
     """Station id -> (x, y) metres in W that sessions take as known, by id: the exact surveys,
     and the stations the fleet located to ``TRUSTED_SIGMA_M`` (:func:`trusted_stations`).
-    ``stations``: station records; ``estimates``: ``station_estimates`` records by id."""
+    ``stations``: station records; ``fleet``: the fleet's estimates (:func:`parsed_estimates`)."""
     surveys: dict[Hashable, StationSurvey] = {sid: survey_of(s) for sid, s in stations.items()}
-    fleet: dict[Hashable, StationEstimate] = {
-        sid: e for sid, e in parsed_estimates(estimates or {}).items() if sid in surveys
-    }
-    known = trusted_stations(surveys, fleet, max_sigma=TRUSTED_SIGMA_M)
+    ours: dict[Hashable, StationEstimate] = {sid: e for sid, e in fleet.items() if sid in surveys}
+    known = trusted_stations(surveys, ours, max_sigma=TRUSTED_SIGMA_M)
     xy = {str(sid): (float(p[0]), float(p[1])) for sid, p in known.items()}
     return dict(sorted(xy.items()))
 
@@ -231,17 +229,16 @@ def station_use(
 
 
 def _calibrated(
-    known: Mapping[str, tuple[float, float]], estimates: Mapping[str, Any] | None
+    known: Mapping[str, tuple[float, float]], fleet: Mapping[str, StationEstimate]
 ) -> dict[str, StationEstimate]:
     """The fleet's estimates of the stations in ``known`` whose radio it calibrated (located,
     or surveyed exactly: :attr:`factors.StationEstimate.calibrated`)."""
-    fleet = parsed_estimates(estimates or {})
     return {sid: fleet[sid] for sid in known if sid in fleet and fleet[sid].calibrated}
 
 
 def located_sigmas(
     known: Mapping[str, tuple[float, float]],
-    estimates: Mapping[str, Any] | None,
+    fleet: Mapping[str, StationEstimate],
     configured: Mapping[str, float],
     default_sigma: float,
 ) -> dict[str, float]:
@@ -250,20 +247,20 @@ def located_sigmas(
     noise it found (else ``default_sigma``). What the fleet's estimate adds to it is its range
     model's (:func:`located_models`)."""
     out = dict(configured)
-    for sid, est in _calibrated(known, estimates).items():
+    for sid, est in _calibrated(known, fleet).items():
         if sid not in out:
             out[sid] = float(est.sigma) if np.isfinite(est.sigma) else float(default_sigma)
     return out
 
 
 def located_models(
-    known: Mapping[str, tuple[float, float]], estimates: Mapping[str, Any] | None
+    known: Mapping[str, tuple[float, float]], fleet: Mapping[str, StationEstimate]
 ) -> dict[str, RangeModel]:
     """Station id -> the range model sessions correct its ranges by, for each station in
     ``known`` whose radio the fleet calibrated: the radio's offset and scale, and the
     estimate's uncertainty added to the sigma (:meth:`factors.StationEstimate.range_model`)."""
     out: dict[str, RangeModel] = {}
-    for sid, est in _calibrated(known, estimates).items():
+    for sid, est in _calibrated(known, fleet).items():
         model = est.range_model()
         if model is not None:
             out[sid] = model

@@ -24,6 +24,7 @@ import numpy as np
 from singlelink.factors.jsonsafe import jsonable
 from singlelink.factors.range_model import RangeModel
 from singlelink.factors.station_survey import (
+    MAX_SESSIONS_PER_STATION,
     StationEstimate,
     StationObservations,
     StationSurvey,
@@ -33,7 +34,7 @@ from singlelink.factors.station_survey import (
 #: metres: a station the fleet located is given to sessions from this largest position sigma
 TRUSTED_SIGMA_M = 0.5
 #: sessions whose evidence a station's estimate uses at most (the newest): a bounded cost
-MAX_EVIDENCE_SESSIONS = 100
+MAX_EVIDENCE_SESSIONS = MAX_SESSIONS_PER_STATION
 EVIDENCE_FORMAT = 1  # of the evidence JSON
 UseSource = Literal[
     "survey", "fleet", "fleet+survey"

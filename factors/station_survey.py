@@ -61,6 +61,8 @@ SurveyStatus = Literal["ok", "ambiguous", "not_observable", "insufficient_data"]
 #: ranges of one session kept per station, evenly spaced (bounds a session's weight and cost)
 MAX_RANGES_PER_SESSION = 200
 MIN_RANGES = 6  # fewer ranges to a station than this: insufficient data
+#: sessions whose evidence a station's estimate uses at most (the newest): a bounded cost
+MAX_SESSIONS_PER_STATION = 100
 #: metres: a session whose positions near a station share a larger error does not measure it
 MAX_COMMON_SIGMA_M = 10.0
 #: an exact survey's radio is calibrated once the data know its offset and scale to this
@@ -477,6 +479,8 @@ class StationMap:
         max_sigma: metres; a located station is trusted from this largest position sigma.
         calibrate_surveyed: calibrate the radios of the exactly surveyed stations too (False:
             they are neither measured nor corrected, as the paper takes them).
+        max_sessions: evidence kept per station, of the newest sessions (a station's update
+            then costs at most that many sessions' evidence, however long the fleet runs).
         kwargs: passed to :func:`survey_station`.
     """
 
@@ -486,11 +490,13 @@ class StationMap:
         *,
         max_sigma: float = 0.5,
         calibrate_surveyed: bool = True,
+        max_sessions: int = MAX_SESSIONS_PER_STATION,
         **kwargs: Any,
     ) -> None:
         self.surveys = dict(surveys or {})
         self.max_sigma = max_sigma
         self.calibrate_surveyed = calibrate_surveyed
+        self.max_sessions = max_sessions
         self.kwargs = kwargs
         self.evidence: dict[Hashable, list[StationObservations]] = {}  # by station
         self.estimates: dict[Hashable, StationEstimate] = {}
@@ -520,7 +526,9 @@ class StationMap:
             heard -= {s for s, sv in self.surveys.items() if not sv.rough}
         found = session_observations(session_id, times, result, rows, stations=heard, **kwargs)
         for sid, obs in found.items():
-            self.evidence.setdefault(sid, []).append(obs)
+            kept = self.evidence.setdefault(sid, [])
+            kept.append(obs)
+            del kept[: -self.max_sessions]  # the newest sessions only
         self._changed |= set(found)
         return found
 

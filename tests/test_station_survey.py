@@ -12,6 +12,7 @@ from singlelink.factors import OnlineConfig, OnlineSession, RangeModel, simulati
 from singlelink.factors.station_solver import SCALE_PRIOR_SIGMA
 from singlelink.factors.station_survey import (
     RADIO_DETERMINED,
+    StationMap,
     StationObservations,
     StationSurvey,
     correct_ranges,
@@ -333,3 +334,15 @@ def test_a_session_does_not_measure_a_station_its_poses_rest_on() -> None:
     obs = session_observations("v", drive.times, res, drive.range_rows)
     heard = {r[1] for r in drive.range_rows}
     assert not set(obs) & set(pair) and len(obs) >= len(heard) - 2 - 3
+
+
+def test_the_fleet_map_keeps_the_newest_sessions_of_each_station(grid) -> None:
+    """A station's evidence is that of its newest ``max_sessions`` sessions: an update's cost
+    does not grow with the fleet's age."""
+    drive, result = grid
+    fleet = StationMap({}, max_sessions=2)
+    for session in ("a", "b", "c"):
+        fleet.add_session(session, drive.times, result, drive.range_rows)
+    assert fleet.evidence and all(len(obs) == 2 for obs in fleet.evidence.values())
+    assert {o.session_id for o in fleet.evidence[STATION]} == {"b", "c"}
+    assert fleet.update()[STATION].sessions == 2

@@ -10,7 +10,9 @@ unused far-away ones.
 
 A second table times what the worker does with the station table on SQLite: the check that it
 has not changed (``storage.station_version``, once per tenant per pass) and a full re-read
-(``storage.tenant_stations`` and ``stations_of``, only after a change).
+(``storage.tenant_stations`` and ``stations_of``, only after a change), also with a fleet
+estimate of every station (``storage.tenant_station_estimates``: the map is re-read after each
+survey pass that stores an estimate).
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ from bench.cli import bench_parser, progress, write_result
 from singlelink.app import storage
 from singlelink.app.db import Database
 from singlelink.app.estimation import Entry, SessionEstimator, stations_of
-from singlelink.factors import simulation
+from singlelink.app.station_map import estimate_json
+from singlelink.factors import StationObservations, simulation, survey_station
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -52,8 +55,29 @@ def run(extra: int, drive: simulation.StreetGridDrive) -> tuple[float, float]:
     return float(np.percentile(took, 50)), float(np.percentile(took, 99))
 
 
-def table_costs(count: int, repeats: int = 50) -> tuple[float, float]:
-    """(check, re-read) median ms on a SQLite file holding ``count`` stations of one tenant."""
+def _estimate_json() -> str:
+    """One station's fleet estimate as the survey job stores it (a located station)."""
+    rng = np.random.default_rng(0)
+    station, obs = np.array([20.0, -10.0]), []
+    for k in range(4):
+        along = np.linspace(-25.0, 25.0, 40)
+        xy = (
+            station
+            + np.where(
+                along[:, None] < 0,
+                np.column_stack([along, 0 * along]),
+                np.column_stack([0 * along, along]),
+            )
+            - 6.0 * (k + 1)
+        )
+        rho = np.hypot(*(xy - station).T) + rng.normal(0.0, 0.3, 40)
+        obs.append(StationObservations("s", k, xy, 0.04 * np.eye(2), rho, np.full(40, 0.3)))
+    return estimate_json(survey_station(obs))
+
+
+def table_costs(count: int, repeats: int = 50) -> tuple[float, float, float]:
+    """(check, re-read, re-read with every station's fleet estimate) median ms on a SQLite
+    file holding ``count`` stations of one tenant."""
     with tempfile.TemporaryDirectory(prefix="singlelink-stations-") as tmp:
         db = Database(f"sqlite:///{tmp}/s.db")
         db.migrate()
@@ -69,8 +93,26 @@ def table_costs(count: int, repeats: int = 50) -> tuple[float, float]:
                 started = time.perf_counter()
                 stations_of(storage.tenant_stations(s, "t"))
                 read.append(time.perf_counter() - started)
+        text = _estimate_json()
+        with db.write() as s:  # every station estimated by the fleet, as the survey job does
+            s.execute(
+                storage._STATION_ESTIMATES.insert(),
+                [
+                    {"tenant": "t", "station_id": f"s{i}", "version": 1, "estimate_json": text,
+                     "computed_at": 0.0}
+                    for i in range(count)
+                ],
+            )  # fmt: skip
+        full = []
+        for _ in range(max(repeats // 5, 3)):
+            with db.read() as s:
+                started = time.perf_counter()
+                stations_of(
+                    storage.tenant_stations(s, "t"), storage.tenant_station_estimates(s, "t")
+                )
+                full.append(time.perf_counter() - started)
         db.dispose()
-    return 1000.0 * float(np.median(check)), 1000.0 * float(np.median(read))
+    return tuple(1000.0 * float(np.median(x)) for x in (check, read, full))  # type: ignore[return-value]
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -98,11 +140,12 @@ def main(argv: list[str] | None = None) -> None:
     lines += [
         "\nThe worker's station-table work on SQLite (median of 50; the check runs once per "
         "tenant per pass, the re-read only after the table changed):\n\n",
-        "| stations in the tenant | check ms | re-read ms |\n|---:|---:|---:|\n",
+        "| stations in the tenant | check ms | re-read ms | re-read with the fleet's estimates ms "
+        "|\n|---:|---:|---:|---:|\n",
     ]
     for extra in args.extra:
-        check, read = table_costs(81 + extra)
-        lines.append(f"| {81 + extra} | {check:.3f} | {read:.2f} |\n")
+        check, read, full = table_costs(81 + extra)
+        lines.append(f"| {81 + extra} | {check:.3f} | {read:.2f} | {full:.1f} |\n")
         print(lines[-1], end="", flush=True)
     write_result(args.output, "".join(lines), args.write)
 

@@ -32,6 +32,7 @@ from singlelink.factors.noise_calibration import (
 )
 from singlelink.factors.optimize import optimize
 from singlelink.factors.planar_odometry import PlanarOdometryFactor
+from singlelink.factors.range_fold import fold_stations
 from singlelink.factors.robust import HUBER_K, Kernel, huber_consistency
 from singlelink.factors.single_range import SingleRangeFactor
 from singlelink.factors.vectorized import FactorGraph
@@ -113,19 +114,23 @@ def range_factors(
     robust: bool,
     select: ArrayLike | None = None,
     scale: bool = False,
+    station_rows: ArrayLike | None = None,
 ) -> gtsam.NonlinearFactorGraph:
     """The range term of Eq. 17 for the ranges in ``association`` (or the ``select``ed ones),
-    with the shared range-scale variable :func:`scale_key` when ``scale``."""
+    with the shared range-scale variable :func:`scale_key` when ``scale``; ``station_rows``
+    (M, 2) metres replaces each range's station position (:mod:`factors.range_fold`)."""
     graph = FactorGraph()
     sig = np.asarray(sigmas, dtype=float)
     idx = np.arange(len(association.rows)) if select is None else np.asarray(select, dtype=int)
+    moved = None if station_rows is None else np.asarray(station_rows, dtype=float)
     for m in idx:
         row = association.rows[m]
         slot = _slot_of(slots, row.station_id)
+        xy = stations_w[row.station_id] if moved is None else moved[m]
         graph.add(
             SingleRangeFactor(
                 pose_key(int(association.keyframe[m])),
-                tuple(np.asarray(stations_w[row.station_id], dtype=float)),
+                tuple(np.asarray(xy, dtype=float)),
                 row.range_m,
                 range_noise(sig[m], robust),
                 bias_key=None if slot is None else bias_key(slot),
@@ -307,6 +312,27 @@ def _residuals(
     return res, res / sigmas, odo
 
 
+def _fold_stations(
+    poses: np.ndarray,
+    association: RangeAssociation,
+    stations_w: Mapping[Any, ArrayLike],
+    sigmas: np.ndarray,
+    range_normalised: np.ndarray,
+    robust: bool,
+) -> np.ndarray | None:
+    """(M, 2) stations to linearise the covariances at (:mod:`factors.range_fold`), or
+    ``None`` when no pass moves its station."""
+    if not association.rows:
+        return None
+    ids = association.station_ids
+    st = np.array([np.asarray(stations_w[s], dtype=float) for s in ids])
+    weights = Kernel("huber" if robust else "gaussian", HUBER_K).weight(range_normalised)
+    moved = fold_stations(
+        association.positions(poses), st, sigmas, weights, ids, association.keyframe
+    )
+    return None if np.array_equal(moved, st) else moved
+
+
 def component_groups(
     motions: int, range_normalised: np.ndarray, robust: bool
 ) -> tuple[dict[str, np.ndarray], dict[str, float]]:
@@ -339,6 +365,7 @@ def fuse(
     linearize: bool = False,
     initial_scale: float = 0.0,
     max_iterations: int = 200,
+    fold: bool = True,
 ) -> FusionResult:
     """Solve Eq. 17 in batch (Levenberg-Marquardt).
 
@@ -366,6 +393,9 @@ def fuse(
         initial_scale: initial value of ``k`` (with ``estimate_scale``).
         max_iterations: LM iterations at most; 0 evaluates the initial state as the solution
             (the covariances and components of a solution found before, unchanged).
+        fold: linearise the covariances with each station moved to its pass's inner bound
+            (:mod:`factors.range_fold`), so that they hold where the route passes through a
+            station; ``False``: at the estimate, as the optimiser sees it.
     """
     init = np.asarray(initial_poses_w, dtype=float)
     mot = np.asarray(motions, dtype=float).reshape(-1, 3)
@@ -377,14 +407,31 @@ def fuse(
     if len(sig) != len(association.rows):
         raise ValueError(f"need {len(association.rows)} range sigmas, got {len(sig)}")
     slots = _bias_slots(association.station_ids, bias)
-    graph = odometry_factors(mot, msig)
-    graph.push_back(
-        range_factors(association, stations_w, sig, slots, robust, scale=estimate_scale)
-    )
-    graph.push_back(bias_priors(slots, bias_prior_sigma))
+    odometry = odometry_factors(mot, msig)
+    priors = bias_priors(slots, bias_prior_sigma)
+    if estimate_scale:
+        priors.push_back(scale_prior(scale_prior_sigma))
+
+    def with_ranges(station_rows: np.ndarray | None = None) -> gtsam.NonlinearFactorGraph:
+        g = FactorGraph()
+        g.push_back(odometry)
+        g.push_back(
+            range_factors(
+                association,
+                stations_w,
+                sig,
+                slots,
+                robust,
+                scale=estimate_scale,
+                station_rows=station_rows,
+            )
+        )
+        g.push_back(priors)
+        return g
+
+    graph = with_ranges()
     values = gtsam.Values()
     if estimate_scale:
-        graph.push_back(scale_prior(scale_prior_sigma))
         values.insert(scale_key(), np.array([float(initial_scale)]))
     for k, p in enumerate(init):
         values.insert(pose_key(k), gtsam.Pose2(*p))
@@ -408,7 +455,11 @@ def fuse(
         found = variance_components(system, None, groups, consistency)
     # the scale's sigma is always wanted: it says whether the data show a scale error at all
     want = covariances or estimate_scale
-    joint = solution_covariance(graph, result.values) if want else None
+    joint = None
+    if want:
+        moved = _fold_stations(poses, association, stations_w, sig, res_n, robust) if fold else None
+        cov_graph = graph if moved is None else with_ranges(moved)
+        joint = solution_covariance(cov_graph, result.values)
     if joint is not None and covariances:
         tangent = np.array([joint([pose_key(k)]) for k in range(k_count)])
         covs = tangent_to_world(poses, tangent)

@@ -56,7 +56,7 @@ def test_incremental_matches_batch_within_1_cm() -> None:
     motions = relative_motions(drive.vo_n)
     msig = odometry_sigmas(motions)
     coarse = session.transform.apply_poses(drive.vo_n)
-    batch = fuse(coarse, motions, msig, assoc, drive.stations_w, sig)
+    batch = fuse(coarse, motions, msig, assoc, drive.stations_w, sig, fold=False)
     inc = IncrementalFusion(drive.stations_w)
     edges = np.linspace(0, len(drive.times), 5).astype(int)
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):

@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 from collections.abc import Hashable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import gtsam
 import numpy as np
@@ -111,11 +111,17 @@ class FixedLagConfig:
         vo_fraction: VO sigma as a fraction of the motion where the client gives none.
         default_sigma: range sigma, metres, where a row gives none.
         time_tolerance, max_gap: range-to-keyframe association (:func:`associate_ranges`).
+        optimizer: iSAM2's step: ``dogleg`` (Powell's dogleg, a trust region: an update never
+            raises the cost) or ``gauss_newton`` (undamped). Where the route crosses a station
+            the window's cost is not convex (:mod:`factors.range_fold`) and Gauss-Newton steps
+            overshoot: on simulated street grids the window flipped between two solutions 2-3 m
+            apart on alternate updates, 7-19 above the cost Levenberg-Marquardt finds on the
+            same factors, and the current pose left its protection level (8 of 10,028 reads at
+            1e-5); with ``dogleg`` and a 0.01 threshold, none (``bench.online_solver``).
         relinearize_threshold, relinearize_skip: iSAM2's (relinearise variables that moved
-            more than the threshold, checked every ``relinearize_skip`` updates; 10, GTSAM's
-            default, gave the same ATE on the 10 Hz grid drive in 11 % less time in-process,
-            but no measurable gain in the fleet benchmark, so every update stays the default
-            the long-drive figures were measured with).
+            more than the threshold, checked every ``relinearize_skip`` updates). A heading
+            left unrelinearised below 0.1 rad is 2.5 m at 25 m from a station; 0.01 is the
+            threshold the batch iSAM2 of :class:`factors.IncrementalFusion` uses.
         node_interval_s: seconds between pose variables; keyframes closer than this to the last
             node are smoothed through the nodes around them (0: every keyframe is a node).
         refresh_s: :meth:`FixedLagFusion.drain_rows` re-reports the window's moved keyframes
@@ -140,7 +146,8 @@ class FixedLagConfig:
     default_sigma: float = 0.5
     time_tolerance: float = 0.02
     max_gap: float = 2.0
-    relinearize_threshold: float = 0.1
+    optimizer: Literal["dogleg", "gauss_newton"] = "dogleg"
+    relinearize_threshold: float = 0.01
     relinearize_skip: int = 1
     extra_iterations: int = 1
     extra_after_s: float = 5.0
@@ -155,6 +162,14 @@ class FixedLagConfig:
             raise ValueError(f"lag_s must be a positive number of seconds, got {self.lag_s}")
         if self.hop_s is not None and not (np.isfinite(self.hop_s) and self.hop_s > 0.0):
             raise ValueError(f"hop_s must be positive, got {self.hop_s}")
+        if self.optimizer not in ("dogleg", "gauss_newton"):
+            raise ValueError(
+                f"optimizer must be 'dogleg' or 'gauss_newton', got {self.optimizer!r}"
+            )
+        if not (np.isfinite(self.relinearize_threshold) and self.relinearize_threshold > 0.0):
+            raise ValueError(
+                f"relinearize_threshold must be positive, got {self.relinearize_threshold}"
+            )
         if self.relinearize_skip < 1:
             raise ValueError(f"relinearize_skip must be >= 1, got {self.relinearize_skip}")
         if not (np.isfinite(self.node_interval_s) and 0.0 <= self.node_interval_s < self.lag_s):
@@ -219,6 +234,8 @@ class FixedLagFusion:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(self.config.relinearize_threshold)
         params.relinearizeSkip = self.config.relinearize_skip
+        if self.config.optimizer == "dogleg":
+            params.setOptimizationParams(gtsam.ISAM2DoglegParams())
         return params
 
     @property

@@ -231,3 +231,59 @@ def test_a_station_is_tried_again_when_its_contact_window_closes() -> None:
             seen_b.append(session.result.anchors["B"].status)
     assert seen_b and seen_b[0] != "ok"  # B's partial window: not placed
     assert session.status == "resolved"
+
+
+def _cost_above_optimum(session: OnlineSession) -> float:
+    """The window's cost at the smoother's estimate minus what Levenberg-Marquardt reaches on
+    the same factors from there."""
+    import gtsam
+
+    assert session.fusion is not None
+    isam = session.fusion.smoother.isam
+    factors = isam.getFactorsUnsafe()
+    graph = gtsam.NonlinearFactorGraph()
+    for i in range(factors.size()):
+        if factors.exists(i):
+            graph.push_back(factors.at(i))
+    estimate = isam.calculateEstimate()
+    optimum = gtsam.LevenbergMarquardtOptimizer(graph, estimate).optimize()
+    return float(graph.error(estimate) - graph.error(optimum))
+
+
+def _excess_after_a_station_crossing(optimizer: str, threshold: float, monkeypatch) -> float:
+    """The largest cost above the optimum over the reads 228-237 s of a drive whose route
+    passes 0.7 m from station s_05_07 at 223 s, the heavy-tailed radio."""
+    from dataclasses import replace
+
+    base = OnlineConfig.fixed_lag
+    monkeypatch.setattr(
+        OnlineConfig,
+        "fixed_lag",
+        lambda self: replace(base(self), optimizer=optimizer, relinearize_threshold=threshold),
+    )
+    heavy = {"sigma": 0.3, "bias": 0.3, "scale": 0.05, "outlier_fraction": 0.03}
+    d = simulation.street_grid_drive(300.0, 20041, **heavy)  # type: ignore[arg-type]
+    session = OnlineSession(d.stations_w, OnlineConfig(default_sigma=0.5))
+    worst = 0.0
+    for kfs, rng in _batches(d):
+        session.add(kfs, rng)
+        if kfs and kfs[-1][0] > 237.0:
+            return worst
+        if kfs and kfs[-1][0] >= 228.0:
+            worst = max(worst, _cost_above_optimum(session))
+    return worst
+
+
+def test_the_smoother_stays_at_the_optimum_after_crossing_a_station(monkeypatch) -> None:
+    """Dogleg steps (the default) keep the window within 1 of the optimum's cost where the
+    route crosses a station; undamped Gauss-Newton steps at a 0.1 relinearisation threshold
+    (the previous default) overshoot there, 7-19 above it (bench/results/online_solver.md)."""
+    assert _excess_after_a_station_crossing("dogleg", 0.01, monkeypatch) < 1.0
+    assert _excess_after_a_station_crossing("gauss_newton", 0.1, monkeypatch) > 5.0
+
+
+def test_bad_optimizer_options_are_refused() -> None:
+    with pytest.raises(ValueError, match="optimizer"):
+        FixedLagConfig(optimizer="newton")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="relinearize_threshold"):
+        FixedLagConfig(relinearize_threshold=0.0)

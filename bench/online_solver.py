@@ -26,7 +26,6 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from typing import Any
 
-import gtsam
 import numpy as np
 from scipy import stats
 
@@ -62,20 +61,6 @@ class _Session(OnlineSession):
         )
 
 
-def _cost_above_lm(session: OnlineSession) -> float:
-    """The window's cost at the smoother's estimate minus LM's from there."""
-    assert session.fusion is not None
-    isam = session.fusion.smoother.isam
-    factors = isam.getFactorsUnsafe()
-    graph = gtsam.NonlinearFactorGraph()
-    for i in range(factors.size()):
-        if factors.exists(i):
-            graph.push_back(factors.at(i))
-    estimate = isam.calculateEstimate()
-    optimum = gtsam.LevenbergMarquardtOptimizer(graph, estimate).optimize()
-    return float(graph.error(estimate) - graph.error(optimum))
-
-
 def drive_run(seed: int, optimizer: str, threshold: float) -> dict[str, Any]:
     """One drive through one configuration: per-read error, PL, Mahalanobis² and timings."""
     d = simulation.street_grid_drive(DURATION_S, seed, **SIM)  # type: ignore[arg-type]
@@ -98,7 +83,8 @@ def drive_run(seed: int, optimizer: str, threshold: float) -> dict[str, Any]:
         pl.append(float(cur["protection_level"]))
         m2.append(float(e @ np.linalg.solve(cov, e)))
         if len(err) % LM_EVERY == 0:
-            excess.append(_cost_above_lm(session))
+            assert session.fusion is not None
+            excess.append(session.fusion.optimality_gap())
     return {"seed": seed, "err": err, "pl": pl, "m2": m2, "ms": ms, "excess": excess}
 
 

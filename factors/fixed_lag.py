@@ -668,6 +668,19 @@ class FixedLagFusion:
             tangent = compose_covariance(tangent, motion, cov)
         return self._newest_t(), pose, tangent_to_world(pose[None], tangent[None])[0]
 
+    def optimality_gap(self) -> float:
+        """The window's cost at the smoother's estimate minus the cost Levenberg-Marquardt
+        reaches on the same factors started there (0 at the optimum; a convergence check for
+        diagnostics and benchmarks: it solves the window in batch, O(window))."""
+        factors = self.smoother.isam.getFactorsUnsafe()
+        graph = gtsam.NonlinearFactorGraph()
+        for i in range(factors.size()):
+            if factors.exists(i):
+                graph.push_back(factors.at(i))
+        estimate = self.smoother.isam.calculateEstimate()
+        optimum = gtsam.LevenbergMarquardtOptimizer(graph, estimate).optimize()
+        return float(graph.error(estimate) - graph.error(optimum))
+
     def bias(self) -> float:
         """The shared range bias, metres (0.0 when not estimated)."""
         return float(self._extra_values()[0]) if self.config.bias else 0.0

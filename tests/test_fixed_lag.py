@@ -233,23 +233,6 @@ def test_a_station_is_tried_again_when_its_contact_window_closes() -> None:
     assert session.status == "resolved"
 
 
-def _cost_above_optimum(session: OnlineSession) -> float:
-    """The window's cost at the smoother's estimate minus what Levenberg-Marquardt reaches on
-    the same factors from there."""
-    import gtsam
-
-    assert session.fusion is not None
-    isam = session.fusion.smoother.isam
-    factors = isam.getFactorsUnsafe()
-    graph = gtsam.NonlinearFactorGraph()
-    for i in range(factors.size()):
-        if factors.exists(i):
-            graph.push_back(factors.at(i))
-    estimate = isam.calculateEstimate()
-    optimum = gtsam.LevenbergMarquardtOptimizer(graph, estimate).optimize()
-    return float(graph.error(estimate) - graph.error(optimum))
-
-
 def _excess_after_a_station_crossing(optimizer: str, threshold: float, monkeypatch) -> float:
     """The largest cost above the optimum over the reads 228-237 s of a drive whose route
     passes 0.7 m from station s_05_07 at 223 s, the heavy-tailed radio."""
@@ -270,7 +253,8 @@ def _excess_after_a_station_crossing(optimizer: str, threshold: float, monkeypat
         if kfs and kfs[-1][0] > 237.0:
             return worst
         if kfs and kfs[-1][0] >= 228.0:
-            worst = max(worst, _cost_above_optimum(session))
+            assert session.fusion is not None
+            worst = max(worst, session.fusion.optimality_gap())
     return worst
 
 

@@ -445,6 +445,7 @@ class FixedLagFusion:
         for sid, rows in per_station.items():
             cols = np.array(rows)  # (n, 4): t, innovation, sigma, common variance
             self.monitor.observe(cols[:, 0].max(), sid, cols[:, 1], cols[:, 2], cols[:, 3].mean())
+        self.monitor.forget_before(self._newest_t() - self.config.lag_s)
 
     def _attach(self, rows: list[RangeRow], reassociate: bool = False) -> list[_Range]:
         """Associate the ranges that have a keyframe after them to the window's keyframes

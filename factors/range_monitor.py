@@ -19,7 +19,9 @@ mean of its ranges', of variance
   under no fault; ``T > chi2_1(1 - risk)`` raises the alarm (a station off its coordinates or
   an NLOS bias: the station's innovations keep one sign).
 
-One update's tests cost O(its ranges); the state is O(stations heard + ``POOL``).
+One update's tests cost O(its ranges); the state is O(stations heard recently + ``POOL``): the
+smoother forgets a station's window (:meth:`RangeMonitor.forget_before`) once the station has not
+been heard for its lag.
 """
 
 from __future__ import annotations
@@ -73,6 +75,7 @@ class RangeMonitor:
         self.risk = risk
         self.threshold = float(stats.chi2.isf(risk, 1))
         self.windows: dict[str, deque[tuple[float, float]]] = {}  # (z, innovation m)
+        self.last_t: dict[str, float] = {}  # each window's newest range, s
         self.pool: deque[float] = deque(maxlen=POOL)  # |nu| / sqrt(var) of recent ranges
         self.events: deque[AlarmEvent] = deque(maxlen=MAX_EVENTS)
         self.alarm_count = 0
@@ -106,6 +109,7 @@ class RangeMonitor:
         z = mean_nu / scale / np.sqrt(common_m2 + float(np.mean(var - common_m2)) / len(nu))
         win = self.windows.setdefault(station_id, deque(maxlen=WINDOW))
         win.append((z, float(np.median(nu))))  # reported: the size of a fault, unclipped
+        self.last_t[station_id] = float(t)
         if len(win) < MIN_UPDATES:
             return False
         self.tested += 1
@@ -127,6 +131,15 @@ class RangeMonitor:
         event.last_t = t
         if stat > event.statistic:
             event.statistic, event.mean_innovation_m = stat, mean_nu
+
+    def forget_before(self, t: float) -> None:
+        """Drop the windows (and open alarms) of stations not heard since ``t`` s: a station's
+        test is over its current pass, and the state stays O(stations heard recently), not
+        O(stations heard in the drive). Raised events are kept."""
+        for sid in [s for s, last in self.last_t.items() if last < t]:
+            del self.last_t[sid]
+            self.windows.pop(sid, None)
+            self._open.pop(sid, None)
 
     def alarm_since(self, t: float) -> bool:
         """Whether any station's test was above its threshold at a range after ``t`` s."""
@@ -150,6 +163,7 @@ class RangeMonitor:
         return {
             "risk": self.risk,
             "windows": {k: [list(x) for x in v] for k, v in self.windows.items()},
+            "last_t": dict(self.last_t),
             "pool": list(self.pool),
             "events": [e.to_dict() for e in self.events],
             "open": sorted(self._open),
@@ -164,6 +178,8 @@ class RangeMonitor:
             k: deque([(float(z), float(n)) for z, n in v], maxlen=WINDOW)
             for k, v in state["windows"].items()
         }
+        last_t = state.get("last_t", {})  # absent in older states: forgotten at the next update
+        m.last_t = {k: float(last_t.get(k, -np.inf)) for k in m.windows}
         m.pool = deque([float(x) for x in state["pool"]], maxlen=POOL)
         m.events = deque([AlarmEvent(**e) for e in state["events"]], maxlen=MAX_EVENTS)
         by_station = {e.station_id: e for e in m.events}

@@ -100,3 +100,37 @@ def test_an_nlos_station_after_resolution_raises_the_sessions_alarm() -> None:
         else:
             assert alarm_t is not None and first[sid] <= alarm_t <= first[sid] + 10.0
             assert summary["integrity"]["events"][0]["station_id"] == sid
+
+
+def test_a_station_not_heard_since_is_forgotten_and_its_events_kept() -> None:
+    """``forget_before(t)`` drops the windows and open alarms of stations last heard before
+    ``t``; raised events stay, and a station heard again starts a new window."""
+    monitor = RangeMonitor()
+    _feed(monitor, np.full(WINDOW, 6.0), np.zeros(WINDOW, dtype=int))  # s0 alarmed, t 0-9
+    monitor.observe(20.0, "s1", [0.1], [0.5], 0.0)
+    assert monitor.summary()["stations_alarmed"] == ["s0"]
+    monitor.forget_before(15.0)
+    assert set(monitor.windows) == {"s1"} and set(monitor.last_t) == {"s1"}
+    assert monitor.summary()["stations_alarmed"] == []
+    assert monitor.alarm_count == 1 and monitor.alarm_since(9.0)
+    monitor.observe(30.0, "s0", [0.1], [0.5], 0.0)
+    assert len(monitor.windows["s0"]) == 1
+    restored = RangeMonitor.from_state(json.loads(json.dumps(monitor.state())))
+    assert restored.last_t == {"s1": 20.0, "s0": 30.0}
+
+
+def test_the_sessions_monitor_holds_only_the_stations_heard_within_its_lag() -> None:
+    """A 20 min grid drive hears dozens of stations; the monitor keeps the windows of those
+    heard within the smoother's lag (30 s, checked at each update with ranges), not of every
+    station of the drive."""
+    d = simulation.street_grid_drive(1200.0, 3)
+    session = OnlineSession(d.stations_w, OnlineConfig(default_sigma=0.3))
+    for kfs, rng in online_batches(d.times, d.vo_n, d.range_rows):
+        session.add(kfs, rng)
+    assert session.fusion is not None and session.fusion.monitor is not None
+    heard = {r[1] for r in d.range_rows}
+    # the last forget ran at the last update with ranges, at most a dead zone before the end
+    lately = {r[1] for r in d.range_rows if r[0] >= d.times[-1] - 60.0}
+    assert len(heard) > 20
+    assert set(session.fusion.monitor.windows) <= lately
+    assert len(session.fusion.monitor.windows) <= 3

@@ -115,8 +115,8 @@ class FixedLagConfig:
             raises the cost) or ``gauss_newton`` (undamped). Where the route crosses a station
             the window's cost is not convex (:mod:`factors.range_fold`) and Gauss-Newton steps
             overshoot: on simulated street grids the window flipped between two solutions 2-3 m
-            apart on alternate updates, 7-19 above the cost Levenberg-Marquardt finds on the
-            same factors, and the current pose left its protection level (8 of 10,028 reads at
+            apart on alternate updates, up to 47 above the cost Levenberg-Marquardt finds on the
+            same factors, and the current pose left its protection level (25 of 24,798 reads at
             1e-5); with ``dogleg`` and a 0.01 threshold, none (``bench.online_solver``).
         relinearize_threshold, relinearize_skip: iSAM2's (relinearise variables that moved
             more than the threshold, checked every ``relinearize_skip`` updates). A heading

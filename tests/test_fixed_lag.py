@@ -261,7 +261,7 @@ def _excess_after_a_station_crossing(optimizer: str, threshold: float, monkeypat
 def test_the_smoother_stays_at_the_optimum_after_crossing_a_station(monkeypatch) -> None:
     """Dogleg steps (the default) keep the window within 1 of the optimum's cost where the
     route crosses a station; undamped Gauss-Newton steps at a 0.1 relinearisation threshold
-    (the previous default) overshoot there, 7-19 above it (bench/results/online_solver.md)."""
+    (the previous default) overshoot there, up to 19 above it (bench/results/online_solver.md)."""
     assert _excess_after_a_station_crossing("dogleg", 0.01, monkeypatch) < 1.0
     assert _excess_after_a_station_crossing("gauss_newton", 0.1, monkeypatch) > 5.0
 

@@ -22,8 +22,13 @@ its coordinates wrong by 5 m in a random direction; its ranges 3 m long from its
 coverage radii 15-45 m, DR as VO with its sigmas per step (what a user of that odometry has),
 faults per station heard at 20, 30 and 40 m (5 m coordinate error, 3 m NLOS step from a quarter
 into the station's ranges) and a 5 % VO scale error over 300 m at 20 % and 50 % of the drive.
+Each Plaza run is made twice: on the odometry as recorded, and with its backward steps signed
+(``factors.datasets.plaza.with_backward_steps_signed``: the data set records the distance
+unsigned, so a reversal is integrated forward; its sign is found from GT, 20 of Plaza1's 9,657
+steps and 10 of Plaza2's 4,090).
 
     python -m bench.integrity [--sims 1000] [--fault-sims 200] [--write]
+    python -m bench.integrity --plaza-only [--write]   # Plaza alone, to integrity_plaza.md
 """
 
 from __future__ import annotations
@@ -45,7 +50,12 @@ from singlelink.factors import (
     solve_session,
 )
 from singlelink.factors.batching import online_batches
-from singlelink.factors.datasets.plaza import load_plaza, single_link_mask
+from singlelink.factors.datasets.plaza import (
+    PlazaData,
+    load_plaza,
+    single_link_mask,
+    with_backward_steps_signed,
+)
 from singlelink.factors.simulation import bias_station, displace_station, scale_vo
 from singlelink.factors.trajectory import ate
 
@@ -60,6 +70,8 @@ DELAYS_S = (2.0, 5.0, 10.0, 20.0, 40.0, 80.0)
 PLAZA_RADII = (15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0)
 PLAZA_FAULT_RADII = (20.0, 30.0, 40.0)
 PLAZA_ODO_SIGMAS = np.array([0.02, 0.02, 0.002])
+SIGNED = ", reversals signed"  # the label suffix of a run on with_backward_steps_signed
+PLAZA_RUNS = tuple(n + v for n in ("Plaza1", "Plaza2") for v in ("", SIGNED))
 FAULT_KINDS = ("station", "nlos", "vo_scale")
 ONLINE_DURATION_S = 300.0
 ONLINE_FAULT_AFTER_S = 150.0  # the session is resolved by then
@@ -166,9 +178,16 @@ def _plaza_solve(data: Any, rows: list, stations: dict, poses: np.ndarray, cov: 
     return solve_session(data.times, poses, rows, stations, odometry_sigmas_n=sig, covariances=cov)
 
 
+def _plaza(label: str) -> PlazaData:
+    """The data of a ``PLAZA_RUNS`` label."""
+    d = load_plaza(label.removesuffix(SIGNED))
+    return with_backward_steps_signed(d) if label.endswith(SIGNED) else d
+
+
 def plaza_nominal(name: str, radius: float) -> dict[str, Any]:
-    """One nominal Plaza run: status, alarm, flags and :func:`pose_stats`."""
-    d = load_plaza(name)
+    """One nominal Plaza run (``name`` a ``PLAZA_RUNS`` label): status, alarm, flags and
+    :func:`pose_stats`."""
+    d = _plaza(name)
     r = _plaza_solve(
         d, d.range_rows(single_link_mask(d, radius)), d.beacons, d.dead_reckoning(), True
     )
@@ -184,8 +203,8 @@ def plaza_nominal(name: str, radius: float) -> dict[str, Any]:
 
 
 def plaza_faults(name: str, radius: float) -> list[dict[str, Any]]:
-    """Every injected fault of the module docstring on one Plaza run."""
-    d = load_plaza(name)
+    """Every injected fault of the module docstring on one Plaza run (a ``PLAZA_RUNS`` label)."""
+    d = _plaza(name)
     rows = d.range_rows(single_link_mask(d, radius))
     dr = d.dead_reckoning()
     rng = np.random.default_rng(int(radius))
@@ -269,6 +288,7 @@ def _pose_table(label: str, rows: list[dict[str, Any]]) -> str:
     cells += [
         f"{100.0 * _sum(ok, 'inside95') / max(poses, 1):.1f} %",
         f"{alarms} ({100.0 * alarms / max(len(ok), 1):.1f} %)",
+        f"{ok[0]['ate']:.2f}" if len(ok) == 1 and "ate" in ok[0] else "-",
     ]
     return "| " + " | ".join(cells) + " |"
 
@@ -310,12 +330,10 @@ def _run(sims: int, fault_sims: int, online: int, workers: int, plaza: bool) -> 
         }
         if plaza:
             jobs["plaza"] = [
-                pool.submit(plaza_nominal, n, r) for n in ("Plaza1", "Plaza2") for r in PLAZA_RADII
+                pool.submit(plaza_nominal, n, r) for n in PLAZA_RUNS for r in PLAZA_RADII
             ]
             jobs["plaza_faults"] = [
-                pool.submit(plaza_faults, n, r)
-                for n in ("Plaza1", "Plaza2")
-                for r in PLAZA_FAULT_RADII
+                pool.submit(plaza_faults, n, r) for n in PLAZA_RUNS for r in PLAZA_FAULT_RADII
             ]
         out = {k: [j.result() for j in progress(v, desc=k)] for k, v in jobs.items()}
     if plaza:
@@ -356,10 +374,10 @@ def _online_lines(out: dict[str, Any]) -> list[str]:
     ]
 
 
-def report(out: dict[str, Any], anchor: list[str], seconds: float) -> str:
+def report(out: dict[str, Any], anchor: list[str], seconds: float, command: str = "--write") -> str:
     head_p = (
         "| drives | resolved / run | poses | PL violations at 1e-7 | PL violations at 1e-5 "
-        "| 95 % ellipse coverage | drives with an alarm |"
+        "| 95 % ellipse coverage | drives with an alarm | ATE m |"
     )
     head_f = (
         "| fault | resolved / run | detected | strongest test names it "
@@ -368,7 +386,7 @@ def report(out: dict[str, Any], anchor: list[str], seconds: float) -> str:
     lines = [
         "# Integrity: protection levels, ellipses, alarms and fault detection",
         "",
-        f"Produced by `python -m bench.integrity --write` ({seconds / 60:.0f} min on 2 cores). "
+        f"Produced by `python -m bench.integrity {command}` ({seconds / 60:.0f} min on 2 cores). "
         "What is run and injected: the module docstring of `bench/integrity.py`. Targets "
         "(issue 13): PL violations 0 on Plaza, none in 1e5 simulated poses at 1e-5; 95 % "
         "ellipse coverage 93-97 %; alarms on nominal drives <= 5 %; detection >= 95 % for a 5 m "
@@ -377,10 +395,11 @@ def report(out: dict[str, Any], anchor: list[str], seconds: float) -> str:
         "## Nominal drives",
         "",
         head_p,
-        "|" + "---|" * 7,
-        _pose_table(f"simulated, {SIM_DURATION_S:.0f} s", out["nominal"]),
+        "|" + "---|" * 8,
     ]
-    for name in ("Plaza1", "Plaza2"):
+    if out.get("nominal"):
+        lines.append(_pose_table(f"simulated, {SIM_DURATION_S:.0f} s", out["nominal"]))
+    for name in PLAZA_RUNS:
         for r in [x for x in out.get("plaza", []) if x["data"] == name]:
             lines.append(_pose_table(f"{name}, R {r['radius']:.0f} m", [r]))
     lines += ["", "## Injected faults", "", head_f, "|" + "---|" * 5]
@@ -390,8 +409,9 @@ def report(out: dict[str, Any], anchor: list[str], seconds: float) -> str:
         "vo_scale": "VO scale 5 %",
     }
     for kind in FAULT_KINDS:
-        lines.append(_fault_table(f"simulated: {names[kind]}", out[kind]))
-    for name in ("Plaza1", "Plaza2"):
+        if out.get(kind):
+            lines.append(_fault_table(f"simulated: {names[kind]}", out[kind]))
+    for name in PLAZA_RUNS:
         for kind in FAULT_KINDS:
             rows = [
                 x for x in out.get("plaza_faults", []) if x["data"] == name and x["kind"] == kind
@@ -422,7 +442,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--anchor-runs", type=int, default=10000, help="anchor Monte Carlo runs")
     parser.add_argument("--workers", type=int, default=2, help="processes")
     parser.add_argument("--no-plaza", action="store_true", help="skip the Plaza runs")
+    parser.add_argument(
+        "--plaza-only", action="store_true", help="only the Plaza runs, to integrity_plaza.md"
+    )
     args = parser.parse_args(argv)
+    if args.plaza_only:
+        args.sims = args.fault_sims = args.online_sims = args.anchor_runs = 0
     t0 = time.perf_counter()
     out = _run(args.sims, args.fault_sims, args.online_sims, args.workers, not args.no_plaza)
     anchor = (
@@ -430,8 +455,12 @@ def main(argv: list[str] | None = None) -> None:
         if args.anchor_runs
         else ['Anchor misleading "ok": see [anchor_integrity.md](anchor_integrity.md).']
     )
-    text = report(out, anchor, time.perf_counter() - t0)
-    write_result(os.path.join(RESULTS, "integrity.md"), text, args.write)
+    if args.plaza_only:
+        anchor = ["Simulated drives and the anchor study: [integrity.md](integrity.md)."]
+    command = "--plaza-only --write" if args.plaza_only else "--write"
+    text = report(out, anchor, time.perf_counter() - t0, command)
+    name = "integrity_plaza.md" if args.plaza_only else "integrity.md"
+    write_result(os.path.join(RESULTS, name), text, args.write)
 
 
 if __name__ == "__main__":

@@ -7,10 +7,12 @@ import pytest
 
 from singlelink.factors import protection_levels, solve_session
 from singlelink.factors.datasets.plaza import (
+    backward_steps,
     load_plaza,
     range_bias,
     range_error_model,
     single_link_mask,
+    with_backward_steps_signed,
 )
 from singlelink.factors.trajectory import ate
 
@@ -82,3 +84,44 @@ def test_plaza2_with_nothing_given_is_calibrated_and_bounded() -> None:
     assert ate(res.world_poses, d.gt_xy) < 1.15 * 0.38
     err = np.hypot(*(res.world_poses[:, :2] - d.gt_xy).T)
     assert np.all(err <= protection_levels(res.world_covariances, 1e-7))
+
+
+def test_backward_steps_are_the_reversals(plaza1) -> None:
+    """The data set's DR distance is never negative; the vehicle backs up at 5 places in
+    Plaza1 (20 steps, 1.91 m of unsigned distance) and once, at the end, in Plaza2. Signing
+    them negates exactly those distances."""
+    assert np.all(plaza1.motions[:, 0] >= 0.0)
+    expected = [227, 3526, 7022, 7023, 7024, 7025, 7043, 7044, 7045, 7046, *range(9624, 9634)]
+    assert backward_steps(plaza1).tolist() == expected
+    assert backward_steps(load_plaza("Plaza2")).tolist() == list(range(4061, 4071))
+    signed = with_backward_steps_signed(plaza1)
+    flipped = np.flatnonzero(signed.motions[:, 0] != plaza1.motions[:, 0])
+    assert flipped.tolist() == expected
+    np.testing.assert_array_equal(signed.motions[expected, 0], -plaza1.motions[expected, 0])
+    assert signed.motions[:, 0].sum() == pytest.approx(
+        plaza1.motions[:, 0].sum() - 2 * 1.9134, abs=1e-3
+    )
+
+
+def test_plaza1_misses_its_ellipses_by_the_reversals(plaza1) -> None:
+    """Single link at R = 40 m with the user's odometry sigmas: as recorded, the reversal at
+    1406 s (0.68 m integrated forward while GT backs up 0.49 m, only beacon 5 in reach) puts
+    the rest of the drive 1.2-2.2 m off and fewer than 80 % of the poses inside their 95 %
+    ellipse; with the reversals signed the ellipses hold 93-99 % (98.4 % measured), ATE halves
+    and no error reaches its 1e-5 protection level."""
+    sig = np.tile([0.02, 0.02, 0.002], (len(plaza1.motions), 1))
+
+    def coverage_and_ate(d) -> tuple[float, float, float]:
+        res = solve_session(d.times, d.dead_reckoning(), d.range_rows(single_link_mask(d, 40.0)),
+                            d.beacons, odometry_sigmas_n=sig)  # fmt: skip
+        assert res.status == "resolved"
+        e = res.world_poses[:, :2] - d.gt_xy
+        m2 = np.einsum("ki,kij,kj->k", e, np.linalg.inv(res.world_covariances[:, :2, :2]), e)
+        ratio = np.max(np.hypot(*e.T) / protection_levels(res.world_covariances, 1e-5))
+        return float(np.mean(m2 <= 5.991)), ate(res.world_poses, d.gt_xy), float(ratio)
+
+    recorded = coverage_and_ate(plaza1)
+    signed = coverage_and_ate(with_backward_steps_signed(plaza1))
+    assert recorded[0] < 0.80 and 0.93 <= signed[0] <= 0.99
+    assert signed[1] < 0.6 * recorded[1] and signed[1] < 0.45
+    assert signed[2] < 1.0

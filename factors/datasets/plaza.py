@@ -7,20 +7,31 @@ are metres in the data set's world frame W. The odometry's heading convention di
 ground truth's in places (Plaza2 by pi), so only GT *positions* are used, for coverage and for
 evaluation; nothing is initialised from the GT heading.
 
+The DR distance is unsigned (never negative): where the vehicle backs up, the odometry integrates
+forward motion. :func:`backward_steps` finds those steps from GT's direction of motion and
+:func:`with_backward_steps_signed` gives them their sign, a correction of the data set that uses
+GT and is meant for benchmarks (what the vehicle's encoders would have reported), never an input
+a vehicle has.
+
 Pure numpy/scipy: nothing here needs gtsam except :func:`plaza_path` to find the files.
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.io
 
+from singlelink.factors.se2 import wrap_angle
 from singlelink.factors.simulation import single_link
 
 PLAZA_NAMES = ("Plaza1", "Plaza2")
+#: a GT step shorter than this (metres) has no direction to judge
+MOVING_STEP_M = 0.02
+#: moving steps on either side of a step over which the DR-to-GT heading offset is averaged
+HEADING_WINDOW = 50
 
 
 def plaza_path(name: str) -> str:
@@ -133,6 +144,39 @@ def load_plaza(name: str = "Plaza1", path: str | None = None) -> PlazaData:
         ranges=td[:, 3],
         beacons={int(b): np.array([x, y]) for b, x, y in tl},
     )
+
+
+def backward_steps(data: PlazaData) -> np.ndarray:
+    """Indices (n,) into ``data.motions`` of the steps during which the vehicle drove backwards.
+
+    A step's GT direction of motion (W) minus the DR heading (N) at the step's middle is the
+    N-to-W rotation, up to the DR's slow heading drift, on every forward step and that plus pi
+    on a backward one. The step is backward when it is more than pi/2 from the circular mean
+    of that difference over the ``HEADING_WINDOW`` moving steps on either side (itself
+    included: a reversal lasts a few steps, its neighbours go forward). Steps on which GT moves
+    less than ``MOVING_STEP_M`` are not judged.
+    """
+    dr = data.dead_reckoning()
+    step = np.diff(data.gt_xy, axis=0)
+    moving = np.flatnonzero(np.hypot(*step.T) > MOVING_STEP_M)
+    if not len(moving):
+        return moving
+    heading = dr[:-1, 2] + 0.5 * data.motions[:, 2]
+    offset = np.exp(1j * wrap_angle(np.arctan2(step[moving, 1], step[moving, 0]) - heading[moving]))
+    sums = np.concatenate([[0.0], np.cumsum(offset)])
+    idx = np.arange(len(moving))
+    lo = np.clip(idx - HEADING_WINDOW, 0, None)
+    hi = np.clip(idx + HEADING_WINDOW + 1, None, len(moving))
+    local = np.angle(sums[hi] - sums[lo])
+    return moving[np.abs(wrap_angle(np.angle(offset) - local)) > 0.5 * np.pi]
+
+
+def with_backward_steps_signed(data: PlazaData) -> PlazaData:
+    """``data`` with the DR distance of each :func:`backward_steps` step negated: the odometry
+    with the sign the data set does not record (found from GT; for benchmarks only)."""
+    motions = data.motions.copy()
+    motions[backward_steps(data), 0] *= -1.0
+    return replace(data, motions=motions)
 
 
 def single_link_mask(data: PlazaData, radius: float) -> np.ndarray:

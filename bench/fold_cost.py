@@ -4,8 +4,9 @@
 (``factors.simulation.street_grid_drive``, seed 0, the integrity bench's heavy-tailed radio) of
 each length, ``factors.fuse`` with covariances from the truth (so both runs solve the same
 problem) with the fold and without it, side by side in each round (median of 3): the fold adds
-one O(ranges) pass over the passes and one more factor graph for the marginals; the marginals
-themselves cost the same. Per keyframe the ratio should not grow with the drive.
+one O(ranges) pass over the passes, one more factor graph for the marginals and, where it moves
+a station, a second marginal solve at the estimate (``accuracy_covariances``). Per keyframe the
+ratio should not grow with the drive.
 """
 
 from __future__ import annotations

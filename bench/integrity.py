@@ -5,7 +5,9 @@ What is measured, per pose pooled over drives:
 
 - **PL violations**: poses whose horizontal error exceeds their protection level, at the
   default integrity risk 1e-7 and at 1e-5 (``factors.protection_levels``);
-- **95 % ellipse coverage**: poses whose error lies inside their 95 % covariance ellipse;
+- **95 % ellipse coverage**: poses whose error lies inside their 95 % covariance ellipse (of
+  ``accuracy_covariances``, linearised at the estimate; the protection levels are computed from
+  ``world_covariances``, linearised at the fold's 1e-7 bound where the route crosses a station);
 - **alarm rate**: nominal drives with any alarm (``integrity.consistent`` False);
 - **detection**: faulted drives with an alarm, the share whose strongest fired test names the
   injected fault, and the time from the fault's onset to the first alarm (the drive solved
@@ -82,7 +84,7 @@ def pose_stats(result: Any, truth_xy: np.ndarray) -> dict[str, Any]:
     """Per-pose error against the protection levels and the 95 % ellipse of a resolved solve."""
     err_v = result.world_poses[:, :2] - truth_xy
     err = np.hypot(*err_v.T)
-    cov = result.world_covariances[:, :2, :2]
+    cov = result.accuracy_covariances[:, :2, :2]
     m2 = np.einsum("ki,kij,kj->k", err_v, np.linalg.inv(cov), err_v)
     out: dict[str, Any] = {"poses": len(err), "inside95": int(np.sum(m2 <= CHI2_2_95))}
     for risk in RISKS:
@@ -178,7 +180,7 @@ def _plaza_solve(data: Any, rows: list, stations: dict, poses: np.ndarray, cov: 
     return solve_session(data.times, poses, rows, stations, odometry_sigmas_n=sig, covariances=cov)
 
 
-def _plaza(label: str) -> PlazaData:
+def plaza_run(label: str) -> PlazaData:
     """The data of a ``PLAZA_RUNS`` label."""
     d = load_plaza(label.removesuffix(SIGNED))
     return with_backward_steps_signed(d) if label.endswith(SIGNED) else d
@@ -187,7 +189,7 @@ def _plaza(label: str) -> PlazaData:
 def plaza_nominal(name: str, radius: float) -> dict[str, Any]:
     """One nominal Plaza run (``name`` a ``PLAZA_RUNS`` label): status, alarm, flags and
     :func:`pose_stats`."""
-    d = _plaza(name)
+    d = plaza_run(name)
     r = _plaza_solve(
         d, d.range_rows(single_link_mask(d, radius)), d.beacons, d.dead_reckoning(), True
     )
@@ -204,7 +206,7 @@ def plaza_nominal(name: str, radius: float) -> dict[str, Any]:
 
 def plaza_faults(name: str, radius: float) -> list[dict[str, Any]]:
     """Every injected fault of the module docstring on one Plaza run (a ``PLAZA_RUNS`` label)."""
-    d = _plaza(name)
+    d = plaza_run(name)
     rows = d.range_rows(single_link_mask(d, radius))
     dr = d.dead_reckoning()
     rng = np.random.default_rng(int(radius))

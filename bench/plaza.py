@@ -15,7 +15,9 @@ odometry (DR) stands in for VO; the start pose is unknown to our solver. Reporte
   knows the range model ours estimates.
 
 ATE = sqrt(mean ||p_est - p_gt||^2) over all poses, in W, with NO alignment: the world frame is
-known from the beacon coordinates.
+known from the beacon coordinates. Every drive is run on its odometry as recorded and with its
+backward steps signed (``bench.integrity.PLAZA_RUNS``; the data set records the DR distance
+unsigned), for every method alike.
 
     python -m bench.plaza [--write]
 """
@@ -29,10 +31,10 @@ import gtsam
 import numpy as np
 
 from bench.cli import bench_parser, progress, save_figure, write_result
+from bench.integrity import PLAZA_RUNS, SIGNED, plaza_run
 from singlelink.factors import solve_session
 from singlelink.factors.datasets.plaza import (
     PlazaData,
-    load_plaza,
     range_bias,
     range_error_model,
     single_link_mask,
@@ -137,8 +139,8 @@ def main() -> None:
     import matplotlib.pyplot as plt
 
     rows = []
-    for name in progress(("Plaza1", "Plaza2"), desc="drives"):
-        data = load_plaza(name)
+    for name in progress(PLAZA_RUNS, desc="drives"):
+        data = plaza_run(name)
         bias, _ = range_bias(data)
         model = range_error_model(data)
         ref_xy, dr_known = reference(data, data.ranges - bias, SIGMA_RANGE_BIAS)
@@ -197,7 +199,8 @@ def main() -> None:
             ax.set_aspect("equal")
             ax.legend(fontsize=7, loc="best")
         fig.tight_layout()
-        save_figure(fig, os.path.join(RESULTS, f"plaza_{name.lower()}.png"), args.write, dpi=110)
+        if not name.endswith(SIGNED):
+            save_figure(fig, os.path.join(RESULTS, f"plaza_{name.lower()}.png"), args.write, 110)
         plt.close(fig)
     write_table(rows, args.write)
 
@@ -254,15 +257,31 @@ def write_table(rows: list, write: bool = False) -> None:
             f"{r['defaults_sigma']:.2f}) | {r['vo_scale']:.2f} | {r['consistent']} "
             f"| {r['secs']:.1f} |"
         )
-    worst = max(r["ate"]["user"] / r["ate"]["tuned"] for r in rows)
     p1 = next((r for r in rows if r["data"] == "Plaza1" and r["radius"] == 30.0), None)
     lines += [
         "",
         "Targets: single-link ATE <= 1.0 m on Plaza1 at R = 30 m"
         + (f" ({p1['ate']['user']:.2f} m with the user's arguments)" if p1 else "")
         + ", <= 1.5x the all-beacon reference everywhere, and with what a user has within 1.15x "
-        f"of the tuned figures at every radius: {'met' if worst <= 1.15 else 'MISSED'} (worst "
-        f"{worst:.2f}x).",
+        "of the tuned figures at every radius:",
+        "",
+    ]
+    for odometry, picked in (
+        ("as recorded", [r for r in rows if not r["data"].endswith(SIGNED)]),
+        ("reversals signed", [r for r in rows if r["data"].endswith(SIGNED)]),
+    ):
+        if not picked:
+            continue
+        for variant in ("user", "defaults"):
+            worst = max(r["ate"][variant] / r["ate"]["tuned"] for r in picked)
+            verdict = "met" if worst <= 1.15 else "MISSED"
+            lines.append(f"- {odometry}, {variant}: {verdict} (worst {worst:.2f}x)")
+    lines += [
+        "",
+        "Plaza1 backs up at 5 places (20 of its 9,657 DR steps) and Plaza2 once, at its end (10",
+        "steps); the data set's DR distance is never negative, so the odometry integrates each",
+        "reversal forward (`factors.datasets.plaza.backward_steps`, found from GT's direction",
+        "of motion). The one at 1406 s in Plaza1 is 0.68 m forward for 0.49 m back.",
         "",
         "The range error of both data sets is mostly a scale error, not an offset: fitted",
         "against GT, range - distance = offset + scale x distance with the values in the table",

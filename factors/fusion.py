@@ -209,7 +209,13 @@ class FusionResult:
     Attributes:
         poses: (K, 3) world poses ``(x, y, phi)``, metres and radians in W.
         covariances: (K, 3, 3) marginal covariances in W axes (the position block is in world
-            x/y, not the Pose2 body tangent), or ``None`` when not requested.
+            x/y, not the Pose2 body tangent), or ``None`` when not requested; with ``fold``,
+            linearised with the stations moved to their passes' bounds: the ones protection
+            levels are computed from (:mod:`factors.range_fold`).
+        accuracy_covariances: (K, 3, 3) the same linearised at the estimate itself, for 95 %
+            ellipses and accuracy statements (the fold's bound is a 1e-7 one, so its
+            covariances over-cover at 95 %); the ``covariances`` array itself where the fold
+            moves no station, ``None`` when not requested.
         bias: station id (or ``"shared"``) → estimated range bias, metres.
         bias_sigma: the same keys → its 1-sigma, metres (NaN without covariances).
         scale: the estimated range scale error ``k`` (0.0 when not estimated); ``scale_sigma`` its
@@ -245,6 +251,7 @@ class FusionResult:
     system: WhitenedSystem | None = field(default=None, repr=False)
     range_sigmas: np.ndarray | None = field(default=None, repr=False)
     motion_sigmas: np.ndarray | None = field(default=None, repr=False)
+    accuracy_covariances: np.ndarray | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -456,14 +463,17 @@ def fuse(
     # the scale's sigma is always wanted: it says whether the data show a scale error at all
     want = covariances or estimate_scale
     joint = None
+    moved = None
     if want:
         moved = _fold_stations(poses, association, stations_w, sig, res_n, robust) if fold else None
         cov_graph = graph if moved is None else with_ranges(moved)
         joint = solution_covariance(cov_graph, result.values)
+    accuracy = None
     if joint is not None and covariances:
-        tangent = np.array([joint([pose_key(k)]) for k in range(k_count)])
-        covs = tangent_to_world(poses, tangent)
+        covs = _pose_covariances(joint, poses)
         bias_sig = {sid: float(np.sqrt(joint([bias_key(s)])[0, 0])) for sid, s in slots.items()}
+        at_estimate = solution_covariance(graph, result.values) if moved is not None else None
+        accuracy = covs if at_estimate is None else _pose_covariances(at_estimate, poses)
     if joint is not None and estimate_scale:
         scale_sig = float(np.sqrt(joint([scale_key()])[0, 0]))
     prior_n = np.array(list(biases.values())) / bias_prior_sigma
@@ -490,7 +500,14 @@ def fuse(
         system=system,
         range_sigmas=sig,
         motion_sigmas=msig,
+        accuracy_covariances=accuracy,
     )
+
+
+def _pose_covariances(joint: Any, poses: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) per-pose marginals in W axes from a :func:`solution_covariance` joint."""
+    tangent = np.array([joint([pose_key(k)]) for k in range(len(poses))])
+    return tangent_to_world(poses, tangent)
 
 
 def _isam_params() -> gtsam.ISAM2Params:

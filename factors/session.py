@@ -110,7 +110,13 @@ class SessionResult:
         anchors: station id → :class:`AnchorSummary`.
         transform: ``T_NW`` from the anchors (Eq. 14) with its covariance, or ``None``.
         world_poses: (K, 3) fused ``(x, y, phi)`` in W (NaN unless resolved).
-        world_covariances: (K, 3, 3) in W axes (NaN unless resolved).
+        world_covariances: (K, 3, 3) in W axes (NaN unless resolved), the ones the protection
+            levels are computed from: linearised with each station moved to the 1e-7 bound of
+            its pass's ranges (:mod:`factors.range_fold`), which holds where the route crosses
+            a station and over-covers at 95 % there.
+        accuracy_covariances: (K, 3, 3) linearised at the estimate, for 95 % ellipses
+            (bench/results/integrity.md: 94.0 % of simulated poses inside, against 97.3 % for
+            ``world_covariances``); ``None`` unless resolved with covariances.
         nav_poses: (K, 3) the fused trajectory expressed in N by ``transform`` (the anchors'
             Eq. 14 estimate; NaN unless resolved).
         bias: station id or ``"shared"`` → range bias, metres; ``bias_sigma`` its 1-sigma.
@@ -147,6 +153,7 @@ class SessionResult:
     noise: NoiseEstimate | None = None
     association: RangeAssociation | None = None
     system: WhitenedSystem | None = None
+    accuracy_covariances: np.ndarray | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-serialisable form (lists, floats, str; NaN stays NaN → use a JSON encoder
@@ -158,6 +165,9 @@ class SessionResult:
             "transform": self.transform.to_dict() if self.transform else None,
             "world_poses": _floats(self.world_poses),
             "world_covariances": _floats(self.world_covariances),
+            "accuracy_covariances": None
+            if self.accuracy_covariances is None
+            else _floats(self.accuracy_covariances),
             "nav_poses": _floats(self.nav_poses),
             "bias": {str(k): float(v) for k, v in self.bias.items()},
             "bias_sigma": {str(k): float(v) for k, v in self.bias_sigma.items()},
@@ -495,6 +505,7 @@ def solve_session(
         noise=noise,
         association=association,
         system=fusion.system,
+        accuracy_covariances=fusion.accuracy_covariances,
     )
 
 

@@ -111,12 +111,19 @@ def test_glr_statistic_is_the_chi_square_drop_of_the_refit() -> None:
     np.testing.assert_allclose(est, full[6:], rtol=1e-9)
 
 
+def _inside95(err: np.ndarray, covariances: np.ndarray) -> int:
+    """How many of the (K, 2) errors lie inside the 95 % ellipses of (K, 3, 3) covariances."""
+    m2 = np.einsum("ki,kij,kj->k", err, np.linalg.inv(covariances[:, :2, :2]), err)
+    return int(np.sum(m2 <= stats.chi2.ppf(0.95, 2)))
+
+
 def test_nominal_heavy_tailed_drives_pass_and_their_levels_bound_the_error() -> None:
     """8 drives, a radio with a bias, a 5 % scale error and 3 % NLOS outliers, nothing about
     the noise given: no protection level (1e-5) exceeded in 1,920 poses, at most one drive with
-    an alarm (measured on 1,000 drives: bench/results/integrity.md), 95 % ellipses hold
-    85-99 % of the poses (errors within a drive are correlated: a wide bound)."""
-    alarms = inside = poses = 0
+    an alarm (measured on 1,000 drives: bench/results/integrity.md), the 95 % ellipses of the
+    accuracy covariances hold 88-99 % of the poses (errors within a drive are correlated: a
+    wide bound), and those of the protection levels' covariances at least as many."""
+    alarms = inside = inside_world = poses = 0
     for seed in range(8):
         d = _grid(seed)
         r = solve_session(d.times, d.vo_n, d.range_rows, d.stations_w)
@@ -124,11 +131,13 @@ def test_nominal_heavy_tailed_drives_pass_and_their_levels_bound_the_error() -> 
         alarms += not r.integrity.consistent
         err = r.world_poses[:, :2] - d.truth_w[:, :2]
         assert np.all(np.hypot(*err.T) <= protection_levels(r.world_covariances, 1e-5))
-        m2 = np.einsum("ki,kij,kj->k", err, np.linalg.inv(r.world_covariances[:, :2, :2]), err)
-        inside += int(np.sum(m2 <= stats.chi2.ppf(0.95, 2)))
-        poses += len(m2)
+        assert r.accuracy_covariances is not None
+        inside += _inside95(err, r.accuracy_covariances)
+        inside_world += _inside95(err, r.world_covariances)
+        poses += len(err)
     assert alarms <= 1
-    assert 0.85 <= inside / poses <= 0.99
+    assert 0.88 <= inside / poses <= 0.99
+    assert inside_world >= inside
 
 
 def _first_later_station(d: simulation.StreetGridDrive) -> tuple[str, float]:

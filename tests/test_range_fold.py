@@ -85,3 +85,22 @@ def test_protection_levels_hold_where_the_route_crosses_a_station(
     assert _max_ratio(d) < 0.8
     monkeypatch.setattr(fusion, "_fold_stations", lambda *args: None)
     assert _max_ratio(d) > 1.0
+
+
+def test_accuracy_covariances_are_the_ones_at_the_estimate(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where the fold moves a station, ``world_covariances`` (protection levels) are wider than
+    ``accuracy_covariances`` (95 % ellipses) across the pass, and the latter are exactly those of
+    the same solution linearised at the estimate; where it moves none, the two are one array."""
+    d = _grid(THROUGH_A_STATION[0])
+    folded = solve_session(d.times, d.vo_n, d.range_rows, d.stations_w)
+    acc, world = folded.accuracy_covariances, folded.world_covariances
+    assert acc is not None and acc.shape == world.shape
+    widest = np.argmax(
+        np.trace(world[:, :2, :2], axis1=1, axis2=2) / np.trace(acc[:, :2, :2], axis1=1, axis2=2)
+    )
+    assert np.trace(world[widest, :2, :2]) > 2.0 * np.trace(acc[widest, :2, :2])
+    monkeypatch.setattr(fusion, "_fold_stations", lambda *args: None)
+    plain = solve_session(d.times, d.vo_n, d.range_rows, d.stations_w)
+    np.testing.assert_allclose(plain.world_poses, folded.world_poses, atol=1e-9)
+    np.testing.assert_allclose(acc, plain.world_covariances, rtol=1e-9, atol=1e-12)
+    assert plain.accuracy_covariances is plain.world_covariances

@@ -200,7 +200,9 @@ def main() -> None:
             ax.legend(fontsize=7, loc="best")
         fig.tight_layout()
         if not name.endswith(SIGNED):
-            save_figure(fig, os.path.join(RESULTS, f"plaza_{name.lower()}.png"), args.write, 110)
+            save_figure(
+                fig, os.path.join(RESULTS, f"plaza_{name.lower()}.png"), args.write, dpi=110
+            )
         plt.close(fig)
     write_table(rows, args.write)
 

@@ -115,8 +115,8 @@ class SessionResult:
             its pass's ranges (:mod:`factors.range_fold`), which holds where the route crosses
             a station and over-covers at 95 % there.
         accuracy_covariances: (K, 3, 3) linearised at the estimate, for 95 % ellipses
-            (bench/results/integrity.md: 94.0 % of simulated poses inside, against 97.3 % for
-            ``world_covariances``); ``None`` unless resolved with covariances.
+            (94.0 % of simulated poses inside, bench/results/integrity.md; 97.3 % inside
+            ``world_covariances``, docs/integrity.md); ``None`` unless resolved with covariances.
         nav_poses: (K, 3) the fused trajectory expressed in N by ``transform`` (the anchors'
             Eq. 14 estimate; NaN unless resolved).
         bias: station id or ``"shared"`` → range bias, metres; ``bias_sigma`` its 1-sigma.

@@ -5,8 +5,9 @@
 each length, ``factors.fuse`` with covariances from the truth (so both runs solve the same
 problem) with the fold and without it, side by side in each round (median of 3): the fold adds
 one O(ranges) pass over the passes, one more factor graph for the marginals and, where it moves
-a station, a second marginal solve at the estimate (``accuracy_covariances``). Per keyframe the
-ratio should not grow with the drive.
+a station, a second marginal solve at the estimate (``accuracy_covariances``; the service's
+whole solves leave it out, ``accuracy=False``). Per keyframe the ratio should not grow with the
+drive.
 """
 
 from __future__ import annotations
@@ -33,33 +34,35 @@ def timed(duration_s: float) -> dict[str, float]:
     motions = relative_motions(d.vo_n)
     sig = np.full(len(assoc.rows), SIM["sigma"])
     args = (d.truth_w, motions, odometry_sigmas(motions), assoc, d.stations_w, sig)
-    out: dict[str, list[float]] = {"on": [], "off": []}
+    variants = {"off": (False, False), "lean": (True, False), "on": (True, True)}
+    out: dict[str, list[float]] = {name: [] for name in variants}
     for _ in range(ROUNDS):
-        for name, fold in (("off", False), ("on", True)):
+        for name, (fold, accuracy) in variants.items():
             t0 = time.perf_counter()
-            fuse(*args, estimate_scale=True, fold=fold)
+            fuse(*args, estimate_scale=True, fold=fold, accuracy=accuracy)
             out[name].append(time.perf_counter() - t0)
     return {"keyframes": len(d.times), **{k: float(np.median(v)) for k, v in out.items()}}
 
 
 def main(argv: list[str] | None = None) -> None:
     ap = bench_parser(__doc__)
-    ap.add_argument("--durations", default="600,1800,3600", help="drive lengths, s")
+    ap.add_argument("--durations", default="600,1800,3600,7200", help="drive lengths, s")
     args = ap.parse_args(argv)
     lines = [
         "# The fold's cost in a whole-drive solve, by drive length",
         "",
         "Produced by `python -m bench.fold_cost --write`. " + __doc__.split("\n\n")[1].strip(),
         "",
-        "| drive | keyframes | fuse without the fold s | with it s | ratio "
-        "| with it, ms per keyframe |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| drive | keyframes | fuse without the fold s | with it, no accuracy covariances s "
+        "| ratio | with it and them s | ratio | with both, ms per keyframe |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for duration in (float(x) for x in args.durations.split(",")):
         r = timed(duration)
         lines.append(
-            f"| {duration / 60:.0f} min | {r['keyframes']} | {r['off']:.2f} | {r['on']:.2f} "
-            f"| {r['on'] / r['off']:.2f} | {1e3 * r['on'] / r['keyframes']:.3f} |"
+            f"| {duration / 60:.0f} min | {r['keyframes']} | {r['off']:.2f} | {r['lean']:.2f} "
+            f"| {r['lean'] / r['off']:.2f} | {r['on']:.2f} | {r['on'] / r['off']:.2f} "
+            f"| {1e3 * r['on'] / r['keyframes']:.3f} |"
         )
         print(lines[-1], flush=True)
     write_result(os.path.join(RESULTS, "fold_cost.md"), "\n".join(lines) + "\n", args.write)

@@ -215,7 +215,7 @@ class FusionResult:
         accuracy_covariances: (K, 3, 3) the same linearised at the estimate itself, for 95 %
             ellipses and accuracy statements (the fold's bound is a 1e-7 one, so its
             covariances over-cover at 95 %); the ``covariances`` array itself where the fold
-            moves no station, ``None`` when not requested.
+            moves no station, ``None`` when not requested (``fuse(..., accuracy=False)``).
         bias: station id (or ``"shared"``) → estimated range bias, metres.
         bias_sigma: the same keys → its 1-sigma, metres (NaN without covariances).
         scale: the estimated range scale error ``k`` (0.0 when not estimated); ``scale_sigma`` its
@@ -373,6 +373,7 @@ def fuse(
     initial_scale: float = 0.0,
     max_iterations: int = 200,
     fold: bool = True,
+    accuracy: bool = True,
 ) -> FusionResult:
     """Solve Eq. 17 in batch (Levenberg-Marquardt).
 
@@ -403,6 +404,8 @@ def fuse(
         fold: linearise the covariances with each station moved to its pass's inner bound
             (:mod:`factors.range_fold`), so that they hold where the route passes through a
             station; ``False``: at the estimate, as the optimiser sees it.
+        accuracy: also the covariances at the estimate (``FusionResult.accuracy_covariances``,
+            one more marginal solve where the fold moves a station); ``False``: ``None``.
     """
     init = np.asarray(initial_poses_w, dtype=float)
     mot = np.asarray(motions, dtype=float).reshape(-1, 3)
@@ -468,12 +471,14 @@ def fuse(
         moved = _fold_stations(poses, association, stations_w, sig, res_n, robust) if fold else None
         cov_graph = graph if moved is None else with_ranges(moved)
         joint = solution_covariance(cov_graph, result.values)
-    accuracy = None
+    accuracy_covs = None
     if joint is not None and covariances:
         covs = _pose_covariances(joint, poses)
         bias_sig = {sid: float(np.sqrt(joint([bias_key(s)])[0, 0])) for sid, s in slots.items()}
-        at_estimate = solution_covariance(graph, result.values) if moved is not None else None
-        accuracy = covs if at_estimate is None else _pose_covariances(at_estimate, poses)
+        if accuracy:
+            again = moved is not None
+            at_estimate = solution_covariance(graph, result.values) if again else None
+            accuracy_covs = covs if at_estimate is None else _pose_covariances(at_estimate, poses)
     if joint is not None and estimate_scale:
         scale_sig = float(np.sqrt(joint([scale_key()])[0, 0]))
     prior_n = np.array(list(biases.values())) / bias_prior_sigma
@@ -500,7 +505,7 @@ def fuse(
         system=system,
         range_sigmas=sig,
         motion_sigmas=msig,
-        accuracy_covariances=accuracy,
+        accuracy_covariances=accuracy_covs,
     )
 
 

@@ -350,6 +350,7 @@ class OnlineSession:
             odometry_sigmas_n=self.motion_sigmas(),
             vo_fraction=self.config.vo_fraction,
             covariances=self.config.solver == "batch" if covariances is None else covariances,
+            accuracy_covariances=False,  # the service serves the protection levels' covariances
             time_tolerance=TIME_TOLERANCE_S,
             max_gap=MAX_GAP_S,
             anchor_cache=self._anchor_cache,

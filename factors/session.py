@@ -116,7 +116,8 @@ class SessionResult:
             a station and over-covers at 95 % there.
         accuracy_covariances: (K, 3, 3) linearised at the estimate, for 95 % ellipses
             (94.0 % of simulated poses inside, bench/results/integrity.md; 97.3 % inside
-            ``world_covariances``, docs/integrity.md); ``None`` unless resolved with covariances.
+            ``world_covariances``, docs/integrity.md); ``None`` unless resolved with covariances
+            and ``accuracy_covariances``.
         nav_poses: (K, 3) the fused trajectory expressed in N by ``transform`` (the anchors'
             Eq. 14 estimate; NaN unless resolved).
         bias: station id or ``"shared"`` → range bias, metres; ``bias_sigma`` its 1-sigma.
@@ -325,6 +326,7 @@ def solve_session(
     initialization: Initialization = "auto",
     initial_poses_w: ArrayLike | None = None,
     calibrate_noise: bool = True,
+    accuracy_covariances: bool = True,
 ) -> SessionResult:
     """Solve a whole drive: world trajectory from VO in N and single-link ranges (Eq. 7–17).
 
@@ -371,6 +373,9 @@ def solve_session(
             variance-component estimation, :mod:`factors.noise_calibration`) and report the
             solution at those levels (``SessionResult.noise``); ``sigma_range`` and the VO
             sigmas are then starting values whose ratio to each other does not matter.
+        accuracy_covariances: with ``covariances``, also ``SessionResult.accuracy_covariances``
+            (covariances at the estimate, for 95 % ellipses; one more marginal solve where the
+            route crosses a station).
 
     Returns:
         :class:`SessionResult`.
@@ -439,6 +444,7 @@ def solve_session(
         "estimate_scale": bool(estimate_scale),
         "scale_prior_sigma": scale_prior_sigma,
         "linearize": True,  # for the fault tests and the calibration's first iterations
+        "accuracy": accuracy_covariances,
     }
     starts = _initial_trajectories(
         initialization, initial_poses_w, alignment.transform, t, p, fuse_args, fuse_kwargs

@@ -1,4 +1,5 @@
-"""Shared test helpers: numeric-derivative reference factors and small seeded graphs."""
+"""Shared test helpers: numeric-derivative reference factors, small seeded graphs, and the
+95 % ellipse count of a solution."""
 
 from __future__ import annotations
 
@@ -92,3 +93,12 @@ def noise_models(dim: int, sigma: float) -> dict[str, gtsam.noiseModel.Base]:
             gtsam.noiseModel.mEstimator.Cauchy.Create(0.5), base
         ),
     }
+
+
+CHI2_2_95 = 5.991464547107979  # scipy.stats.chi2.ppf(0.95, 2)
+
+
+def inside95(err: np.ndarray, covariances: np.ndarray) -> int:
+    """How many of the (K, 2) errors lie inside the 95 % ellipses of (K, 3, 3) covariances."""
+    m2 = np.einsum("ki,kij,kj->k", err, np.linalg.inv(covariances[:, :2, :2]), err)
+    return int(np.sum(m2 <= CHI2_2_95))

@@ -13,6 +13,7 @@ from singlelink.factors.fusion import odometry_sigmas
 from singlelink.factors.linear_system import WhitenedSystem
 from singlelink.factors.se2 import relative_motions
 from singlelink.factors.simulation import bias_station, displace_station, scale_vo
+from tests.factor_helpers import inside95
 
 
 def _solve(drive, rows=None, stations=None):
@@ -111,12 +112,6 @@ def test_glr_statistic_is_the_chi_square_drop_of_the_refit() -> None:
     np.testing.assert_allclose(est, full[6:], rtol=1e-9)
 
 
-def _inside95(err: np.ndarray, covariances: np.ndarray) -> int:
-    """How many of the (K, 2) errors lie inside the 95 % ellipses of (K, 3, 3) covariances."""
-    m2 = np.einsum("ki,kij,kj->k", err, np.linalg.inv(covariances[:, :2, :2]), err)
-    return int(np.sum(m2 <= stats.chi2.ppf(0.95, 2)))
-
-
 def test_nominal_heavy_tailed_drives_pass_and_their_levels_bound_the_error() -> None:
     """8 drives, a radio with a bias, a 5 % scale error and 3 % NLOS outliers, nothing about
     the noise given: no protection level (1e-5) exceeded in 1,920 poses, at most one drive with
@@ -132,8 +127,8 @@ def test_nominal_heavy_tailed_drives_pass_and_their_levels_bound_the_error() -> 
         err = r.world_poses[:, :2] - d.truth_w[:, :2]
         assert np.all(np.hypot(*err.T) <= protection_levels(r.world_covariances, 1e-5))
         assert r.accuracy_covariances is not None
-        inside += _inside95(err, r.accuracy_covariances)
-        inside_world += _inside95(err, r.world_covariances)
+        inside += inside95(err, r.accuracy_covariances)
+        inside_world += inside95(err, r.world_covariances)
         poses += len(err)
     assert alarms <= 1
     assert 0.88 <= inside / poses <= 0.99

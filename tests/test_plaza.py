@@ -15,6 +15,7 @@ from singlelink.factors.datasets.plaza import (
     with_backward_steps_signed,
 )
 from singlelink.factors.trajectory import ate
+from tests.factor_helpers import inside95
 
 
 @pytest.fixture(scope="module")
@@ -116,9 +117,9 @@ def test_plaza1_misses_its_ellipses_by_the_reversals(plaza1) -> None:
                             d.beacons, odometry_sigmas_n=sig)  # fmt: skip
         assert res.status == "resolved"
         e = res.world_poses[:, :2] - d.gt_xy
-        m2 = np.einsum("ki,kij,kj->k", e, np.linalg.inv(res.world_covariances[:, :2, :2]), e)
         ratio = np.max(np.hypot(*e.T) / protection_levels(res.world_covariances, 1e-5))
-        return float(np.mean(m2 <= 5.991)), ate(res.world_poses, d.gt_xy), float(ratio)
+        coverage = inside95(e, res.world_covariances) / len(e)
+        return coverage, ate(res.world_poses, d.gt_xy), float(ratio)
 
     recorded = coverage_and_ate(plaza1)
     signed = coverage_and_ate(with_backward_steps_signed(plaza1))

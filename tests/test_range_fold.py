@@ -104,3 +104,14 @@ def test_accuracy_covariances_are_the_ones_at_the_estimate(monkeypatch: pytest.M
     np.testing.assert_allclose(plain.world_poses, folded.world_poses, atol=1e-9)
     np.testing.assert_allclose(acc, plain.world_covariances, rtol=1e-9, atol=1e-12)
     assert plain.accuracy_covariances is plain.world_covariances
+
+
+def test_accuracy_covariances_can_be_left_out() -> None:
+    """``accuracy_covariances=False`` (what the service's whole solves ask) skips the second
+    marginal solve and leaves every other output as it was."""
+    d = _grid(THROUGH_A_STATION[0])
+    full = solve_session(d.times, d.vo_n, d.range_rows, d.stations_w)
+    lean = solve_session(d.times, d.vo_n, d.range_rows, d.stations_w, accuracy_covariances=False)
+    assert lean.accuracy_covariances is None and full.accuracy_covariances is not None
+    np.testing.assert_array_equal(lean.world_poses, full.world_poses)
+    np.testing.assert_array_equal(lean.world_covariances, full.world_covariances)

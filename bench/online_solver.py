@@ -1,5 +1,5 @@
-"""The fixed-lag smoother's iSAM2 step: Gauss-Newton against dogleg, side by side on the service's
-estimator.
+"""The fixed-lag smoother's iSAM2 step: Gauss-Newton against dogleg, Cholesky against QR, side by
+side on the service's estimator.
 
 ``python -m bench.online_solver --write`` -> ``bench/results/online_solver.md``. Drives are the
 integrity bench's fixed-lag family (``factors.simulation.street_grid_drive``, 300 s, seeds from
@@ -41,30 +41,33 @@ FIRST_SEED = 20_000
 LM_EVERY = 20
 CHI2_2_95 = float(stats.chi2.ppf(0.95, 2))
 PL_1E5_OVER_1E7 = float(np.sqrt(stats.chi2.isf(1e-5, 2) / stats.chi2.isf(1e-7, 2)))
-CONFIGS = {
-    "Gauss-Newton, relinearise at 0.1 (before)": ("gauss_newton", 0.1),
-    "dogleg, relinearise at 0.01 (default)": ("dogleg", 0.01),
+#: FixedLagConfig overrides per row
+CONFIGS: dict[str, dict[str, Any]] = {
+    "Gauss-Newton, relinearise at 0.1, Cholesky": {
+        "optimizer": "gauss_newton",
+        "relinearize_threshold": 0.1,
+        "factorization": "cholesky",
+    },
+    "dogleg, relinearise at 0.01, Cholesky": {"factorization": "cholesky"},
+    "dogleg, relinearise at 0.01, QR (default)": {},
 }
 
 
 class _Session(OnlineSession):
-    """An ``OnlineSession`` whose smoother runs ``optimizer`` at ``threshold``."""
+    """An ``OnlineSession`` whose smoother has the ``smoother`` overrides of its config."""
 
-    def __init__(self, stations: Any, config: OnlineConfig, optimizer: str, threshold: float):
-        self._smoother = (optimizer, threshold)
+    def __init__(self, stations: Any, config: OnlineConfig, smoother: dict[str, Any]):
+        self._smoother = smoother
         super().__init__(stations, config)
 
     def _fixed_lag_config(self) -> FixedLagConfig:
-        optimizer, threshold = self._smoother
-        return replace(
-            super()._fixed_lag_config(), optimizer=optimizer, relinearize_threshold=threshold
-        )
+        return replace(super()._fixed_lag_config(), **self._smoother)
 
 
-def drive_run(seed: int, optimizer: str, threshold: float) -> dict[str, Any]:
+def drive_run(seed: int, smoother: dict[str, Any]) -> dict[str, Any]:
     """One drive through one configuration: per-read error, PL, Mahalanobis² and timings."""
     d = simulation.street_grid_drive(DURATION_S, seed, **SIM)  # type: ignore[arg-type]
-    session = _Session(d.stations_w, OnlineConfig(default_sigma=0.5), optimizer, threshold)
+    session = _Session(d.stations_w, OnlineConfig(default_sigma=0.5), smoother)
     err, pl, m2, ms, excess = [], [], [], [], []
     for kfs, rng in online_batches(d.times, d.vo_n, d.range_rows):
         resolved = session.fusion is not None
@@ -90,7 +93,7 @@ def drive_run(seed: int, optimizer: str, threshold: float) -> dict[str, Any]:
 
 def seed_runs(seed: int) -> dict[str, dict[str, Any]]:
     """Every configuration on one drive, one after the other (side by side timings)."""
-    return {name: drive_run(seed, *cfg) for name, cfg in CONFIGS.items()}
+    return {name: drive_run(seed, cfg) for name, cfg in CONFIGS.items()}
 
 
 def _row(name: str, runs: list[dict[str, Any]]) -> str:
@@ -111,7 +114,7 @@ def _row(name: str, runs: list[dict[str, Any]]) -> str:
 
 def report(results: list[dict[str, dict[str, Any]]], seconds: float) -> str:
     lines = [
-        "# The fixed-lag smoother's iSAM2 step: Gauss-Newton against dogleg",
+        "# The fixed-lag smoother's iSAM2 step: Gauss-Newton against dogleg, Cholesky against QR",
         "",
         f"Produced by `python -m bench.online_solver --write` ({seconds / 60:.0f} min on 2 "
         f"cores). {len(results)} drives of {DURATION_S:.0f} s (seeds {FIRST_SEED}-"

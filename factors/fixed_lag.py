@@ -122,6 +122,12 @@ class FixedLagConfig:
             more than the threshold, checked every ``relinearize_skip`` updates). A heading
             left unrelinearised below 0.1 rad is 2.5 m at 25 m from a station; 0.01 is the
             threshold the batch iSAM2 of :class:`factors.IncrementalFusion` uses.
+        factorization: iSAM2's elimination, ``qr`` or ``cholesky``. Cholesky squares the
+            condition number: a keyframe's weak start prior (10 m, 1 rad) followed by VO at
+            its standstill floors (1 mm, 0.1 mrad, information 1e8 times the prior's) makes
+            iSAM2 raise "indeterminate linear system" on the second or third keyframe, so a
+            vehicle parked at the start could not be smoothed (both Plaza data sets begin so).
+            QR solves it.
         node_interval_s: seconds between pose variables; keyframes closer than this to the last
             node are smoothed through the nodes around them (0: every keyframe is a node).
         refresh_s: :meth:`FixedLagFusion.drain_rows` re-reports the window's moved keyframes
@@ -149,6 +155,7 @@ class FixedLagConfig:
     optimizer: Literal["dogleg", "gauss_newton"] = "dogleg"
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 1
+    factorization: Literal["qr", "cholesky"] = "qr"
     extra_iterations: int = 1
     extra_after_s: float = 5.0
     refresh_s: float = 5.0
@@ -165,6 +172,10 @@ class FixedLagConfig:
         if self.optimizer not in ("dogleg", "gauss_newton"):
             raise ValueError(
                 f"optimizer must be 'dogleg' or 'gauss_newton', got {self.optimizer!r}"
+            )
+        if self.factorization not in ("qr", "cholesky"):
+            raise ValueError(
+                f"factorization must be 'qr' or 'cholesky', got {self.factorization!r}"
             )
         if not (np.isfinite(self.relinearize_threshold) and self.relinearize_threshold > 0.0):
             raise ValueError(
@@ -234,6 +245,7 @@ class FixedLagFusion:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(self.config.relinearize_threshold)
         params.relinearizeSkip = self.config.relinearize_skip
+        params.setFactorization(self.config.factorization.upper())
         if self.config.optimizer == "dogleg":
             params.setOptimizationParams(gtsam.ISAM2DoglegParams())
         return params

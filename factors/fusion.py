@@ -519,6 +519,7 @@ def _isam_params() -> gtsam.ISAM2Params:
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(0.01)
     params.relinearizeSkip = 1
+    params.setFactorization("QR")  # Cholesky fails on a weak start prior (FixedLagConfig)
     return params
 
 

@@ -42,14 +42,13 @@ from singlelink.factors.integrity import protection_levels
 from singlelink.factors.jsonsafe import jsonable
 from singlelink.factors.range_model import RangeModel
 from singlelink.factors.range_monitor import DEFAULT_RISK
-from singlelink.factors.session import AnchorCache, SessionResult, solve_session
+from singlelink.factors.session import CONTACT_GAP_S, AnchorCache, SessionResult, solve_session
 
 TIME_TOLERANCE_S = 0.02  # a range this close to a keyframe is attached to it
 MAX_GAP_S = 2.0  # ranges inside a longer keyframe gap are not used
 RESOLVE_GROWTH = 2.0  # unresolved: re-solve when the range count doubles
 STATION_RETRY_GROWTH = 2.0  # ... or an unlocated station's ranges double
 MIN_NEW_RANGES = 8  # ... and grow by at least this many (an anchor needs motion)
-WINDOW_CLOSED_S = 5.0  # ... or its contact window closed (no range for this long) untried
 CHECKPOINT_VERSION = 1
 MAX_TIME_JUMP_S = 86400.0  # a keyframe or range further than this from the session's span
 DEFAULT_NODE_INTERVAL_S = 0.5  # a pose variable every 0.5 s: 1/5 of them at 10 Hz keyframes
@@ -310,7 +309,7 @@ class OnlineSession:
 
     def _new_station_worth_trying(self, new_rows: list[tuple[Any, ...]]) -> bool:
         """True when a station not yet located has gained enough ranges since the last try, or
-        its contact window has closed (no range for ``WINDOW_CLOSED_S``) with ranges it was
+        its contact window has closed (no range for ``CONTACT_GAP_S``) with ranges it was
         not tried on: the whole window is then in (one extra solve per window at most)."""
         anchors = self.result.anchors if self.result is not None else {}
         located = {str(sid) for sid, a in anchors.items() if a.status == "ok"}
@@ -321,7 +320,7 @@ class OnlineSession:
         newest = self.span[1] if self.span is not None else -np.inf
         for sid, last in self._station_last_t.items():
             untried = self.range_counts.get(sid, 0) > self._tried.get(sid, 0)
-            if untried and sid not in located and last < newest - WINDOW_CLOSED_S:
+            if untried and sid not in located and last < newest - CONTACT_GAP_S:
                 return True
         return False
 

@@ -60,6 +60,12 @@ ANCHOR_ITERATIONS = 300
 #: the paper's two-station drive leaves its second station unplaced; with it, 0 misleading
 #: answers in 4,000 near-straight windows with biases of 0.5-3 m.
 ANCHOR_BIAS_PRIOR_SIGMA = 2.0
+#: seconds: a station unheard this long has left contact; its next range opens a new contact
+#: window (the anchor search locates a station from its first window, :func:`anchor_windows`)
+CONTACT_GAP_S = 5.0
+#: contact windows an anchor search grows through, one at a time, before it takes all the
+#: station's ranges
+ANCHOR_WINDOWS = 3
 CHAIN_AFTER_S = 60.0  # auto initialisation: drives longer than this also start from a chain
 
 DEFAULT_SIGMA_RANGE = 0.5  # metres, when neither the call nor the rows give one
@@ -200,6 +206,33 @@ def range_sigmas(
     return np.maximum(np.where(np.isfinite(own), own, model), _SIGMA_FLOOR)
 
 
+def anchor_windows(
+    times: ArrayLike, gap_s: float = CONTACT_GAP_S, windows: int = ANCHOR_WINDOWS
+) -> list[np.ndarray]:
+    """The range sets an anchor search tries for one station, in turn, until one locates it:
+    its first contact window, the first two, ... the first ``windows``, then all its ranges.
+
+    A contact window ends where the station goes unheard for more than ``gap_s`` seconds. An
+    anchor is a position in N relative to the VO poses of its ranges, so it is only as good as
+    the VO between them: on Plaza2 at R = 20 m, stations heard again 300 s later were placed
+    34 m from where their first contact puts them, each with a 0.3 m sigma (the VO model knows
+    nothing of the wheel odometry's heading-rate bias), and no two of them agreed with the
+    stations' coordinates (alignment chi2 465,000 on 3 dof).
+
+    Args:
+        times: (M,) the station's range times, seconds, in the order of its rows.
+
+    Returns:
+        Index arrays into ``times`` (sorted by time), each a superset of the one before; the
+        last is every index.
+    """
+    t = np.asarray(times, dtype=float).reshape(-1)
+    order = np.argsort(t, kind="stable")
+    ends = np.flatnonzero(np.diff(t[order]) > gap_s) + 1  # where each later window starts
+    out = [np.sort(order[:e]) for e in ends[:windows]]
+    return out + [np.sort(order)]
+
+
 def _locate_station(
     positions: np.ndarray,
     ranges: np.ndarray,
@@ -237,28 +270,36 @@ class AnchorCache:
     An anchor is a deterministic function of its inputs (the contact window's keyframe
     positions, ranges and sigmas, the robust flag, and in joint mode the window's VO motions),
     so a station whose inputs are byte-for-byte those of the last solve gets the stored answer:
-    identical to recomputing it. Only the latest entry per station is kept (a station still in
-    contact changes at every solve; a closed contact window does not)."""
+    identical to recomputing it. Per station only the entries of the latest solve are kept
+    (one per range set of :func:`anchor_windows` tried): a station still in contact changes at
+    every solve; a located first window does not."""
 
     def __init__(self) -> None:
-        self._entries: dict[
-            Hashable, tuple[tuple[Any, ...], tuple[str, np.ndarray, np.ndarray]]
-        ] = {}
+        self._entries: dict[Hashable, dict[tuple[Any, ...], tuple[str, np.ndarray, np.ndarray]]]
+        self._entries = {}
+        self._fresh: dict[Hashable, dict[tuple[Any, ...], tuple[str, np.ndarray, np.ndarray]]]
+        self._fresh = {}
         self.hits = 0
         self.misses = 0
 
     def locate(self, station_id: Hashable, *args: Any) -> tuple[str, np.ndarray, np.ndarray]:
         """``_locate_station(*args)``, from the memo when its inputs are unchanged."""
         key = _anchor_key(*args)
-        held = self._entries.get(station_id)
-        if held is not None and held[0] == key:
+        held = self._entries.get(station_id, {}).get(key)
+        if held is not None:
             self.hits += 1
-            status, pos, cov = held[1]
-            return status, pos.copy(), cov.copy()
-        self.misses += 1
-        status, pos, cov = _locate_station(*args)
-        self._entries[station_id] = (key, (status, pos.copy(), cov.copy()))
-        return status, pos, cov
+        else:
+            self.misses += 1
+            status, pos, cov = _locate_station(*args)
+            held = (status, pos.copy(), cov.copy())
+        self._fresh.setdefault(station_id, {})[key] = held
+        status, pos, cov = held
+        return status, pos.copy(), cov.copy()
+
+    def end_solve(self) -> None:
+        """Keep only the entries the solve just made used (called by :func:`solve_session`)."""
+        self._entries |= self._fresh
+        self._fresh = {}
 
 
 def _anchor_key(
@@ -397,21 +438,27 @@ def solve_session(
     anchors: dict[Hashable, AnchorSummary] = {}
     station_of = association.station_ids
     for sid in dict.fromkeys(station_of):
-        m = np.array([s == sid for s in station_of], dtype=bool)
+        mine = np.flatnonzero([s == sid for s in station_of])
         locate = _locate_station if anchor_cache is None else partial(anchor_cache.locate, sid)
-        status, pos, cov = locate(
-            positions[m],
-            association.ranges[m],
-            sig[m],
-            association.keyframe[m],
-            motions,
-            motion_sigmas,
-            joint_anchors,
-            robust,
-            anchor_bias,
-        )
+        for m in anchor_windows(association.times[mine]):
+            m = mine[m]
+            status, pos, cov = locate(
+                positions[m],
+                association.ranges[m],
+                sig[m],
+                association.keyframe[m],
+                motions,
+                motion_sigmas,
+                joint_anchors,
+                robust,
+                anchor_bias,
+            )
+            if status == "ok":
+                break
         tm = association.times[m]
-        anchors[sid] = AnchorSummary(sid, status, pos, cov, int(m.sum()), tm.min(), tm.max())
+        anchors[sid] = AnchorSummary(sid, status, pos, cov, len(m), tm.min(), tm.max())
+    if anchor_cache is not None:
+        anchor_cache.end_solve()
     ok = {s: a for s, a in anchors.items() if a.status == "ok"}
     drift = dead_reckoning_covariances(p, motion_sigmas)
     alignment = align_frames(

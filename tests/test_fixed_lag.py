@@ -18,7 +18,9 @@ from singlelink.factors import (
     solve_session,
 )
 from singlelink.factors.batching import online_batches
+from singlelink.factors.fusion import odometry_sigmas
 from singlelink.factors.online import feed
+from singlelink.factors.se2 import integrate
 from singlelink.factors.trajectory import ate
 
 
@@ -221,7 +223,7 @@ def test_whole_drive_solve_starts_from_the_chain() -> None:
 def test_a_station_is_tried_again_when_its_contact_window_closes() -> None:
     """The paper's two-station drive in 5 s batches: station B is first tried on part of its
     window (not enough to place it with the range bias free), and its window ends before its
-    ranges double; its closing (no range for WINDOW_CLOSED_S) brings the whole window in."""
+    ranges double; its closing (no range for CONTACT_GAP_S) brings the whole window in."""
     drive = simulation.two_station_drive(2)
     session = OnlineSession(drive.stations_w, config=OnlineConfig())
     seen_b = []
@@ -271,3 +273,34 @@ def test_bad_optimizer_options_are_refused() -> None:
         FixedLagConfig(optimizer="newton")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="relinearize_threshold"):
         FixedLagConfig(relinearize_threshold=0.0)
+    with pytest.raises(ValueError, match="factorization"):
+        FixedLagConfig(factorization="lu")  # type: ignore[arg-type]
+
+
+def _parked_start(config: FixedLagConfig) -> tuple[np.ndarray, np.ndarray]:
+    """A fixed-lag pass started from its weak prior on a vehicle parked for 10 s (VO at its
+    standstill floors, 1 mm and 0.1 mrad per keyframe) that then drives 10 s past a station,
+    noise-free: (the window's last pose (3,), its true pose (3,))."""
+    n = 200
+    motions = np.tile([7e-4, 0.0, 1e-4], (n, 1))
+    motions[100:, 0] = 0.5
+    poses = integrate(motions)
+    times = np.arange(n + 1) * 0.1
+    sig = np.vstack([np.full((1, 3), np.nan), odometry_sigmas(motions)])
+    world = poses + [5.0, 5.0, 0.0]
+    rows = [(times[i], 0, float(np.hypot(*(world[i, :2] - [20.0, 0.0]))), 0.5)
+            for i in range(0, n + 1, 10)]  # fmt: skip
+    fl = FixedLagFusion({0: [20.0, 0.0]}, config)
+    fl.start(times[:150], poses[:150], world[:150], sig[:150], rows[:15])
+    fl.add(times[150:], poses[150:], sig[150:], rows[15:])
+    return fl.window_poses()[1][-1], world[-1]
+
+
+def test_a_parked_start_is_smoothed() -> None:
+    """Cholesky squares the condition number: the weak start prior (10 m, 1 rad) with VO at its
+    floors (information 1e8 times the prior's) is an "indeterminate" system to iSAM2's Cholesky;
+    QR (the default) solves it, at the truth (noise-free data)."""
+    with pytest.raises(RuntimeError, match="ndetermin"):
+        _parked_start(FixedLagConfig(factorization="cholesky"))
+    last, truth = _parked_start(FixedLagConfig())
+    np.testing.assert_allclose(last, truth, atol=1e-6)

@@ -72,15 +72,24 @@ def test_slice_of_plaza1_single_link(plaza1) -> None:
     assert ate(result.world_poses, d.gt_xy) < 1.5
 
 
-def test_plaza2_with_nothing_given_is_calibrated_and_bounded() -> None:
+@pytest.mark.parametrize("signed", [False, True], ids=["as recorded", "reversals signed"])
+def test_plaza2_with_nothing_given_is_calibrated_and_bounded(signed: bool) -> None:
     """Plaza2 single-link at R = 20 m with no sigma at all (the library's VO model is ~10x too
     tight for this wheel odometry, a fixed point the VCE cannot leave from there): the looser
     start is taken, the VO level found is ~10x, ATE within 1.15x of the tuned 0.38 m
-    (bench/results/plaza.md), and no pose outside its protection level at 1e-7."""
+    (bench/results/plaza.md), and no pose outside its protection level at 1e-7.
+
+    Stations 1, 5 and 6 are heard again 300 s after their first contact. Located from all
+    their ranges, the anchors sat up to 62 m from where T_NW puts the stations, and the
+    fusion ended in a 54 m wrong minimum; from their first contact windows, within 5 m."""
     d = load_plaza("Plaza2")
+    d = with_backward_steps_signed(d) if signed else d
     res = solve_session(d.times, d.dead_reckoning(), d.range_rows(single_link_mask(d, 20.0)),
                         d.beacons)  # fmt: skip
-    assert res.status == "resolved" and res.noise is not None
+    assert res.status == "resolved" and res.noise is not None and res.alignment is not None
+    assert set(res.alignment.stations) == {0, 1, 5, 6}
+    assert max(np.hypot(*r) for r in res.alignment.residuals_w.values()) < 5.0
+    assert res.anchors[1].t_last - res.anchors[1].t_first < 30.0  # its first contact
     assert res.noise.vo_status == "calibrated" and 5.0 < res.noise.vo_sigma_scale < 20.0
     assert ate(res.world_poses, d.gt_xy) < 1.15 * 0.38
     err = np.hypot(*(res.world_poses[:, :2] - d.gt_xy).T)

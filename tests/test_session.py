@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from singlelink.factors import simulation, solve_session
+from singlelink.factors.session import anchor_windows
 
 
 def _solve(drive: simulation.TwoStationDrive, **kw):
@@ -85,3 +86,13 @@ def test_result_serialises_to_json() -> None:
     assert np.asarray(back["world_poses"]).shape == (len(drive.times), 3)
     assert np.asarray(back["world_covariances"]).shape == (len(drive.times), 3, 3)
     assert set(back["anchors"]) == {"A", "B"}
+
+
+def test_anchor_windows_grow_one_contact_at_a_time() -> None:
+    """A station's ranges, unsorted, with gaps of 6-8 s (> CONTACT_GAP_S) after t = 2, 9, 16
+    and 22: its first window, the first two, the first three, then everything."""
+    times = np.array([9.0, 0.0, 1.0, 2.0, 8.0, 15.0, 16.0, 22.0, 30.0])
+    got = [w.tolist() for w in anchor_windows(times)]
+    assert got == [[1, 2, 3], [0, 1, 2, 3, 4], [0, 1, 2, 3, 4, 5, 6], list(range(9))]
+    assert [w.tolist() for w in anchor_windows(times[1:4])] == [[0, 1, 2]]  # one window
+    assert [w.tolist() for w in anchor_windows(times, windows=1)] == [[1, 2, 3], list(range(9))]

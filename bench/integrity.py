@@ -295,7 +295,7 @@ def _pose_table(label: str, rows: list[dict[str, Any]]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
-def _fault_table(label: str, rows: list[dict[str, Any]]) -> str:
+def _fault_table(label: str, rows: list[dict[str, Any]], per_radius: bool = True) -> str:
     ok = [r for r in rows if "detected" in r]
     det = [r for r in ok if r["detected"]]
     delays = np.array([r["delay_s"] for r in det if "delay_s" in r], dtype=float)
@@ -314,7 +314,22 @@ def _fault_table(label: str, rows: list[dict[str, Any]]) -> str:
         )
     else:
         cells.append("-")
+    if per_radius:
+        cells.append(_by_radius(ok))
     return "| " + " | ".join(cells) + " |"
+
+
+def _by_radius(rows: list[dict[str, Any]]) -> str:
+    """Detected / resolved per coverage radius, ``-`` for runs without one (simulated)."""
+    radii = sorted({r["radius"] for r in rows if "radius" in r})
+    return (
+        ", ".join(
+            f"{sum(r['detected'] for r in rows if r.get('radius') == rad)}"
+            f"/{sum(1 for r in rows if r.get('radius') == rad)}"
+            for rad in radii
+        )
+        or "-"
+    )
 
 
 def _run(sims: int, fault_sims: int, online: int, workers: int, plaza: bool) -> dict[str, Any]:
@@ -372,7 +387,10 @@ def _online_lines(out: dict[str, Any]) -> list[str]:
         "",
         "| fault | resolved / run | detected | first alarm names it | time to alarm median / max |",
         "|---|---|---|---|---|",
-        *[_fault_table(names[k], out.get(f"online_{k}", [])) for k in ("station", "nlos")],
+        *[
+            _fault_table(names[k], out.get(f"online_{k}", []), per_radius=False)
+            for k in ("station", "nlos")
+        ],
     ]
 
 
@@ -383,7 +401,7 @@ def report(out: dict[str, Any], anchor: list[str], seconds: float, command: str 
     )
     head_f = (
         "| fault | resolved / run | detected | strongest test names it "
-        "| time to alarm median / max |"
+        "| time to alarm median / max | detected per radius |"
     )
     lines = [
         "# Integrity: protection levels, ellipses, alarms and fault detection",
@@ -404,7 +422,7 @@ def report(out: dict[str, Any], anchor: list[str], seconds: float, command: str 
     for name in PLAZA_RUNS:
         for r in [x for x in out.get("plaza", []) if x["data"] == name]:
             lines.append(_pose_table(f"{name}, R {r['radius']:.0f} m", [r]))
-    lines += ["", "## Injected faults", "", head_f, "|" + "---|" * 5]
+    lines += ["", "## Injected faults", "", head_f, "|" + "---|" * 6]
     names = {
         "station": "station coordinates 5 m off",
         "nlos": "NLOS 3 m on one station",

@@ -443,7 +443,12 @@ def _add_solve(sub: Any) -> None:
     p.add_argument(
         "--sigma-fraction", type=float, default=0.0, help="range noise proportional to range"
     )
-    p.add_argument("--vo-fraction", type=float, default=0.01, help="VO noise, fraction of distance")
+    p.add_argument(
+        "--vo-fraction",
+        type=float,
+        default=0.01,
+        help="VO noise level: translation sigma per metre (heading: 0.1 rad/m per unit)",
+    )
     p.add_argument(
         "--bias", choices=("shared", "per_station", "none"), default="shared",
         help="range bias: one for the radio, one per station, or none",

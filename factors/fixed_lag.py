@@ -108,7 +108,8 @@ class FixedLagConfig:
         estimate_scale: estimate the radio's range scale error ``k`` (ranges read ``(1+k) d``).
         robust: Huber kernel on the ranges.
         bias_prior_sigma, scale_prior_sigma: zero-mean priors (m; dimensionless).
-        vo_fraction: VO sigma as a fraction of the motion where the client gives none.
+        vo_fraction: the VO model's level where the client gives none (:func:`factors.vo_sigmas`:
+            translation sigma as a fraction of the motion, heading 0.1 rad/m per unit of it).
         default_sigma: range sigma, metres, where a row gives none.
         time_tolerance, max_gap: range-to-keyframe association (:func:`associate_ranges`).
         optimizer: iSAM2's step: ``dogleg`` (Powell's dogleg, a trust region: an update never

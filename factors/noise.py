@@ -6,12 +6,19 @@ import gtsam
 import numpy as np
 from numpy.typing import ArrayLike
 
+#: heading sigma per metre travelled per unit of the translation fraction: 1 mrad/m at the
+#: paper's 1 %. One level scales the whole model, so that the noise calibration's single VO
+#: variance factor can correct it: a 30 % translation model with the 1 % model's heading
+#: (a 300:1 shape, not 10:1) calibrated on Plaza2 to 4.0 m ATE with 118 of 4,091 poses beyond
+#: their 1e-7 protection level; scaled together, 0.37 m and none.
+HEADING_PER_FRACTION = 0.1
+
 
 def vo_sigmas(
     measured: gtsam.Pose2 | ArrayLike,
     fraction: float = 0.01,
     floor_m: float = 1e-3,
-    heading_rad_per_m: float = 1e-3,
+    heading_rad_per_m: float | None = None,
     floor_rad: float = 1e-4,
 ) -> np.ndarray:
     """Standard deviations (x m, y m, phi rad) of VO relative motions.
@@ -21,11 +28,14 @@ def vo_sigmas(
             in the body frame of the earlier keyframe.
         fraction: translation sigma as a share of the distance travelled (the paper's 1 %).
         floor_m, floor_rad: lower bounds, so that a standstill is not infinitely confident.
-        heading_rad_per_m: heading sigma per metre travelled.
+        heading_rad_per_m: heading sigma per metre travelled; ``None``: ``fraction`` times
+            ``HEADING_PER_FRACTION`` (1 mrad/m at 1 %).
 
     Returns:
         ``(3,)`` for a ``Pose2``, else ``(..., 3)``.
     """
+    if heading_rad_per_m is None:
+        heading_rad_per_m = HEADING_PER_FRACTION * fraction
     if not (0.0 <= fraction and floor_m > 0.0 and heading_rad_per_m >= 0.0 and floor_rad > 0.0):
         raise ValueError("vo_sigmas: fraction and heading rate must be >= 0, floors > 0")
     if isinstance(measured, gtsam.Pose2):
@@ -44,7 +54,7 @@ def vo_noise(
     measured_pose2: gtsam.Pose2,
     fraction: float = 0.01,
     floor_m: float = 1e-3,
-    heading_rad_per_m: float = 1e-3,
+    heading_rad_per_m: float | None = None,
     floor_rad: float = 1e-4,
 ) -> gtsam.noiseModel.Diagonal:
     """The paper's VO noise for one relative motion as a diagonal GTSAM noise model.

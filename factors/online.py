@@ -74,7 +74,9 @@ class OnlineConfig:
         solver: ``incremental`` (fixed-lag, bounded cost) or ``batch`` (whole solve each time).
         lag_s: seconds of keyframes smoothed jointly once resolved.
         default_sigma: range sigma, metres, when neither the range nor its station gives one.
-        vo_fraction: VO sigma as a fraction of the motion when the client gives no covariance.
+        vo_fraction: the VO model's level where the client gives no covariance: translation
+            sigma as a fraction of the motion, heading 0.1 rad per metre per unit of it
+            (:func:`factors.vo_sigmas`).
         node_interval_s: once resolved, seconds between the smoother's pose variables; the
             keyframes between them are smoothed through them (:mod:`factors.decimation`), so
             the cost per second of drive does not grow with the keyframe rate. 0: every

@@ -381,9 +381,10 @@ def solve_session(
         estimate_bias: estimate an additive range bias (shared by the radio unless ``bias``).
         robust: Huber kernel on the ranges in the anchor search and the fusion.
         sigma_fraction: range noise proportional to the range (the paper's 0.5 % is 0.005).
-        vo_fraction: VO translation noise as a fraction of the distance (paper: 1 %), used
-            unless ``odometry_sigmas_n`` (K-1, 3) gives the per-motion sigmas (NaN where the
-            model's are wanted).
+        vo_fraction: the VO model's level: translation noise as a fraction of the distance
+            (paper: 1 %), heading 0.1 rad per metre per unit of it (1 mrad/m at 1 %,
+            :func:`factors.vo_sigmas`), used unless ``odometry_sigmas_n`` (K-1, 3) gives the
+            per-motion sigmas (NaN where the model's are wanted).
         bias: ``shared``, ``per_station`` or ``none``; overrides ``estimate_bias``.
         bias_prior_sigma: zero-mean prior on each bias, metres (bounds a weakly observed bias).
         estimate_scale: estimate a range scale error shared by the radio in the fusion (a range

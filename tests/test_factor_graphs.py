@@ -298,4 +298,6 @@ def test_vo_noise_is_proportional_with_floor() -> None:
     np.testing.assert_allclose(factors.vo_sigmas(gtsam.Pose2(3.0, 4.0, 0.1)), [0.05, 0.05, 0.005])
     np.testing.assert_allclose(factors.vo_sigmas(gtsam.Pose2()), [1e-3, 1e-3, 1e-4])
     model = factors.vo_noise(gtsam.Pose2(10.0, 0.0, 0.0), fraction=0.02)
+    np.testing.assert_allclose(model.sigmas(), [0.2, 0.2, 0.02])  # one level: heading too
+    model = factors.vo_noise(gtsam.Pose2(10.0, 0.0, 0.0), fraction=0.02, heading_rad_per_m=1e-3)
     np.testing.assert_allclose(model.sigmas(), [0.2, 0.2, 0.01])

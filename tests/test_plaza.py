@@ -96,6 +96,23 @@ def test_plaza2_with_nothing_given_is_calibrated_and_bounded(signed: bool) -> No
     assert np.all(err <= protection_levels(res.world_covariances, 1e-7))
 
 
+def test_a_vo_level_30_times_the_default_calibrates_to_the_same_answer() -> None:
+    """``vo_fraction`` scales the whole VO model, heading too, so the calibration's single VO
+    factor can correct it. With the heading left at the 1 % model's, a 30 % level on signed
+    Plaza2 at R = 20 m calibrated to 4.0 m ATE, consistent, with 118 poses beyond their 1e-7
+    level (10.18 m and 480 before the anchors came from their first contact windows)."""
+    d = with_backward_steps_signed(load_plaza("Plaza2"))
+    res = solve_session(d.times, d.dead_reckoning(), d.range_rows(single_link_mask(d, 20.0)),
+                        d.beacons, vo_fraction=0.3)  # fmt: skip
+    assert res.status == "resolved" and res.noise is not None
+    assert res.integrity is not None and res.integrity.noise_levels == "calibrated"
+    # the level found, in units of the 1 % model: ~10x as from the default start (above)
+    assert 5.0 < res.noise.vo_sigma_scale * 30.0 < 20.0
+    assert ate(res.world_poses, d.gt_xy) < 1.15 * 0.38
+    err = np.hypot(*(res.world_poses[:, :2] - d.gt_xy).T)
+    assert np.all(err <= protection_levels(res.world_covariances, 1e-7))
+
+
 def test_backward_steps_are_the_reversals(plaza1) -> None:
     """The data set's DR distance is never negative; the vehicle backs up at 5 places in
     Plaza1 (20 steps, 1.91 m of unsigned distance) and once, at the end, in Plaza2. Signing

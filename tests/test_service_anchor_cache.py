@@ -53,3 +53,20 @@ def test_a_changed_contact_window_is_searched_again() -> None:
     fresh = _solve(drive, 20.0, None, rows=rows)
     assert cache.misses > misses
     assert json.dumps(clean(moved.to_dict())) == json.dumps(clean(fresh.to_dict()))
+
+
+def test_every_window_tried_is_kept_for_the_next_solve() -> None:
+    """Station A heard for 0.5 s, then 6 s later for the rest of its pass: its first contact
+    window cannot place it, so a solve tries that window and then the first two; a second
+    solve of the same data finds both in the memo."""
+    drive = simulation.two_station_drive(3, step_m=0.5)
+    rows = [r for r in drive.range_rows if not (r[1] == "A" and 2.3 < r[0] < 8.3)]
+    cache = AnchorCache()
+    first = _solve(drive, drive.times[-1], cache, rows=rows)
+    assert first.anchors["A"].status == "ok" and first.anchors["A"].t_first == rows[0][0]
+    assert first.anchors["A"].n_ranges == sum(1 for r in rows if r[1] == "A")
+    misses = cache.misses
+    assert misses == 3  # A: its first window, then both; B: one window
+    again = _solve(drive, drive.times[-1], cache, rows=rows)
+    assert cache.misses == misses and cache.hits == misses
+    assert json.dumps(clean(again.to_dict())) == json.dumps(clean(first.to_dict()))

@@ -233,6 +233,39 @@ def anchor_windows(
     return out + [np.sort(order)]
 
 
+def _locate_anchors(
+    association: RangeAssociation,
+    positions: np.ndarray,
+    sigmas: np.ndarray,
+    motions: np.ndarray,
+    motion_sigmas: np.ndarray,
+    joint: bool,
+    robust: bool,
+    bias: bool,
+    cache: AnchorCache | None,
+) -> dict[Hashable, AnchorSummary]:
+    """Every station heard, located in N from the first of its :func:`anchor_windows` that
+    places it (or the last tried); ``positions`` (M, 2) are the ranges' keyframe positions."""
+    anchors: dict[Hashable, AnchorSummary] = {}
+    station_of = association.station_ids
+    for sid in dict.fromkeys(station_of):
+        mine = np.flatnonzero([s == sid for s in station_of])
+        locate = _locate_station if cache is None else partial(cache.locate, sid)
+        for window in anchor_windows(association.times[mine]):
+            m = mine[window]
+            status, pos, cov = locate(
+                positions[m], association.ranges[m], sigmas[m], association.keyframe[m],
+                motions, motion_sigmas, joint, robust, bias,
+            )  # fmt: skip
+            if status == "ok":
+                break
+        tm = association.times[m]
+        anchors[sid] = AnchorSummary(sid, status, pos, cov, len(m), tm.min(), tm.max())
+    if cache is not None:
+        cache.end_solve()
+    return anchors
+
+
 def _locate_station(
     positions: np.ndarray,
     ranges: np.ndarray,
@@ -297,7 +330,8 @@ class AnchorCache:
         return status, pos.copy(), cov.copy()
 
     def end_solve(self) -> None:
-        """Keep only the entries the solve just made used (called by :func:`solve_session`)."""
+        """Keep, for each station the solve looked up, the entries it used and no others
+        (called by :func:`solve_session` after its anchors)."""
         self._entries |= self._fresh
         self._fresh = {}
 
@@ -436,30 +470,10 @@ def solve_session(
     positions = association.positions(p)
     mode: BiasMode = bias if bias is not None else ("shared" if estimate_bias else "none")
     anchor_bias = mode != "none"
-    anchors: dict[Hashable, AnchorSummary] = {}
-    station_of = association.station_ids
-    for sid in dict.fromkeys(station_of):
-        mine = np.flatnonzero([s == sid for s in station_of])
-        locate = _locate_station if anchor_cache is None else partial(anchor_cache.locate, sid)
-        for m in anchor_windows(association.times[mine]):
-            m = mine[m]
-            status, pos, cov = locate(
-                positions[m],
-                association.ranges[m],
-                sig[m],
-                association.keyframe[m],
-                motions,
-                motion_sigmas,
-                joint_anchors,
-                robust,
-                anchor_bias,
-            )
-            if status == "ok":
-                break
-        tm = association.times[m]
-        anchors[sid] = AnchorSummary(sid, status, pos, cov, len(m), tm.min(), tm.max())
-    if anchor_cache is not None:
-        anchor_cache.end_solve()
+    anchors = _locate_anchors(
+        association, positions, sig, motions, motion_sigmas, joint_anchors, robust,
+        anchor_bias, anchor_cache,
+    )  # fmt: skip
     ok = {s: a for s, a in anchors.items() if a.status == "ok"}
     drift = dead_reckoning_covariances(p, motion_sigmas)
     alignment = align_frames(

@@ -247,19 +247,22 @@ def _locate_anchors(
     """Every station heard, located in N from the first of its :func:`anchor_windows` that
     places it (or the last tried); ``positions`` (M, 2) are the ranges' keyframe positions."""
     anchors: dict[Hashable, AnchorSummary] = {}
-    station_of = association.station_ids
-    for sid in dict.fromkeys(station_of):
-        mine = np.flatnonzero([s == sid for s in station_of])
+    times, ranges, keyframe = association.times, association.ranges, association.keyframe
+    rows_of: dict[Hashable, list[int]] = {}
+    for i, sid in enumerate(association.station_ids):
+        rows_of.setdefault(sid, []).append(i)
+    for sid, rows in rows_of.items():
+        mine = np.array(rows)
         locate = _locate_station if cache is None else partial(cache.locate, sid)
-        for window in anchor_windows(association.times[mine]):
+        for window in anchor_windows(times[mine]):
             m = mine[window]
             status, pos, cov = locate(
-                positions[m], association.ranges[m], sigmas[m], association.keyframe[m],
+                positions[m], ranges[m], sigmas[m], keyframe[m],
                 motions, motion_sigmas, joint, robust, bias,
             )  # fmt: skip
             if status == "ok":
                 break
-        tm = association.times[m]
+        tm = times[m]
         anchors[sid] = AnchorSummary(sid, status, pos, cov, len(m), tm.min(), tm.max())
     if cache is not None:
         cache.end_solve()

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import os
 import time
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -176,7 +177,8 @@ def main() -> None:
                     "offset_gt": model.offset,
                     "sigma": noise.range_sigma if noise else np.nan,
                     "sigma_gt": model.sigma,
-                    "vo_scale": noise.vo_sigma_scale if noise else np.nan,
+                    "vo_scale": _vo_scales(noise),
+                    "defaults_vo_scale": _vo_scales(runs["defaults"][0].noise),
                     "defaults_sigma": runs["defaults"][0].noise.range_sigma
                     if runs["defaults"][0].noise
                     else np.nan,
@@ -205,6 +207,13 @@ def main() -> None:
             )
         plt.close(fig)
     write_table(rows, args.write)
+
+
+def _vo_scales(noise: Any) -> str:
+    """``translation / heading`` VO sigma scales of a run's noise estimate, for the table."""
+    if noise is None:
+        return "-"
+    return f"{noise.vo_sigma_scale:.2f} / {noise.vo_heading_scale:.2f}"
 
 
 def write_table(rows: list, write: bool = False) -> None:
@@ -240,12 +249,14 @@ def write_table(rows: list, write: bool = False) -> None:
         "",
         "Found by the user run, beside the GT fit (`range_error_model`: range - distance =",
         "offset + scale x distance, robust residual std): scale, bias (offset), range sigma; the",
-        "VO sigma scale is the factor the calibration put on the given odometry sigmas.",
+        "VO sigma scales are the factors the calibration put on the given odometry sigmas'",
+        "translation and heading (in brackets: on the VO model's, in the defaults run; a heading",
+        "the data cannot observe keeps its given level, 1).",
         "",
         "| data | R m | ranges used | status | stations anchored | ATE tuned m | ATE user m "
         "| ATE defaults m | user / tuned | ATE DR m | ATE ref m | ATE ref calibrated m "
         "| user / ref | scale % (GT) | bias m (GT offset) | range sigma m (GT; defaults run) "
-        "| VO sigma scale | integrity ok | s |",
+        "| VO sigma scale translation / heading (defaults run) | integrity ok | s |",
         "|---" * 19 + "|",
     ]
     for r in rows:
@@ -256,7 +267,8 @@ def write_table(rows: list, write: bool = False) -> None:
             f"| {a['user'] / a['tuned']:.2f} | {r['dr']:.2f} | {r['ref']:.2f} | {r['cal']:.2f} "
             f"| {a['user'] / r['ref']:.2f} | {r['scale']:.2f} ({r['scale_gt']:.2f}) "
             f"| {r['bias']:.2f} ({r['offset_gt']:.2f}) | {r['sigma']:.2f} ({r['sigma_gt']:.2f}; "
-            f"{r['defaults_sigma']:.2f}) | {r['vo_scale']:.2f} | {r['consistent']} "
+            f"{r['defaults_sigma']:.2f}) | {r['vo_scale']} ({r['defaults_vo_scale']}) "
+            f"| {r['consistent']} "
             f"| {r['secs']:.1f} |"
         )
     p1 = next((r for r in rows if r["data"] == "Plaza1" and r["radius"] == 30.0), None)

@@ -138,8 +138,9 @@ class FixedLagConfig:
             VO starts far from the optimum; short batches are relinearised by the next one).
         monitor_risk: false-alarm probability of each innovation test of the ranges
             (:class:`factors.range_monitor.RangeMonitor`), or None for no tests.
-        range_sigma_scale, vo_sigma_scale: factors on every range sigma and every VO sigma
-            (the noise levels a calibrated solve found, :mod:`factors.noise_calibration`).
+        range_sigma_scale, vo_sigma_scale, vo_heading_scale: factors on every range sigma, on
+            the VO's translation sigmas and on its heading sigmas (None: ``vo_sigma_scale``),
+            the noise levels a calibrated solve found (:mod:`factors.noise_calibration`).
     """
 
     lag_s: float = DEFAULT_LAG_S
@@ -164,6 +165,7 @@ class FixedLagConfig:
     monitor_risk: float | None = DEFAULT_RISK
     range_sigma_scale: float = 1.0
     vo_sigma_scale: float = 1.0
+    vo_heading_scale: float | None = None
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.lag_s) and self.lag_s > 0.0):
@@ -186,10 +188,19 @@ class FixedLagConfig:
             raise ValueError(f"relinearize_skip must be >= 1, got {self.relinearize_skip}")
         if not (np.isfinite(self.node_interval_s) and 0.0 <= self.node_interval_s < self.lag_s):
             raise ValueError(f"node_interval_s must be in [0, lag_s), got {self.node_interval_s}")
-        for name in ("range_sigma_scale", "vo_sigma_scale"):
+        for name in ("range_sigma_scale", "vo_sigma_scale", "vo_heading_scale"):
             value = getattr(self, name)
+            if value is None and name == "vo_heading_scale":
+                continue
             if not (np.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name} must be a positive number, got {value}")
+
+    @property
+    def vo_scales(self) -> np.ndarray:
+        """(3,) the factors on a VO motion's (x, y, phi) sigmas."""
+        vs = self.vo_sigma_scale
+        hs = vs if self.vo_heading_scale is None else self.vo_heading_scale
+        return np.array([vs, vs, hs])
 
     @property
     def hop(self) -> float:
@@ -419,7 +430,7 @@ class FixedLagFusion:
         steps = relative_motions(np.array([k.nav for k in chain]))
         own = np.array([k.sigmas for k in chain[1:]])
         model = vo_sigmas(steps, self.config.vo_fraction)
-        return steps, self.config.vo_sigma_scale * np.where(np.isfinite(own), own, model)
+        return steps, self.config.vo_scales * np.where(np.isfinite(own), own, model)
 
     def _monitor(
         self,

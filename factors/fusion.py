@@ -23,9 +23,17 @@ from numpy.typing import ArrayLike
 from singlelink.factors.association import RangeAssociation
 from singlelink.factors.covariance import solution_covariance
 from singlelink.factors.incremental import IncrementalSmoother
-from singlelink.factors.linear_system import WhitenedSystem, whitened_system
+from singlelink.factors.linear_system import (
+    FactorRows,
+    RowSelection,
+    WhitenedSystem,
+    whitened_system,
+)
 from singlelink.factors.noise import vo_sigmas
 from singlelink.factors.noise_calibration import (
+    RANGES,
+    VO_HEADING,
+    VO_TRANSLATION,
     VarianceComponent,
     gross_outliers,
     variance_components,
@@ -226,8 +234,8 @@ class FusionResult:
         chi2: sum of squares of all whitened residuals without robust weighting; ``dof`` its
             redundancy (measurements minus unknowns).
         iterations, converged, error: from the optimiser (robust objective).
-        components: ``odometry`` and ``ranges`` variance factors at the solution (``fuse(...,
-            components=True)``), else ``None``.
+        components: the ``vo_translation``, ``vo_heading`` and ``ranges`` variance factors at
+            the solution (``fuse(..., components=True)``), else ``None``.
         system: the whitened linearisation at the solution (``linearize=True`` or
             ``components=True``), for the fault tests of :mod:`factors.fault_detection`.
         range_sigmas, motion_sigmas: the (M,) and (K-1, 3) sigmas the solution was made with.
@@ -342,15 +350,23 @@ def _fold_stations(
 
 def component_groups(
     motions: int, range_normalised: np.ndarray, robust: bool
-) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+) -> tuple[dict[str, RowSelection], dict[str, float]]:
     """The factors of a :func:`fuse` graph (``motions`` odometry factors, then the ranges) that
     the VO and the range variance components are estimated from, gross outliers of the (M,)
     ``range_normalised`` left out under ``robust``, and each group's consistency
-    (:func:`factors.noise_calibration.variance_components`)."""
+    (:func:`factors.noise_calibration.variance_components`): the VO factors' translation rows
+    (x, y) and their heading rows are two groups."""
     m = len(range_normalised)
     kept = np.flatnonzero(~gross_outliers(range_normalised)) if robust else np.arange(m)
-    groups = {"odometry": np.arange(motions), "ranges": motions + kept}
-    return groups, {"ranges": huber_consistency(HUBER_K) if robust else 1.0}
+    groups: dict[str, RowSelection] = {**vo_groups(motions), RANGES: motions + kept}
+    return groups, {RANGES: huber_consistency(HUBER_K) if robust else 1.0}
+
+
+def vo_groups(motions: int) -> dict[str, FactorRows]:
+    """The rows of the first ``motions`` factors of a :func:`fuse` graph (its VO factors, error
+    (x m, y m, phi rad)) that the VO translation and heading variance components weight."""
+    k = np.arange(motions)
+    return {VO_TRANSLATION: FactorRows(k, (0, 1)), VO_HEADING: FactorRows(k, (2,))}
 
 
 def fuse(

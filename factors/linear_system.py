@@ -5,7 +5,7 @@ fault tests (:mod:`factors.fault_detection`) are computed from.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import gtsam
@@ -16,6 +16,20 @@ from scipy.sparse.linalg import splu
 from singlelink.factors.vectorized import build_system
 
 Solver = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class FactorRows:
+    """Some rows of some factors: row ``dims`` (indices within each factor's error vector) of
+    each factor index in ``factors``. A group of a variance component that is one part of a
+    factor, such as the heading row of every VO factor."""
+
+    factors: Sequence[int] | np.ndarray
+    dims: tuple[int, ...]
+
+
+#: a group of rows: factor indices (all their rows), or :class:`FactorRows`
+RowSelection = Iterable[int] | FactorRows
 
 
 @dataclass(frozen=True)
@@ -48,9 +62,15 @@ class WhitenedSystem:
     def unknowns(self) -> int:
         return int(self.a.shape[1])
 
-    def rows(self, factors: Iterable[int]) -> np.ndarray:
-        """The row indices of the given factor indices, in order."""
-        parts = [np.arange(self.starts[k], self.starts[k + 1]) for k in factors]
+    def rows(self, selection: RowSelection) -> np.ndarray:
+        """The row indices of the given factor indices (or :class:`FactorRows`), in order."""
+        if isinstance(selection, FactorRows):
+            k = np.asarray(selection.factors, dtype=np.int64)
+            first = self.starts[k]
+            if len(k) and max(selection.dims) >= int(np.min(self.starts[k + 1] - first)):
+                raise ValueError(f"rows {selection.dims} beyond a factor's error vector")
+            return (first[:, None] + np.asarray(selection.dims, dtype=np.int64)).ravel()
+        parts = [np.arange(self.starts[k], self.starts[k + 1]) for k in selection]
         return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
 
 

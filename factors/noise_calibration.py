@@ -2,8 +2,9 @@
 
 The range sigma of a radio and how far the VO's own covariances can be trusted are what a user
 does not know. Both are variance components of Eq. 17's least squares, estimated by Förstner's
-iterated variance-component estimation (VCE): for a group ``g`` of factors (the ranges, the VO
-motions) with whitened residuals ``e_i`` at the solution,
+iterated variance-component estimation (VCE): for a group ``g`` of factor rows (the ranges;
+the VO motions' translation rows; their heading rows) with whitened residuals ``e_i`` at the
+solution,
 
     f_g = sum_g |e_i|^2 / r_g,    r_g = sum_g (dim_i - tr(J_i Sigma J_i^T)),
 
@@ -14,8 +15,11 @@ problem solved again, until the factors settle near 1. With a robust kernel the 
 Jacobians are the reweighted ones (GTSAM's linearisation), which makes the range sigma a
 robust (Huber) scale estimate of a heavy-tailed radio; gross outliers (:func:`gross_outliers`)
 are left out of the range group altogether. A group whose redundancy is below
-``MIN_REDUNDANCY`` cannot tell its noise from the other group's: its variances stay as given
-("not_observable"). A level the caller stated counts as ``PRIOR_DOF`` degrees of freedom of
+``MIN_REDUNDANCY`` cannot tell its noise from the other groups': its variances stay as given
+("not_observable"). The VO's translation and heading are two groups, so that a heading
+level the data cannot see stays as given while the translation's is calibrated: a VO model
+whose shape is wrong for the vehicle (wheel odometry is not a camera) is corrected as far as
+the data show it. A level the caller stated counts as ``PRIOR_DOF`` degrees of freedom of
 evidence, one the library assumes ``MODEL_PRIOR_DOF``: the total factor is
 ``F = (F sum |e_i|^2 / r_g)^(r_g / (r_g + nu))`` at convergence (a log-normal prior on ``F``
 worth ``nu``), so that a few residuals, or a fault among few, cannot move a stated level far. The
@@ -25,16 +29,25 @@ worth ``nu``), so that a few residuals, or a fault among few, cannot move a stat
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 from scipy import sparse, stats
 
-from singlelink.factors.linear_system import WhitenedSystem, spd_factor, whitened_system
+from singlelink.factors.linear_system import (
+    RowSelection,
+    WhitenedSystem,
+    spd_factor,
+    whitened_system,
+)
 
-MIN_REDUNDANCY = 10.0  # a group's redundancy below which its noise level is not estimated
+#: a group's redundancy below which its noise level is not estimated (kept as given). The VO
+#: heading of a single-link drive is often such a group: the ranges see it only through the
+#: positions it bends (redundancy 2-4 on Plaza1 and on 120 s simulated drives with the VO
+#: model, 16-24 on Plaza1 with the odometry's own per-step sigmas).
+MIN_REDUNDANCY = 10.0
 #: The given noise level counts as this many degrees of freedom of evidence: a short drive
 #: keeps close to what it was given, a long one follows its residuals.
 PRIOR_DOF = 30.0
@@ -67,10 +80,11 @@ class VarianceComponent:
 def variance_components(
     graph: gtsam.NonlinearFactorGraph | WhitenedSystem,
     values: gtsam.Values | None,
-    groups: Mapping[str, Iterable[int]],
+    groups: Mapping[str, RowSelection],
     consistency: Mapping[str, float] | None = None,
 ) -> dict[str, VarianceComponent] | None:
-    """The VCE factor of each group of factor indices of ``graph`` at ``values`` (module
+    """The VCE factor of each group of rows (factor indices, or
+    :class:`~factors.linear_system.FactorRows`) of ``graph`` at ``values`` (module
     docstring), or of an already linearised :class:`WhitenedSystem` (``values`` None); None
     when the information matrix is singular.
 
@@ -149,10 +163,13 @@ def _component(omega: float, redundancy: float) -> VarianceComponent:
 class NoiseEstimate:
     """The noise levels a solve found (iterated VCE, module docstring).
 
-    ``range_sigma_scale`` multiplies every range sigma the caller gave (or the default), and
-    ``vo_sigma_scale`` every VO motion sigma; ``*_scale_sigma`` are their 1-sigma. ``range_sigma``
-    is the resulting median range sigma, metres. ``*_status``: ``calibrated``, or
-    ``not_observable`` (too little redundancy: the given level is kept). ``iterations``: solves
+    ``range_sigma_scale`` multiplies every range sigma the caller gave (or the default),
+    ``vo_sigma_scale`` the VO motions' translation sigmas (x, y) and ``vo_heading_scale`` their
+    heading sigmas, two components, so that the calibration corrects the VO model's shape as
+    well as its level (wheel odometry is not a camera); ``*_sigma`` are their 1-sigma.
+    ``range_sigma`` is the resulting median range sigma, metres. ``*_status``: ``calibrated``,
+    or ``not_observable`` (too little redundancy: the given range or translation level is kept,
+    and a heading level follows the translation's, the model's shape). ``iterations``: solves
     until the factors settled (within ``tolerance`` of 1) or the limit, over all ``starts``
     (the VO levels the iteration was started from, :func:`factors.solve_session`).
     """
@@ -161,11 +178,15 @@ class NoiseEstimate:
     range_sigma_scale_sigma: float
     vo_sigma_scale: float
     vo_sigma_scale_sigma: float
+    vo_heading_scale: float
+    vo_heading_scale_sigma: float
     range_sigma: float
     range_status: str
     vo_status: str
+    vo_heading_status: str
     range_redundancy: float
     vo_redundancy: float
+    vo_heading_redundancy: float
     iterations: int
     converged: bool
     starts: int = 1
@@ -224,37 +245,46 @@ def _posterior(total: float, c: VarianceComponent, prior_dof: float) -> float:
     return float(np.clip(data**w, *FACTOR_BOUNDS))
 
 
+#: the variance components of a session's solve: its ranges, and the translation (x, y) and
+#: heading rows of its VO factors
+RANGES, VO_TRANSLATION, VO_HEADING = "ranges", "vo_translation", "vo_heading"
+
+
 class Calibration:
-    """The running product of the variance factors over the iterations of a solve."""
+    """The running product of the variance factors over the iterations of a solve, one per
+    group: ``RANGES``, ``VO_TRANSLATION`` and ``VO_HEADING``."""
 
     def __init__(self, vo_factor: float = 1.0, vo_prior_dof: float = PRIOR_DOF) -> None:
-        """``vo_factor``: the VO variance factor the first solve uses (a start point);
-        ``vo_prior_dof``: what the given VO level is worth (``PRIOR_DOF`` when the caller
-        stated it, ``MODEL_PRIOR_DOF`` for the library's model)."""
-        self.range_factor = 1.0
-        self.vo_factor = vo_factor
-        self.prior_dof = {"ranges": PRIOR_DOF, "odometry": vo_prior_dof}
+        """``vo_factor``: the variance factor of both VO groups in the first solve (a start
+        point); ``vo_prior_dof``: what the given VO level is worth (``PRIOR_DOF`` when the
+        caller stated it, ``MODEL_PRIOR_DOF`` for the library's model)."""
+        self.factors = {RANGES: 1.0, VO_TRANSLATION: vo_factor, VO_HEADING: vo_factor}
+        self.prior_dof = {RANGES: PRIOR_DOF, VO_TRANSLATION: vo_prior_dof, VO_HEADING: vo_prior_dof}
         self.iterations = 0
 
+    @property
+    def vo_factor(self) -> float:
+        """The VO translation's total variance factor (the VO level)."""
+        return self.factors[VO_TRANSLATION]
+
     def update(
-        self, comps: dict[str, VarianceComponent], tolerance: float, count: bool = True
+        self, comps: Mapping[str, VarianceComponent], tolerance: float, count: bool = True
     ) -> bool:
-        """Fold one solve's components in (with the prior on the total factors); True when both
+        """Fold one solve's components in (with the prior on the total factors); True when all
         settled within ``tolerance``. ``count``: a solve of the graph (not of its
-        linearisation, :meth:`settle_linear`)."""
+        linearisation, :meth:`settle_linear`). A heading level the residuals cannot observe
+        is the given one (1), whatever level the VO started from."""
         self.iterations += int(count)
-        new_r = _posterior(self.range_factor, comps["ranges"], self.prior_dof["ranges"])
-        new_v = _posterior(self.vo_factor, comps["odometry"], self.prior_dof["odometry"])
-        settled = abs(new_r / self.range_factor - 1.0) <= tolerance
-        settled &= abs(new_v / self.vo_factor - 1.0) <= tolerance
-        self.range_factor, self.vo_factor = new_r, new_v
-        return bool(settled)
+        new = {g: _posterior(f, comps[g], self.prior_dof[g]) for g, f in self.factors.items()}
+        settled = all(abs(new[g] / self.factors[g] - 1.0) <= tolerance for g in new)
+        self.factors = new
+        return settled
 
     def settle_linear(
         self,
         system: WhitenedSystem,
-        weighted: Mapping[str, Iterable[int]],
-        groups: Mapping[str, Iterable[int]],
+        weighted: Mapping[str, RowSelection],
+        groups: Mapping[str, RowSelection],
         at: Mapping[str, float],
         consistency: Mapping[str, float],
         tolerance: float,
@@ -275,31 +305,35 @@ class Calibration:
                 return
 
     def factor(self, group: str) -> float:
-        """The total variance factor of ``ranges`` or ``odometry``."""
-        return self.range_factor if group == "ranges" else self.vo_factor
+        """The total variance factor of a group."""
+        return self.factors[group]
 
     def estimate(
         self,
-        comps: dict[str, VarianceComponent],
+        comps: Mapping[str, VarianceComponent],
         range_sigmas: np.ndarray,
-        scales: tuple[float, float],
+        scales: tuple[float, float, float],
         converged: bool,
     ) -> NoiseEstimate:
         """The result of the last solve, made with range sigmas ``range_sigmas`` (M,) m, i.e.
-        the given ones times ``scales[0]``, and VO sigmas times ``scales[1]``; ``comps`` are
-        its components."""
-        r, v = comps["ranges"], comps["odometry"]
-        rs, vs = scales
+        the given ones times ``scales[0]``, and the VO's translation and heading sigmas times
+        ``scales[1]`` and ``scales[2]``; ``comps`` are its components."""
+        r, v, h = comps[RANGES], comps[VO_TRANSLATION], comps[VO_HEADING]
+        rs, vs, hs = scales
         return NoiseEstimate(
             range_sigma_scale=float(rs),
             range_sigma_scale_sigma=float(rs * r.sigma / (2.0 * r.factor)),
             vo_sigma_scale=float(vs),
             vo_sigma_scale_sigma=float(vs * v.sigma / (2.0 * v.factor)),
+            vo_heading_scale=float(hs),
+            vo_heading_scale_sigma=float(hs * h.sigma / (2.0 * h.factor)),
             range_sigma=float(np.median(range_sigmas)) if len(range_sigmas) else float("nan"),
             range_status=r.status,
             vo_status=v.status,
+            vo_heading_status=h.status,
             range_redundancy=r.redundancy,
             vo_redundancy=v.redundancy,
+            vo_heading_redundancy=h.redundancy,
             iterations=self.iterations,
             converged=converged,
         )

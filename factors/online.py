@@ -410,6 +410,7 @@ class OnlineSession:
             cfg,
             range_sigma_scale=float(noise["range_sigma_scale"]),
             vo_sigma_scale=float(noise["vo_sigma_scale"]),
+            vo_heading_scale=float(noise.get("vo_heading_scale", noise["vo_sigma_scale"])),
         )
 
     def _add_resolved(self, keyframes: Sequence[KeyframeRow], rows: list[tuple[Any, ...]]) -> None:

@@ -12,6 +12,7 @@ returns a :class:`SessionResult` that the REST service serialises with ``to_dict
 
 from __future__ import annotations
 
+import math
 from collections.abc import Hashable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import partial
@@ -32,12 +33,16 @@ from singlelink.factors.fusion import (
     dead_reckoning_covariances,
     fuse,
     odometry_sigmas,
+    vo_groups,
 )
 from singlelink.factors.integrity import IntegrityReport, check_integrity
-from singlelink.factors.linear_system import WhitenedSystem
+from singlelink.factors.linear_system import RowSelection, WhitenedSystem
 from singlelink.factors.noise_calibration import (
     MODEL_PRIOR_DOF,
     PRIOR_DOF,
+    RANGES,
+    VO_HEADING,
+    VO_TRANSLATION,
     Calibration,
     NoiseEstimate,
     restricted_log_likelihood,
@@ -66,6 +71,9 @@ CONTACT_GAP_S = 5.0
 #: contact windows an anchor search grows through, one at a time, before it takes all the
 #: station's ranges
 ANCHOR_WINDOWS = 3
+#: sigma scales of a solve (range, VO translation, VO heading): the calibration's groups
+Levels = tuple[float, float, float]
+_GROUPS = (RANGES, VO_TRANSLATION, VO_HEADING)
 CHAIN_AFTER_S = 60.0  # auto initialisation: drives longer than this also start from a chain
 
 DEFAULT_SIGMA_RANGE = 0.5  # metres, when neither the call nor the rows give one
@@ -581,10 +589,13 @@ def solve_session(
 
 
 def _noise_levels(noise: NoiseEstimate | None, vo_stated: bool) -> str:
-    """``IntegrityReport.noise_levels``: ``calibrated`` when both levels were estimated from the
-    residuals, else ``stated`` where the VO level is the caller's and ``assumed`` where it is
-    the library's model."""
-    if noise is not None and noise.vo_status == noise.range_status == "calibrated":
+    """``IntegrityReport.noise_levels``: ``calibrated`` when the range level and the VO's were
+    estimated from the residuals (the VO's translation, its heading, or both: a component
+    the data do not see is kept as given and reported so in ``SessionResult.noise``), else
+    ``stated`` where the VO level is the caller's and ``assumed`` where it is the library's
+    model."""
+    vo_seen = noise is not None and "calibrated" in (noise.vo_status, noise.vo_heading_status)
+    if noise is not None and vo_seen and noise.range_status == "calibrated":
         return "calibrated"
     return "stated" if vo_stated else "assumed"
 
@@ -622,7 +633,7 @@ def _calibrated(
 
     The iterations solve without covariances; when they are wanted, they are evaluated at
     the solution kept, which does not move (``fuse(max_iterations=0)``)."""
-    best: tuple[FusionResult, NoiseEstimate | None, float, tuple[float, float]] | None = None
+    best: tuple[FusionResult, NoiseEstimate | None, float, Levels] | None = None
     solves = starts = 0
     for start in VO_STARTS:
         starts += 1
@@ -630,7 +641,7 @@ def _calibrated(
         calibrated = found is not None and found.vo_status == "calibrated"
         floor = found.vo_sigma_scale * start if found is not None and calibrated else None
         # each start iterates first on the linearisation of the best solution so far
-        origin, at = (fusion, (1.0, 1.0)) if best is None else (best[0], best[3])
+        origin, at = (fusion, (1.0, 1.0, 1.0)) if best is None else (best[0], best[3])
         fit, noise, score, used, levels = _calibrated_from(
             origin, at, fuse_args, fuse_kwargs, start, vo_prior_dof, floor
         )
@@ -647,19 +658,29 @@ def _calibrated(
     return fit, None if found is None else replace(found, iterations=solves, starts=starts)
 
 
+def _levels(calibration: Calibration) -> Levels:
+    """The sigma scales of ``calibration``'s total variance factors."""
+    return tuple(math.sqrt(calibration.factor(g)) for g in _GROUPS)  # type: ignore[return-value]
+
+
+def _variance_factors(levels: Levels) -> dict[str, float]:
+    """Each calibration group's total variance factor at sigma scales ``levels``."""
+    return {g: level**2 for g, level in zip(_GROUPS, levels, strict=True)}
+
+
 def _solve_at(
     fit: FusionResult,
     fuse_args: tuple[Any, ...],
     fuse_kwargs: Mapping[str, Any],
-    levels: tuple[float, float],
+    levels: Levels,
     covariances: bool = True,
     evaluate: bool = False,
 ) -> FusionResult:
-    """:func:`fuse` from ``fit`` with the range and VO sigmas times ``levels``, with the
-    variance components (and covariances when asked); ``evaluate``: at ``fit`` itself, not
-    moved (the covariances of a solution found without them)."""
+    """:func:`fuse` from ``fit`` with the range, VO translation and VO heading sigmas times
+    ``levels``, with the variance components (and covariances when asked); ``evaluate``: at
+    ``fit`` itself, not moved (the covariances of a solution found without them)."""
     motions, motion_sigmas, association, stations_w, sigmas = fuse_args
-    rs, vs = levels
+    rs, vs, hs = levels
     extra = {
         "components": True,
         "initial_bias": fit.bias,
@@ -669,22 +690,22 @@ def _solve_at(
     if fuse_kwargs.get("estimate_scale"):
         extra["initial_scale"] = fit.scale
     return fuse(
-        fit.poses, motions, motion_sigmas * vs, association, stations_w, sigmas * rs,
+        fit.poses, motions, motion_sigmas * [vs, vs, hs], association, stations_w, sigmas * rs,
         **{**fuse_kwargs, **extra},
     )  # fmt: skip
 
 
 def _calibrated_from(
     origin: FusionResult,
-    at: tuple[float, float],
+    at: Levels,
     fuse_args: tuple[Any, ...],
     fuse_kwargs: Mapping[str, Any],
     vo_start: float,
     vo_prior_dof: float,
     abandon_below: float | None = None,
-) -> tuple[FusionResult, NoiseEstimate | None, float, int, tuple[float, float]]:
+) -> tuple[FusionResult, NoiseEstimate | None, float, int, Levels]:
     """Iterated VCE from the VO sigmas times ``vo_start``, first on the linearisation of
-    ``origin`` (a solution at sigma scales ``at``, range then VO), then solving the graph
+    ``origin`` (a solution at sigma scales ``at``, :data:`Levels`), then solving the graph
     again (without covariances) at the levels found, until they settle in a solve; the
     solution, its levels, its :func:`restricted_log_likelihood` (-inf without the levels, or
     when the VO variance factor falls below ``abandon_below``), the solves made and the sigma
@@ -697,7 +718,7 @@ def _calibrated_from(
             _settle_linear(calibration, fit, len(motion_sigmas), levels, robust)
             if abandon_below is not None and calibration.vo_factor < abandon_below:
                 return fit, None, -np.inf, calibration.iterations, levels
-        levels = (np.sqrt(calibration.range_factor), np.sqrt(calibration.vo_factor))
+        levels = _levels(calibration)
         fit = _solve_at(fit, fuse_args, fuse_kwargs, levels, covariances=False)
         if fit.components is None or fit.system is None:  # no covariance: nothing to estimate
             return fit, None, -np.inf, calibration.iterations + 1, levels
@@ -707,15 +728,15 @@ def _calibrated_from(
             return fit, None, -np.inf, calibration.iterations, levels
         if settled or calibration.iterations == CALIBRATION_ITERATIONS:
             # the levels reported are those this solution was computed at
-            rs, vs = levels
+            k = len(motion_sigmas)
             score = restricted_log_likelihood(
                 fit.system,
                 fit.error,
-                {"ranges": len(sigmas), "odometry": motion_sigmas.size},
-                {"ranges": rs**2, "odometry": vs**2},
+                {RANGES: len(sigmas), VO_TRANSLATION: 2 * k, VO_HEADING: k},
+                _variance_factors(levels),
                 calibration.prior_dof,
             )
-            noise = calibration.estimate(comps, sigmas * rs, levels, settled)
+            noise = calibration.estimate(comps, sigmas * levels[0], levels, settled)
             return fit, noise, score, calibration.iterations, levels
     raise AssertionError("unreachable: the loop returns on its last iteration")
 
@@ -724,16 +745,16 @@ def _settle_linear(
     calibration: Calibration,
     fit: FusionResult,
     motions: int,
-    levels: tuple[float, float],
+    levels: Levels,
     robust: bool,
 ) -> None:
-    """Move ``calibration`` to where ``fit``'s linearisation (solved at sigma scales ``levels``,
-    range then VO) settles, so that the next solve of the graph starts near the fixed point."""
+    """Move ``calibration`` to where ``fit``'s linearisation (solved at sigma scales ``levels``)
+    settles, so that the next solve of the graph starts near the fixed point."""
     assert fit.system is not None
     m = len(fit.range_normalised)
-    weighted = {"odometry": np.arange(motions), "ranges": motions + np.arange(m)}
+    weighted: dict[str, RowSelection] = {**vo_groups(motions), RANGES: motions + np.arange(m)}
     groups, consistency = component_groups(motions, fit.range_normalised, robust)
-    at = {"ranges": levels[0] ** 2, "odometry": levels[1] ** 2}
+    at = _variance_factors(levels)
     calibration.settle_linear(fit.system, weighted, groups, at, consistency, CALIBRATION_TOLERANCE)
 
 

@@ -9,9 +9,14 @@ import numpy as np
 import pytest
 
 from singlelink.factors import protection_levels, simulation, solve_session
-from singlelink.factors.fusion import odometry_factors, pose_key
-from singlelink.factors.linear_system import whitened_system
+from singlelink.factors.fusion import odometry_factors, pose_key, vo_groups
+from singlelink.factors.linear_system import FactorRows, whitened_system
 from singlelink.factors.noise_calibration import (
+    RANGES,
+    VO_HEADING,
+    VO_TRANSLATION,
+    Calibration,
+    VarianceComponent,
     resolved,
     restricted_log_likelihood,
     variance_components,
@@ -178,3 +183,59 @@ def test_vo_ten_times_worse_than_the_model_is_found_with_nothing_given() -> None
     assert res.noise.vo_status == "calibrated" and 6.0 < res.noise.vo_sigma_scale < 15.0
     err = np.hypot(*(res.world_poses[:, :2] - d.truth_w[:, :2]).T)
     assert np.all(err <= protection_levels(res.world_covariances, 1e-5))
+
+
+def _shaped_chain(n: int, translation_sigma: float, heading_sigma: float):
+    """A straight chain whose odometry states sigmas 0.05 (m, m, rad) but is drawn with
+    ``translation_sigma`` and ``heading_sigma``; pose fixes (sigma 0.3) on every third pose."""
+    rng = np.random.default_rng(11)
+    drawn = rng.normal(0.0, 1.0, (n, 3)) * [translation_sigma, translation_sigma, heading_sigma]
+    graph = odometry_factors(np.tile([1.0, 0.0, 0.0], (n, 1)) + drawn, np.full((n, 3), 0.05))
+    noise = gtsam.noiseModel.Isotropic.Sigma(3, 0.3)
+    values = gtsam.Values()
+    for k in range(n + 1):
+        values.insert(pose_key(k), gtsam.Pose2(k, 0.0, 0.0))
+        if k % 3 == 0:
+            fix = gtsam.Pose2(*(np.array([k, 0.0, 0.0]) + rng.normal(0, 0.3, 3)))
+            graph.add(gtsam.PriorFactorPose2(pose_key(k), fix, noise))
+    return graph, gtsam.LevenbergMarquardtOptimizer(graph, values).optimize(), n
+
+
+def test_factor_rows_are_the_given_rows_of_each_factor() -> None:
+    graph, values, n = _chain()
+    system = whitened_system(graph, values)
+    assert system is not None
+    np.testing.assert_array_equal(system.rows(FactorRows([0, 2], (2,))), [2, 8])
+    np.testing.assert_array_equal(system.rows(FactorRows([1], (0, 1))), [3, 4])
+    np.testing.assert_array_equal(system.rows([1]), [3, 4, 5])
+    with pytest.raises(ValueError, match="beyond"):
+        system.rows(FactorRows([0], (3,)))
+
+
+def test_vo_translation_and_heading_are_calibrated_apart() -> None:
+    """Odometry 3x noisier in translation than stated, heading as stated: the two groups'
+    factors are ~9 and ~1 (one group would put ~6 on both), and their redundancies with the
+    fixes' add up to the problem's."""
+    graph, values, n = _shaped_chain(300, 0.15, 0.05)
+    groups = {**vo_groups(n), "fixes": range(n, graph.size())}
+    comps = variance_components(graph, values, groups)
+    assert comps is not None
+    translation, heading = comps[VO_TRANSLATION], comps[VO_HEADING]
+    assert translation.factor == pytest.approx(9.0, rel=0.25)
+    assert heading.factor == pytest.approx(1.0, rel=0.3)
+    a, _ = graph.linearize(values).jacobian()
+    total = sum(c.redundancy for c in comps.values())
+    assert total == pytest.approx(a.shape[0] - a.shape[1], rel=1e-9)
+
+
+def test_a_heading_level_the_data_cannot_see_stays_as_given() -> None:
+    """From a VO start 10x looser, a heading component below MIN_REDUNDANCY is the given level
+    (1), while a calibrated translation follows its residuals with the prior."""
+    calibration = Calibration(vo_factor=100.0, vo_prior_dof=0.0)
+    seen = VarianceComponent(0.5, 0.05, 400.0, 200.0, "calibrated")
+    unseen = VarianceComponent(1.0, float("nan"), 3.0, 12.0, "not_observable")
+    settled = calibration.update({RANGES: seen, VO_TRANSLATION: seen, VO_HEADING: unseen}, 0.05)
+    assert not settled
+    assert calibration.factor(VO_TRANSLATION) == pytest.approx(50.0)  # 100 x 200 / 400
+    assert calibration.factor(VO_HEADING) == 1.0
+    assert calibration.factor(RANGES) == pytest.approx(0.5 ** (400.0 / 430.0))  # PRIOR_DOF 30

@@ -76,8 +76,9 @@ def test_slice_of_plaza1_single_link(plaza1) -> None:
 def test_plaza2_with_nothing_given_is_calibrated_and_bounded(signed: bool) -> None:
     """Plaza2 single-link at R = 20 m with no sigma at all (the library's VO model is ~10x too
     tight for this wheel odometry, a fixed point the VCE cannot leave from there): the looser
-    start is taken, the VO level found is ~10x, ATE within 1.15x of the tuned 0.38 m
-    (bench/results/plaza.md), and no pose outside its protection level at 1e-7.
+    start is taken, the VO heading level found is ~10x (the odometry's heading drifts with
+    time, 5.3 mrad/s), ATE within 1.15x of the tuned 0.38 m (bench/results/plaza.md), the
+    report says its levels are calibrated, and no pose is outside its protection level at 1e-7.
 
     Stations 1, 5 and 6 are heard again 300 s after their first contact. Located from all
     their ranges, the anchors sat up to 62 m from where T_NW puts the stations, and the
@@ -90,24 +91,26 @@ def test_plaza2_with_nothing_given_is_calibrated_and_bounded(signed: bool) -> No
     assert set(res.alignment.stations) == {0, 1, 5, 6}
     assert max(np.hypot(*r) for r in res.alignment.residuals_w.values()) < 5.0
     assert res.anchors[1].t_last - res.anchors[1].t_first < 30.0  # its first contact
-    assert res.noise.vo_status == "calibrated" and 5.0 < res.noise.vo_sigma_scale < 20.0
+    assert res.noise.vo_heading_status == "calibrated" and 5.0 < res.noise.vo_heading_scale < 20.0
+    assert res.integrity is not None and res.integrity.noise_levels == "calibrated"
     assert ate(res.world_poses, d.gt_xy) < 1.15 * 0.38
     err = np.hypot(*(res.world_poses[:, :2] - d.gt_xy).T)
     assert np.all(err <= protection_levels(res.world_covariances, 1e-7))
 
 
 def test_a_vo_level_30_times_the_default_calibrates_to_the_same_answer() -> None:
-    """``vo_fraction`` scales the whole VO model, heading too, so the calibration's single VO
-    factor can correct it. With the heading left at the 1 % model's, a 30 % level on signed
-    Plaza2 at R = 20 m calibrated to 4.0 m ATE, consistent, with 118 poses beyond their 1e-7
-    level (10.18 m and 480 before the anchors came from their first contact windows)."""
+    """``vo_fraction`` scales the whole VO model, heading too, so that a heading the data do
+    not see keeps a level in proportion. With the heading left at the 1 % model's, a 30 %
+    level on signed Plaza2 at R = 20 m calibrated to 4.0 m ATE, consistent, with 118 poses
+    beyond their 1e-7 level (10.18 m and 480 before the anchors came from their first contact
+    windows)."""
     d = with_backward_steps_signed(load_plaza("Plaza2"))
     res = solve_session(d.times, d.dead_reckoning(), d.range_rows(single_link_mask(d, 20.0)),
                         d.beacons, vo_fraction=0.3)  # fmt: skip
     assert res.status == "resolved" and res.noise is not None
     assert res.integrity is not None and res.integrity.noise_levels == "calibrated"
     # the level found, in units of the 1 % model: ~10x as from the default start (above)
-    assert 5.0 < res.noise.vo_sigma_scale * 30.0 < 20.0
+    assert 5.0 < res.noise.vo_heading_scale * 30.0 < 20.0
     assert ate(res.world_poses, d.gt_xy) < 1.15 * 0.38
     err = np.hypot(*(res.world_poses[:, :2] - d.gt_xy).T)
     assert np.all(err <= protection_levels(res.world_covariances, 1e-7))
@@ -133,9 +136,10 @@ def test_backward_steps_are_the_reversals(plaza1) -> None:
 def test_plaza1_misses_its_ellipses_by_the_reversals(plaza1) -> None:
     """Single link at R = 40 m with the user's odometry sigmas: as recorded, the reversal at
     1406 s (0.68 m integrated forward while GT backs up 0.49 m, only beacon 5 in reach) puts
-    the rest of the drive 1.2-2.2 m off and fewer than 80 % of the poses inside their 95 %
-    ellipse; with the reversals signed the ellipses hold 93-99 % (98.4 % measured), ATE halves
-    and no error reaches its 1e-5 protection level."""
+    the rest of the drive 1.2-2.2 m off and fewer than 88 % of the poses inside their 95 %
+    ellipse (83.9 % measured; below 80 % before the VO heading was calibrated apart from
+    its translation); with the reversals signed the ellipses hold 93-99 % (98.4 %), ATE
+    halves and no error reaches its 1e-5 protection level."""
     sig = np.tile([0.02, 0.02, 0.002], (len(plaza1.motions), 1))
 
     def coverage_and_ate(d) -> tuple[float, float, float]:
@@ -149,6 +153,6 @@ def test_plaza1_misses_its_ellipses_by_the_reversals(plaza1) -> None:
 
     recorded = coverage_and_ate(plaza1)
     signed = coverage_and_ate(with_backward_steps_signed(plaza1))
-    assert recorded[0] < 0.80 and 0.93 <= signed[0] <= 0.99
+    assert recorded[0] < 0.88 and 0.93 <= signed[0] <= 0.99
     assert signed[1] < 0.6 * recorded[1] and signed[1] < 0.45
     assert signed[2] < 1.0

@@ -540,7 +540,8 @@ class EstimateSummaryOut(_EstimateMeta):
     noise: dict[str, Any] | None = Field(
         default=None,
         description="The range and VO noise levels calibrated from the residuals "
-        "(range_sigma m, range_sigma_scale and vo_sigma_scale with their 1-sigma, status), "
+        "(range_sigma m; range_sigma_scale, vo_sigma_scale on the VO translation and "
+        "vo_heading_scale on its heading, each with its 1-sigma, status and redundancy), "
         "or null when not calibrated; once resolved, those of the resolving solve, which the "
         "fixed-lag smoother keeps.",
     )

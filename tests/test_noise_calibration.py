@@ -228,14 +228,15 @@ def test_vo_translation_and_heading_are_calibrated_apart() -> None:
     assert total == pytest.approx(a.shape[0] - a.shape[1], rel=1e-9)
 
 
-def test_a_heading_level_the_data_cannot_see_stays_as_given() -> None:
-    """From a VO start 10x looser, a heading component below MIN_REDUNDANCY is the given level
-    (1), while a calibrated translation follows its residuals with the prior."""
+def test_each_vo_component_moves_only_where_the_data_see_it() -> None:
+    """From a VO start 10x looser, the calibrated translation follows its residuals (no prior
+    here) while a heading component below MIN_REDUNDANCY keeps its level; the range factor is
+    held by its prior (PRIOR_DOF, 30)."""
     calibration = Calibration(vo_factor=100.0, vo_prior_dof=0.0)
     seen = VarianceComponent(0.5, 0.05, 400.0, 200.0, "calibrated")
     unseen = VarianceComponent(1.0, float("nan"), 3.0, 12.0, "not_observable")
     settled = calibration.update({RANGES: seen, VO_TRANSLATION: seen, VO_HEADING: unseen}, 0.05)
     assert not settled
     assert calibration.factor(VO_TRANSLATION) == pytest.approx(50.0)  # 100 x 200 / 400
-    assert calibration.factor(VO_HEADING) == 1.0
-    assert calibration.factor(RANGES) == pytest.approx(0.5 ** (400.0 / 430.0))  # PRIOR_DOF 30
+    assert calibration.factor(VO_HEADING) == 100.0
+    assert calibration.factor(RANGES) == pytest.approx(0.5 ** (400.0 / 430.0))

@@ -98,6 +98,23 @@ def test_plaza2_with_nothing_given_is_calibrated_and_bounded(signed: bool) -> No
     assert np.all(err <= protection_levels(res.world_covariances, 1e-7))
 
 
+def test_plaza1_with_nothing_given_calibrates_the_vo_translation(plaza1) -> None:
+    """Signed Plaza1 single-link at R = 40 m with no sigma at all: the odometry's translation
+    is 4-5x the 1 % model while its heading is not (the ranges barely see it), so the
+    translation calibrates alone and ATE is within 1.15x of the tuned 0.35 m
+    (bench/results/plaza.md; 0.46 m, 1.31x, when one factor scaled both), no pose beyond its
+    1e-7 protection level."""
+    d = with_backward_steps_signed(plaza1)
+    res = solve_session(d.times, d.dead_reckoning(), d.range_rows(single_link_mask(d, 40.0)),
+                        d.beacons)  # fmt: skip
+    assert res.status == "resolved" and res.noise is not None
+    assert res.noise.vo_status == "calibrated" and 3.0 < res.noise.vo_sigma_scale < 8.0
+    assert res.noise.vo_heading_scale < 0.6 * res.noise.vo_sigma_scale
+    assert ate(res.world_poses, d.gt_xy) < 1.15 * 0.35
+    err = np.hypot(*(res.world_poses[:, :2] - d.gt_xy).T)
+    assert np.all(err <= protection_levels(res.world_covariances, 1e-7))
+
+
 def test_a_vo_level_30_times_the_default_calibrates_to_the_same_answer() -> None:
     """``vo_fraction`` scales the whole VO model, heading too, so that a heading the data do
     not see keeps a level in proportion. With the heading left at the 1 % model's, a 30 %

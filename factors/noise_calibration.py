@@ -54,7 +54,10 @@ PRIOR_DOF = 30.0
 #: What a level the library assumes (no sigma stated by the caller) is worth: a guess, which
 #: the residuals overrule as soon as they are observable (wheel odometry is ~10x the VO model).
 MODEL_PRIOR_DOF = 2.0
-FACTOR_BOUNDS = (0.01, 100.0)  # a variance factor is kept within these (per solve and in total)
+#: a variance factor is kept within these (per solve and in total): a sigma within 100x of what
+#: was given, as far as the loosest VO start (``factors.session.VO_STARTS``). At 10x the
+#: bound clipped Plaza2's VO heading with nothing given, whose level is 14-15x the model's.
+FACTOR_BOUNDS = (1e-4, 1e4)
 _CHUNK = 256  # Jacobian rows solved at once for the leverages
 GROSS_OUTLIER_RISK = 1e-3  # see gross_outliers
 EXACT_ROWS = 2048  # a group's leverage is exact up to this many rows, estimated beyond

@@ -660,7 +660,8 @@ def _calibrated(
 
 def _levels(calibration: Calibration) -> Levels:
     """The sigma scales of ``calibration``'s total variance factors."""
-    return tuple(math.sqrt(calibration.factor(g)) for g in _GROUPS)  # type: ignore[return-value]
+    rs, vs, hs = (math.sqrt(calibration.factor(g)) for g in _GROUPS)
+    return rs, vs, hs
 
 
 def _variance_factors(levels: Levels) -> dict[str, float]:

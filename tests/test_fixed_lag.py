@@ -277,6 +277,16 @@ def test_bad_optimizer_options_are_refused() -> None:
         FixedLagConfig(factorization="lu")  # type: ignore[arg-type]
 
 
+def test_vo_translation_and_heading_scales_are_applied_apart() -> None:
+    """The calibrated VO levels reach the smoother per component; without a heading level
+    the translation's scales the whole motion, as before the two were estimated apart."""
+    np.testing.assert_array_equal(FixedLagConfig(vo_sigma_scale=4.0).vo_scales, [4.0, 4.0, 4.0])
+    split = FixedLagConfig(vo_sigma_scale=4.0, vo_heading_scale=1.5)
+    np.testing.assert_array_equal(split.vo_scales, [4.0, 4.0, 1.5])
+    with pytest.raises(ValueError, match="vo_heading_scale"):
+        FixedLagConfig(vo_heading_scale=0.0)
+
+
 def _parked_start(config: FixedLagConfig) -> tuple[np.ndarray, np.ndarray]:
     """A fixed-lag pass started from its weak prior on a vehicle parked for 10 s (VO at its
     standstill floors, 1 mm and 0.1 mrad per keyframe) that then drives 10 s past a station,

@@ -133,12 +133,17 @@ def test_scale_is_kept_only_where_the_data_show_one() -> None:
     assert res.scale == 0.0 and np.isnan(res.scale_sigma)  # solved again without it
 
 
-def _consistent_chain(n: int, odometry_variance: float):
-    """A straight chain whose odometry (sigma 0.05) and pose fixes (sigma 0.3, every third
-    pose) are drawn at their stated noise, the odometry's variance stated ``x odometry_variance``;
-    solved by LM."""
-    rng = np.random.default_rng(3)
-    steps = np.tile([1.0, 0.0, 0.0], (n, 1)) + rng.normal(0, 0.05, (n, 3))
+def _consistent_chain(
+    n: int,
+    odometry_variance: float,
+    drawn: tuple[float, float, float] = (0.05, 0.05, 0.05),
+    seed: int = 3,
+):
+    """A straight chain whose odometry states sigma 0.05 (m, m, rad), its variance times
+    ``odometry_variance``, and is drawn with sigmas ``drawn``; pose fixes (sigma 0.3, every
+    third pose) drawn at their stated noise; solved by LM."""
+    rng = np.random.default_rng(seed)
+    steps = np.tile([1.0, 0.0, 0.0], (n, 1)) + rng.normal(0.0, 1.0, (n, 3)) * drawn
     graph = odometry_factors(steps, np.full((n, 3), 0.05 * np.sqrt(odometry_variance)))
     noise = gtsam.noiseModel.Isotropic.Sigma(3, 0.3)
     values = gtsam.Values()
@@ -185,22 +190,6 @@ def test_vo_ten_times_worse_than_the_model_is_found_with_nothing_given() -> None
     assert np.all(err <= protection_levels(res.world_covariances, 1e-5))
 
 
-def _shaped_chain(n: int, translation_sigma: float, heading_sigma: float):
-    """A straight chain whose odometry states sigmas 0.05 (m, m, rad) but is drawn with
-    ``translation_sigma`` and ``heading_sigma``; pose fixes (sigma 0.3) on every third pose."""
-    rng = np.random.default_rng(11)
-    drawn = rng.normal(0.0, 1.0, (n, 3)) * [translation_sigma, translation_sigma, heading_sigma]
-    graph = odometry_factors(np.tile([1.0, 0.0, 0.0], (n, 1)) + drawn, np.full((n, 3), 0.05))
-    noise = gtsam.noiseModel.Isotropic.Sigma(3, 0.3)
-    values = gtsam.Values()
-    for k in range(n + 1):
-        values.insert(pose_key(k), gtsam.Pose2(k, 0.0, 0.0))
-        if k % 3 == 0:
-            fix = gtsam.Pose2(*(np.array([k, 0.0, 0.0]) + rng.normal(0, 0.3, 3)))
-            graph.add(gtsam.PriorFactorPose2(pose_key(k), fix, noise))
-    return graph, gtsam.LevenbergMarquardtOptimizer(graph, values).optimize(), n
-
-
 def test_factor_rows_are_the_given_rows_of_each_factor() -> None:
     graph, values, n = _chain()
     system = whitened_system(graph, values)
@@ -216,7 +205,7 @@ def test_vo_translation_and_heading_are_calibrated_apart() -> None:
     """Odometry 3x noisier in translation than stated, heading as stated: the two groups'
     factors are ~9 and ~1 (one group would put ~6 on both), and their redundancies with the
     fixes' add up to the problem's."""
-    graph, values, n = _shaped_chain(300, 0.15, 0.05)
+    graph, values, n = _consistent_chain(300, 1.0, drawn=(0.15, 0.15, 0.05), seed=11)
     groups = {**vo_groups(n), "fixes": range(n, graph.size())}
     comps = variance_components(graph, values, groups)
     assert comps is not None

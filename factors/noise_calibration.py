@@ -17,7 +17,7 @@ robust (Huber) scale estimate of a heavy-tailed radio; gross outliers (:func:`gr
 are left out of the range group altogether. A group whose redundancy is below
 ``MIN_REDUNDANCY`` cannot tell its noise from the other groups': its variances stay as given
 ("not_observable"). The VO's translation and heading are two groups, so that a heading
-level the data cannot see stays as given while the translation's is calibrated: a VO model
+level the data cannot see keeps its level while the translation's is calibrated: a VO model
 whose shape is wrong for the vehicle (wheel odometry is not a camera) is corrected as far as
 the data show it. A level the caller stated counts as ``PRIOR_DOF`` degrees of freedom of
 evidence, one the library assumes ``MODEL_PRIOR_DOF``: the total factor is
@@ -171,8 +171,8 @@ class NoiseEstimate:
     heading sigmas, two components, so that the calibration corrects the VO model's shape as
     well as its level (wheel odometry is not a camera); ``*_sigma`` are their 1-sigma.
     ``range_sigma`` is the resulting median range sigma, metres. ``*_status``: ``calibrated``,
-    or ``not_observable`` (too little redundancy: the given range or translation level is kept,
-    and a heading level follows the translation's, the model's shape). ``iterations``: solves
+    or ``not_observable`` (too little redundancy: the group keeps the level it had, from the
+    first start the given one). ``iterations``: solves
     until the factors settled (within ``tolerance`` of 1) or the limit, over all ``starts``
     (the VO levels the iteration was started from, :func:`factors.solve_session`).
     """
@@ -275,8 +275,8 @@ class Calibration:
     ) -> bool:
         """Fold one solve's components in (with the prior on the total factors); True when all
         settled within ``tolerance``. ``count``: a solve of the graph (not of its
-        linearisation, :meth:`settle_linear`). A heading level the residuals cannot observe
-        is the given one (1), whatever level the VO started from."""
+        linearisation, :meth:`settle_linear`). A group the residuals cannot observe keeps
+        its factor."""
         self.iterations += int(count)
         new = {g: _posterior(f, comps[g], self.prior_dof[g]) for g, f in self.factors.items()}
         settled = all(abs(new[g] / self.factors[g] - 1.0) <= tolerance for g in new)

@@ -58,6 +58,7 @@ from singlelink.factors.datasets.plaza import (
     single_link_mask,
     with_backward_steps_signed,
 )
+from singlelink.factors.fault_detection import DETECTION_POWER
 from singlelink.factors.simulation import bias_station, displace_station, scale_vo
 from singlelink.factors.trajectory import ate
 
@@ -78,6 +79,8 @@ FAULT_KINDS = ("station", "nlos", "vo_scale")
 ONLINE_DURATION_S = 300.0
 ONLINE_FAULT_AFTER_S = 150.0  # the session is resolved by then
 _KIND_TEST = {"station": "station_position", "nlos": "station_bias", "vo_scale": "vo_scale"}
+#: the injected size of each fault kind: metres, metres, a fraction of the translation
+FAULT_SIZE = {"station": 5.0, "nlos": 3.0, "vo_scale": VO_FAULT[2]}
 
 
 def pose_stats(result: Any, truth_xy: np.ndarray) -> dict[str, Any]:
@@ -126,9 +129,9 @@ def _faulted(d: simulation.StreetGridDrive, kind: str, seed: int) -> tuple[Any, 
     sid = min(later, key=lambda s: first[s])
     if kind == "station":
         angle = np.random.default_rng(seed).uniform(0.0, 2.0 * np.pi)
-        offset = 5.0 * np.array([np.cos(angle), np.sin(angle)])
+        offset = FAULT_SIZE["station"] * np.array([np.cos(angle), np.sin(angle)])
         return d.vo_n, d.range_rows, displace_station(d.stations_w, sid, offset), first[sid], sid
-    rows = bias_station(d.range_rows, sid, 3.0, first[sid])
+    rows = bias_station(d.range_rows, sid, FAULT_SIZE["nlos"], first[sid])
     return d.vo_n, rows, d.stations_w, first[sid], sid
 
 
@@ -141,6 +144,33 @@ def _names_fault(report: Any, kind: str, subject: Any) -> bool:
         a, b = fired[0].keyframes
         return a < subject[1] and b > subject[0]
     return fired[0].subject == str(subject)
+
+
+def _fault_mdb(report: Any, kind: str, subject: Any, onset_kf: int = 0) -> float:
+    """The smallest minimal detectable size (``FaultTest.mdb``) among the tests of the
+    injected fault that it covers whole: the station's position test; its bias tests whose
+    window starts at or after the fault's onset keyframe ``onset_kf``; the VO-scale tests whose
+    stretch lies inside the faulted keyframes ``subject``. Inf when none is testable."""
+
+    def covered(t: Any) -> bool:
+        if kind == "vo_scale":
+            return bool(t.keyframes[0] >= subject[0] and t.keyframes[1] <= subject[1])
+        return t.subject == str(subject) and (kind == "station" or t.keyframes[0] >= onset_kf)
+
+    mdbs = [t.mdb for t in report.faults if t.kind == _KIND_TEST[kind] and covered(t)]
+    return float(min(mdbs, default=float("inf")))
+
+
+def _detection(report: Any, kind: str, subject: Any, onset_kf: int = 0) -> dict[str, Any]:
+    """Whether the injected fault raised an alarm, whether the strongest test names it, its
+    tests' smallest MDB and whether the injected size reaches it."""
+    mdb = _fault_mdb(report, kind, subject, onset_kf)
+    return {
+        "detected": not report.consistent,
+        "identified": _names_fault(report, kind, subject),
+        "mdb": mdb,
+        "detectable": FAULT_SIZE[kind] >= mdb,
+    }
 
 
 def _alarm_delay(d: Any, poses: np.ndarray, rows: list, stations: dict, onset: float) -> float:
@@ -169,8 +199,8 @@ def sim_fault(seed: int, kind: str) -> dict[str, Any]:
     out: dict[str, Any] = {"seed": seed, "kind": kind, "status": r.status}
     if r.status != "resolved" or r.integrity is None:
         return out
-    detected = not r.integrity.consistent
-    out |= {"detected": detected, "identified": _names_fault(r.integrity, kind, subject)}
+    out |= _detection(r.integrity, kind, subject, int(np.searchsorted(d.times, onset)))
+    detected = out["detected"]
     out["delay_s"] = _alarm_delay(d, poses, rows, stations, onset) if detected else float("nan")
     return out
 
@@ -210,26 +240,31 @@ def plaza_faults(name: str, radius: float) -> list[dict[str, Any]]:
     rows = d.range_rows(single_link_mask(d, radius))
     dr = d.dead_reckoning()
     rng = np.random.default_rng(int(radius))
-    cases: list[tuple[str, Any, list, dict, np.ndarray]] = []
+    cases: list[tuple[str, Any, list, dict, np.ndarray, int]] = []
     for sid in sorted({int(r[1]) for r in rows}):
         angle = rng.uniform(0.0, 2.0 * np.pi)
-        moved = displace_station(d.beacons, sid, 5.0 * np.array([np.cos(angle), np.sin(angle)]))
-        cases.append(("station", sid, rows, moved, dr))
+        moved = displace_station(
+            d.beacons, sid, FAULT_SIZE["station"] * np.array([np.cos(angle), np.sin(angle)])
+        )
+        cases.append(("station", sid, rows, moved, dr, 0))
         t = np.array([r[0] for r in rows if int(r[1]) == sid])
         onset = t.min() + 0.25 * (t.max() - t.min())
-        cases.append(("nlos", sid, bias_station(rows, sid, 3.0, onset), d.beacons, dr))
+        k_on = int(np.searchsorted(d.times, onset))
+        cases.append(
+            ("nlos", sid, bias_station(rows, sid, FAULT_SIZE["nlos"], onset), d.beacons, dr, k_on)
+        )
     travel = np.concatenate([[0.0], np.cumsum(np.abs(d.motions[:, 0]))])
     for at in (0.2, 0.5):
         k0 = int(np.searchsorted(travel, at * travel[-1]))
         k1 = int(np.searchsorted(travel, travel[k0] + 300.0))
-        cases.append(("vo_scale", (k0, k1), rows, d.beacons, scale_vo(dr, 0.05, k0, k1)))
+        faulted = scale_vo(dr, FAULT_SIZE["vo_scale"], k0, k1)
+        cases.append(("vo_scale", (k0, k1), rows, d.beacons, faulted, k0))
     out = []
-    for kind, subject, case_rows, stations, poses in cases:
+    for kind, subject, case_rows, stations, poses, onset_kf in cases:
         r = _plaza_solve(d, case_rows, stations, poses, False)
         rec: dict[str, Any] = {"data": name, "radius": radius, "kind": kind, "status": r.status}
         if r.status == "resolved" and r.integrity is not None:
-            rec["detected"] = not r.integrity.consistent
-            rec["identified"] = _names_fault(r.integrity, kind, subject)
+            rec |= _detection(r.integrity, kind, subject, onset_kf)
         out.append(rec)
     return out
 
@@ -248,10 +283,10 @@ def online_run(seed: int, kind: str) -> dict[str, Any]:
         onset = first[sid]
         if kind == "station":
             angle = np.random.default_rng(seed).uniform(0.0, 2.0 * np.pi)
-            offset = 5.0 * np.array([np.cos(angle), np.sin(angle)])
+            offset = FAULT_SIZE["station"] * np.array([np.cos(angle), np.sin(angle)])
             stations = displace_station(stations, sid, offset)
         else:
-            rows = bias_station(rows, sid, 3.0, onset)
+            rows = bias_station(rows, sid, FAULT_SIZE["nlos"], onset)
     session = OnlineSession(stations, OnlineConfig(default_sigma=0.5))
     alarm_t = None
     for kfs, rng in online_batches(d.times, d.vo_n, rows):
@@ -314,22 +349,34 @@ def _fault_table(label: str, rows: list[dict[str, Any]], per_radius: bool = True
         )
     else:
         cells.append("-")
+    cells += _mdb_cells(ok)
     if per_radius:
         cells.append(_by_radius(ok))
     return "| " + " | ".join(cells) + " |"
 
 
+def _mdb_cells(rows: list[dict[str, Any]]) -> list[str]:
+    """Detected of the faults at least their tests' MDB; the MDB's median and maximum (inf:
+    a fault no test can see)."""
+    able = [r for r in rows if r.get("detectable")]
+    mdb = np.array([r["mdb"] for r in rows if "mdb" in r], dtype=float)
+    if not len(mdb):
+        return ["-", "-"]
+    hit = sum(r["detected"] for r in able)
+    share = f" ({100.0 * hit / len(able):.1f} %)" if able else ""
+    return [f"{hit} / {len(able)}{share}", f"{np.median(mdb):.3g} / {np.max(mdb):.3g}"]
+
+
 def _by_radius(rows: list[dict[str, Any]]) -> str:
-    """Detected / resolved per coverage radius, ``-`` for runs without one (simulated)."""
+    """Detected / resolved per coverage radius, and how many of them reach their tests' MDB;
+    ``-`` for runs without one (simulated)."""
     radii = sorted({r["radius"] for r in rows if "radius" in r})
-    return (
-        ", ".join(
-            f"{sum(r['detected'] for r in rows if r.get('radius') == rad)}"
-            f"/{sum(1 for r in rows if r.get('radius') == rad)}"
-            for rad in radii
-        )
-        or "-"
-    )
+    cells = []
+    for rad in radii:
+        at = [r for r in rows if r.get("radius") == rad]
+        able = sum(bool(r.get("detectable")) for r in at)
+        cells.append(f"{sum(r['detected'] for r in at)}/{len(at)} ({able} >= MDB)")
+    return ", ".join(cells) or "-"
 
 
 def _run(sims: int, fault_sims: int, online: int, workers: int, plaza: bool) -> dict[str, Any]:
@@ -394,6 +441,16 @@ def _online_lines(out: dict[str, Any]) -> list[str]:
     ]
 
 
+MDB_NOTE = (
+    "MDB: the minimal detectable size of the injected fault's tests (`FaultTest.mdb`: the "
+    "smallest fault, along its worst direction, that fires its test with probability "
+    f"`DETECTION_POWER` = {DETECTION_POWER:g} at the Bonferroni threshold), the smallest among "
+    "the tests the fault covers whole (metres for a station, a fraction for the VO scale). A "
+    "fault below it is one the drive's geometry cannot be expected to show; of those at or "
+    f"above it, at least {100 * DETECTION_POWER:g} % should be detected."
+)
+
+
 def report(out: dict[str, Any], anchor: list[str], seconds: float, command: str = "--write") -> str:
     head_p = (
         "| drives | resolved / run | poses | PL violations at 1e-7 | PL violations at 1e-5 "
@@ -401,7 +458,8 @@ def report(out: dict[str, Any], anchor: list[str], seconds: float, command: str 
     )
     head_f = (
         "| fault | resolved / run | detected | strongest test names it "
-        "| time to alarm median / max | detected per radius |"
+        "| time to alarm median / max | detected of those >= MDB | MDB median / max "
+        "| detected per radius |"
     )
     lines = [
         "# Integrity: protection levels, ellipses, alarms and fault detection",
@@ -422,7 +480,7 @@ def report(out: dict[str, Any], anchor: list[str], seconds: float, command: str 
     for name in PLAZA_RUNS:
         for r in [x for x in out.get("plaza", []) if x["data"] == name]:
             lines.append(_pose_table(f"{name}, R {r['radius']:.0f} m", [r]))
-    lines += ["", "## Injected faults", "", head_f, "|" + "---|" * 6]
+    lines += ["", "## Injected faults", "", MDB_NOTE, "", head_f, "|" + "---|" * 8]
     names = {
         "station": "station coordinates 5 m off",
         "nlos": "NLOS 3 m on one station",

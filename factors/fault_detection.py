@@ -26,6 +26,16 @@ The hypotheses, one set per station heard and per stretch of the drive:
 - ``vo_scale`` (1 dof): the VO's translations read ``(1 + f)`` times the motion, over
   stretches of ``VO_WINDOW_M`` metres of travel and over the whole drive.
 
+Each test also says how large a fault it can see: its minimal detectable size (Baarda's
+reliability), the smallest fault along the worst direction of its ``dof`` that raises ``T`` above
+the threshold with probability ``DETECTION_POWER``,
+
+    MDB = sqrt(lambda_0 lambda_max(F^T S F)^-1),    P(chi2(dof, lambda_0) > threshold) = power,
+
+so that a fault smaller than that is one the data cannot be expected to show (a station heard
+for a few seconds cannot reveal a 5 m survey error), and a fault at or above it is missed with
+probability at most ``1 - DETECTION_POWER``.
+
 A direction the solution already estimates (a station's own bias in ``per_station`` mode, a
 station whose ranges alone fix the trajectory) leaves ``F^T S F`` singular: it is not testable,
 and left out.
@@ -35,11 +45,12 @@ from __future__ import annotations
 
 from collections.abc import Hashable, Mapping, Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy import sparse, stats
+from scipy import optimize, sparse, stats
 
 from singlelink.factors.linear_system import WhitenedSystem
 
@@ -52,6 +63,8 @@ VO_WINDOW_M = 200.0  # the travel of one VO-scale test, metres
 MIN_STATION_RANGES = 6  # a station with fewer ranges (or a half window with fewer) is not tested
 #: ``F^T S F`` relative to ``F^T F`` below this: the solution already estimates the direction
 TESTABLE = 1e-6
+#: the probability with which a fault of its test's minimal detectable size fires the test
+DETECTION_POWER = 0.95
 
 
 @dataclass(frozen=True)
@@ -70,7 +83,9 @@ class FaultHypothesis:
 class FaultTest:
     """The GLR test of one hypothesis: ``statistic`` against the chi-square ``threshold``
     with ``dof`` degrees of freedom; ``estimate`` the fault's size (metres for a station's
-    position and bias, a fraction for the VO scale) and ``sigma`` its 1-sigma."""
+    position and bias, a fraction for the VO scale), ``sigma`` its 1-sigma and ``mdb`` the
+    minimal detectable size, in the same unit (the norm of the smallest fault, along its
+    worst direction, that fires the test with probability ``DETECTION_POWER``)."""
 
     kind: FaultKind
     subject: str
@@ -80,6 +95,7 @@ class FaultTest:
     threshold: float
     estimate: tuple[float, ...]
     sigma: tuple[float, ...]
+    mdb: float
 
     @property
     def detected(self) -> bool:
@@ -104,6 +120,7 @@ class FaultTest:
             "threshold": float(self.threshold),
             "estimate": [float(v) for v in self.estimate],
             "sigma": [float(v) for v in self.sigma],
+            "mdb": float(self.mdb),
             "detected": self.detected,
         }
 
@@ -130,6 +147,33 @@ def glr(
     return float(u @ est), est, cov
 
 
+@lru_cache(maxsize=64)
+def detectable_noncentrality(threshold: float, dof: int, power: float = DETECTION_POWER) -> float:
+    """The noncentrality ``lambda_0`` at which a chi-square with ``dof`` degrees of freedom
+    exceeds ``threshold`` with probability ``power`` (0 when the central one already does)."""
+    if not 0.0 < power < 1.0:
+        raise ValueError(f"power must be in (0, 1), got {power}")
+
+    def missed(lam: float) -> float:  # P(T > threshold) - power at noncentrality lam
+        fires = stats.ncx2.sf(threshold, dof, lam) if lam > 0.0 else stats.chi2.sf(threshold, dof)
+        return float(fires) - power
+
+    if missed(0.0) >= 0.0:
+        return 0.0
+    hi = (np.sqrt(threshold) + stats.norm.isf(1.0 - power) + 1.0) ** 2 + dof
+    while missed(hi) < 0.0:
+        hi *= 2.0
+    return float(optimize.brentq(missed, 0.0, hi, xtol=1e-10, rtol=1e-12))
+
+
+def minimal_detectable(cov: np.ndarray, threshold: float, power: float = DETECTION_POWER) -> float:
+    """The minimal detectable size of a GLR test (module docstring): ``cov`` (dof, dof) the
+    fault estimate's covariance ``(F^T S F)^-1``, ``threshold`` the test's chi-square bound."""
+    cov = np.atleast_2d(np.asarray(cov, dtype=float))
+    lam = detectable_noncentrality(float(threshold), cov.shape[0], power)
+    return float(np.sqrt(lam * np.max(np.linalg.eigvalsh(cov))))
+
+
 def run_tests(
     system: WhitenedSystem, hypotheses: Sequence[FaultHypothesis], false_alarm: float
 ) -> list[FaultTest]:
@@ -140,10 +184,12 @@ def run_tests(
     out = []
     for h, (t, est, cov) in kept:
         dof = h.columns.shape[1]
+        threshold = float(stats.chi2.isf(each, dof))
         out.append(
             FaultTest(
-                h.kind, h.subject, h.keyframes, t, dof, float(stats.chi2.isf(each, dof)),
+                h.kind, h.subject, h.keyframes, t, dof, threshold,
                 tuple(float(v) for v in est), tuple(float(v) for v in np.sqrt(np.diag(cov))),
+                minimal_detectable(cov, threshold),
             )
         )  # fmt: skip
     return out

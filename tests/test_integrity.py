@@ -8,7 +8,14 @@ from scipy import sparse, stats
 
 from singlelink.factors import protection_levels, simulation, solve_session
 from singlelink.factors.datasets.plaza import load_plaza, single_link_mask
-from singlelink.factors.fault_detection import FaultHypothesis, glr
+from singlelink.factors.fault_detection import (
+    DETECTION_POWER,
+    FaultHypothesis,
+    detectable_noncentrality,
+    glr,
+    minimal_detectable,
+    run_tests,
+)
 from singlelink.factors.fusion import odometry_sigmas
 from singlelink.factors.linear_system import WhitenedSystem
 from singlelink.factors.se2 import relative_motions
@@ -110,6 +117,59 @@ def test_glr_statistic_is_the_chi_square_drop_of_the_refit() -> None:
     drop = b @ b - np.sum((b - np.hstack([a, f]) @ full) ** 2)
     assert t == pytest.approx(drop, rel=1e-10)
     np.testing.assert_allclose(est, full[6:], rtol=1e-9)
+
+
+def _linear_system(rng: np.random.Generator, rows: int = 40, unknowns: int = 6):
+    a = rng.normal(size=(rows, unknowns))
+    n_inv = np.linalg.inv(a.T @ a)
+    return a, WhitenedSystem(
+        sparse.csr_matrix(a), np.zeros(rows), np.arange(rows + 1), lambda v: n_inv @ v
+    )
+
+
+def test_detectable_noncentrality_is_baardas_lambda() -> None:
+    """lambda_0 of one dof at alpha 5 % and power 80 % is Baarda's 7.85 (= (1.96 + 0.84)^2 up
+    to the far tail), and a power the central chi-square already has needs none."""
+    assert detectable_noncentrality(stats.chi2.isf(0.05, 1), 1, 0.8) == pytest.approx(
+        7.849, abs=1e-3
+    )
+    lam = detectable_noncentrality(30.0, 2)
+    assert stats.ncx2.sf(30.0, 2, lam) == pytest.approx(DETECTION_POWER, abs=1e-9)
+    assert detectable_noncentrality(1e-3, 1) == 0.0
+    with pytest.raises(ValueError, match="power"):
+        detectable_noncentrality(3.0, 1, 1.0)
+
+
+@pytest.mark.parametrize("dof", [1, 2])
+def test_a_fault_of_its_minimal_detectable_size_fires_the_test_at_the_stated_power(
+    dof: int,
+) -> None:
+    """On a linear system with unit Gaussian noise, a fault of the reported MDB along its worst
+    direction fires the GLR test in DETECTION_POWER of the draws; half of it far less often; a
+    larger one in any direction at least as often."""
+    rng = np.random.default_rng(11)
+    a, system = _linear_system(rng)
+    rows = np.array([2, 5, 9, 17, 23, 30, 33])
+    hyp = FaultHypothesis("station_position", "s", (0, 1), rows, rng.normal(size=(len(rows), dof)))
+    (test,) = run_tests(system, [hyp], false_alarm=1e-3)
+    _, _, cov = glr(system, hyp)  # type: ignore[misc]
+    assert test.mdb == pytest.approx(minimal_detectable(cov, test.threshold), rel=1e-12)
+    worst = np.linalg.eigh(cov)[1][:, -1]
+    f = np.zeros((40, dof))
+    f[rows] = hyp.columns
+
+    def fired(size: float, direction: np.ndarray, draws: int = 4000) -> float:
+        noise = rng.normal(size=(draws, 40)) + size * (f @ direction)
+        hits = 0
+        for b in noise:
+            moved = WhitenedSystem(system.a, b, system.starts, system.solve)
+            hits += glr(moved, hyp)[0] > test.threshold  # type: ignore[index]
+        return hits / draws
+
+    assert fired(test.mdb, worst) == pytest.approx(DETECTION_POWER, abs=0.012)
+    assert fired(0.5 * test.mdb, worst) < 0.6
+    other = rng.normal(size=dof)
+    assert fired(1.2 * test.mdb, other / np.linalg.norm(other)) > DETECTION_POWER
 
 
 def test_nominal_heavy_tailed_drives_pass_and_their_levels_bound_the_error() -> None:

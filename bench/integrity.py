@@ -147,23 +147,33 @@ def _names_fault(report: Any, kind: str, subject: Any) -> bool:
 
 
 def _fault_mdb(report: Any, kind: str, subject: Any, onset_kf: int = 0) -> float:
-    """The smallest minimal detectable size (``FaultTest.mdb``) among the tests of the
-    injected fault that it covers whole: the station's position test; its bias tests whose
-    window starts at or after the fault's onset keyframe ``onset_kf``; the VO-scale tests whose
-    stretch lies inside the faulted keyframes ``subject``. Inf when none is testable."""
+    """The minimal detectable size (``FaultTest.mdb``) of the test that matches the injected
+    fault best: the station's position test; of its bias tests, and of the VO-scale tests,
+    the one whose keyframe span overlaps the fault's most (intersection over union; a bias
+    fault runs from ``onset_kf`` to the station's last range, a VO fault over the keyframes
+    ``subject``). Inf when no test of it is testable."""
+    tests = [
+        t
+        for t in report.faults
+        if t.kind == _KIND_TEST[kind] and (kind == "vo_scale" or t.subject == str(subject))
+    ]
+    if not tests:
+        return float("inf")
+    if kind == "station":
+        return float(tests[0].mdb)
+    span = subject if kind == "vo_scale" else (onset_kf, max(t.keyframes[1] for t in tests))
+    return float(max(tests, key=lambda t: _overlap(t.keyframes, span)).mdb)
 
-    def covered(t: Any) -> bool:
-        if kind == "vo_scale":
-            return bool(t.keyframes[0] >= subject[0] and t.keyframes[1] <= subject[1])
-        return t.subject == str(subject) and (kind == "station" or t.keyframes[0] >= onset_kf)
 
-    mdbs = [t.mdb for t in report.faults if t.kind == _KIND_TEST[kind] and covered(t)]
-    return float(min(mdbs, default=float("inf")))
+def _overlap(a: tuple[int, int], b: tuple[int, int]) -> float:
+    """Intersection over union of two keyframe spans."""
+    inter = max(0, min(a[1], b[1]) - max(a[0], b[0]))
+    return inter / max(max(a[1], b[1]) - min(a[0], b[0]), 1)
 
 
 def _detection(report: Any, kind: str, subject: Any, onset_kf: int = 0) -> dict[str, Any]:
-    """Whether the injected fault raised an alarm, whether the strongest test names it, its
-    tests' smallest MDB and whether the injected size reaches it."""
+    """Whether the injected fault raised an alarm, whether the strongest test names it, the
+    MDB of its best-matching test and whether the injected size reaches it."""
     mdb = _fault_mdb(report, kind, subject, onset_kf)
     return {
         "detected": not report.consistent,
@@ -442,12 +452,13 @@ def _online_lines(out: dict[str, Any]) -> list[str]:
 
 
 MDB_NOTE = (
-    "MDB: the minimal detectable size of the injected fault's tests (`FaultTest.mdb`: the "
-    "smallest fault, along its worst direction, that fires its test with probability "
-    f"`DETECTION_POWER` = {DETECTION_POWER:g} at the Bonferroni threshold), the smallest among "
-    "the tests the fault covers whole (metres for a station, a fraction for the VO scale). A "
-    "fault below it is one the drive's geometry cannot be expected to show; of those at or "
-    f"above it, at least {100 * DETECTION_POWER:g} % should be detected."
+    "MDB: the minimal detectable size (`FaultTest.mdb`: the smallest fault, along its worst "
+    "direction, that fires its test with probability "
+    f"`DETECTION_POWER` = {DETECTION_POWER:g} at the Bonferroni threshold) of the test that "
+    "matches the fault best (its position test for a station; of the bias and VO-scale tests, "
+    "the one whose span overlaps the fault's most): metres for a station, a fraction for the "
+    "VO scale. A fault below it is one the drive's geometry cannot be expected to show; of "
+    f"those at or above it, at least {100 * DETECTION_POWER:g} % should be detected."
 )
 
 

@@ -21,8 +21,13 @@ The hypotheses, one set per station heard and per stretch of the drive:
 - ``station_position`` (2 dof): the station is not where its world coordinates say, by
   ``f = (dx, dy)`` metres (a survey error, a moved station, a wrong id);
 - ``station_bias`` (1 dof): the station's ranges read ``f`` metres long (NLOS, a miscalibrated
-  transponder): over its whole contact window, and over each half of it (a bias step when the
-  line of sight is lost part way);
+  transponder): over its whole contact window, and as a step, from each of ``BIAS_BREAKS`` of
+  its ranges (in time order) to the end and from the start to it (the line of sight lost, or
+  regained, part way). A step tested on the wrong rows is masked, because the biased ranges
+  outside a test's window pull the solution towards them: in the solve of a 3 m bias from a
+  fifth of a Plaza1 station's ranges on (100 of 126), the test of its second half, which the
+  fault covers, finds 0.43 m (GLR 1.6 against a threshold of 16.9), the test of the rows it
+  biases 2.5 m (GLR 38);
 - ``vo_scale`` (1 dof): the VO's translations read ``(1 + f)`` times the motion, over
   stretches of ``VO_WINDOW_M`` metres of travel and over the whole drive.
 
@@ -60,7 +65,10 @@ if TYPE_CHECKING:
 
 FaultKind = Literal["station_position", "station_bias", "vo_scale"]
 VO_WINDOW_M = 200.0  # the travel of one VO-scale test, metres
-MIN_STATION_RANGES = 6  # a station with fewer ranges (or a half window with fewer) is not tested
+MIN_STATION_RANGES = 6  # a station with fewer ranges (or a part of its ranges) is not tested
+#: where a station's bias-step hypotheses break its ranges, as shares of their count: a step
+#: onset between two breaks is tested by the nearest, within 1/16 of the window
+BIAS_BREAKS = tuple(i / 8 for i in range(1, 8))
 #: ``F^T S F`` relative to ``F^T F`` below this: the solution already estimates the direction
 TESTABLE = 1e-6
 #: the probability with which a fault of its test's minimal detectable size fires the test
@@ -232,9 +240,10 @@ def station_hypotheses(
     d_bias: np.ndarray,
     bias_estimated: set[Hashable],
 ) -> list[FaultHypothesis]:
-    """Per station heard: its position (2 dof), and a bias over its window and each half of it
-    (unless the solution estimates that station's own bias). ``rows`` (M,) are the ranges'
-    rows in the system, ``d_position``/``d_bias`` from :func:`range_directions`."""
+    """Per station heard: its position (2 dof), and a bias over its window and the steps of
+    :func:`bias_parts` (unless the solution estimates that station's own bias). ``rows`` (M,)
+    are the ranges' rows in the system, ``d_position``/``d_bias`` from
+    :func:`range_directions`."""
     t, kf, r = (np.asarray(v) for v in (times, keyframes, rows))
     ids = np.array([str(s) for s in station_ids])
     out = []
@@ -246,13 +255,23 @@ def station_hypotheses(
         out.append(FaultHypothesis("station_position", str(sid), span, r[m], d_position[m]))
         if sid in bias_estimated:
             continue
-        mid = np.median(t[m])
-        for part in (m, m[t[m] < mid], m[t[m] >= mid]):
-            if len(part) >= MIN_STATION_RANGES:
-                part_span = (int(kf[part].min()), int(kf[part].max()))
-                col = d_bias[part, None]
-                out.append(FaultHypothesis("station_bias", str(sid), part_span, r[part], col))
+        for part in bias_parts(m, t[m]):
+            part_span = (int(kf[part].min()), int(kf[part].max()))
+            col = d_bias[part, None]
+            out.append(FaultHypothesis("station_bias", str(sid), part_span, r[part], col))
     return out
+
+
+def bias_parts(
+    ranges: np.ndarray, times: np.ndarray, breaks: Sequence[float] = BIAS_BREAKS
+) -> list[np.ndarray]:
+    """The parts of one station's ``ranges`` (indices, with their ``times`` s) a bias is tested
+    on: all of them, and those before and from each break (a share of their count, in time
+    order), each with at least ``MIN_STATION_RANGES``, without repeats."""
+    order = ranges[np.argsort(times, kind="stable")]
+    cuts = sorted({int(round(q * len(order))) for q in breaks} - {0, len(order)})
+    parts = [order] + [p for c in cuts for p in (order[:c], order[c:])]
+    return [np.sort(p) for p in parts if len(p) >= MIN_STATION_RANGES]
 
 
 def vo_scale_hypotheses(

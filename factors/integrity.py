@@ -6,9 +6,10 @@ NLOS outliers are expected and down-weighted). What is tested, each family at a 
 probability ``p_fa`` split over its tests (Bonferroni):
 
 - **named faults** (:mod:`factors.fault_detection`): GLR tests of a station off its world
-  coordinates (2 dof), a station's ranges biased over its window or half of it (NLOS, 1 dof),
-  the VO scale off over a stretch of the drive (1 dof), with the trajectory, bias and scale
-  re-estimated under each hypothesis;
+  coordinates (2 dof), a station's ranges biased over its window or from or until part way
+  (NLOS, a bias step; 1 dof), the VO scale off over a stretch of the drive (1 dof), with the
+  trajectory, bias and scale re-estimated under each hypothesis; each with the smallest fault
+  it detects at 95 % power (``FaultTest.mdb``);
 - **range outliers**: a range whose normalised residual exceeds ``z(1 - p_fa / 2M)`` over all
   M ranges. Isolated outliers are expected; a station with more than ``max_outlier_fraction``
   of its ranges outliers is flagged (a burst of NLOS the kernel cannot absorb);

@@ -11,6 +11,7 @@ from singlelink.factors.datasets.plaza import load_plaza, single_link_mask
 from singlelink.factors.fault_detection import (
     DETECTION_POWER,
     FaultHypothesis,
+    bias_parts,
     detectable_noncentrality,
     glr,
     minimal_detectable,
@@ -125,6 +126,39 @@ def _linear_system(rng: np.random.Generator, rows: int = 40, unknowns: int = 6):
     return a, WhitenedSystem(
         sparse.csr_matrix(a), np.zeros(rows), np.arange(rows + 1), lambda v: n_inv @ v
     )
+
+
+def test_bias_parts_are_the_window_and_the_steps_at_each_break() -> None:
+    """The whole window, then before / from each break by count in time order, parts with fewer
+    than MIN_STATION_RANGES left out (exact)."""
+    ranges = np.array([10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25])
+    times = np.arange(16.0)[::-1]  # the rows in reverse time order
+    parts = bias_parts(ranges, times, breaks=(0.25, 0.5))
+    by_time = ranges[::-1]
+    expected = [by_time, by_time[4:], by_time[:8], by_time[8:]]  # [:4] has 4 < 6 ranges
+    assert [p.tolist() for p in parts] == [np.sort(e).tolist() for e in expected]
+
+
+def test_a_bias_step_part_way_through_a_plaza_station_is_detected_and_named() -> None:
+    """Signed Plaza1 at R 20 m, beacon 0's ranges 3 m long from a quarter of its contact time
+    on (100 of its 126 ranges; a test of its whole window or second half sees 0.4 m of it): the
+    step at the nearest break fires and names beacon 0, the estimate within 3 sigma of 3 m."""
+    from singlelink.factors.datasets.plaza import with_backward_steps_signed
+
+    d = with_backward_steps_signed(load_plaza("Plaza1"))
+    rows = d.range_rows(single_link_mask(d, 20.0))
+    t = np.array([r[0] for r in rows if int(r[1]) == 0])
+    onset = t.min() + 0.25 * (t.max() - t.min())
+    sigmas = np.tile([0.02, 0.02, 0.002], (len(d.motions), 1))
+    r = solve_session(
+        d.times, d.dead_reckoning(), bias_station(rows, 0, 3.0, onset), d.beacons,
+        odometry_sigmas_n=sigmas, covariances=False,
+    )  # fmt: skip
+    assert r.integrity is not None and not r.integrity.consistent
+    fired = max(r.integrity.detected, key=lambda f: f.statistic / f.threshold)
+    assert (fired.kind, fired.subject) == ("station_bias", "0")
+    assert abs(fired.estimate[0] - 3.0) < 3.0 * fired.sigma[0]
+    assert fired.mdb < 3.0
 
 
 def test_detectable_noncentrality_is_baardas_lambda() -> None:

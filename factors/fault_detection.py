@@ -35,11 +35,12 @@ Each test also says how large a fault it can see: its minimal detectable size (B
 reliability), the smallest fault along the worst direction of its ``dof`` that raises ``T`` above
 the threshold with probability ``DETECTION_POWER``,
 
-    MDB = sqrt(lambda_0 lambda_max(F^T S F)^-1),    P(chi2(dof, lambda_0) > threshold) = power,
+    MDB = sqrt(lambda_0 lambda_max((F^T S F)^-1)),    P(chi2(dof, lambda_0) > threshold) = power,
 
 so that a fault smaller than that is one the data cannot be expected to show (a station heard
 for a few seconds cannot reveal a 5 m survey error), and a fault at or above it is missed with
-probability at most ``1 - DETECTION_POWER``.
+probability at most ``1 - DETECTION_POWER``, as far as the linearisation at the solution, its
+robust weights and the calibrated noise levels describe the drive.
 
 A direction the solution already estimates (a station's own bias in ``per_station`` mode, a
 station whose ranges alone fix the trajectory) leaves ``F^T S F`` singular: it is not testable,

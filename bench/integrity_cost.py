@@ -64,31 +64,49 @@ def online() -> dict[str, Any]:
     return out
 
 
-def whole_drive() -> list[tuple[float, int, float, float, int]]:
-    """(drive s, keyframes, solve s, fault tests s, hypotheses) per drive length."""
+Row = tuple[float, int, float, float, int, float]
+
+
+def whole_drive() -> list[Row]:
+    """(drive s, keyframes, solve s, fault tests s, tests, the GLRs one at a time s) per drive
+    length; the last re-solves the drive's hypotheses with ``glr`` one by one (one sparse solve
+    each), beside ``glr_all``'s batched solves in the same process."""
     spent: dict[str, Any] = {}
-    original = fault_detection.fusion_fault_tests
+    timed_tests, run_tests = fault_detection.fusion_fault_tests, fault_detection.run_tests
 
     def timed(*args: Any, **kwargs: Any) -> Any:
         t0 = time.perf_counter()
-        out = original(*args, **kwargs)
+        out = timed_tests(*args, **kwargs)
         spent["s"], spent["n"] = time.perf_counter() - t0, len(out)
         return out
 
+    def kept(system: Any, hypotheses: Any, false_alarm: float) -> Any:
+        spent["system"], spent["hypotheses"] = system, list(hypotheses)
+        return run_tests(system, hypotheses, false_alarm)
+
     session_module.fusion_fault_tests = timed  # type: ignore[assignment]
+    fault_detection.run_tests = kept  # type: ignore[assignment]
     rows = []
     try:
         for dur in progress(WHOLE_DRIVE_S, desc="whole drives"):
             d = simulation.street_grid_drive(dur, 1)
             t0 = time.perf_counter()
             solve_session(d.times, d.vo_n, d.range_rows, d.stations_w, covariances=False)
-            rows.append((dur, len(d.times), time.perf_counter() - t0, spent["s"], spent["n"]))
+            solve_s = time.perf_counter() - t0
+            system, hyps = spent["system"], spent["hypotheses"]
+            t0 = time.perf_counter()
+            for h in hyps:
+                fault_detection.glr(system, h)
+            rows.append(
+                (dur, len(d.times), solve_s, spent["s"], spent["n"], time.perf_counter() - t0)
+            )
     finally:
-        session_module.fusion_fault_tests = original
+        session_module.fusion_fault_tests = timed_tests  # type: ignore[assignment]
+        fault_detection.run_tests = run_tests  # type: ignore[assignment]
     return rows
 
 
-def report(on_off: dict[str, Any], whole: list[tuple[float, int, float, float, int]]) -> str:
+def report(on_off: dict[str, Any], whole: list[Row]) -> str:
     (p50_off, p99_off, _), (p50_on, p99_on, alarms) = on_off["off"], on_off["on"]
     lines = [
         "# What the integrity checks cost",
@@ -110,19 +128,24 @@ def report(on_off: dict[str, Any], whole: list[tuple[float, int, float, float, i
         "",
         "## Whole-drive solve (2 Hz street grid): the GLR fault tests' share",
         "",
-        "| drive min | keyframes | solve s | fault tests s | share | hypotheses | ms each |",
-        "|---|---|---|---|---|---|---|",
+        "| drive min | keyframes | solve s | fault tests s | share | tests | ms each "
+        "| GLRs one at a time s | batched / one at a time |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-    for dur, k, solve_s, glr_s, n in whole:
+    for dur, k, solve_s, glr_s, n, single_s in whole:
         lines.append(
             f"| {dur / 60:.0f} | {k} | {solve_s:.1f} | {glr_s:.2f} | "
-            f"{100 * glr_s / solve_s:.1f} % | {n} | {1e3 * glr_s / max(n, 1):.1f} |"
+            f"{100 * glr_s / solve_s:.1f} % | {n} | {1e3 * glr_s / max(n, 1):.1f} "
+            f"| {single_s:.2f} | {glr_s / single_s:.2f} |"
         )
     lines += [
         "",
-        "Each hypothesis costs one solve with the solution's sparse factorisation, O(unknowns),",
-        "and the hypotheses grow with the stations heard and the 200 m VO stretches: the fault",
-        "tests grow as drive x hypotheses, faster than the solve.",
+        "Each hypothesis costs a column or two of a sparse solve with the solution's",
+        "factorisation, O(unknowns) each (`glr_all` solves `SOLVE_COLUMNS` = "
+        f"{fault_detection.SOLVE_COLUMNS} at a time; the fault tests' time",
+        "includes building the hypotheses), and the hypotheses grow with the stations heard",
+        "and the 200 m VO stretches: the fault tests grow as drive x hypotheses, faster than",
+        "the solve.",
         "",
     ]
     return "\n".join(lines)

@@ -74,6 +74,8 @@ BIAS_BREAKS = tuple(i / 8 for i in range(1, 8))
 TESTABLE = 1e-6
 #: the probability with which a fault of its test's minimal detectable size fires the test
 DETECTION_POWER = 0.95
+#: right-hand sides per sparse solve of the tests: the solves batched, their memory bounded
+SOLVE_COLUMNS = 64
 
 
 @dataclass(frozen=True)
@@ -139,18 +141,61 @@ def glr(
 ) -> tuple[float, np.ndarray, np.ndarray] | None:
     """``(T, f_hat, cov f_hat)`` of one hypothesis (module docstring), or None when the
     solution already estimates its direction."""
+    return glr_all(system, [hypothesis])[0]
+
+
+def glr_all(
+    system: WhitenedSystem, hypotheses: Sequence[FaultHypothesis]
+) -> list[tuple[float, np.ndarray, np.ndarray] | None]:
+    """:func:`glr` of each hypothesis, their solves ``N^-1 A^T F`` batched ``SOLVE_COLUMNS``
+    right-hand sides at a time; the rest is sparse, O(the hypothesis' rows) each."""
+    if not hypotheses:
+        return []
+    f = sparse.hstack([_fault_matrix(system, h) for h in hypotheses], format="csc")
+    g = sparse.csc_matrix(system.a.T @ f)  # A^T F
+    w = system.solve(system.a.T @ system.b)  # N^-1 A^T b, ~0 at a converged solution
+    u = np.asarray(f.T @ system.b - g.T @ w).ravel()  # F^T S b, every column
+    edges = np.cumsum([0] + [h.columns.shape[1] for h in hypotheses])
+    out: list[tuple[float, np.ndarray, np.ndarray] | None] = []
+    for first, last in _chunks(edges, SOLVE_COLUMNS):
+        lo, hi = edges[first], edges[last]
+        gc = g[:, lo:hi]
+        gnig = np.asarray(gc.T @ system.solve(gc.toarray()).reshape(system.unknowns, -1))
+        for i in range(first, last):
+            a, b = edges[i] - lo, edges[i + 1] - lo
+            out.append(_glr_one(hypotheses[i].columns, gnig[a:b, a:b], u[lo + a : lo + b]))
+    return out
+
+
+def _fault_matrix(system: WhitenedSystem, hypothesis: FaultHypothesis) -> sparse.csc_matrix:
+    """``F``: (rows of the system, dof) whitened fault directions of ``hypothesis``."""
     dof = hypothesis.columns.shape[1]
     rows = np.repeat(hypothesis.rows, dof)
     cols = np.tile(np.arange(dof), len(hypothesis.rows))
-    f = sparse.csr_matrix((hypothesis.columns.ravel(), (rows, cols)), shape=(len(system.b), dof))
-    g = np.asarray((system.a.T @ f).todense())
-    h = np.atleast_2d(system.solve(g)).reshape(g.shape)
-    ftf = hypothesis.columns.T @ hypothesis.columns
-    sfs = ftf - g.T @ h
+    shape = (len(system.b), dof)
+    return sparse.csc_matrix((hypothesis.columns.ravel(), (rows, cols)), shape=shape)
+
+
+def _chunks(edges: np.ndarray, width: int) -> list[tuple[int, int]]:
+    """Runs ``[first, last)`` of whole hypotheses of about ``width`` columns (``edges``: the
+    first column of each, and the total)."""
+    out, first = [], 0
+    for i in range(1, len(edges)):
+        if edges[i] - edges[first] >= width or i == len(edges) - 1:
+            out.append((first, i))
+            first = i
+    return out
+
+
+def _glr_one(
+    columns: np.ndarray, gnig: np.ndarray, u: np.ndarray
+) -> tuple[float, np.ndarray, np.ndarray] | None:
+    """:func:`glr` of one hypothesis from its ``columns``, ``F^T A N^-1 A^T F`` and
+    ``u = F^T S b``."""
+    ftf = columns.T @ columns
+    sfs = ftf - gnig  # F^T S F
     if np.min(np.linalg.eigvalsh(sfs)) <= TESTABLE * np.max(np.linalg.eigvalsh(ftf)):
         return None
-    atb = system.a.T @ system.b
-    u = f.T @ system.b - h.T @ atb  # F^T S b (A^T b ~ 0 at a converged solution)
     cov = np.linalg.inv(sfs)
     est = cov @ u
     return float(u @ est), est, cov
@@ -187,7 +232,7 @@ def run_tests(
     system: WhitenedSystem, hypotheses: Sequence[FaultHypothesis], false_alarm: float
 ) -> list[FaultTest]:
     """The GLR test of every testable hypothesis at ``false_alarm / H`` each."""
-    solved = [(h, glr(system, h)) for h in hypotheses]
+    solved = zip(hypotheses, glr_all(system, hypotheses), strict=True)
     kept = [(h, r) for h, r in solved if r is not None]
     each = false_alarm / max(len(kept), 1)
     out = []

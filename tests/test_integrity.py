@@ -14,6 +14,7 @@ from singlelink.factors.fault_detection import (
     bias_parts,
     detectable_noncentrality,
     glr,
+    glr_all,
     minimal_detectable,
     run_tests,
 )
@@ -118,6 +119,38 @@ def test_glr_statistic_is_the_chi_square_drop_of_the_refit() -> None:
     drop = b @ b - np.sum((b - np.hstack([a, f]) @ full) ** 2)
     assert t == pytest.approx(drop, rel=1e-10)
     np.testing.assert_allclose(est, full[6:], rtol=1e-9)
+
+
+def test_batched_glrs_are_each_the_chi_square_drop_of_its_refit(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """glr_all, its solves split into chunks of whole hypotheses (1- and 2-dof mixed), gives
+    each hypothesis the drop of the residual sum of squares of its own refit, from a point that
+    is not the solution (A^T b != 0), and one untestable direction None."""
+    from singlelink.factors import fault_detection
+
+    monkeypatch.setattr(fault_detection, "SOLVE_COLUMNS", 3)
+    rng = np.random.default_rng(11)
+    a, b = rng.normal(size=(60, 6)), rng.normal(size=60)
+    n_inv = np.linalg.inv(a.T @ a)
+    system = WhitenedSystem(sparse.csr_matrix(a), b, np.arange(61), lambda v: n_inv @ v)
+    hyps = [
+        FaultHypothesis(
+            "station_bias", str(i), (0, 1), rng.choice(60, 8, replace=False),
+            rng.normal(size=(8, 1 + i % 2)),
+        )
+        for i in range(7)
+    ]  # fmt: skip
+    hyps.append(FaultHypothesis("vo_scale", "a", (0, 1), np.arange(60), a[:, :1]))
+    out = glr_all(system, hyps)
+    assert out[-1] is None  # a column of A: the solution already estimates it
+    rss = np.sum((b - a @ np.linalg.lstsq(a, b, rcond=None)[0]) ** 2)
+    for h, res in zip(hyps[:-1], out[:-1], strict=True):
+        f = np.zeros((60, h.columns.shape[1]))
+        f[h.rows] = h.columns
+        af = np.hstack([a, f])
+        drop = rss - np.sum((b - af @ np.linalg.lstsq(af, b, rcond=None)[0]) ** 2)
+        assert res is not None and res[0] == pytest.approx(drop, rel=1e-9)
 
 
 def _linear_system(rng: np.random.Generator, rows: int = 40, unknowns: int = 6):

@@ -359,7 +359,8 @@ def _fault_table(label: str, rows: list[dict[str, Any]], per_radius: bool = True
         )
     else:
         cells.append("-")
-    cells += _mdb_cells(ok)
+    if any("mdb" in r for r in rows):  # the whole-drive tests' (the fixed-lag ones have none)
+        cells += _mdb_cells(ok)
     if per_radius:
         cells.append(_by_radius(ok))
     return "| " + " | ".join(cells) + " |"

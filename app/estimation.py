@@ -37,6 +37,7 @@ from singlelink.app.storage import SessionLog
 from singlelink.app.vo_adapter import FrameRow, VoStream
 from singlelink.factors import (
     KeyframeRow,
+    NoiseLevels,
     OnlineConfig,
     OnlineSession,
     RangeInput,
@@ -63,6 +64,9 @@ class EstimateOutput:
     checkpoint: tuple[int, dict[str, Any]] | None = None
     solve_ms: float = 0.0
     reset: bool = False  # the rows replace every stored row (a re-track or rebuild)
+    # the noise levels the session's resolving solve calibrated, on the output that resolved
+    # it: the vehicle carries them to its next sessions (storage.carry_noise_levels)
+    calibrated_levels: NoiseLevels | None = None
 
 
 @dataclass(frozen=True)
@@ -126,10 +130,16 @@ def stations_of(
     return xy, located_sigmas(xy, fleet, sig, default_sigma), located_models(xy, fleet)
 
 
-def online_config(options: Mapping[str, Any], default_sigma: float) -> OnlineConfig:
-    """The library's configuration from a session's options."""
+def online_config(
+    options: Mapping[str, Any],
+    default_sigma: float,
+    noise_levels: tuple[float, float, float] | None = None,
+) -> OnlineConfig:
+    """The library's configuration from a session's options and the noise levels its vehicle
+    carried into it."""
     base = OnlineConfig()
     return OnlineConfig(
+        noise_levels=noise_levels,
         estimate_bias=bool(options.get("estimate_bias", base.estimate_bias)),
         estimate_scale=bool(options.get("estimate_scale", base.estimate_scale)),
         robust=bool(options.get("robust", base.robust)),
@@ -147,7 +157,7 @@ def estimate_log(log: SessionLog, default_sigma: float = 1.0) -> EstimateOutput:
     entries = entries_of(log)
 
     def fresh() -> SessionEstimator:
-        return SessionEstimator(log.options, default_sigma, log.rig)
+        return SessionEstimator(log.options, default_sigma, log.rig, log.noise_levels)
 
     estimator = fold_entries(
         fresh(),
@@ -204,6 +214,8 @@ class SessionEstimator:
             ``solver``, ``lag_s``).
         default_sigma: range sigma, metres, when neither the range nor its station gives one.
         rig: the session's stereo rig (frames are tracked by the built-in front end), or None.
+        noise_levels: the noise levels its vehicle carried into it
+            (``OnlineConfig.noise_levels``), or None.
     """
 
     def __init__(
@@ -211,10 +223,13 @@ class SessionEstimator:
         options: Mapping[str, Any],
         default_sigma: float,
         rig: Mapping[str, Any] | None = None,
+        noise_levels: tuple[float, float, float] | None = None,
     ) -> None:
         self.options = dict(options)
         self.default_sigma = float(default_sigma)
         self.rig = dict(rig) if rig else None
+        self.noise_levels = noise_levels
+        self._levels_sent = False  # the resolving solve's calibrated levels were output
         self.vo: VoStream | None = None
         self.online: OnlineSession | None = None
         self.applied_seq = 0
@@ -250,6 +265,7 @@ class SessionEstimator:
         estimator.quarantined = {int(k): str(v) for k, v in state.get("quarantined", {}).items()}
         estimator._checkpoint_seen = estimator.online.checkpoint()
         estimator._reset = False
+        estimator._levels_sent = True  # a checkpoint is taken after resolution: sent then
         return estimator
 
     # ------------------------------------------------------------ folding
@@ -270,7 +286,7 @@ class SessionEstimator:
         if entry.seq <= self.applied_seq:
             raise ValueError(f"entry {entry.seq} already applied (at {self.applied_seq})")
         if self.online is None:
-            config = online_config(self.options, self.default_sigma)
+            config = online_config(self.options, self.default_sigma, self.noise_levels)
             self.online = OnlineSession(stations_w, config, station_sigmas, range_models)
         elif stations_w is not self._stations_seen:  # the same map for every entry of a pass
             self.online.set_stations(stations_w, station_sigmas, range_models)
@@ -300,7 +316,7 @@ class SessionEstimator:
         self.vo = VoStream(self.rig or {})
         frames = sorted((f for e in entries for f in e.frames), key=lambda f: f[0])
         keyframes = [k for e in entries for k in e.keyframes] + self.vo.feed(frames)
-        config = online_config(self.options, self.default_sigma)
+        config = online_config(self.options, self.default_sigma, self.noise_levels)
         self.online = OnlineSession(stations_w, config, station_sigmas, range_models)
         self.online.add(keyframes, [r for e in entries for r in e.ranges])
         self._reset = True
@@ -339,8 +355,15 @@ class SessionEstimator:
             }
         )
         rows = self.online.drain_rows()
+        levels = None if self._levels_sent else self.online.calibrated_levels()
+        self._levels_sent = self._levels_sent or self.online.resolved is not None
         out = EstimateOutput(
-            summary["status"], summary, rows, self._pending_checkpoint, reset=self._reset
+            summary["status"],
+            summary,
+            rows,
+            self._pending_checkpoint,
+            reset=self._reset,
+            calibrated_levels=levels,
         )
         self._pending_checkpoint, self._reset = None, False
         return out
@@ -391,7 +414,7 @@ def session_evidence(
     one, else ``default_sigma``). Deterministic: a function of the log, ``stations_w`` and
     ``range_models``. Exceptions of the estimator propagate.
     """
-    config = replace(online_config(log.options, default_sigma), solver="batch")
+    config = replace(online_config(log.options, default_sigma, log.noise_levels), solver="batch")
     # a range's sigma is the radio's: the station's configured one, for the solve and for the
     # evidence (not what a located station's own uncertainty adds in the sessions' solves:
     # the evidence about it is taken without it); else ``default_sigma``

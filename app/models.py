@@ -46,6 +46,8 @@ class Vehicle(Base):
     tenant: Mapped[str] = mapped_column(String(64), primary_key=True)
     vehicle_id: Mapped[str] = mapped_column(String(128), primary_key=True)
     created_at: Mapped[float] = mapped_column(Float)
+    # the noise levels its next sessions start from (storage.carry_noise_levels)
+    noise_json: Mapped[str | None] = mapped_column(Text, nullable=True)
 
 
 class Session(Base):
@@ -68,6 +70,8 @@ class Session(Base):
     lease_until: Mapped[float | None] = mapped_column(Float, nullable=True)
     # the log entry up to which the fleet station survey took the session's evidence
     surveyed_seq: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    # the vehicle's carried noise levels when the session was created (its estimate's start)
+    noise_json: Mapped[str | None] = mapped_column(Text, nullable=True)
     __table_args__ = (
         Index("ix_sessions_vehicle", "tenant", "vehicle_id", "created_at"),
         Index("ix_sessions_dirty", "estimated_seq", "log_seq"),

@@ -367,6 +367,12 @@ class SessionCreate(_Body):
     options: SessionOptions = Field(default_factory=SessionOptions)
 
 
+class NoiseLevelsOut(BaseModel):
+    range: float = Field(description="Factor on every range sigma given (or the default).")
+    vo_translation: float = Field(description="Factor on the VO motions' x, y sigmas.")
+    vo_heading: float = Field(description="Factor on the VO motions' heading sigmas.")
+
+
 class SessionOut(BaseModel):
     session_id: str
     vehicle_id: str
@@ -377,6 +383,13 @@ class SessionOut(BaseModel):
     options: SessionOptions
     log_seq: int = Field(description="Sequence number of the newest log entry (batch).")
     estimated_seq: int = Field(description="Log entry the latest stored estimate reflects.")
+    noise_levels: NoiseLevelsOut | None = Field(
+        default=None,
+        description="The noise levels the session started from: its vehicle's, calibrated by "
+        "the newest of its earlier sessions that calibrated them when this one was created "
+        "(kept while this drive's residuals agree with them, calibrated again where they do "
+        "not); null for a vehicle's first session (calibrated from the given sigmas).",
+    )
 
 
 class SessionList(BaseModel):
@@ -543,7 +556,8 @@ class EstimateSummaryOut(_EstimateMeta):
         "(range_sigma m; range_sigma_scale, vo_sigma_scale on the VO translation and "
         "vo_heading_scale on its heading, each with its 1-sigma, status and redundancy), "
         "or null when not calibrated; once resolved, those of the resolving solve, which the "
-        "fixed-lag smoother keeps.",
+        "fixed-lag smoother keeps. Status carried: the session's noise_levels (its vehicle's, "
+        "from an earlier session) were kept, as the residuals agreed with them.",
     )
     ignored: dict[str, int] = Field(
         default_factory=dict,

@@ -25,6 +25,7 @@ from sqlalchemy.orm import Session as OrmSession
 
 from singlelink.app import models as m
 from singlelink.app.errors import ProblemError, invalid, not_found
+from singlelink.factors import NoiseLevels
 
 
 def body_digest(payload: Any) -> str:
@@ -158,6 +159,7 @@ def create_session(
     )
     rig_json = json.dumps(rig, sort_keys=True) if rig is not None else None
     options_json = json.dumps(options, sort_keys=True)
+    carried = conn.execute(_VEHICLE_NOISE, {"tenant": tenant, "vid": vehicle_id}).scalar()
     client = session_id or uuid.uuid4().hex
     fields = {
         "tenant": tenant,
@@ -169,6 +171,7 @@ def create_session(
     }
     row = {"session_id": session_key(tenant, client), "client_id": client, **fields}
     row |= {"created_at": now, "log_seq": 0, "estimated_seq": 0}
+    row["noise_json"] = _levels_json(carried)
     insert_new = _insert_new(db, _SESSIONS, ("tenant", "client_id"))
     insert_new = insert_new.returning(_SESSIONS.c.session_id)
     created = conn.execute(insert_new, row).first() is not None  # (rowcount is not portable)
@@ -176,6 +179,68 @@ def create_session(
     if not created and not _same_fields(session, fields, options):
         raise ProblemError(409, f"session {client!r} exists with other fields")
     return session, created
+
+
+_VEHICLES = cast(Table, m.Vehicle.__table__)
+_VEHICLE_NOISE = select(_VEHICLES.c.noise_json).where(
+    _VEHICLES.c.tenant == bindparam("tenant"), _VEHICLES.c.vehicle_id == bindparam("vid")
+)
+
+
+def _levels_json(carried: str | None) -> str | None:
+    """The levels of a vehicle's carried record (:func:`carry_noise_levels`), as a session
+    stores them; None without one (or an unreadable one: the session then calibrates)."""
+    if not carried:
+        return None
+    try:
+        levels = NoiseLevels.from_dict(json.loads(carried)["levels"])
+    except (ValueError, KeyError, TypeError):
+        return None
+    return json.dumps(levels.to_dict(), sort_keys=True)
+
+
+def carry_noise_levels(db: OrmSession, session_id: str, levels: NoiseLevels) -> bool:
+    """Record ``levels``, calibrated in session ``session_id``'s resolving solve, as its
+    vehicle's: the sessions the vehicle creates from now on start from them. A session older
+    than the one the vehicle's levels came from changes nothing (a rebuild of an old log).
+    Returns whether they were stored."""
+    conn = db.connection()
+    sess = conn.execute(
+        select(_SESSIONS.c.tenant, _SESSIONS.c.vehicle_id, _SESSIONS.c.created_at).where(
+            _SESSIONS.c.session_id == session_id
+        )
+    ).first()
+    if sess is None:
+        return False
+    key = {"tenant": sess.tenant, "vid": sess.vehicle_id}
+    stored = conn.execute(_VEHICLE_NOISE, key).scalar()
+    if stored:
+        try:
+            if float(json.loads(stored)["session_created_at"]) > sess.created_at:
+                return False
+        except (ValueError, KeyError, TypeError):
+            pass  # unreadable: replaced
+    record = {
+        "levels": levels.to_dict(),
+        "session_id": session_id,
+        "session_created_at": sess.created_at,
+        "at": time.time(),
+    }
+    conn.execute(
+        update(_VEHICLES)
+        .where(_VEHICLES.c.tenant == sess.tenant, _VEHICLES.c.vehicle_id == sess.vehicle_id)
+        .values(noise_json=json.dumps(record, sort_keys=True))
+    )
+    return True
+
+
+def vehicle_noise_levels(db: OrmSession, tenant: str, vehicle_id: str) -> dict[str, Any] | None:
+    """The vehicle's carried noise record (:func:`carry_noise_levels`), or None."""
+    text_ = db.connection().execute(_VEHICLE_NOISE, {"tenant": tenant, "vid": vehicle_id}).scalar()
+    try:
+        return json.loads(text_) if text_ else None
+    except ValueError:
+        return None
 
 
 def _same_fields(session: m.Session, fields: dict[str, Any], options: dict[str, Any]) -> bool:
@@ -486,6 +551,8 @@ class SessionLog:
     stations: dict[str, Any]  # station id -> record with the stations table's columns
     # station id -> record with the station_estimates table's columns (the fleet's estimates)
     station_estimates: dict[str, Any] = field(default_factory=dict)
+    # the vehicle's carried noise levels the session was created with (range, VO, heading)
+    noise_levels: tuple[float, float, float] | None = None
 
 
 def _log_rows(table: Any) -> Any:
@@ -510,6 +577,7 @@ _LOG_HEAD = select(
     _SESSIONS.c.estimated_seq,
     _SESSIONS.c.options_json,
     _SESSIONS.c.rig_json,
+    _SESSIONS.c.noise_json,
 ).where(_SESSIONS.c.session_id == bindparam("sid"))
 _STATION_ESTIMATES = cast(Table, m.StationEstimate.__table__)
 _EVIDENCE = cast(Table, m.StationEvidence.__table__)
@@ -588,7 +656,19 @@ def load_log(
         ranges=rows(m.Range),
         stations=tenant_stations(db, session.tenant) if with_stations else {},
         station_estimates=tenant_station_estimates(db, session.tenant) if with_stations else {},
+        noise_levels=session_levels(session.noise_json),
     )
+
+
+def session_levels(noise_json: str | None) -> tuple[float, float, float] | None:
+    """A session's stored carried levels as ``(range, vo_translation, vo_heading)``, or None
+    (none, or unreadable: the session then calibrates from the given sigmas)."""
+    if not noise_json:
+        return None
+    try:
+        return NoiseLevels.from_dict(json.loads(noise_json)).as_tuple()
+    except (ValueError, KeyError, TypeError):
+        return None
 
 
 def load_frames(db: OrmSession, session_id: str, upto_seq: int) -> list[m.Frame]:

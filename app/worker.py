@@ -279,6 +279,8 @@ class Worker:
                     storage.store_rows(s, session_id, log_seq, rows, out.reset)
                     if ckpt is not None:
                         storage.store_checkpoint(s, session_id, *ckpt)
+                    if out.calibrated_levels is not None:
+                        storage.carry_noise_levels(s, session_id, out.calibrated_levels)
                     stamped.append(session_id)
                 storage.release_session(s, session_id, owner)
             for session_id in unsolved or []:
@@ -355,7 +357,10 @@ class Worker:
 
             def fresh() -> SessionEstimator:
                 return SessionEstimator(
-                    session_log.options, self.settings.default_range_sigma, session_log.rig
+                    session_log.options,
+                    self.settings.default_range_sigma,
+                    session_log.rig,
+                    session_log.noise_levels,
                 )
 
             entries = entries_of(session_log)

@@ -22,6 +22,7 @@ from singlelink.factors.fusion import FusionResult, IncrementalFusion, fuse
 from singlelink.factors.incremental import IncrementalSmoother
 from singlelink.factors.integrity import IntegrityReport, check_integrity, protection_levels
 from singlelink.factors.noise import vo_noise, vo_sigmas
+from singlelink.factors.noise_calibration import NoiseEstimate, NoiseLevels
 from singlelink.factors.online import (
     KeyframeRow,
     OnlineConfig,
@@ -62,6 +63,8 @@ __all__ = [
     "IncrementalFusion",
     "IntegrityReport",
     "KeyframeRow",
+    "NoiseEstimate",
+    "NoiseLevels",
     "OnlineConfig",
     "OnlineSession",
     "RangeInput",

@@ -110,7 +110,9 @@ class IntegrityReport:
         alarms: (K,) True where a fired test concerns the pose.
         alignment_chi2, alignment_threshold: the anchors-versus-stations test (reported only).
         noise_levels: what the tests and protection levels stand on: ``calibrated`` (both noise
-            levels estimated from the residuals), ``stated`` (the caller's, not calibrated) or
+            levels estimated from the residuals), ``carried`` (levels calibrated on the
+            vehicle's earlier drives, which this drive's global test did not reject: the test
+            stays on), ``stated`` (the caller's, not calibrated) or
             ``assumed`` (a level the data could not calibrate is the library's model: the
             protection levels are then only as good as that model; state the sigmas).
     """
@@ -201,6 +203,23 @@ def _alarms(
     return alarms
 
 
+def global_chi2(
+    range_normalised: np.ndarray,
+    odometry_normalised: np.ndarray,
+    dof: int,
+    outlier: np.ndarray | None = None,
+) -> tuple[float, int]:
+    """The global test's statistic over the inlier residuals and its degrees of freedom:
+    ``(chi2, dof)``, the (M,) normalised range residuals but the ``outlier`` ones (default:
+    :func:`factors.noise_calibration.gross_outliers`) and every (K-1, 3) whitened VO residual,
+    against the redundancy ``dof`` less the outliers left out."""
+    r = np.asarray(range_normalised, dtype=float).reshape(-1)
+    odo = np.asarray(odometry_normalised, dtype=float).reshape(-1)
+    out = gross_outliers(r) if outlier is None else np.asarray(outlier, dtype=bool)
+    inl = r[~out]
+    return float(inl @ inl + odo @ odo), max(int(dof) - int(out.sum()), 1)
+
+
 def check_integrity(
     range_normalised: ArrayLike,
     station_ids: Sequence[Hashable],
@@ -250,9 +269,7 @@ def check_integrity(
         flags.append(
             f"VO motion(s) {vo_flagged[:5].tolist()} inconsistent with the ranges (VO failure?)"
         )
-    inl = r[~outlier]
-    chi2_all = float(inl @ inl + np.sum(odo**2))
-    dof_in = max(dof - int(outlier.sum()), 1)
+    chi2_all, dof_in = global_chi2(r, odo, dof, outlier)
     thr_all = float(stats.chi2.isf(false_alarm, dof_in))
     global_alarm = global_test and chi2_all > thr_all
     if global_alarm:

@@ -197,6 +197,70 @@ class NoiseEstimate:
     def to_dict(self) -> dict[str, float | int | str | bool]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
+    @property
+    def carried(self) -> bool:
+        """The levels were carried in (:class:`NoiseLevels`), not estimated from this solve."""
+        return self.range_status == CARRIED
+
+    @property
+    def calibrated(self) -> bool:
+        """Some level was estimated from this solve's residuals."""
+        return CALIBRATED in (self.range_status, self.vo_status, self.vo_heading_status)
+
+    def levels(self) -> NoiseLevels:
+        """The sigma scales found, to carry to the radio's and VO's next drives."""
+        return NoiseLevels(self.range_sigma_scale, self.vo_sigma_scale, self.vo_heading_scale)
+
+    @classmethod
+    def of_carried(cls, levels: NoiseLevels, range_sigma: float) -> NoiseEstimate:
+        """The estimate of a solve made at carried ``levels`` that its residuals did not
+        reject (``range_sigma``: the median range sigma at them, metres)."""
+        nan = float("nan")
+        return cls(
+            levels.range, nan, levels.vo_translation, nan, levels.vo_heading, nan,
+            float(range_sigma), CARRIED, CARRIED, CARRIED, nan, nan, nan, 0, True, 0,
+        )  # fmt: skip
+
+
+CALIBRATED, CARRIED = "calibrated", "carried"
+
+
+@dataclass(frozen=True)
+class NoiseLevels:
+    """Sigma scales a vehicle carries from one drive to the next: ``range`` multiplies every
+    range sigma given (or the default), ``vo_translation`` the VO motions' x, y sigmas and
+    ``vo_heading`` their heading sigmas (:class:`NoiseEstimate`'s ``*_scale``).
+
+    A solve started at carried levels (:func:`factors.solve_session`'s ``noise_levels``) keeps
+    them while its residuals agree (a two-sided chi-square test), so that the calibration's
+    iterations are paid once per vehicle, not once per drive; where they disagree (the radio
+    or the VO changed) it calibrates as if none had been carried.
+
+    Raises:
+        ValueError: a level that is not finite and within ``sqrt(FACTOR_BOUNDS)``.
+    """
+
+    range: float = 1.0
+    vo_translation: float = 1.0
+    vo_heading: float = 1.0
+
+    def __post_init__(self) -> None:
+        lo, hi = (math.sqrt(b) for b in FACTOR_BOUNDS)
+        for name in ("range", "vo_translation", "vo_heading"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and lo <= v <= hi):
+                raise ValueError(f"noise level {name} must be a number in [{lo:g}, {hi:g}]: {v!r}")
+
+    def as_tuple(self) -> tuple[float, float, float]:
+        return (float(self.range), float(self.vo_translation), float(self.vo_heading))
+
+    def to_dict(self) -> dict[str, float]:
+        return dict(zip(("range", "vo_translation", "vo_heading"), self.as_tuple(), strict=True))
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, float]) -> NoiseLevels:
+        return cls(float(d["range"]), float(d["vo_translation"]), float(d["vo_heading"]))
+
 
 def restricted_log_likelihood(
     system: WhitenedSystem,

@@ -40,6 +40,7 @@ from singlelink.factors.bounds import (
 from singlelink.factors.fixed_lag import DEFAULT_LAG_S, FixedLagConfig, FixedLagFusion
 from singlelink.factors.integrity import protection_levels
 from singlelink.factors.jsonsafe import jsonable
+from singlelink.factors.noise_calibration import NoiseLevels
 from singlelink.factors.range_model import RangeModel
 from singlelink.factors.range_monitor import DEFAULT_RISK
 from singlelink.factors.session import CONTACT_GAP_S, AnchorCache, SessionResult, solve_session
@@ -89,6 +90,10 @@ class OnlineConfig:
             takes over once resolved keeps the levels the resolving solve found.
         monitor_risk: false-alarm probability of each innovation test of the ranges once
             resolved (:mod:`factors.range_monitor`), or None for no tests.
+        noise_levels: ``(range, vo_translation, vo_heading)`` sigma scales calibrated on the
+            vehicle's earlier drives (:class:`factors.NoiseLevels`), or None: the whole-data
+            solves start from them and, with ``calibrate_noise``, keep them while the data
+            agree (:func:`factors.solve_session`'s ``noise_levels``).
     """
 
     estimate_bias: bool = True
@@ -102,6 +107,12 @@ class OnlineConfig:
     node_interval_s: float = DEFAULT_NODE_INTERVAL_S
     calibrate_noise: bool = True
     monitor_risk: float | None = DEFAULT_RISK
+    noise_levels: tuple[float, float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if self.noise_levels is not None:  # checked, and a tuple again from a checkpoint's list
+            levels = NoiseLevels(*map(float, self.noise_levels)).as_tuple()
+            object.__setattr__(self, "noise_levels", levels)
 
     def fixed_lag(self) -> FixedLagConfig:
         return FixedLagConfig(
@@ -203,6 +214,22 @@ class OnlineSession:
         self.range_models = {
             str(k): m for k, m in (range_models or {}).items() if str(k) in self.stations
         }
+
+    def calibrated_levels(self) -> NoiseLevels | None:
+        """Once resolved, the noise levels its resolving solve calibrated from the residuals
+        (some level ``calibrated``), to carry to the vehicle's next sessions
+        (``OnlineConfig.noise_levels``); None before, without a calibration, or when the
+        levels carried in were kept."""
+        noise = self.resolved.noise if self.resolved is not None else None
+        statuses = (
+            [noise.get(k) for k in ("range_status", "vo_status", "vo_heading_status")]
+            if noise
+            else []
+        )
+        if noise is None or "calibrated" not in statuses:
+            return None
+        scale = noise["vo_sigma_scale"]
+        return NoiseLevels(noise["range_sigma_scale"], scale, noise.get("vo_heading_scale", scale))
 
     @property
     def status(self) -> str:
@@ -338,6 +365,7 @@ class OnlineSession:
         range."""
         if len(self.times) < 2 or not self.rows:
             return None
+        levels = self.config.noise_levels
         return solve_session(
             self.times,
             self.poses,
@@ -355,6 +383,7 @@ class OnlineSession:
             time_tolerance=TIME_TOLERANCE_S,
             max_gap=MAX_GAP_S,
             anchor_cache=self._anchor_cache,
+            noise_levels=None if levels is None else NoiseLevels(*levels),
         )
 
     def _solve(self) -> None:

@@ -20,6 +20,7 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike
+from scipy import stats
 
 from singlelink.factors.alignment import Alignment, AmbiguityCircle, FrameTransform, align_frames
 from singlelink.factors.anchor import estimate_anchor
@@ -35,7 +36,7 @@ from singlelink.factors.fusion import (
     odometry_sigmas,
     vo_groups,
 )
-from singlelink.factors.integrity import IntegrityReport, check_integrity
+from singlelink.factors.integrity import IntegrityReport, check_integrity, global_chi2
 from singlelink.factors.linear_system import RowSelection, WhitenedSystem
 from singlelink.factors.noise_calibration import (
     MODEL_PRIOR_DOF,
@@ -45,6 +46,7 @@ from singlelink.factors.noise_calibration import (
     VO_TRANSLATION,
     Calibration,
     NoiseEstimate,
+    NoiseLevels,
     restricted_log_likelihood,
 )
 from singlelink.factors.robust import HUBER_K
@@ -74,6 +76,9 @@ ANCHOR_WINDOWS = 3
 #: sigma scales of a solve (range, VO translation, VO heading): the calibration's groups
 Levels = tuple[float, float, float]
 _GROUPS = (RANGES, VO_TRANSLATION, VO_HEADING)
+#: two-sided false-alarm probability of the test that keeps carried noise levels: a rejection
+#: only costs the calibration's iterations, so the test is made sensitive
+LEVELS_TEST_RISK = 0.01
 CHAIN_AFTER_S = 60.0  # auto initialisation: drives longer than this also start from a chain
 
 DEFAULT_SIGMA_RANGE = 0.5  # metres, when neither the call nor the rows give one
@@ -413,6 +418,7 @@ def solve_session(
     initial_poses_w: ArrayLike | None = None,
     calibrate_noise: bool = True,
     accuracy_covariances: bool = True,
+    noise_levels: NoiseLevels | None = None,
 ) -> SessionResult:
     """Solve a whole drive: world trajectory from VO in N and single-link ranges (Eq. 7–17).
 
@@ -463,6 +469,14 @@ def solve_session(
         accuracy_covariances: with ``covariances``, also ``SessionResult.accuracy_covariances``
             (covariances at the estimate, for 95 % ellipses; one more marginal solve where the
             route crosses a station).
+        noise_levels: sigma scales calibrated on the vehicle's earlier drives
+            (:class:`factors.NoiseLevels`, e.g. ``SessionResult.noise.levels()``): the range
+            and VO sigmas are multiplied by them throughout. With ``calibrate_noise`` they are
+            kept while this drive's residuals agree with them (a two-sided chi-square test at
+            ``LEVELS_TEST_RISK``; ``noise`` then says ``carried`` and the global integrity
+            test stays on); where they do not, the drive is solved as without them
+            (calibrated from the given sigmas). The calibration's iterations are then paid
+            once per vehicle and whenever its noise changes, not once per drive.
 
     Returns:
         :class:`SessionResult`.
@@ -470,6 +484,8 @@ def solve_session(
     Raises:
         ValueError: malformed keyframes or range rows, naming the first bad index.
     """
+    ranges = ranges if isinstance(ranges, Sequence) else list(ranges)
+    arguments: dict[str, Any] = dict(locals())  # to solve again without rejected levels
     t, p = validate_keyframes(times, poses_n)
     k_count = len(t)
     association = associate_ranges(t, p, ranges, tolerance=time_tolerance, max_gap=max_gap)
@@ -478,6 +494,9 @@ def solve_session(
     sig = range_sigmas(association, sigma_range, sigma_fraction)
     motions = relative_motions(p)
     motion_sigmas, vo_stated = _motion_sigmas(motions, odometry_sigmas_n, vo_fraction)
+    if noise_levels is not None:
+        rs, vs, hs = noise_levels.as_tuple()
+        sig, motion_sigmas = sig * rs, motion_sigmas * [vs, vs, hs]
     positions = association.positions(p)
     mode: BiasMode = bias if bias is not None else ("shared" if estimate_bias else "none")
     anchor_bias = mode != "none"
@@ -513,7 +532,8 @@ def solve_session(
         "bias": mode,
         "bias_prior_sigma": bias_prior_sigma,
         "robust": robust,
-        "covariances": covariances and not calibrate_noise,  # calibration solves them last
+        # a calibration solves them last; carried levels are most often kept
+        "covariances": covariances and not (calibrate_noise and noise_levels is None),
         "estimate_scale": bool(estimate_scale),
         "scale_prior_sigma": scale_prior_sigma,
         "linearize": True,  # for the fault tests and the calibration's first iterations
@@ -532,8 +552,13 @@ def solve_session(
         fusion = fuse(
             fusion.poses, *fuse_args, **{**fuse_kwargs, "initial_bias": _first_bias(fusion)}
         )
-    noise = None
-    if calibrate_noise:
+    noise = None if noise_levels is None else NoiseEstimate.of_carried(noise_levels, _median(sig))
+    if calibrate_noise and noise_levels is not None and not _levels_hold(fusion):
+        # the drive rejects them: solved as without them (the calibration's prior is the
+        # given level, not one the data just rejected)
+        arguments["noise_levels"] = None
+        return solve_session(**arguments)
+    if calibrate_noise and noise_levels is None:
         vo_prior = PRIOR_DOF if vo_stated else MODEL_PRIOR_DOF
         fusion, noise = _calibrated(
             fusion, fuse_args, {**fuse_kwargs, "covariances": covariances}, vo_prior
@@ -552,7 +577,7 @@ def solve_session(
         alignment=alignment,
         faults=faults,
         range_keyframes=association.keyframe,
-        global_test=noise is None,
+        global_test=noise is None or noise.carried,
         false_alarm=false_alarm,
         integrity_risk=integrity_risk,
     )
@@ -594,10 +619,26 @@ def _noise_levels(noise: NoiseEstimate | None, vo_stated: bool) -> str:
     the data do not see is kept as given and reported so in ``SessionResult.noise``), else
     ``stated`` where the VO level is the caller's and ``assumed`` where it is the library's
     model."""
+    if noise is not None and noise.carried:
+        return "carried"
     vo_seen = noise is not None and "calibrated" in (noise.vo_status, noise.vo_heading_status)
     if noise is not None and vo_seen and noise.range_status == "calibrated":
         return "calibrated"
     return "stated" if vo_stated else "assumed"
+
+
+def _median(sigmas: np.ndarray) -> float:
+    return float(np.median(sigmas)) if len(sigmas) else float("nan")
+
+
+def _levels_hold(fusion: FusionResult) -> bool:
+    """Whether a solution at carried noise levels agrees with them: its global chi-square
+    (:func:`factors.integrity.global_chi2`) inside the two-sided ``LEVELS_TEST_RISK`` band
+    of its redundancy (too large: the noise grew; too small: it shrank, and the levels
+    would weight the ranges against the VO wrongly)."""
+    chi2, dof = global_chi2(fusion.range_normalised, fusion.odometry_normalised, fusion.dof)
+    half = LEVELS_TEST_RISK / 2.0
+    return bool(stats.chi2.ppf(half, dof) <= chi2 <= stats.chi2.isf(half, dof))
 
 
 def _motion_sigmas(

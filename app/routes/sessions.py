@@ -10,7 +10,7 @@ from sqlalchemy import update
 from singlelink.app import models as m
 from singlelink.app import storage
 from singlelink.app.routes.deps import DB, SessionId, Tenant, Workers, problems
-from singlelink.app.schemas import SessionOptions, SessionOut, StereoRigIn
+from singlelink.app.schemas import NoiseLevelsOut, SessionOptions, SessionOut, StereoRigIn
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
 
@@ -26,6 +26,7 @@ def session_out(s: m.Session) -> SessionOut:
         options=SessionOptions(**json.loads(s.options_json or "{}")),
         log_seq=s.log_seq,
         estimated_seq=s.estimated_seq,
+        noise_levels=NoiseLevelsOut(**json.loads(s.noise_json)) if s.noise_json else None,
     )
 
 

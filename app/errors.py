@@ -82,6 +82,19 @@ def problem_response(
     errors: list[dict[str, Any]] | None = None,
     headers: dict[str, str] | None = None,
 ) -> JSONResponse:
+    body = problem_body(request, status, detail, errors)
+    return JSONResponse(
+        jsonable_encoder(body), status_code=status, media_type=PROBLEM_JSON, headers=headers
+    )
+
+
+def problem_body(
+    request: Request | None,
+    status: int,
+    detail: str | None,
+    errors: list[dict[str, Any]] | None = None,
+) -> dict[str, Any]:
+    """The RFC 9457 problem of ``status`` (also one item's, in a fleet upload's results)."""
     body: dict[str, Any] = {
         "type": f"urn:singlelink:problem:{_SLUGS.get(status, 'error')}",
         "title": _TITLES.get(status, "Error"),
@@ -92,9 +105,7 @@ def problem_response(
         body["instance"] = request.url.path
     if errors:
         body["errors"] = errors
-    return JSONResponse(
-        jsonable_encoder(body), status_code=status, media_type=PROBLEM_JSON, headers=headers
-    )
+    return body
 
 
 def _clean_validation_errors(raw: list[Any]) -> list[dict[str, Any]]:

@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 from singlelink.app.errors import PROBLEM_JSON
-from singlelink.app.schemas import FieldError, Problem
+from singlelink.app.schemas import FieldError, FleetUpload, Problem
 
 _COMMON = {
     400: "The body is not valid JSON.",
@@ -31,7 +31,8 @@ def problem_only(document: dict[str, Any]) -> dict[str, Any]:
     schemas = document.setdefault("components", {}).setdefault("schemas", {})
     for name in ("HTTPValidationError", "ValidationError"):
         schemas.pop(name, None)
-    for model in (FieldError, Problem):
+    # FleetUpload: the fleet upload's body, which the route reads itself (item by item)
+    for model in (FieldError, Problem, FleetUpload):
         schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
         schemas.update(schema.pop("$defs", {}))
         schemas[model.__name__] = schema

@@ -463,6 +463,83 @@ class RangeBatch(_Body):
     ranges: list[RangeIn] = Field(min_length=1)
 
 
+# ---------------------------------------------------------------- fleet uploads (columnar)
+
+
+class KeyframeColumns(_Body):
+    """Keyframes as columns, one entry per keyframe (as :class:`PoseKeyframe`'s fields)."""
+
+    t: list[Time] = Field(min_length=1, description="Keyframe times: " + VEHICLE_CLOCK + ".")
+    x: list[Coordinate] = Field(description="Positions x in N, metres.")
+    y: list[Coordinate] = Field(description="Positions y in N, metres.")
+    phi: list[Heading] = Field(description="Headings in N, radians.")
+    covariance: list[Matrix3 | None] | None = Field(
+        default=None,
+        description="Each keyframe's motion covariance as in PoseKeyframe (null entries, or "
+        "no column: 1 % of the motion).",
+    )
+
+    @model_validator(mode="after")
+    def _same_lengths(self) -> KeyframeColumns:
+        n = len(self.t)
+        columns = {"x": self.x, "y": self.y, "phi": self.phi}
+        if self.covariance is not None:
+            columns["covariance"] = self.covariance  # type: ignore[assignment]
+        for name, column in columns.items():
+            if len(column) != n:
+                raise ValueError(f"{name} has {len(column)} entries; t has {n}")
+        return self
+
+
+class RangeColumns(_Body):
+    """Ranges as columns, one entry per range (as :class:`RangeIn`'s fields)."""
+
+    t: list[Time] = Field(min_length=1, description="Measurement times: " + VEHICLE_CLOCK + ".")
+    station_id: list[Identifier] = Field(description="Stations registered with PUT /v1/stations.")
+    range: list[RangeM] = Field(description="Measured ranges, metres.")
+    sigma: list[SigmaM | None] | None = Field(
+        default=None, description="Range standard deviations, m (null: the station's)."
+    )
+
+    @model_validator(mode="after")
+    def _same_lengths(self) -> RangeColumns:
+        n = len(self.t)
+        columns: dict[str, list[Any]] = {"station_id": self.station_id, "range": self.range}
+        if self.sigma is not None:
+            columns["sigma"] = self.sigma
+        for name, column in columns.items():
+            if len(column) != n:
+                raise ValueError(f"{name} has {len(column)} entries; t has {n}")
+        return self
+
+
+class FleetKeyframes(_Body):
+    session_id: Identifier = Field(description="The session (created with POST .../sessions).")
+    batch_id: Identifier = Field(description="Client id of the batch; retries reuse it.")
+    kind: Literal["poses"]
+    keyframes: KeyframeColumns
+
+
+class FleetRanges(_Body):
+    session_id: Identifier = Field(description="The session (created with POST .../sessions).")
+    batch_id: Identifier = Field(description="Client id of the batch; retries reuse it.")
+    kind: Literal["ranges"]
+    ranges: RangeColumns
+
+
+FleetItem = Annotated[FleetKeyframes | FleetRanges, Field(discriminator="kind")]
+
+
+class FleetUpload(_Body):
+    """Many sessions' batches in one request (a fleet backend's aggregate)."""
+
+    items: list[FleetItem] = Field(
+        min_length=1,
+        description="Batches of any of the tenant's sessions; each is stored, or refused, on "
+        "its own.",
+    )
+
+
 class BatchAck(BaseModel):
     session_id: str
     batch_id: str
@@ -476,6 +553,22 @@ class BatchAck(BaseModel):
     new: int = Field(description="Measurements stored (first seen).")
     duplicates: int = Field(description="Measurements already in the log (same time), ignored.")
     replayed: bool = Field(description="true when this is a retry of an already stored batch.")
+
+
+class FleetItemResult(BaseModel):
+    index: int = Field(description="The item's position in the request's items.")
+    status: int = Field(
+        description="202: stored durably (or a retry of a stored batch); 404, 409, 413, 422: "
+        "refused, nothing of this item stored (see problem)."
+    )
+    ack: BatchAck | None = Field(default=None, description="As the per-session upload's.")
+    problem: Problem | None = Field(default=None, description="Why the item was refused.")
+
+
+class FleetResults(BaseModel):
+    results: list[FleetItemResult] = Field(description="One per item, in the request's order.")
+    stored: int = Field(description="Items stored (202).")
+    refused: int = Field(description="Items refused.")
 
 
 # ---------------------------------------------------------------- estimates

@@ -41,6 +41,9 @@ class Settings(BaseSettings):
     max_batch_items: int = Field(
         default=10_000, description="Most keyframes, frames or ranges in one batch (413)."
     )
+    max_fleet_items: int = Field(
+        default=2_000, ge=1, description="Most batches in one fleet upload (413)."
+    )
     max_features_per_frame: int = Field(
         default=5_000, description="Most feature rows in one stereo-feature frame (413)."
     )

@@ -273,6 +273,20 @@ def get_session(
     return session
 
 
+def sessions_by_client(db: OrmSession, tenant: str, client_ids: set[str]) -> dict[str, m.Session]:
+    """The tenant's sessions with these client ids (one query), by client id."""
+    q = select(m.Session).where(m.Session.tenant == tenant, m.Session.client_id.in_(client_ids))
+    return {s.client_id: s for s in db.scalars(q)}
+
+
+def known_stations(db: OrmSession, tenant: str, station_ids: set[str]) -> set[str]:
+    """Which of ``station_ids`` the tenant has registered (one query)."""
+    q = select(m.Station.station_id).where(
+        m.Station.tenant == tenant, m.Station.station_id.in_(station_ids)
+    )
+    return set(db.scalars(q))
+
+
 def session_by_id(db: OrmSession, session_id: str) -> m.Session:
     """A session whatever its tenant (for the workers)."""
     session = db.get(m.Session, session_id)

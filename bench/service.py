@@ -193,6 +193,9 @@ async def vehicle(
             if now > t_measure:
                 stats.behind_s.append(max(0.0, -delay))
             for b in window:
+                if _FLEET is not None:  # the fleet backend aggregates: it sends the batch
+                    _FLEET.put(state, session_id, b)
+                    continue
                 sent = time.perf_counter()
                 try:
                     _, ack = await client.request(
@@ -210,6 +213,67 @@ async def vehicle(
         drive_no += 1
         if state.windows is not None:
             return
+
+
+def fleet_item(session_id: str, batch: replay.Batch) -> dict:
+    """A per-session batch as a ``POST /v1/fleet/batches`` item (columns)."""
+    body = batch.body
+    if batch.path == "ranges":
+        rows = body["ranges"]
+        cols = {k: [r[k] for r in rows] for k in ("t", "station_id", "range")}
+        cols["sigma"] = [r.get("sigma") for r in rows]
+        return {"session_id": session_id, "batch_id": body["batch_id"], "kind": "ranges",
+                "ranges": cols}  # fmt: skip
+    rows = body["keyframes"]
+    cols = {k: [r[k] for r in rows] for k in ("t", "x", "y", "phi")}
+    return {"session_id": session_id, "batch_id": body["batch_id"], "kind": "poses",
+            "keyframes": cols}  # fmt: skip
+
+
+class FleetSender:
+    """The fleet backend of ``--ingest fleet``: it collects its vehicles' batches and sends
+    what has come in every ``FLEET_FLUSH_S`` as ``POST /v1/fleet/batches`` requests of at most
+    ``FLEET_ITEMS`` items, over a few connections."""
+
+    def __init__(self, conns: list[Connection], stats: Stats, t_measure: float) -> None:
+        self.conns, self.stats, self.t_measure = conns, stats, t_measure
+        self.queue: list[tuple[VehicleState, str, replay.Batch]] = []
+
+    def put(self, state: VehicleState, session_id: str, batch: replay.Batch) -> None:
+        self.queue.append((state, session_id, batch))
+
+    async def run(self, t_end: float) -> None:
+        while time.monotonic() < t_end:
+            await asyncio.sleep(FLEET_FLUSH_S)
+            pending, self.queue = self.queue, []
+            chunks = [pending[i : i + FLEET_ITEMS] for i in range(0, len(pending), FLEET_ITEMS)]
+            for lo in range(0, len(chunks), len(self.conns)):
+                group = chunks[lo : lo + len(self.conns)]
+                await asyncio.gather(
+                    *(self._send(c, g) for c, g in zip(self.conns, group, strict=False))
+                )
+
+    async def _send(
+        self, conn: Connection, chunk: list[tuple[VehicleState, str, replay.Batch]]
+    ) -> None:
+        body = {"items": [fleet_item(sid, b) for _, sid, b in chunk]}
+        sent = time.perf_counter()
+        try:
+            _, out = await conn.request("POST", "/v1/fleet/batches", body)
+        except HttpError:
+            self.stats.post_errors += len(chunk)
+            return
+        took, now = time.perf_counter() - sent, time.time()
+        measured = time.monotonic() > self.t_measure
+        if measured:
+            self.stats.post_ms.append(1000.0 * took)
+        for (state, sid, b), res in zip(chunk, out["results"], strict=True):
+            if res["status"] != 202:
+                self.stats.post_errors += 1
+                continue
+            state.acked[sid].append((res["ack"]["log_seq"], now, measured))
+            if measured:
+                self.stats.measurements += len(b.body.get("keyframes", b.body.get("ranges", [])))
 
 
 async def seed(base_url: str, states: list[VehicleState], seed_s: float) -> float:
@@ -386,7 +450,12 @@ async def prepare(base_url: str, n: int, seed_s: float) -> tuple[list[VehicleSta
 
 
 async def run_load(
-    base_url: str, states: list[VehicleState], duration: float, warmup: float, read: str
+    base_url: str,
+    states: list[VehicleState],
+    duration: float,
+    warmup: float,
+    read: str,
+    ingest: str = "session",
 ) -> Stats:
     """The fleet's uploads, and its pose reads by ``read``: ``individual`` (one GET per vehicle
     per second), ``fleet`` (``GET /v1/poses`` once a second) or ``sse`` (one event stream)."""
@@ -397,6 +466,10 @@ async def run_load(
     t_end, t_measure = t0 + duration, t0 + warmup
     conns = [Connection(host, int(port)) for _ in range(2 * n)]
     tasks = [vehicle(conns[i], s, i, t0, t_end, t_measure, stats) for i, s in enumerate(states)]
+    global _FLEET
+    if ingest == "fleet":
+        _FLEET = FleetSender([Connection(host, int(port)) for _ in range(4)], stats, t_measure)
+        tasks.append(_FLEET.run(t_end))
     if read == "individual":
         tasks += [reader(conns[n + i], s, t_end, t_measure, stats) for i, s in enumerate(states)]
     elif read == "fleet":
@@ -410,6 +483,9 @@ async def run_load(
 
 
 _STATIONS: dict[str, tuple[float, float]] = {}
+_FLEET: FleetSender | None = None  # --ingest fleet
+FLEET_FLUSH_S = 0.25  # the fleet backend sends what it has collected this often
+FLEET_ITEMS = 500  # items per fleet upload at most
 _SESSION_BODY: dict = {}  # the sessions' options (--no-calibrate)
 _LONG: list[simulation.StreetGridDrive] = []  # long-drive mode: one street-grid drive per seed
 _RANGE_SIGMA = 0.3  # metres, the street-grid drives' range noise
@@ -455,6 +531,7 @@ def bench(
     worker_processes: int = 1,
     seed_s: float = 0.0,
     read: str = "individual",
+    ingest: str = "session",
 ) -> dict:
     os.environ["BENCH_N"] = str(n)
     with tempfile.TemporaryDirectory(prefix="singlelink-bench-") as tmp:
@@ -496,7 +573,7 @@ def bench(
         load_before = os.getloadavg()[0]
         cpu0 = [_tree_cpu(p.pid) for p in procs]
         wall0, client0 = time.monotonic(), time.process_time()
-        stats = asyncio.run(run_load(base, states, duration, warmup, read))
+        stats = asyncio.run(run_load(base, states, duration, warmup, read, ingest))
         wall = time.monotonic() - wall0
         client_cpu = (time.process_time() - client0) / wall
         cpu = [_tree_cpu(p.pid) - c for p, c in zip(procs, cpu0, strict=True)]
@@ -533,6 +610,7 @@ def bench(
         "seed_s": seed_s,
         "seeded_in_s": seeded_in,
         "read": read,
+        "ingest": ingest,
         "calibrate": "options" not in _SESSION_BODY,
     }
 
@@ -588,6 +666,14 @@ def main() -> None:
         help="sessions with calibrate_noise off (the resolving solve without the noise "
         "calibration's restarts)",
     )
+    parser.add_argument(
+        "--ingest",
+        choices=["session", "fleet"],
+        default="session",
+        help="how batches are sent: each vehicle POSTs its own to its session (session), or "
+        "the fleet backend collects them and sends POST /v1/fleet/batches every "
+        f"{FLEET_FLUSH_S:g} s (fleet)",
+    )
     parser.add_argument("--append", action="store_true", help="add rows to an existing table")
     args = parser.parse_args()
     if args.no_calibrate:
@@ -618,6 +704,7 @@ def main() -> None:
             args.worker_processes,
             args.long_drive_s,
             read,
+            args.ingest,
         )
         print(r, flush=True)
         rows.append(r)
@@ -642,6 +729,7 @@ def _row(r: dict) -> str:
     seed_s = r.get("seed_s", 0.0)
     drive = f"{seed_s / 60:g} min in (seeded in {r['seeded_in_s']:.0f} s)" if seed_s else "short"
     drive += "" if r.get("calibrate", True) else ", calibration off"
+    drive += ", fleet uploads" if r.get("ingest") == "fleet" else ""
     reads = {"individual": "GET /pose each", "fleet": "GET /v1/poses", "sse": "SSE stream"}
     get = f"{r['get_p50']:.1f} / {r['get_p99']:.1f}" if r.get("read") != "sse" else "(events)"
     return (

@@ -36,7 +36,7 @@ from singlelink.factors import bounds
 router = APIRouter(prefix="/v1/sessions", tags=["batches"])
 
 
-def _ack(session_id: str, result: storage.BatchResult) -> BatchAck:
+def ack_of(session_id: str, result: storage.BatchResult) -> BatchAck:
     b = result.batch
     return BatchAck(
         session_id=session_id,
@@ -82,7 +82,7 @@ def _store(
             worker.metrics.batches.labels(kind).inc()
             worker.metrics.rows.labels(kind).inc(result.batch.n_new)
     response.headers["Location"] = f"/v1/sessions/{session_id}/batches/{batch_id}"
-    return _ack(session_id, result)
+    return ack_of(session_id, result)
 
 
 ACCEPTED: dict[int | str, dict[str, Any]] = {
@@ -290,4 +290,4 @@ def post_ranges(
 )
 def get_batch(session_id: SessionId, batch_id: BatchId, db: DB, tenant: Tenant) -> BatchAck:
     with db.read() as s:
-        return _ack(session_id, storage.get_batch(s, tenant, session_id, batch_id))
+        return ack_of(session_id, storage.get_batch(s, tenant, session_id, batch_id))

@@ -114,6 +114,13 @@ class Settings(BaseSettings):
         description="How often a worker takes quiet sessions' evidence and estimates the "
         "stations whose evidence or survey changed (the fleet's station map), s.",
     )
+    survey_max_share: float = Field(
+        default=0.1,
+        gt=0,
+        le=1,
+        description="Most of a worker's time the station survey takes while it has a backlog "
+        "(it rests between chunks so as to stay under it); the estimates take the rest.",
+    )
     events_poll_s: float = Field(
         default=0.25,
         gt=0,

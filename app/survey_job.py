@@ -73,13 +73,21 @@ class SurveyJob:
         self._stop = stop
 
     def run(self) -> None:
-        """Survey every ``survey_every_s`` until stopped, in chunks until caught up."""
+        """Survey every ``survey_every_s`` until stopped, in chunks until caught up, resting
+        between chunks so that the survey takes at most ``survey_max_share`` of the time (its
+        whole-log solves share the process with the estimates: a fleet whose sessions end
+        faster than the survey solves them must not starve the estimates; the station
+        estimates need only their newest sessions' evidence)."""
+        rest = 1.0 / self.settings.survey_max_share - 1.0
         while not self._stop.wait(self.settings.survey_every_s):
             try:
                 while not self._stop.is_set():
+                    started = time.perf_counter()
                     done = self.once()
                     if done.sessions < SURVEY_SESSIONS and done.stations < SURVEY_STATIONS:
-                        break  # caught up; else the next chunk at once
+                        break  # caught up; else the next chunk after a rest
+                    if self._stop.wait(rest * (time.perf_counter() - started)):
+                        break
             except Exception:  # try again at the next round
                 log.exception("station survey pass failed")
 

@@ -434,8 +434,40 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-async def prepare(base_url: str, n: int, seed_s: float) -> tuple[list[VehicleState], float]:
-    """Stations, and with long drives the seeded sessions (:func:`seed`): ``(states, s)``."""
+async def drive_history(base_url: str, states: list[VehicleState]) -> float:
+    """``--history``: every vehicle first drives one earlier session (a whole short drive,
+    sent as fleet uploads, waited for until estimated), so that the measured sessions are
+    each vehicle's second and later ones, which start from the noise levels it carried.
+    Returns the seconds it took."""
+    host, port = base_url.rsplit("//", 1)[1].split(":")
+    conn, started = Connection(host, int(port)), time.monotonic()
+    sids = []
+    for i, st in enumerate(states):
+        path = f"/v1/vehicles/{st.vehicle_id}/sessions"
+        _, created = await conn.request("POST", path, {**_SESSION_BODY, "session_id": f"h-{i}"})
+        sids.append(created["session_id"])
+    items = [
+        fleet_item(sid, b) for i, sid in enumerate(sids) for b in _DRIVES[(i + 3) % len(_DRIVES)]
+    ]
+    for lo in range(0, len(items), FLEET_ITEMS):
+        await conn.request("POST", "/v1/fleet/batches", {"items": items[lo : lo + FLEET_ITEMS]})
+    while True:
+        behind = 0
+        for sid in sids:
+            _, head = await conn.request("GET", f"/v1/sessions/{sid}")
+            behind += head["estimated_seq"] < head["log_seq"]
+        if not behind:
+            break
+        await asyncio.sleep(2.0)
+    conn.close()
+    return time.monotonic() - started
+
+
+async def prepare(
+    base_url: str, n: int, seed_s: float, history: bool = False
+) -> tuple[list[VehicleState], float]:
+    """Stations, with ``history`` each vehicle's earlier drive (:func:`drive_history`), and
+    with long drives the seeded sessions (:func:`seed`): ``(states, s)``."""
     host, port = base_url.rsplit("//", 1)[1].split(":")
     setup = Connection(host, int(port))
     for sid, xy in _STATIONS.items():
@@ -445,7 +477,8 @@ async def prepare(base_url: str, n: int, seed_s: float) -> tuple[list[VehicleSta
         await setup.request("PUT", f"/v1/stations/{sid}", body)
     setup.close()
     states = [VehicleState(f"veh-{i:04d}") for i in range(n)]
-    seeded_in = await seed(base_url, states, seed_s) if _LONG else 0.0
+    seeded_in = await drive_history(base_url, states) if history else 0.0
+    seeded_in += await seed(base_url, states, seed_s) if _LONG else 0.0
     return states, seeded_in
 
 
@@ -532,6 +565,7 @@ def bench(
     seed_s: float = 0.0,
     read: str = "individual",
     ingest: str = "session",
+    history: bool = False,
 ) -> dict:
     os.environ["BENCH_N"] = str(n)
     with tempfile.TemporaryDirectory(prefix="singlelink-bench-") as tmp:
@@ -568,7 +602,7 @@ def bench(
         base = f"http://127.0.0.1:{port}"
         wait_healthy(base, procs)
         time.sleep(1.0)  # let uvicorn's worker processes come up
-        states, seeded_in = asyncio.run(prepare(base, n, seed_s))
+        states, seeded_in = asyncio.run(prepare(base, n, seed_s, history))
         print(f"{n} vehicles ready (seeded in {seeded_in:.0f} s)", file=sys.stderr, flush=True)
         load_before = os.getloadavg()[0]
         cpu0 = [_tree_cpu(p.pid) for p in procs]
@@ -611,6 +645,7 @@ def bench(
         "seeded_in_s": seeded_in,
         "read": read,
         "ingest": ingest,
+        "history": history,
         "calibrate": "options" not in _SESSION_BODY,
     }
 
@@ -674,6 +709,12 @@ def main() -> None:
         "the fleet backend collects them and sends POST /v1/fleet/batches every "
         f"{FLEET_FLUSH_S:g} s (fleet)",
     )
+    parser.add_argument(
+        "--history",
+        action="store_true",
+        help="each vehicle first drives one earlier session (estimated before the load), so "
+        "the measured sessions start from the noise levels the vehicle carries",
+    )
     parser.add_argument("--append", action="store_true", help="add rows to an existing table")
     args = parser.parse_args()
     if args.no_calibrate:
@@ -705,6 +746,7 @@ def main() -> None:
             args.long_drive_s,
             read,
             args.ingest,
+            args.history,
         )
         print(r, flush=True)
         rows.append(r)
@@ -730,6 +772,9 @@ def _row(r: dict) -> str:
     drive = f"{seed_s / 60:g} min in (seeded in {r['seeded_in_s']:.0f} s)" if seed_s else "short"
     drive += "" if r.get("calibrate", True) else ", calibration off"
     drive += ", fleet uploads" if r.get("ingest") == "fleet" else ""
+    drive += (
+        f", after one earlier drive each ({r['seeded_in_s']:.0f} s)" if r.get("history") else ""
+    )
     reads = {"individual": "GET /pose each", "fleet": "GET /v1/poses", "sse": "SSE stream"}
     get = f"{r['get_p50']:.1f} / {r['get_p99']:.1f}" if r.get("read") != "sse" else "(events)"
     return (

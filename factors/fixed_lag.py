@@ -49,10 +49,14 @@ from singlelink.factors.association import (
 from singlelink.factors.decimation import blend, compound_motion, place
 from singlelink.factors.fusion import (
     bias_key,
+    native_range_factor,
     odometry_factor,
     pose_key,
     range_factors,
+    range_noise,
     scale_key,
+    station_key,
+    station_pin,
     tangent_to_world,
 )
 from singlelink.factors.incremental import IncrementalSmoother
@@ -141,6 +145,11 @@ class FixedLagConfig:
         range_sigma_scale, vo_sigma_scale, vo_heading_scale: factors on every range sigma, on
             the VO's translation sigmas and on its heading sigmas (None: ``vo_sigma_scale``),
             the noise levels a calibrated solve found (:mod:`factors.noise_calibration`).
+        native_ranges: without ``estimate_scale``, the ranges are GTSAM's own C++ factors
+            (:func:`factors.fusion.native_range_factor`, the stations pinned variables, the
+            bias a ``double``) instead of :class:`factors.SingleRangeFactor`: iSAM2's dogleg
+            evaluates every factor of the window at each update, which with Python callbacks
+            was most of an update's cost. Same model, same estimates to rounding.
     """
 
     lag_s: float = DEFAULT_LAG_S
@@ -166,6 +175,7 @@ class FixedLagConfig:
     range_sigma_scale: float = 1.0
     vo_sigma_scale: float = 1.0
     vo_heading_scale: float | None = None
+    native_ranges: bool = True
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.lag_s) and self.lag_s > 0.0):
@@ -233,6 +243,9 @@ class FixedLagFusion:
     def __init__(self, stations_w: Mapping[Any, ArrayLike], config: FixedLagConfig) -> None:
         self.stations_w = {k: tuple(map(float, np.asarray(v)[:2])) for k, v in stations_w.items()}
         self.config = config
+        self.native = config.native_ranges and not config.estimate_scale
+        self._station_slot = {sid: i for i, sid in enumerate(sorted(self.stations_w, key=str))}
+        self._pinned: set[int] = set()  # station slots held in the current iSAM2 (native)
         self.window: list[_Keyframe] = []  # the nodes, oldest first
         self.tail: list[_Keyframe] = []  # keyframes after the newest node, not yet a node
         self.ranges: list[_Range] = []
@@ -402,6 +415,7 @@ class FixedLagFusion:
         if new and self.monitor is not None:
             self._monitor(new, self.window[n_nodes - 1], fresh, values)
         graph.push_back(self._range_graph(new))
+        graph.push_back(self._pins(new, values))
         if graph.size() or values.size():
             long_batch = self._newest_t() - prev_t > self.config.extra_after_s
             extra = self.config.extra_iterations if long_batch else 0
@@ -534,7 +548,17 @@ class FixedLagFusion:
     def _range_graph(self, ranges: Sequence[_Range]) -> gtsam.NonlinearFactorGraph:
         """The range factors of ``ranges`` (made once per range, then reused)."""
         fresh = [x for x in ranges if x.factor is None]
-        if fresh:
+        if fresh and self.native:
+            for x in fresh:
+                x.factor = native_range_factor(
+                    pose_key(x.kid),
+                    station_key(self._station_slot[x.row.station_id]),
+                    x.row.range_m,
+                    range_noise(x.sigma, self.config.robust),
+                    bias_key(0) if self.config.bias else None,
+                    x.offset,
+                )
+        elif fresh:
             assoc = RangeAssociation(
                 tuple(x.row for x in fresh),
                 np.arange(len(fresh)),
@@ -559,6 +583,25 @@ class FixedLagFusion:
             graph.add(x.factor)
         return graph
 
+    def _pins(self, ranges: Sequence[_Range], values: gtsam.Values) -> gtsam.NonlinearFactorGraph:
+        """Native ranges: the station variables of ``ranges`` that the current iSAM2 does not
+        hold yet, pinned at their coordinates (their values go into ``values``)."""
+        graph = gtsam.NonlinearFactorGraph()
+        if not self.native:
+            return graph
+        for x in ranges:
+            slot = self._station_slot[x.row.station_id]
+            if slot not in self._pinned:
+                self._pinned.add(slot)
+                xy = np.array(self.stations_w[x.row.station_id])
+                values.insert(station_key(slot), xy)
+                graph.add(station_pin(station_key(slot), xy))
+        return graph
+
+    def _insert_extra(self, values: gtsam.Values, key: int, value: float) -> None:
+        """A bias or scale value: a ``double`` for native ranges, else a 1-vector."""
+        values.insert(key, float(value) if self.native else np.array([float(value)]))
+
     # ------------------------------------------------------------ the window
 
     def _prior_factor(self) -> gtsam.NonlinearFactor:
@@ -576,7 +619,7 @@ class FixedLagFusion:
         lin = gtsam.Values()
         lin.insert(keys[0], gtsam.Pose2(*p.lin[:3]))
         for j, key in enumerate(self.extra_keys):
-            lin.insert(key, np.array([p.lin[3 + j]]))
+            self._insert_extra(lin, key, p.lin[3 + j])
         return gtsam.LinearContainerFactor(jf, lin)
 
     def _window_graph(self, keyframes: Sequence[_Keyframe]) -> gtsam.NonlinearFactorGraph:
@@ -596,11 +639,15 @@ class FixedLagFusion:
         for k in self.window:
             values.insert(pose_key(k.kid), gtsam.Pose2(*poses[k.kid]))
         for j, key in enumerate(self.extra_keys):
-            values.insert(key, np.array([extra[j]]))
+            self._insert_extra(values, key, extra[j])
         self._values_at_rebuild = {k.kid: np.asarray(poses[k.kid], float) for k in self.window}
         self._extra_at_rebuild = np.asarray(extra, dtype=float).copy()
         self.smoother = IncrementalSmoother(self._params())
-        self.smoother.update(self._window_graph(self.window), values)
+        self._pinned = set()
+        graph = self._window_graph(self.window)
+        kids = {k.kid for k in self.window}
+        graph.push_back(self._pins([x for x in self.ranges if x.kid in kids], values))
+        self.smoother.update(graph, values)
         self.rebuilds += 1
         self._checkpoint = self._snapshot()
 
@@ -634,13 +681,19 @@ class FixedLagFusion:
         graph = self._window_graph([*old, first])
         old_keys = {pose_key(k.kid) for k in old}
         sub = gtsam.NonlinearFactorGraph()
+        stations: set[int] = set()
         for i in range(graph.size()):
             if any(key in old_keys for key in graph.at(i).keys()):
                 sub.add(graph.at(i))
+                stations |= {key for key in graph.at(i).keys() if key in self._station_keys}
+        for key in sorted(stations):  # pinned: eliminated with the old poses
+            sub.add(station_pin(key, estimate.atPoint2(key)))
         linear = sub.linearize(estimate)
         ordering = gtsam.Ordering()
         for k in old:
             ordering.push_back(pose_key(k.kid))
+        for key in sorted(stations):
+            ordering.push_back(key)
         _, remaining = linear.eliminatePartialMultifrontal(ordering)
         keep = gtsam.Ordering()
         keep.push_back(pose_key(first.kid))
@@ -656,8 +709,17 @@ class FixedLagFusion:
         )
         return _Prior(first.kid, lin, r[:n, :n].copy(), r[:n, n].copy())
 
+    @property
+    def _station_keys(self) -> set[int]:
+        return {station_key(slot) for slot in self._pinned}
+
     def _extra_values(self, estimate: gtsam.Values | None = None) -> np.ndarray:
         """Current bias and scale values (those in use)."""
+        if self.native:  # a double each
+            if estimate is None:
+                isam = self.smoother.isam
+                return np.array([isam.calculateEstimateDouble(k) for k in self.extra_keys])
+            return np.array([estimate.atDouble(k) for k in self.extra_keys])
         if estimate is None:
             isam = self.smoother.isam
             return np.array([isam.calculateEstimateVector(k)[0] for k in self.extra_keys])

@@ -65,6 +65,43 @@ def scale_key() -> int:
     return gtsam.symbol("k", 0)
 
 
+def station_key(j: int) -> int:
+    """GTSAM key of station ``j``'s ``Point2`` in a graph that holds the stations as pinned
+    variables (GTSAM's own range factors, :func:`native_range_factor`)."""
+    return gtsam.symbol("s", j)
+
+
+#: metres: the prior that pins a station variable to its known coordinates (native range
+#: factors); 1e-6 of a radio's centimetres to metres, well inside QR's precision
+STATION_PIN_SIGMA = 1e-6
+
+
+def native_range_factor(
+    pose: int,
+    station: int,
+    range_m: float,
+    noise: gtsam.noiseModel.Base,
+    bias: int | None,
+    antenna_offset: ArrayLike,
+) -> gtsam.NoiseModelFactor:
+    """One range term of Eq. 17 as GTSAM's C++ factor, equal in error and Jacobians to
+    :class:`SingleRangeFactor` without a scale error (tests/test_factor_jacobians.py), on the
+    station's ``Point2`` variable ``station`` (pin it with :func:`station_pin`) and, with
+    ``bias``, a ``double`` bias variable: ``RangeFactorWithTransformBias2D`` or
+    ``RangeFactorWithTransform2D``. For iSAM2, which evaluates every factor of its graph
+    from C++ at each dogleg step, where a Python factor's callback costs ~10 us."""
+    lever = gtsam.Pose2(*map(float, np.asarray(antenna_offset, dtype=float)[:2]), 0.0)
+    if bias is None:
+        return gtsam.RangeFactorWithTransform2D(pose, station, float(range_m), noise, lever)
+    return gtsam.RangeFactorWithTransformBias2D(pose, station, bias, float(range_m), noise, lever)
+
+
+def station_pin(station: int, xy: ArrayLike) -> gtsam.NoiseModelFactor:
+    """The prior that holds station variable ``station`` at its known ``xy`` (m, W)."""
+    noise = gtsam.noiseModel.Isotropic.Sigma(2, STATION_PIN_SIGMA)
+    return gtsam.PriorFactorPoint2(station, np.asarray(xy, dtype=float)[:2], noise)
+
+
 def dead_reckoning_covariances(poses: ArrayLike, motion_sigmas: ArrayLike) -> np.ndarray:
     """Covariances (K, 3, 3) of poses (K, 3) chained from independent body-frame motions with
     sigmas (K-1, 3), the first pose exact; in the poses' frame axes ``(x, y, phi)`` (first order).

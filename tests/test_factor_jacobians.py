@@ -164,6 +164,40 @@ def test_odometry_matches_between_factor_everywhere() -> None:
         _assert_same_linearization(ours, ref, values)
 
 
+@pytest.mark.parametrize("model", MODELS)
+@pytest.mark.parametrize("with_bias", [False, True])
+def test_range_matches_native_range_factor(model: str, with_bias: bool) -> None:
+    """:func:`factors.fusion.native_range_factor` (GTSAM's C++ range factor with a lever arm
+    and a double bias, on a station variable) has our range factor's error and pose and bias
+    Jacobians, under every noise model (ranges away from the degenerate zero range)."""
+    from singlelink.factors.fusion import native_range_factor
+
+    rng = np.random.default_rng(5)
+    for i, pose, station in _range_configs(rng):
+        if i % 4 == 0:
+            continue  # a range of 1 mm: the two factors' degenerate directions differ
+        noise = noise_models(1, 0.3)[model]
+        offset = rng.uniform(-1.0, 1.0, 2)
+        rho = float(np.hypot(*(station - pose.translation()))) + rng.normal(0, 0.5)
+        ours = SingleRangeFactor(
+            P, tuple(station), rho, noise, bias_key=B if with_bias else None, antenna_offset=offset
+        )
+        native = native_range_factor(P, A, rho, noise, B if with_bias else None, offset)
+        v_ours, v_native = gtsam.Values(), gtsam.Values()
+        for v in (v_ours, v_native):
+            v.insert(P, pose)
+        v_native.insert(A, np.asarray(station, dtype=float))
+        if with_bias:
+            v_ours.insert(B, np.array([0.7]))
+            v_native.insert(B, 0.7)
+        assert native.error(v_native) == pytest.approx(ours.error(v_ours), rel=1e-9, abs=1e-12)
+        a_ours, b_ours = ours.linearize(v_ours).jacobian()
+        a_native, b_native = native.linearize(v_native).jacobian()
+        np.testing.assert_allclose(b_native, b_ours, rtol=1e-9, atol=1e-12)
+        keep = [0, 1, 2] + ([5] if with_bias else [])  # pose, then (station x, y), bias
+        np.testing.assert_allclose(a_native[:, keep], a_ours, rtol=1e-9, atol=1e-12)
+
+
 def test_station_at_the_pose_is_finite() -> None:
     noise = gtsam.noiseModel.Isotropic.Sigma(1, 0.1)
     values = gtsam.Values()

@@ -309,8 +309,10 @@ def _parked_start(config: FixedLagConfig) -> tuple[np.ndarray, np.ndarray]:
 def test_a_parked_start_is_smoothed() -> None:
     """Cholesky squares the condition number: the weak start prior (10 m, 1 rad) with VO at its
     floors (information 1e8 times the prior's) is an "indeterminate" system to iSAM2's Cholesky;
-    QR (the default) solves it, at the truth (noise-free data)."""
+    QR (the default) solves it, at the truth (noise-free data), with our range factors and
+    with GTSAM's native ones (whose pinned stations make another elimination order)."""
     with pytest.raises(RuntimeError, match="ndetermin"):
-        _parked_start(FixedLagConfig(factorization="cholesky"))
-    last, truth = _parked_start(FixedLagConfig())
-    np.testing.assert_allclose(last, truth, atol=1e-6)
+        _parked_start(FixedLagConfig(factorization="cholesky", native_ranges=False))
+    for native in (True, False):
+        last, truth = _parked_start(FixedLagConfig(native_ranges=native))
+        np.testing.assert_allclose(last, truth, atol=1e-6)

@@ -90,7 +90,8 @@ def native_range_factor(
     ``bias``, a ``double`` bias variable: ``RangeFactorWithTransformBias2D`` or
     ``RangeFactorWithTransform2D``. For iSAM2, which evaluates every factor of its graph
     from C++ at each dogleg step, where a Python factor's callback costs ~10 us."""
-    lever = gtsam.Pose2(*map(float, np.asarray(antenna_offset, dtype=float)[:2]), 0.0)
+    ax, ay = (float(v) for v in np.asarray(antenna_offset, dtype=float)[:2])
+    lever = gtsam.Pose2(ax, ay, 0.0)
     if bias is None:
         return gtsam.RangeFactorWithTransform2D(pose, station, float(range_m), noise, lever)
     return gtsam.RangeFactorWithTransformBias2D(pose, station, bias, float(range_m), noise, lever)

@@ -133,7 +133,7 @@ def stations_of(
 def online_config(
     options: Mapping[str, Any],
     default_sigma: float,
-    noise_levels: tuple[float, float, float] | None = None,
+    noise_levels: tuple[float, ...] | None = None,
 ) -> OnlineConfig:
     """The library's configuration from a session's options and the noise levels its vehicle
     carried into it."""
@@ -223,7 +223,7 @@ class SessionEstimator:
         options: Mapping[str, Any],
         default_sigma: float,
         rig: Mapping[str, Any] | None = None,
-        noise_levels: tuple[float, float, float] | None = None,
+        noise_levels: tuple[float, ...] | None = None,
     ) -> None:
         self.options = dict(options)
         self.default_sigma = float(default_sigma)

@@ -371,6 +371,11 @@ class NoiseLevelsOut(BaseModel):
     range: float = Field(description="Factor on every range sigma given (or the default).")
     vo_translation: float = Field(description="Factor on the VO motions' x, y sigmas.")
     vo_heading: float = Field(description="Factor on the VO motions' heading sigmas.")
+    uncertainty: float = Field(
+        default=0.0,
+        description="How well the drive that calibrated them determined them (relative 1-sigma); "
+        "the test that keeps them allows for it.",
+    )
 
 
 class SessionOut(BaseModel):

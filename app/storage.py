@@ -565,8 +565,8 @@ class SessionLog:
     stations: dict[str, Any]  # station id -> record with the stations table's columns
     # station id -> record with the station_estimates table's columns (the fleet's estimates)
     station_estimates: dict[str, Any] = field(default_factory=dict)
-    # the vehicle's carried noise levels the session was created with (range, VO, heading)
-    noise_levels: tuple[float, float, float] | None = None
+    # the vehicle's carried noise levels the session was created with (NoiseLevels.as_tuple)
+    noise_levels: tuple[float, ...] | None = None
 
 
 def _log_rows(table: Any) -> Any:
@@ -674,8 +674,8 @@ def load_log(
     )
 
 
-def session_levels(noise_json: str | None) -> tuple[float, float, float] | None:
-    """A session's stored carried levels as ``(range, vo_translation, vo_heading)``, or None
+def session_levels(noise_json: str | None) -> tuple[float, ...] | None:
+    """A session's stored carried levels as ``NoiseLevels.as_tuple()``, or None
     (none, or unreadable: the session then calibrates from the given sigmas)."""
     if not noise_json:
         return None

@@ -197,6 +197,27 @@ class NoiseEstimate:
     def to_dict(self) -> dict[str, float | int | str | bool]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
+    @classmethod
+    def from_dict(cls, d: Mapping[str, object]) -> NoiseEstimate:
+        """From :meth:`to_dict` made JSON-safe (null for NaN); a field of an earlier release's
+        dict that is missing takes the translation's value or NaN."""
+        nan = float("nan")
+
+        def num(key: str, default: object = nan) -> float:
+            v = d.get(key, default)
+            return nan if v is None else float(v)  # type: ignore[arg-type]
+
+        return cls(
+            num("range_sigma_scale"), num("range_sigma_scale_sigma"),
+            num("vo_sigma_scale"), num("vo_sigma_scale_sigma"),
+            num("vo_heading_scale", d.get("vo_sigma_scale")),
+            num("vo_heading_scale_sigma", d.get("vo_sigma_scale_sigma")),
+            num("range_sigma"), str(d.get("range_status")), str(d.get("vo_status")),
+            str(d.get("vo_heading_status", d.get("vo_status"))),
+            num("range_redundancy"), num("vo_redundancy"), num("vo_heading_redundancy"),
+            int(d.get("iterations") or 0), bool(d.get("converged")), int(d.get("starts") or 1),  # type: ignore[call-overload]
+        )  # fmt: skip
+
     @property
     def carried(self) -> bool:
         """The levels were carried in (:class:`NoiseLevels`), not estimated from this solve."""
@@ -208,8 +229,20 @@ class NoiseEstimate:
         return CALIBRATED in (self.range_status, self.vo_status, self.vo_heading_status)
 
     def levels(self) -> NoiseLevels:
-        """The sigma scales found, to carry to the radio's and VO's next drives."""
-        return NoiseLevels(self.range_sigma_scale, self.vo_sigma_scale, self.vo_heading_scale)
+        """The sigma scales found, to carry to the radio's and VO's next drives, with how well
+        this drive determined them (the largest relative 1-sigma of a calibrated one)."""
+        pairs = [
+            (self.range_status, self.range_sigma_scale, self.range_sigma_scale_sigma),
+            (self.vo_status, self.vo_sigma_scale, self.vo_sigma_scale_sigma),
+            (self.vo_heading_status, self.vo_heading_scale, self.vo_heading_scale_sigma),
+        ]
+        rel = [sd / v for st, v, sd in pairs if st == CALIBRATED and math.isfinite(sd / v)]
+        return NoiseLevels(
+            self.range_sigma_scale,
+            self.vo_sigma_scale,
+            self.vo_heading_scale,
+            min(max(rel, default=0.0), MAX_LEVELS_UNCERTAINTY),
+        )
 
     @classmethod
     def of_carried(cls, levels: NoiseLevels, range_sigma: float) -> NoiseEstimate:
@@ -223,13 +256,17 @@ class NoiseEstimate:
 
 
 CALIBRATED, CARRIED = "calibrated", "carried"
+#: the largest relative uncertainty of carried levels (a level known to within a factor 2)
+MAX_LEVELS_UNCERTAINTY = 0.5
 
 
 @dataclass(frozen=True)
 class NoiseLevels:
     """Sigma scales a vehicle carries from one drive to the next: ``range`` multiplies every
     range sigma given (or the default), ``vo_translation`` the VO motions' x, y sigmas and
-    ``vo_heading`` their heading sigmas (:class:`NoiseEstimate`'s ``*_scale``).
+    ``vo_heading`` their heading sigmas (:class:`NoiseEstimate`'s ``*_scale``);
+    ``uncertainty`` is how well the drive that calibrated them determined them (relative
+    1-sigma, the largest of its calibrated levels': ``f sqrt(2 / r)`` over ``f``).
 
     A solve started at carried levels (:func:`factors.solve_session`'s ``noise_levels``) keeps
     them while its residuals agree (a two-sided chi-square test), so that the calibration's
@@ -243,6 +280,7 @@ class NoiseLevels:
     range: float = 1.0
     vo_translation: float = 1.0
     vo_heading: float = 1.0
+    uncertainty: float = 0.0
 
     def __post_init__(self) -> None:
         lo, hi = (math.sqrt(b) for b in FACTOR_BOUNDS)
@@ -250,16 +288,39 @@ class NoiseLevels:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and lo <= v <= hi):
                 raise ValueError(f"noise level {name} must be a number in [{lo:g}, {hi:g}]: {v!r}")
+        u = self.uncertainty
+        if not (isinstance(u, int | float) and 0.0 <= u <= MAX_LEVELS_UNCERTAINTY):
+            raise ValueError(
+                f"noise level uncertainty must be in [0, {MAX_LEVELS_UNCERTAINTY:g}]: {u!r}"
+            )
 
-    def as_tuple(self) -> tuple[float, float, float]:
-        return (float(self.range), float(self.vo_translation), float(self.vo_heading))
+    def as_tuple(self) -> tuple[float, float, float, float]:
+        """``(range, vo_translation, vo_heading, uncertainty)``."""
+        return (
+            float(self.range),
+            float(self.vo_translation),
+            float(self.vo_heading),
+            float(self.uncertainty),
+        )
+
+    def scales(self) -> tuple[float, float, float]:
+        """``(range, vo_translation, vo_heading)``."""
+        return self.as_tuple()[:3]
 
     def to_dict(self) -> dict[str, float]:
-        return dict(zip(("range", "vo_translation", "vo_heading"), self.as_tuple(), strict=True))
+        return dict(zip(_LEVEL_NAMES, self.as_tuple(), strict=True))
 
     @classmethod
     def from_dict(cls, d: Mapping[str, float]) -> NoiseLevels:
-        return cls(float(d["range"]), float(d["vo_translation"]), float(d["vo_heading"]))
+        return cls(
+            float(d["range"]),
+            float(d["vo_translation"]),
+            float(d["vo_heading"]),
+            float(d.get("uncertainty", 0.0)),
+        )
+
+
+_LEVEL_NAMES = ("range", "vo_translation", "vo_heading", "uncertainty")
 
 
 def restricted_log_likelihood(

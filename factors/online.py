@@ -40,7 +40,7 @@ from singlelink.factors.bounds import (
 from singlelink.factors.fixed_lag import DEFAULT_LAG_S, FixedLagConfig, FixedLagFusion
 from singlelink.factors.integrity import protection_levels
 from singlelink.factors.jsonsafe import jsonable
-from singlelink.factors.noise_calibration import NoiseLevels
+from singlelink.factors.noise_calibration import NoiseEstimate, NoiseLevels
 from singlelink.factors.range_model import RangeModel
 from singlelink.factors.range_monitor import DEFAULT_RISK
 from singlelink.factors.session import CONTACT_GAP_S, AnchorCache, SessionResult, solve_session
@@ -90,8 +90,9 @@ class OnlineConfig:
             takes over once resolved keeps the levels the resolving solve found.
         monitor_risk: false-alarm probability of each innovation test of the ranges once
             resolved (:mod:`factors.range_monitor`), or None for no tests.
-        noise_levels: ``(range, vo_translation, vo_heading)`` sigma scales calibrated on the
-            vehicle's earlier drives (:class:`factors.NoiseLevels`), or None: the whole-data
+        noise_levels: ``(range, vo_translation, vo_heading[, uncertainty])``, the sigma scales
+            calibrated on the vehicle's earlier drives (:class:`factors.NoiseLevels`'s
+            ``as_tuple()``), or None: the whole-data
             solves start from them and, with ``calibrate_noise``, keep them while the data
             agree (:func:`factors.solve_session`'s ``noise_levels``).
     """
@@ -107,7 +108,7 @@ class OnlineConfig:
     node_interval_s: float = DEFAULT_NODE_INTERVAL_S
     calibrate_noise: bool = True
     monitor_risk: float | None = DEFAULT_RISK
-    noise_levels: tuple[float, float, float] | None = None
+    noise_levels: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.noise_levels is not None:  # checked, and a tuple again from a checkpoint's list
@@ -228,8 +229,7 @@ class OnlineSession:
         )
         if noise is None or "calibrated" not in statuses:
             return None
-        scale = noise["vo_sigma_scale"]
-        return NoiseLevels(noise["range_sigma_scale"], scale, noise.get("vo_heading_scale", scale))
+        return NoiseEstimate.from_dict(noise).levels()
 
     @property
     def status(self) -> str:

@@ -495,7 +495,7 @@ def solve_session(
     motions = relative_motions(p)
     motion_sigmas, vo_stated = _motion_sigmas(motions, odometry_sigmas_n, vo_fraction)
     if noise_levels is not None:
-        rs, vs, hs = noise_levels.as_tuple()
+        rs, vs, hs = noise_levels.scales()
         sig, motion_sigmas = sig * rs, motion_sigmas * [vs, vs, hs]
     positions = association.positions(p)
     mode: BiasMode = bias if bias is not None else ("shared" if estimate_bias else "none")
@@ -553,7 +553,7 @@ def solve_session(
             fusion.poses, *fuse_args, **{**fuse_kwargs, "initial_bias": _first_bias(fusion)}
         )
     noise = None if noise_levels is None else NoiseEstimate.of_carried(noise_levels, _median(sig))
-    if calibrate_noise and noise_levels is not None and not _levels_hold(fusion):
+    if calibrate_noise and noise_levels is not None and not _levels_hold(fusion, noise_levels):
         # the drive rejects them: solved as without them (the calibration's prior is the
         # given level, not one the data just rejected)
         arguments["noise_levels"] = None
@@ -631,14 +631,17 @@ def _median(sigmas: np.ndarray) -> float:
     return float(np.median(sigmas)) if len(sigmas) else float("nan")
 
 
-def _levels_hold(fusion: FusionResult) -> bool:
-    """Whether a solution at carried noise levels agrees with them: its global chi-square
-    (:func:`factors.integrity.global_chi2`) inside the two-sided ``LEVELS_TEST_RISK`` band
-    of its redundancy (too large: the noise grew; too small: it shrank, and the levels
-    would weight the ranges against the VO wrongly)."""
+def _levels_hold(fusion: FusionResult, levels: NoiseLevels) -> bool:
+    """Whether a solution at carried noise ``levels`` agrees with them: its variance factor,
+    the global chi-square (:func:`factors.integrity.global_chi2`) over its redundancy, equal
+    to 1 at the two-sided ``LEVELS_TEST_RISK``, in log space, where its spread is the
+    chi-square's (``2 / dof``) and the carried levels' own (``2 uncertainty``: a variance is
+    a sigma squared). Too large: the noise grew; too small: it shrank, and the levels would
+    weight the ranges against the VO wrongly."""
     chi2, dof = global_chi2(fusion.range_normalised, fusion.odometry_normalised, fusion.dof)
-    half = LEVELS_TEST_RISK / 2.0
-    return bool(stats.chi2.ppf(half, dof) <= chi2 <= stats.chi2.isf(half, dof))
+    spread = math.sqrt(2.0 / dof + (2.0 * levels.uncertainty) ** 2)
+    z = float(stats.norm.isf(LEVELS_TEST_RISK / 2.0))
+    return bool(abs(math.log(max(chi2, 1e-300) / dof)) <= z * spread)
 
 
 def _motion_sigmas(

@@ -44,6 +44,10 @@ def test_second_session_starts_from_the_first_ones_levels(client) -> None:
         "range": noise1["range_sigma_scale"],
         "vo_translation": noise1["vo_sigma_scale"],
         "vo_heading": noise1["vo_heading_scale"],
+        # the range level's relative 1-sigma (the VO's were not observable in that drive)
+        "uncertainty": pytest.approx(
+            noise1["range_sigma_scale_sigma"] / noise1["range_sigma_scale"], rel=1e-12
+        ),
     }
     noise2 = client.get(f"/v1/sessions/{sid2}/estimate").json()["noise"]
     assert noise2["range_status"] == "carried"
@@ -97,3 +101,27 @@ def test_library_keeps_levels_the_residuals_agree_with() -> None:
     np.testing.assert_array_equal(off.world_poses, fresh.world_poses)
     with pytest.raises(ValueError, match="noise level range"):
         NoiseLevels(float("nan"), 1.0, 1.0)
+
+
+def test_carried_levels_allow_for_their_own_uncertainty() -> None:
+    """Levels calibrated on one short drive (11 % uncertain) are kept on other drives of the same
+    radio, and a radio that became 2x noisier is refused on each of them (fixed seeds)."""
+    first = simulation.two_station_drive(10)
+    calib = solve_session(
+        first.times, first.vo_n, _rows(first), first.stations_w, **AS_SERVED
+    ).noise
+    assert calib is not None and 0.02 < calib.levels().uncertainty < 0.2
+    kept = refused = 0
+    for seed in range(11, 23):
+        d = simulation.two_station_drive(seed)
+        for scale, tally in ((1.0, "kept"), (0.5, "refused")):
+            r = solve_session(
+                d.times, d.vo_n, _rows(d, scale), d.stations_w, **AS_SERVED,
+                noise_levels=calib.levels(),
+            )  # fmt: skip
+            assert r.noise is not None
+            if tally == "kept":
+                kept += r.noise.carried
+            else:
+                refused += not r.noise.carried
+    assert kept >= 11 and refused == 12

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -140,8 +141,9 @@ def _cmd_worker(args: argparse.Namespace) -> int:
     if args.processes < 1:
         raise CommandError("--processes must be >= 1")
     _stop_on_sigterm()
+    logging.basicConfig(level=args.log_level.upper(), format="%(name)s %(levelname)s %(message)s")
     if args.processes > 1:
-        return _run_worker_processes(args.processes, args.threads)
+        return _run_worker_processes(args.processes, args.threads, args.log_level)
     from singlelink.app.worker import Worker
 
     metrics = None
@@ -152,12 +154,12 @@ def _cmd_worker(args: argparse.Namespace) -> int:
 
         metrics = Metrics()
     settings, db = _database()
-    worker = Worker(db, settings, shard=args.shard, metrics=metrics)
+    worker = Worker(db, settings, shard=args.shard, metrics=metrics, elastic=args.shard is None)
     if metrics is not None:
         metrics.watch(db)
         start_http_server(args.metrics_port, addr="127.0.0.1", registry=metrics.registry)
     worker.start(args.threads)
-    shard = f", shard {args.shard[0]}/{args.shard[1]}" if args.shard else ""
+    shard = f", shard {args.shard[0]}/{args.shard[1]}" if args.shard else ", elastic"
     print(f"worker running with {args.threads} thread(s){shard}; Ctrl-C stops", flush=True)
     try:
         while True:
@@ -170,14 +172,15 @@ def _cmd_worker(args: argparse.Namespace) -> int:
 RESTARTS_PER_MINUTE = 5  # a shard's process dying faster than this stops the supervisor
 
 
-def _run_worker_processes(count: int, threads: int) -> int:
-    """One worker process per shard (each migrates; migrations are safe to run at once). A
-    process that dies is restarted (the other shards take its sessions over meanwhile); one
+def _run_worker_processes(count: int, threads: int, log_level: str = "warning") -> int:
+    """``count`` elastic worker processes (each migrates; migrations are safe to run at once).
+    A process that dies is restarted (the live workers take its sessions over meanwhile); one
     that keeps dying, or Ctrl-C / SIGTERM, stops them all."""
     cmd = [sys.executable, "-m", "singlelink.app.cli", "worker", "--threads", str(threads)]
+    cmd += ["--log-level", log_level]
 
     def spawn(i: int) -> subprocess.Popen:
-        return subprocess.Popen(cmd + ["--shard", f"{i}/{count}"])
+        return subprocess.Popen(cmd)
 
     procs = [spawn(i) for i in range(count)]
     deaths: list[list[float]] = [[] for _ in range(count)]
@@ -193,7 +196,7 @@ def _run_worker_processes(count: int, threads: int) -> int:
                 if len(deaths[i]) > RESTARTS_PER_MINUTE:
                     raise _GiveUp(p.returncode or 1)
                 print(
-                    f"worker shard {i}/{count} exited ({p.returncode}); restarting",
+                    f"worker process {i + 1} of {count} exited ({p.returncode}); restarting",
                     file=sys.stderr,
                     flush=True,
                 )
@@ -480,9 +483,24 @@ def _add_service_commands(sub: Any) -> None:
     )
     p.add_argument("--threads", type=int, default=1, help="estimation threads per process")
     p.add_argument(
-        "--processes", type=int, default=1, help="worker processes, one shard of sessions each"
+        "--processes",
+        type=int,
+        default=1,
+        help="worker processes here; they share the sessions with every live worker on the "
+        "database (on this machine or others), which join and leave at any time",
     )
-    p.add_argument("--shard", type=_shard, default=None, help="i/n: only shard i of n")
+    p.add_argument(
+        "--shard",
+        type=_shard,
+        default=None,
+        help="i/n: a fixed shard i of n instead (and the sessions of shards without a worker)",
+    )
+    p.add_argument(
+        "--log-level",
+        default="warning",
+        choices=LOG_LEVELS[:-1],
+        help="debug also logs each solve (session, worker, start and end times)",
+    )
     p.add_argument(
         "--metrics-port",
         type=int,

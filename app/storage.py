@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from types import SimpleNamespace
 from typing import Any, cast
 
-from sqlalchemy import Table, bindparam, case, func, insert, or_, select, tuple_, update
+from sqlalchemy import Table, and_, bindparam, case, func, insert, or_, select, tuple_, update
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session as OrmSession
@@ -390,6 +390,12 @@ _FIND_BATCH = select(
     _BATCHES.c.n_new,
     _BATCHES.c.n_duplicates,
 ).where(_BATCHES.c.session_id == bindparam("sid"), _BATCHES.c.batch_id == bindparam("bid"))
+_HEADS = (
+    select(_SESSIONS.c.session_id, _SESSIONS.c.log_seq, _SESSIONS.c.estimated_seq)
+    .where(_SESSIONS.c.session_id.in_(bindparam("sids", expanding=True)))
+    .order_by(_SESSIONS.c.session_id)  # rows locked in one order (PostgreSQL: no deadlock)
+    .with_for_update()
+)
 _ADVANCE = update(_SESSIONS).where(_SESSIONS.c.session_id == bindparam("sid"))
 _ADVANCE_CLEAN = _ADVANCE.values(log_seq=bindparam("seq"), last_batch_at=bindparam("now"))
 _ADVANCE_DIRTY = _ADVANCE_CLEAN.values(dirty_since=bindparam("now"))
@@ -530,6 +536,136 @@ def append_batch(
             _INSERT_ROWS[kind], [{**r, "session_id": session_id, "seq": seq} for r in fresh]
         )
     return BatchResult(record, False, False)
+
+
+@dataclass(frozen=True)
+class NewBatch:
+    """A checked batch for :func:`append_batches`: the session's internal key, its kind (as
+    :func:`append_batch`'s), the client's batch id, the body's digest and the rows."""
+
+    session_key: str
+    kind: str
+    batch_id: str
+    digest: str
+    rows: Sequence[dict[str, Any]]
+
+
+SPAN_TERMS = 200  # per-batch time spans OR-ed in one duplicate query (SQLite's parse depth)
+
+
+def append_batches(db: OrmSession, batches: Sequence[NewBatch]) -> list[BatchResult | ProblemError]:
+    """Store many sessions' batches as :func:`append_batch` stores each (its retry, 409 and
+    duplicate rules, in order: a later batch of the same session sees the earlier ones), with
+    a few statements for all of them (reads of every head, batch id and time span at once,
+    then one executemany per table): a fleet upload's cost per batch is then the rows', not
+    the statements'. Returns each batch's result, or its 404 (session gone) or 409."""
+    conn = db.connection()
+    keys = sorted({b.session_key for b in batches})
+    heads = {r.session_id: r for r in conn.execute(_HEADS, {"sids": keys})}
+    pairs = sorted({(b.session_key, b.batch_id) for b in batches})
+    stored = {
+        (r.session_id, r.batch_id): BatchRecord(*r[1:]) for r in conn.execute(_found_batches(pairs))
+    }
+    seen = _existing_spans(conn, [b for b in batches if b.session_key in heads])
+    log_seq = {k: h.log_seq for k, h in heads.items()}
+    now = time.time()
+    out: list[BatchResult | ProblemError] = []
+    records: list[dict[str, Any]] = []
+    rows_by_table: dict[str, list[dict[str, Any]]] = {}
+    for b in batches:
+        head = heads.get(b.session_key)
+        if head is None:  # deleted since the batch was checked
+            out.append(not_found("session"))
+            continue
+        record = stored.get((b.session_key, b.batch_id))
+        if record is not None:
+            if record.body_sha256 != b.digest:
+                out.append(
+                    ProblemError(
+                        409, f"batch_id {b.batch_id!r} was already used with a different body"
+                    )
+                )
+            else:
+                out.append(BatchResult(record, True, head.estimated_seq >= record.seq))
+            continue
+        known = seen.setdefault((b.session_key, _key_group(b.kind)), set())
+        fresh = []
+        for r in b.rows:
+            key = _row_key(b.kind, r)
+            if key not in known:
+                known.add(key)
+                fresh.append(r)
+        seq = log_seq[b.session_key] = log_seq[b.session_key] + 1
+        record = BatchRecord(
+            b.batch_id,
+            b.kind,
+            b.digest,
+            seq,
+            now,
+            len(b.rows),
+            len(fresh),
+            len(b.rows) - len(fresh),
+        )
+        stored[(b.session_key, b.batch_id)] = record
+        records.append({"session_id": b.session_key, **record.__dict__})
+        table = rows_by_table.setdefault(b.kind if b.kind != "images" else "features", [])
+        table += [{**r, "session_id": b.session_key, "seq": seq} for r in fresh]
+        out.append(BatchResult(record, False, False))
+    _advance_all(conn, heads, log_seq, now)
+    if records:
+        conn.execute(_INSERT_BATCH, records)
+    for kind, rows in rows_by_table.items():
+        if rows:
+            conn.execute(_INSERT_ROWS[kind], rows)
+    return out
+
+
+def _key_group(kind: str) -> str:
+    """Keyframes of every form share one time axis per session; ranges have their own."""
+    return "ranges" if kind == "ranges" else "keyframes"
+
+
+def _found_batches(pairs: Sequence[tuple[str, str]]) -> Any:
+    return select(_BATCHES.c.session_id, *_BATCH_COLUMNS).where(
+        tuple_(_BATCHES.c.session_id, _BATCHES.c.batch_id).in_(pairs)
+    )
+
+
+def _existing_spans(conn: Any, batches: Sequence[NewBatch]) -> dict[tuple[str, str], set[Any]]:
+    """``(session key, key group) -> keys in the log`` within each batch's time span (the
+    duplicates :func:`append_batch` finds one batch at a time), ``SPAN_TERMS`` spans a query."""
+    out: dict[tuple[str, str], set[Any]] = {}
+    for group, tables in (("ranges", ("ranges",)), ("keyframes", ("keyframes", "frames"))):
+        spans = [
+            (b.session_key, min(r["t"] for r in b.rows), max(r["t"] for r in b.rows))
+            for b in batches
+            if _key_group(b.kind) == group and b.rows
+        ]
+        for name in tables:
+            q = _TIMES_OF[name]
+            c = q.selected_columns[0].table.c
+            for lo in range(0, len(spans), SPAN_TERMS):
+                chunk = spans[lo : lo + SPAN_TERMS]
+                where = or_(*(and_(c.session_id == k, c.t.between(a, z)) for k, a, z in chunk))
+                for row in conn.execute(q.add_columns(c.session_id).where(where)):
+                    key = (row[0], row[1]) if group == "ranges" else (row[0],)
+                    out.setdefault((row[-1], group), set()).add(key)
+    return out
+
+
+def _advance_all(conn: Any, heads: dict[str, Any], log_seq: dict[str, int], now: float) -> None:
+    """Each session's head moved to its newest batch (dirty since now if it was clean)."""
+    moved = [(k, seq) for k, seq in log_seq.items() if seq != heads[k].log_seq]
+    clean = [{"sid": k, "seq": q, "now": now} for k, q in moved if _is_clean(heads[k])]
+    dirty = [{"sid": k, "seq": q, "now": now} for k, q in moved if not _is_clean(heads[k])]
+    if clean:
+        conn.execute(_ADVANCE_DIRTY, clean)  # a clean session becomes dirty now
+    if dirty:
+        conn.execute(_ADVANCE_CLEAN, dirty)  # a dirty one keeps when it became so
+
+
+def _is_clean(head: Any) -> bool:
+    return bool(head.estimated_seq >= head.log_seq)
 
 
 def get_batch(db: OrmSession, tenant: str, session_id: str, batch_id: str) -> BatchResult:
@@ -963,6 +1099,9 @@ _RELEASE = (
 
 _BEATS = cast(Table, m.WorkerBeat.__table__)
 BEATS_KEPT_S = 86400.0  # heartbeats of processes gone this long are deleted
+_LIVE_OWNERS = select(_BEATS.c.owner).where(
+    _BEATS.c.shard_count.is_(None), _BEATS.c.beat_at >= bindparam("since")
+)
 _LIVE_SHARDS = select(_BEATS.c.shard_index).where(
     _BEATS.c.shard_count == bindparam("count"), _BEATS.c.beat_at >= bindparam("since")
 )
@@ -1008,6 +1147,26 @@ def live_shards(db: OrmSession, count: int, now: float, dead_after_s: float) -> 
     return {int(i) for (i,) in db.connection().execute(_LIVE_SHARDS, params) if i is not None}
 
 
+def live_owners(db: OrmSession, now: float, dead_after_s: float) -> list[str]:
+    """The worker processes without a fixed shard that beat within ``dead_after_s`` seconds
+    (their owner prefixes, sorted): the members among which elastic workers share the
+    sessions (:func:`home_owner`)."""
+    params = {"since": now - dead_after_s}
+    return sorted(str(o) for (o,) in db.connection().execute(_LIVE_OWNERS, params))
+
+
+def home_owner(key: str, owners: Sequence[str]) -> str | None:
+    """The live worker that owns ``key`` (a session, or a station's ``tenant/id``): the owner
+    of the highest hash of (owner, key), rendezvous hashing. Every worker computes the same
+    answer from the same members; when one joins it takes about 1/N of the keys from the
+    others and when one leaves its keys spread over the rest, with no shard count to set."""
+    if not owners:
+        return None
+    return max(
+        owners, key=lambda o: hashlib.blake2b(f"{o}\n{key}".encode(), digest_size=8).digest()
+    )
+
+
 def shard_of(session_id: str, shards: int) -> int:
     """The worker shard ``0 .. shards-1`` that owns a session (stable across processes)."""
     return zlib.crc32(session_id.encode()) % shards
@@ -1021,6 +1180,7 @@ def dirty_sessions(
     shard: tuple[int, int] | None = None,
     steal_after_s: float = 10.0,
     dead_after_s: float = 3.0,
+    owners: Sequence[str] | None = None,
 ) -> list[str]:
     """Sessions with log entries newer than their estimate, not leased by another worker,
     oldest waiting first.
@@ -1030,7 +1190,20 @@ def dirty_sessions(
     shard is taken too when that shard has no worker that beat within ``dead_after_s`` seconds
     (:func:`beat`; its process died or was never started), or once it has waited
     ``steal_after_s`` seconds (its worker is behind).
+
+    With ``owners`` (the live elastic workers, :func:`live_owners`; ``owner`` starts with one
+    of them) only the sessions whose :func:`home_owner` is this worker, or that have waited
+    ``steal_after_s`` seconds.
     """
+    if owners is not None:
+        me = next((o for o in owners if owner.startswith(o + ":")), None)
+        params = {"now": now, "owner": owner, "limit": limit * max(len(owners), 1) * 2}
+        picked = []
+        for sid, since in db.connection().execute(_DIRTY, params):
+            waited = since is not None and now - since > steal_after_s
+            if waited or me is None or home_owner(sid, owners) == me:
+                picked.append(sid)
+        return picked[:limit]
     if shard is None:
         params = {"now": now, "owner": owner, "limit": limit}
         return [sid for sid, _ in db.connection().execute(_DIRTY, params)]

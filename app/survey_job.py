@@ -59,6 +59,8 @@ class SurveyJob:
         shard: ``(i, n)``: this process's shard of ``n``, or None (unsharded).
         metrics: busy time is counted there.
         stop: set when the worker stops.
+        elastic: this process's owner prefix when it shares the keys with the live workers
+            (:func:`app.storage.home_owner`), else None.
     """
 
     def __init__(
@@ -68,8 +70,10 @@ class SurveyJob:
         shard: tuple[int, int] | None,
         metrics: Metrics | None,
         stop: threading.Event,
+        elastic: str | None = None,
     ) -> None:
         self.db, self.settings, self.shard, self.metrics = db, settings, shard, metrics
+        self.elastic = elastic
         self._stop = stop
 
     def run(self) -> None:
@@ -122,14 +126,23 @@ class SurveyJob:
             )
         return SurveyPass(sessions, with_evidence, stations)
 
-    def _mine(self, key: str, live: set[int] | None) -> bool:
-        """Whether this worker's shard takes ``key`` (always when unsharded)."""
-        if self.shard is None or live is None:
+    def _mine(self, key: str, live: set[int] | list[str] | None) -> bool:
+        """Whether this worker takes ``key``: always when unsharded, its shard's keys and
+        those of shards without a live worker, or (elastic) the keys it is home to."""
+        if live is None:
             return True
+        if isinstance(live, list):
+            return storage.home_owner(key, live) == self.elastic
+        assert self.shard is not None
         home = storage.shard_of(key, self.shard[1])
         return home == self.shard[0] or home not in live
 
-    def _live_shards(self) -> set[int] | None:
+    def _live_shards(self) -> set[int] | list[str] | None:
+        """The live shards (fixed shards), the live workers (elastic), or None."""
+        if self.elastic is not None:
+            with self.db.read() as s:
+                owners = storage.live_owners(s, time.time(), self.settings.worker_dead_after_s)
+            return sorted({*owners, self.elastic})
         if self.shard is None:
             return None
         with self.db.read() as s:
@@ -138,12 +151,18 @@ class SurveyJob:
             )
         return live | {self.shard[0]}
 
+    def _fetch(self, limit: int, live: set[int] | list[str] | None) -> int:
+        """Candidates to read for ``limit`` of this worker's."""
+        if isinstance(live, list):
+            return limit * len(live) * 2
+        return limit if self.shard is None else limit * self.shard[1] * 2
+
     def _survey_sessions(self, before: float, limit: int) -> tuple[int, int]:
         """Take the evidence of up to ``limit`` quiet sessions whose stored estimate is
         resolved (an unresolved one's log is marked as taken, its evidence kept: it measures
         nothing until new data); returns (sessions, those with evidence)."""
         live = self._live_shards()
-        fetch = limit if self.shard is None else limit * self.shard[1] * 2
+        fetch = self._fetch(limit, live)
         with self.db.read() as s:
             candidates = storage.unsurveyed_sessions(s, before, fetch)
         done = with_evidence = 0
@@ -204,7 +223,7 @@ class SurveyJob:
         """Estimate up to ``limit`` stations whose evidence or survey changed; returns how
         many new estimates were stored."""
         live = self._live_shards()
-        fetch = limit if self.shard is None else limit * self.shard[1] * 2
+        fetch = self._fetch(limit, live)
         with self.db.read() as s:
             dirty = storage.dirty_stations(s, fetch)
         stored = done = 0

@@ -5,10 +5,15 @@ Workers look for sessions whose log is newer than their stored estimate, take a 
 its log with :func:`app.estimation.estimate_log`, store the estimate with the log sequence it
 reflects, and release the lease. A POST wakes the in-process workers; otherwise they poll.
 
-Several worker processes share the load by shards (``singlelink worker --processes N``): each
-takes the sessions of its shard (:func:`app.storage.shard_of`), so that a session's estimator
-state stays in one process's memory, and any session another shard has left waiting longer than
-``worker_steal_after_s``.
+Worker processes share the sessions elastically (``singlelink worker``, ``--processes N``, on
+one machine or many against one PostgreSQL): each beats, and takes the sessions whose
+rendezvous hash picks it among the live workers (:func:`app.storage.home_owner`), so that a
+session's estimator state stays in one process's memory while the membership holds; a worker
+that joins takes about 1/N of the sessions, one that stops or dies leaves its sessions to the
+others (at once, or once silent for ``worker_dead_after_s``), and any session left waiting
+longer than ``worker_steal_after_s`` is taken by any. The session lease makes sure that no two
+workers ever solve one session at once, also while they disagree about the membership. A fixed
+shard (``--shard i/n``) is still possible.
 
 The fleet's station map (:mod:`app.station_map`) is kept by a periodic job of the workers
 (:mod:`app.survey_job`, every ``survey_every_s``), never in a request.
@@ -68,9 +73,12 @@ class Worker:
         settings: Settings,
         shard: tuple[int, int] | None = None,
         metrics: Metrics | None = None,
+        elastic: bool = False,
     ) -> None:
         if shard is not None and not 0 <= shard[0] < shard[1]:
             raise ValueError(f"shard must be (i, n) with 0 <= i < n, got {shard}")
+        if elastic and shard is not None:
+            raise ValueError("a worker is elastic or has a fixed shard, not both")
         self.db = db
         self.settings = settings
         self.metrics = metrics
@@ -81,6 +89,7 @@ class Worker:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._prefix = f"{socket.gethostname()[:24]}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
+        self.elastic = elastic
         self.solves = 0
         # session id -> its estimator, so that a pass folds only the new log entries
         self._cache: OrderedDict[str, SessionEstimator] = OrderedDict()
@@ -88,7 +97,9 @@ class Worker:
         self._held: dict[str, str] = {}  # leased session -> the thread's owner id
         # tenant -> (station table version, its map)
         self._station_maps: dict[str, tuple[tuple[Any, ...], StationMap]] = {}
-        self.survey = SurveyJob(db, settings, self.shard, metrics, self._stop)
+        self.survey = SurveyJob(
+            db, settings, self.shard, metrics, self._stop, self._prefix if elastic else None
+        )
         self.survey_once = self.survey.once  # one bounded pass of the fleet's station survey
 
     def owner(self, index: int) -> str:
@@ -209,6 +220,10 @@ class Worker:
         write transaction each), because on SQLite every write waits for the one lock."""
         now = time.time()
         with self.db.read() as s:
+            owners = None
+            if self.elastic:
+                live = storage.live_owners(s, now, self.settings.worker_dead_after_s)
+                owners = sorted({*live, self._prefix})
             candidates = storage.dirty_sessions(
                 s,
                 owner,
@@ -217,6 +232,7 @@ class Worker:
                 shard=self.shard,
                 steal_after_s=self.settings.worker_steal_after_s,
                 dead_after_s=self.settings.worker_dead_after_s,
+                owners=owners,
             )
         if not candidates:
             return 0
@@ -228,12 +244,13 @@ class Worker:
                 self.metrics.busy.inc(time.perf_counter() - busy_from)
 
     def _pass(self, owner: str, now: float, candidates: list[str]) -> int:
-        with self.db.write(durable=False) as s:
-            claimed = [
+        with self.db.write(durable=False) as s:  # session rows locked in id order, as uploads
+            won = {
                 sid
-                for sid in candidates
+                for sid in sorted(candidates)
                 if storage.claim_session(s, sid, owner, now, self.settings.lease_s)
-            ]
+            }
+        claimed = [sid for sid in candidates if sid in won]  # solved oldest waiting first
         with self._cache_lock:
             self._held.update((sid, owner) for sid in claimed)
         done: list[tuple[str, EstimateOutput, int]] = []
@@ -268,22 +285,15 @@ class Worker:
             return
         # JSON text first: the write lock (every upload waits for it on SQLite) is held only
         # for the statements
-        texts = [_texts(out) for _, out, _ in done]
+        texts = {sid: (out, seq, _texts(out)) for sid, out, seq in done}
         with self.db.write(durable=False) as s:
             stamped = []
-            for (session_id, out, log_seq), (summary, rows, ckpt) in zip(done, texts, strict=True):
-                stored = storage.store_estimate(
-                    s, session_id, log_seq, out.status, summary, out.solve_ms
-                )
-                if stored:
-                    storage.store_rows(s, session_id, log_seq, rows, out.reset)
-                    if ckpt is not None:
-                        storage.store_checkpoint(s, session_id, *ckpt)
-                    if out.calibrated_levels is not None:
-                        storage.carry_noise_levels(s, session_id, out.calibrated_levels)
-                    stamped.append(session_id)
-                storage.release_session(s, session_id, owner)
-            for session_id in unsolved or []:
+            # session rows locked in id order, as uploads lock them (PostgreSQL: no deadlock)
+            for session_id in sorted({*texts, *(unsolved or [])}):
+                if session_id in texts:
+                    out, log_seq, (summary, rows, ckpt) = texts[session_id]
+                    if self._store_one(s, session_id, out, log_seq, summary, rows, ckpt):
+                        stamped.append(session_id)
                 storage.release_session(s, session_id, owner)
             storage.stamp_events(s, stamped)  # last: the event counter's lock until the commit
         with self._cache_lock:
@@ -293,6 +303,27 @@ class Worker:
         self.solves += len(done)
         if self.metrics is not None and stamped:
             self._observe_lag(stamped, before, {sid: seq for sid, _, seq in done})
+
+    @staticmethod
+    def _store_one(
+        s: Any,
+        session_id: str,
+        out: EstimateOutput,
+        log_seq: int,
+        summary: str,
+        rows: list[dict[str, Any]],
+        ckpt: tuple[int, str] | None,
+    ) -> bool:
+        """One session's estimate, its changed rows, checkpoint and carried noise levels;
+        False when a newer estimate is already stored."""
+        if not storage.store_estimate(s, session_id, log_seq, out.status, summary, out.solve_ms):
+            return False
+        storage.store_rows(s, session_id, log_seq, rows, out.reset)
+        if ckpt is not None:
+            storage.store_checkpoint(s, session_id, *ckpt)
+        if out.calibrated_levels is not None:
+            storage.carry_noise_levels(s, session_id, out.calibrated_levels)
+        return True
 
     def _observe_lag(
         self, stamped: list[str], before: dict[str, int], upto: dict[str, int]
@@ -342,7 +373,7 @@ class Worker:
             session_log = storage.load_log(s, session_id, after_seq=after, with_stations=False)
         with self._cache_lock:
             self._estimated_before[session_id] = head.estimated_seq
-        started = time.perf_counter()
+        started, wall = time.perf_counter(), time.time()
         if checkpoint is not None:
             estimator = self._resume(session_log, checkpoint, maps[head.tenant])
             if estimator is None:  # unusable checkpoint: the whole log
@@ -379,6 +410,7 @@ class Worker:
             log.exception("estimate of session %s failed", session_id)
             out, estimator = failed_output(str(exc)), None
         out = replace(out, solve_ms=1000.0 * (time.perf_counter() - started))
+        log.debug("solved %s by %s from %.6f to %.6f", session_id, self._prefix, wall, time.time())
         if estimator is not None:
             with self._cache_lock:
                 self._cache[session_id] = estimator

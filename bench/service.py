@@ -34,7 +34,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -566,7 +566,11 @@ def bench(
     read: str = "individual",
     ingest: str = "session",
     history: bool = False,
+    database_url: str | None = None,
+    probe: Callable[[str], None] | None = None,
 ) -> dict:
+    """One run (module docstring); ``database_url``: PostgreSQL instead of a temporary SQLite
+    file; ``probe("start")`` and ``probe("end")`` are called around the load."""
     os.environ["BENCH_N"] = str(n)
     with tempfile.TemporaryDirectory(prefix="singlelink-bench-") as tmp:
         env = {
@@ -577,6 +581,8 @@ def bench(
             "SINGLELINK_WORKER_POLL_S": "0.2",
         }
         env.pop("DATABASE_URL", None)
+        if database_url is not None:
+            env["SINGLELINK_DATABASE_URL"] = database_url
         port = free_port()
         py = sys.executable
         procs = [
@@ -607,7 +613,11 @@ def bench(
         load_before = os.getloadavg()[0]
         cpu0 = [_tree_cpu(p.pid) for p in procs]
         wall0, client0 = time.monotonic(), time.process_time()
+        if probe is not None:
+            probe("start")
         stats = asyncio.run(run_load(base, states, duration, warmup, read, ingest))
+        if probe is not None:
+            probe("end")
         wall = time.monotonic() - wall0
         client_cpu = (time.process_time() - client0) / wall
         cpu = [_tree_cpu(p.pid) - c for p, c in zip(procs, cpu0, strict=True)]

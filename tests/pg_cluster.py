@@ -70,8 +70,10 @@ class PgCluster:
             detail = (exc.stderr or b"").decode(errors="replace")[-2000:]
             raise RuntimeError(f"{Path(cmd[0]).name} failed: {detail}") from exc
 
-    def start(self) -> None:
+    def start(self, extra: str = "") -> None:
+        """Start the server (``extra``: more ``-c name=value`` options)."""
         opts = f"-p {self.port} -k {self.sock} -c listen_addresses=127.0.0.1 -c fsync=off"
+        opts += f" {extra}" if extra else ""
         log = self.root / "server.log"
         self._run(
             self.pg_ctl, "-D", str(self.data), "-o", opts, "-l", str(log), "-w", "-t", "60", "start"

@@ -148,3 +148,27 @@ def _json(items: list) -> bytes:
     import json
 
     return json.dumps({"items": items}).encode()
+
+
+def test_items_of_one_session_in_one_upload_are_ordered(client, drive) -> None:
+    """Several items of a session in one upload take consecutive log entries in their order;
+    the same batch twice in one upload is stored once (the second a replay of the first), the
+    same id with another body is a 409, and rows already stored by an earlier item count as
+    duplicates, as with batches uploaded one after the other."""
+    replay.put_stations(client, drive.stations_w)
+    sid = _session(client, "d")
+    batches = _drive_batches(drive)
+    kf, rg = (next(b for b in batches if b.path == p) for p in ("keyframes", "ranges"))
+    first, second = _item(sid, kf), _item(sid, rg)
+    other = dict(first, keyframes=dict(first["keyframes"], x=[0.0] * len(first["keyframes"]["x"])))
+    overlap = dict(first, batch_id="overlap")  # the same keyframes under another id
+    out = client.post(
+        "/v1/fleet/batches", json={"items": [first, second, first, other, overlap]}
+    ).json()["results"]
+    assert [r["status"] for r in out] == [202, 202, 202, 409, 202]
+    acks = [r["ack"] for r in out]
+    assert [acks[i]["log_seq"] for i in (0, 1, 2, 4)] == [1, 2, 1, 3]
+    assert acks[2]["replayed"] and not acks[0]["replayed"]
+    n = len(first["keyframes"]["t"])
+    assert (acks[4]["new"], acks[4]["duplicates"]) == (0, n)
+    assert client.get(f"/v1/sessions/{sid}").json()["log_seq"] == 3

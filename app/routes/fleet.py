@@ -3,10 +3,11 @@
 A fleet backend that aggregates its vehicles sends one ``POST /v1/fleet/batches`` a second
 instead of two requests per vehicle. Each item is a batch of one session (keyframes or ranges,
 columnar: one array per field), checked on its own (its schema, the session's time range, known
-stations, repeated keys) and stored on its own savepoint of one transaction: a bad item is
-refused with its problem and never fails the others. Each item is idempotent by its session
-and ``batch_id`` like the per-session uploads (a retry is acknowledged again and applied once;
-the same id with another body is refused with 409).
+stations, repeated keys); those that pass are stored together in one transaction with a few
+statements (:func:`app.storage.append_batches`), each refused on its own where its session is
+gone or its batch id was used with another body: a bad item never fails the others. Each
+item is idempotent by its session and ``batch_id`` like the per-session uploads (a retry is
+acknowledged again and applied once; the same id with another body is refused with 409).
 """
 
 from __future__ import annotations
@@ -49,15 +50,15 @@ _ITEM: TypeAdapter[FleetKeyframes | FleetRanges] = TypeAdapter(FleetItem)
 
 @dataclass
 class _Checked:
-    """An item that passed its checks: what :func:`storage.append_batch` stores."""
+    """An item that passed its checks, and what :func:`storage.append_batches` stores."""
 
     index: int
     session_id: str  # the client's id
-    key: str  # the session's internal key
-    kind: str
-    batch_id: str
-    digest: str
-    rows: list[dict[str, Any]]
+    batch: storage.NewBatch
+
+    @property
+    def kind(self) -> str:
+        return self.batch.kind
 
 
 @router.post(
@@ -100,19 +101,11 @@ def ingest(body: bytes, db: Any, tenant: str, config: Settings, worker: Worker) 
             results[i] = _refused(i, exc)
     checked = _check(db, tenant, items, results)
 
-    def job(s: Session) -> list[tuple[_Checked, storage.BatchResult | ProblemError]]:
-        out: list[tuple[_Checked, storage.BatchResult | ProblemError]] = []
-        for c in checked:
-            try:
-                with s.begin_nested():  # one item's failure rolls back only that item
-                    out.append(
-                        (c, storage.append_batch(s, c.key, c.kind, c.batch_id, c.digest, c.rows))
-                    )
-            except ProblemError as exc:
-                out.append((c, exc))
-        return out
+    def job(s: Session) -> list[storage.BatchResult | ProblemError]:
+        return storage.append_batches(s, [c.batch for c in checked])
 
-    stored = db.write_grouped(job) if checked else []  # returns once committed
+    results_of = db.write_grouped(job) if checked else []  # returns once committed
+    stored = list(zip(checked, results_of, strict=True))
     fresh = 0
     for c, result in stored:
         if isinstance(result, ProblemError):
@@ -250,7 +243,8 @@ def _checked(
         except ProblemError as exc:
             raise invalid(f"items[{index}]: {exc.detail}", [*where, field]) from None
     digest = storage.body_digest(item.model_dump(mode="json", exclude={"session_id"}))
-    return _Checked(index, item.session_id, session.session_id, kind, item.batch_id, digest, rows)
+    batch = storage.NewBatch(session.session_id, kind, item.batch_id, digest, rows)
+    return _Checked(index, item.session_id, batch)
 
 
 def _refused(index: int, exc: ProblemError) -> dict[str, Any]:

@@ -34,34 +34,49 @@ def _solve(drive: simulation.StreetGridDrive, calibrate: bool) -> tuple[float, o
 
 def _short_drive(repeats: int = 5) -> list[str]:
     """The service's resolving solve on a 40 s two-station drive (``two_station_drive``, seeds
-    0-2, ranges with their own sigmas, covariances off as the fixed-lag sessions solve), on and
-    off alternated, the fastest of ``repeats`` each."""
+    0-2, ranges with their own sigmas, covariances off as the fixed-lag sessions solve): off,
+    on (a vehicle's first session) and on with the levels carried from an earlier drive of the
+    same vehicle (seed + 10's calibration: its second and later sessions), alternated, the
+    fastest of ``repeats`` each."""
     out = [
         "The resolving solve of a service session (a 40 s two-station drive, "
         "`simulation.two_station_drive(seed, step_m=0.2)`, the ranges' own sigmas, "
-        "`covariances=False`; on and off alternated, the fastest of 5):",
+        "`covariances=False`; off, on, and on with the noise levels carried from an earlier "
+        "drive of the vehicle, seed + 10's calibration, as its second and later sessions "
+        "start; alternated, the fastest of 5):",
         "",
-        "| seed | keyframes / ranges | off s | on s | on / off | solves (VO starts) |",
-        "|---|---|---:|---:|---:|---:|",
+        "| seed | keyframes / ranges | off s | on s (first session) | on / off "
+        "| carried s (later sessions) | carried / off | solves (VO starts) | carried kept |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---|",
     ]
     for seed in range(3):
         d = simulation.two_station_drive(seed, step_m=0.2)
         rows = [(*r, g) for r, g in zip(d.range_rows, d.range_sigmas, strict=True)]
-        best = {False: np.inf, True: np.inf}
-        res = None
+        earlier = simulation.two_station_drive(seed + 10, step_m=0.2)
+        calibrated = solve_session(
+            earlier.times, earlier.vo_n,
+            [(*r, g) for r, g in zip(earlier.range_rows, earlier.range_sigmas, strict=True)],
+            earlier.stations_w, sigma_range=1.0, covariances=False,
+        ).noise  # fmt: skip
+        assert calibrated is not None
+        modes = {"off": (False, None), "on": (True, None), "carried": (True, calibrated.levels())}
+        best = dict.fromkeys(modes, np.inf)
+        results = {}
         for _ in range(repeats):
-            for calibrate in (False, True):
+            for mode, (calibrate, levels) in modes.items():
                 t0 = time.perf_counter()
-                res = solve_session(
+                results[mode] = solve_session(
                     d.times, d.vo_n, rows, d.stations_w, sigma_range=1.0, covariances=False,
-                    calibrate_noise=calibrate,
+                    calibrate_noise=calibrate, noise_levels=levels,
                 )  # fmt: skip
-                best[calibrate] = min(best[calibrate], time.perf_counter() - t0)
-        n = res.noise if res is not None else None
+                best[mode] = min(best[mode], time.perf_counter() - t0)
+        n, kept = results["on"].noise, results["carried"].noise
         out.append(
-            f"| {seed} | {len(d.times)} / {len(rows)} | {best[False]:.3f} | {best[True]:.3f} "
-            f"| {best[True] / best[False]:.2f} | "
-            f"{f'{n.iterations} ({n.starts})' if n else 'n/a'} |"
+            f"| {seed} | {len(d.times)} / {len(rows)} | {best['off']:.3f} | {best['on']:.3f} "
+            f"| {best['on'] / best['off']:.2f} | {best['carried']:.3f} "
+            f"| {best['carried'] / best['off']:.2f} "
+            f"| {f'{n.iterations} ({n.starts})' if n else 'n/a'} "
+            f"| {'yes' if kept is not None and kept.carried else 'no'} |"
         )
         print(out[-1], flush=True)
     return out

@@ -681,13 +681,15 @@ class FixedLagFusion:
         graph = self._window_graph([*old, first])
         old_keys = {pose_key(k.kid) for k in old}
         sub = gtsam.NonlinearFactorGraph()
+        pinned = {station_key(slot): slot for slot in self._pinned}
         stations: set[int] = set()
         for i in range(graph.size()):
             if any(key in old_keys for key in graph.at(i).keys()):
                 sub.add(graph.at(i))
-                stations |= {key for key in graph.at(i).keys() if key in self._station_keys}
+                stations |= {key for key in graph.at(i).keys() if key in pinned}
+        xy = {slot: self.stations_w[sid] for sid, slot in self._station_slot.items()}
         for key in sorted(stations):  # pinned: eliminated with the old poses
-            sub.add(station_pin(key, estimate.atPoint2(key)))
+            sub.add(station_pin(key, xy[pinned[key]]))
         linear = sub.linearize(estimate)
         ordering = gtsam.Ordering()
         for k in old:
@@ -708,10 +710,6 @@ class FixedLagFusion:
             [_pose_array(estimate.atPose2(pose_key(first.kid))), self._extra_values(estimate)]
         )
         return _Prior(first.kid, lin, r[:n, :n].copy(), r[:n, n].copy())
-
-    @property
-    def _station_keys(self) -> set[int]:
-        return {station_key(slot) for slot in self._pinned}
 
     def _extra_values(self, estimate: gtsam.Values | None = None) -> np.ndarray:
         """Current bias and scale values (those in use)."""

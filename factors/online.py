@@ -91,10 +91,9 @@ class OnlineConfig:
         monitor_risk: false-alarm probability of each innovation test of the ranges once
             resolved (:mod:`factors.range_monitor`), or None for no tests.
         noise_levels: ``(range, vo_translation, vo_heading[, uncertainty])``, the sigma scales
-            calibrated on the vehicle's earlier drives (:class:`factors.NoiseLevels`'s
-            ``as_tuple()``), or None: the whole-data
-            solves start from them and, with ``calibrate_noise``, keep them while the data
-            agree (:func:`factors.solve_session`'s ``noise_levels``).
+            calibrated on the vehicle's earlier drives (:meth:`factors.NoiseLevels.as_tuple`),
+            or None: the whole-data solves start from them and, with ``calibrate_noise``, keep
+            them while the data agree (:func:`factors.solve_session`'s ``noise_levels``).
     """
 
     estimate_bias: bool = True

@@ -472,9 +472,10 @@ def solve_session(
         noise_levels: sigma scales calibrated on the vehicle's earlier drives
             (:class:`factors.NoiseLevels`, e.g. ``SessionResult.noise.levels()``): the range
             and VO sigmas are multiplied by them throughout. With ``calibrate_noise`` they are
-            kept while this drive's residuals agree with them (a two-sided chi-square test at
-            ``LEVELS_TEST_RISK``; ``noise`` then says ``carried`` and the global integrity
-            test stays on); where they do not, the drive is solved as without them
+            kept while this drive's residuals agree with them (its variance factor, tested
+            two-sided at ``LEVELS_TEST_RISK`` allowing for the levels' own uncertainty;
+            ``noise`` then says ``carried`` and the global integrity test stays on); where
+            they do not, the drive is solved as without them
             (calibrated from the given sigmas). The calibration's iterations are then paid
             once per vehicle and whenever its noise changes, not once per drive.
 

@@ -368,28 +368,11 @@ _TIMES_OF = {
     "keyframes": select(m.Keyframe.__table__.c.t),
     "frames": select(m.Frame.__table__.c.t),
 }
-_IN_SPAN = {
-    kind: q.where(
-        q.selected_columns[0].table.c.session_id == bindparam("sid"),
-        q.selected_columns[0].between(bindparam("lo"), bindparam("hi")),
-    )
-    for kind, q in _TIMES_OF.items()
-}
 _HEAD = (
     select(_SESSIONS.c.log_seq, _SESSIONS.c.estimated_seq)
     .where(_SESSIONS.c.session_id == bindparam("sid"))
     .with_for_update()
 )
-_FIND_BATCH = select(
-    _BATCHES.c.batch_id,
-    _BATCHES.c.kind,
-    _BATCHES.c.body_sha256,
-    _BATCHES.c.seq,
-    _BATCHES.c.received_at,
-    _BATCHES.c.n_items,
-    _BATCHES.c.n_new,
-    _BATCHES.c.n_duplicates,
-).where(_BATCHES.c.session_id == bindparam("sid"), _BATCHES.c.batch_id == bindparam("bid"))
 _HEADS = (
     select(_SESSIONS.c.session_id, _SESSIONS.c.log_seq, _SESSIONS.c.estimated_seq)
     .where(_SESSIONS.c.session_id.in_(bindparam("sids", expanding=True)))
@@ -401,21 +384,6 @@ _ADVANCE_CLEAN = _ADVANCE.values(log_seq=bindparam("seq"), last_batch_at=bindpar
 _ADVANCE_DIRTY = _ADVANCE_CLEAN.values(dirty_since=bindparam("now"))
 _INSERT_BATCH = insert(_BATCHES)
 _INSERT_ROWS = {kind: insert(cast(Table, model.__table__)) for kind, model in _ROW_MODELS.items()}
-
-
-def _existing_keys(
-    db: OrmSession, kind: str, session_id: str, rows: Sequence[dict[str, Any]]
-) -> set[tuple[Any, ...]]:
-    """Keys already in the log within the batch's time span. Keyframes of every form (poses,
-    feature frames, image frames) share one time axis per session: one keyframe per time."""
-    span = {"sid": session_id, "lo": min(r["t"] for r in rows), "hi": max(r["t"] for r in rows)}
-    conn = db.connection()
-    if kind == "ranges":
-        return {(t, s) for t, s in conn.execute(_IN_SPAN["ranges"], span)}
-    keys: set[tuple[Any, ...]] = set()
-    for table in ("keyframes", "frames"):
-        keys |= {(t,) for (t,) in conn.execute(_IN_SPAN[table], span)}
-    return keys
 
 
 def check_times(session: m.Session, times: Sequence[float], field: str) -> None:
@@ -504,38 +472,13 @@ def append_batch(
 
     A retry (same id, same digest) returns the stored batch, a reuse of the id with another
     body is a 409. Rows whose key (time; time and station for ranges) is already in the log,
-    or repeated inside the batch, are counted as duplicates and not stored.
+    or repeated inside the batch, are counted as duplicates and not stored
+    (:func:`append_batches` of one batch).
     """
-    conn = db.connection()
-    head = conn.execute(_HEAD, {"sid": session_id}).first()
-    if head is None:  # deleted since the batch was validated
-        raise not_found("session")
-    found = conn.execute(_FIND_BATCH, {"sid": session_id, "bid": batch_id}).first()
-    if found is not None:
-        record = BatchRecord(*found)
-        if record.body_sha256 != digest:
-            raise ProblemError(409, f"batch_id {batch_id!r} was already used with a different body")
-        return BatchResult(record, True, head.estimated_seq >= record.seq)
-    seen = _existing_keys(db, kind, session_id, rows)
-    fresh = []
-    for r in rows:
-        key = _row_key(kind, r)
-        if key not in seen:
-            seen.add(key)
-            fresh.append(r)
-    now = time.time()
-    seq = head.log_seq + 1
-    advance = _ADVANCE_DIRTY if head.estimated_seq >= head.log_seq else _ADVANCE_CLEAN
-    conn.execute(advance, {"sid": session_id, "seq": seq, "now": now})
-    record = BatchRecord(
-        batch_id, kind, digest, seq, now, len(rows), len(fresh), len(rows) - len(fresh)
-    )
-    conn.execute(_INSERT_BATCH, {"session_id": session_id, **record.__dict__})
-    if fresh:
-        conn.execute(
-            _INSERT_ROWS[kind], [{**r, "session_id": session_id, "seq": seq} for r in fresh]
-        )
-    return BatchResult(record, False, False)
+    (result,) = append_batches(db, [NewBatch(session_id, kind, batch_id, digest, rows)])
+    if isinstance(result, ProblemError):
+        raise result
+    return result
 
 
 @dataclass(frozen=True)

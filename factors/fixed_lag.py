@@ -244,7 +244,8 @@ class FixedLagFusion:
         self.stations_w = {k: tuple(map(float, np.asarray(v)[:2])) for k, v in stations_w.items()}
         self.config = config
         self.native = config.native_ranges and not config.estimate_scale
-        self._station_slot = {sid: i for i, sid in enumerate(sorted(self.stations_w, key=str))}
+        self._slot_station = sorted(self.stations_w, key=str)
+        self._station_slot = {sid: i for i, sid in enumerate(self._slot_station)}
         self._pinned: set[int] = set()  # station slots held in the current iSAM2 (native)
         self.window: list[_Keyframe] = []  # the nodes, oldest first
         self.tail: list[_Keyframe] = []  # keyframes after the newest node, not yet a node
@@ -687,9 +688,8 @@ class FixedLagFusion:
             if any(key in old_keys for key in graph.at(i).keys()):
                 sub.add(graph.at(i))
                 stations |= {key for key in graph.at(i).keys() if key in pinned}
-        xy = {slot: self.stations_w[sid] for sid, slot in self._station_slot.items()}
         for key in sorted(stations):  # pinned: eliminated with the old poses
-            sub.add(station_pin(key, xy[pinned[key]]))
+            sub.add(station_pin(key, self.stations_w[self._slot_station[pinned[key]]]))
         linear = sub.linearize(estimate)
         ordering = gtsam.Ordering()
         for k in old:
